@@ -1,0 +1,166 @@
+"""The paper's radio network, vectorised, for the in-process simulator.
+
+Semantics (section V of the paper, with the mission's ``comms`` keys):
+
+* every vehicle broadcasts its true state at t = 0, period, 2 period, ... (``period_s > 0``);
+* each copy of a broadcast reaches each other vehicle ``delay_s + U(0, jitter_s)`` later, or
+  never, with probability ``loss`` per receiver;
+* a receiver holds the newest state it has (by measurement stamp) until a newer one arrives;
+  a copy that arrives after a newer one (possible with jitter) is counted stale and dropped;
+* ``period_s = 0`` means continuous, undelayed knowledge of the others (the ideal case).
+
+The neighbour tables start with every vehicle's initial state, stamped t = 0: the content of
+the t = 0 broadcast, known to all from the mission file before take-off.
+
+Shapes: M missions, N vehicles; tables are (M, N_receivers, N_senders).  Random draws for
+mission m come from its own stream ``default_rng([seed_m, 1])``, so a mission's outcome does
+not depend on which batch it runs in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+EPS_S = 1e-9
+
+
+@dataclass
+class NeighbourTables:
+    """What each vehicle of each mission believes about every vehicle: (M, N, N) arrays."""
+
+    position_m: NDArray[np.complex128]
+    heading_rad: NDArray[np.float64]
+    turn_rate_rad_s: NDArray[np.float64]
+    stamp_s: NDArray[np.float64]
+
+
+class DelayedBroadcast:
+    """Periodic, delayed, lossy all-to-all broadcast for M missions of N vehicles."""
+
+    def __init__(
+        self,
+        period_s: NDArray,
+        delay_s: NDArray,
+        jitter_s: NDArray,
+        loss: NDArray,
+        seeds: list[int],
+        position_m: NDArray[np.complex128],
+        heading_rad: NDArray[np.float64],
+    ) -> None:
+        self.period_s = np.asarray(period_s, dtype=float)
+        self.delay_s = np.asarray(delay_s, dtype=float)
+        self.jitter_s = np.asarray(jitter_s, dtype=float)
+        self.loss = np.asarray(loss, dtype=float)
+        self.continuous = self.period_s == 0.0
+        m, n = position_m.shape
+        self.mission_count, self.vehicle_count = m, n
+        self._rngs = [np.random.default_rng([seed, 1]) for seed in seeds]
+        self._random = (self.jitter_s > 0.0) | (self.loss > 0.0)
+
+        in_flight = [
+            math.ceil((d + j) / p) + 2 if p > 0 else 1
+            for p, d, j in zip(self.period_s, self.delay_s, self.jitter_s)
+        ]
+        self.slots = max(in_flight)
+        s = self.slots
+        self._arrival_s = np.full((m, s, n, n), np.inf)
+        self._sent_position = np.zeros((m, s, n), dtype=complex)
+        self._sent_heading = np.zeros((m, s, n))
+        self._sent_turn_rate = np.zeros((m, s, n))
+        self._sent_stamp = np.full((m, s, n), -np.inf)
+        self._broadcasts = np.zeros(m, dtype=np.int64)
+        self._next_arrival_s = np.inf
+        self._not_self = ~np.eye(n, dtype=bool)
+
+        self.tables = NeighbourTables(
+            position_m=np.repeat(position_m[:, None, :], n, axis=1),
+            heading_rad=np.repeat(heading_rad[:, None, :], n, axis=1),
+            turn_rate_rad_s=np.zeros((m, n, n)),
+            stamp_s=np.zeros((m, n, n)),
+        )
+        #: Per mission: copies sent (one per receiver), delivered, lost, and stale.
+        self.sent = np.zeros(m, dtype=np.int64)
+        self.delivered = np.zeros(m, dtype=np.int64)
+        self.lost = np.zeros(m, dtype=np.int64)
+        self.stale = np.zeros(m, dtype=np.int64)
+
+    def broadcast(
+        self,
+        time_s: float,
+        position_m: NDArray[np.complex128],
+        heading_rad: NDArray[np.float64],
+        turn_rate_rad_s: NDArray[np.float64],
+    ) -> None:
+        """Send every vehicle's true state (M, N) if its mission broadcasts at ``time_s``."""
+        due = ~self.continuous & (time_s + EPS_S >= self._broadcasts * self.period_s)
+        if not due.any():
+            return
+        missions = np.nonzero(due)[0]
+        slot = self._broadcasts[missions] % self.slots
+        n = self.vehicle_count
+        if np.isfinite(self._arrival_s[missions, slot]).any():
+            raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
+        self._sent_position[missions, slot] = position_m[missions]
+        self._sent_heading[missions, slot] = heading_rad[missions]
+        self._sent_turn_rate[missions, slot] = turn_rate_rad_s[missions]
+        self._sent_stamp[missions, slot] = time_s
+        arrival = np.broadcast_to(
+            (time_s + self.delay_s[missions])[:, None, None], (len(missions), n, n)
+        ).copy()
+        for row, m in enumerate(missions):
+            if self._random[m]:
+                rng = self._rngs[m]
+                arrival[row] += rng.uniform(0.0, self.jitter_s[m], size=(n, n))
+                lost = rng.uniform(size=(n, n)) < self.loss[m]
+                lost &= self._not_self
+                arrival[row][lost] = np.inf
+                self.lost[m] += int(lost.sum())
+        arrival[:, ~self._not_self] = np.inf
+        self._arrival_s[missions, slot] = arrival
+        self.sent[missions] += n * (n - 1)
+        self._broadcasts[missions] += 1
+        self._next_arrival_s = min(self._next_arrival_s, float(arrival.min()))
+
+    def deliver(self, time_s: float) -> None:
+        """Hand every copy due by ``time_s`` to its receiver's table (newest stamp wins)."""
+        if time_s + EPS_S < self._next_arrival_s:
+            return
+        due = self._arrival_s <= time_s + EPS_S
+        tables = self.tables
+        for s in range(self.slots):
+            arrived = due[:, s]
+            if not arrived.any():
+                continue
+            stamp = np.broadcast_to(self._sent_stamp[:, s, None, :], arrived.shape)
+            fresh = arrived & (stamp >= tables.stamp_s)
+            self.delivered += fresh.sum(axis=(1, 2))
+            self.stale += (arrived & ~fresh).sum(axis=(1, 2))
+            tables.position_m = np.where(fresh, self._sent_position[:, s, None, :], tables.position_m)
+            tables.heading_rad = np.where(fresh, self._sent_heading[:, s, None, :], tables.heading_rad)
+            tables.turn_rate_rad_s = np.where(
+                fresh, self._sent_turn_rate[:, s, None, :], tables.turn_rate_rad_s
+            )
+            tables.stamp_s = np.where(fresh, stamp, tables.stamp_s)
+        self._arrival_s[due] = np.inf
+        self._next_arrival_s = float(self._arrival_s.min())
+
+    def know_continuously(
+        self,
+        time_s: float,
+        position_m: NDArray[np.complex128],
+        heading_rad: NDArray[np.float64],
+        turn_rate_rad_s: NDArray[np.float64],
+    ) -> None:
+        """Continuous missions (``period_s = 0``) know everyone's true state at ``time_s``."""
+        if not self.continuous.any():
+            return
+        c = self.continuous[:, None, None]
+        tables = self.tables
+        tables.position_m = np.where(c, position_m[:, None, :], tables.position_m)
+        tables.heading_rad = np.where(c, heading_rad[:, None, :], tables.heading_rad)
+        tables.turn_rate_rad_s = np.where(c, turn_rate_rad_s[:, None, :], tables.turn_rate_rad_s)
+        tables.stamp_s = np.where(c, time_s, tables.stamp_s)

@@ -1,0 +1,276 @@
+"""The in-process simulator: a batch of missions, vectorised in numpy, no sockets.
+
+Each mission is flown exactly as the multi-process stack flies it, but in lock-step:
+
+* the integration step is ``dt_s`` (:func:`sitl.dynamics.step`, exact on arcs);
+* each vehicle's control loop runs at ``control.rate_hz`` (0: every step) and holds its
+  command between ticks; it computes the command from its own true state, its neighbour
+  table (``sitl.broadcast_model``) and its target estimate, with the agent's own law
+  (:func:`vehicle_agent.laws.turn_rate_command`);
+* the target sensor samples the true target at t = 0, ``sensor_period_s``, ... (0: every
+  control tick) and the estimate is held (``estimator: hold``) or propagated to the control
+  time with the reported velocity (``estimator: predict``, which also propagates each held
+  neighbour state along the arc of its reported turn rate);
+* the cost (29) is sampled at every integration step, t = 0 and t = duration included.
+
+Within one step at time t the order is: broadcasts at t, deliveries due by t, sensor sample,
+control, cost sample, integration to t + dt.  Missions with the same ``dt_s``,
+``duration_s`` and team size run as one vectorised group; the rest of the mission (law, gains,
+delays, lags, periods, seeds, estimator) may differ freely across the batch.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl.broadcast_model import EPS_S, DelayedBroadcast
+from sitl.cost import RunningCost
+from sitl.dynamics import LagCoefficients, step
+from sitl.target import TargetTrajectory
+from vehicle_agent.kinematics import propagate_arc
+from vehicle_agent.laws import turn_rate_command
+from vehicle_agent.mission import Mission
+
+ProgressCallback = Callable[[int], None]
+
+
+@dataclass
+class MissionResult:
+    """One mission's outcome.  Trajectories are sampled every ``record_period_s`` (T samples,
+    N vehicles); they are ``None`` when the batch ran with ``record=False``."""
+
+    mission: Mission
+    J: float
+    J_centroid: float
+    J_vehicles: float
+    messages: dict[str, int]
+    time_s: NDArray[np.float64] | None = None  # (T,)
+    position_m: NDArray[np.complex128] | None = None  # (T, N) complex, mission frame
+    heading_rad: NDArray[np.float64] | None = None  # (T, N)
+    turn_rate_rad_s: NDArray[np.float64] | None = None  # (T, N)
+    command_rad_s: NDArray[np.float64] | None = None  # (T, N)
+    target_position_m: NDArray[np.complex128] | None = None  # (T,)
+    target_velocity_m_s: NDArray[np.complex128] | None = None  # (T,)
+    centroid_m: NDArray[np.complex128] | None = None  # (T,) true centroid
+    running_J: NDArray[np.float64] | None = None  # (T,) J over [0, t]
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def centroid_distance_m(self) -> NDArray[np.float64]:
+        """(T,) distance from the true centroid to the target."""
+        return np.abs(self.centroid_m - self.target_position_m)
+
+    @property
+    def vehicle_distance_m(self) -> NDArray[np.float64]:
+        """(T, N) distance from each vehicle to the target."""
+        return np.abs(self.position_m - self.target_position_m[:, None])
+
+    def summary(self) -> dict:
+        """JSON-ready headline numbers."""
+        return {
+            "name": self.mission.name,
+            "source": self.mission.source,
+            "law": self.mission.control.law,
+            "estimator": self.mission.control.estimator,
+            "vehicles": self.mission.vehicle_count,
+            "J": self.J,
+            "J_centroid": self.J_centroid,
+            "J_vehicles": self.J_vehicles,
+            "messages": dict(self.messages),
+        }
+
+
+def work_units(missions: Sequence[Mission]) -> int:
+    """Total integration steps of a batch: the unit of the progress callback."""
+    return sum(_step_count(m) for m in missions)
+
+
+def _step_count(mission: Mission) -> int:
+    return max(1, int(round(mission.duration_s / mission.dt_s)))
+
+
+def simulate(
+    missions: Sequence[Mission],
+    *,
+    record: bool = True,
+    record_period_s: float = 0.1,
+    progress: ProgressCallback | None = None,
+) -> list[MissionResult]:
+    """Fly a batch of missions; results come back in the order given."""
+    groups: dict[tuple, list[int]] = defaultdict(list)
+    for i, m in enumerate(missions):
+        groups[(m.dt_s, _step_count(m), m.vehicle_count)].append(i)
+    results: list[MissionResult | None] = [None] * len(missions)
+    for indices in groups.values():
+        group = [missions[i] for i in indices]
+        for i, result in zip(indices, _simulate_group(group, record, record_period_s, progress)):
+            results[i] = result
+    return results  # type: ignore[return-value]
+
+
+def _per_mission(missions: Sequence[Mission], get: Callable[[Mission], float]) -> NDArray:
+    return np.array([get(m) for m in missions], dtype=float)
+
+
+def _simulate_group(
+    missions: Sequence[Mission],
+    record: bool,
+    record_period_s: float,
+    progress: ProgressCallback | None,
+) -> list[MissionResult]:
+    dt = missions[0].dt_s
+    steps = _step_count(missions[0])
+    m_count, n = len(missions), missions[0].vehicle_count
+
+    speed = _per_mission(missions, lambda m: m.vehicles.speed_m_s)[:, None]
+    gains = {
+        name: _per_mission(missions, lambda m, name=name: getattr(m.control, name))[:, None]
+        for name in ("K", "alpha", "omega0", "Ks")
+    }
+    use_klein = np.array([m.control.law == "klein" for m in missions])[:, None]
+    law = np.broadcast_to(use_klein, (m_count, n))
+    predict = np.array([m.control.estimator == "predict" for m in missions])
+    control_period = _per_mission(missions, lambda m: 1.0 / m.control.rate_hz if m.control.rate_hz > 0 else 0.0)
+    sensor_period = _per_mission(missions, lambda m: m.target.sensor_period_s)
+    lag = LagCoefficients(_per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
+    own_index = np.broadcast_to(np.arange(n), (m_count, n))
+
+    initial = [m.initial_states() for m in missions]
+    position = np.array([p for p, _ in initial])
+    heading = np.array([h for _, h in initial])
+    turn_rate = np.zeros((m_count, n))
+    command = np.zeros((m_count, n))
+
+    network = DelayedBroadcast(
+        period_s=_per_mission(missions, lambda m: m.comms.period_s),
+        delay_s=_per_mission(missions, lambda m: m.comms.delay_s),
+        jitter_s=_per_mission(missions, lambda m: m.comms.jitter_s),
+        loss=_per_mission(missions, lambda m: m.comms.loss),
+        seeds=[m.seed for m in missions],
+        position_m=position,
+        heading_rad=heading,
+    )
+
+    # The target: closed form, evaluated once per distinct target over the whole mission.
+    distinct: dict = {}
+    target_index = np.array([distinct.setdefault(m.target, len(distinct)) for m in missions])
+    times = np.arange(steps + 1) * dt
+    target_states = [TargetTrajectory(t).state(times) for t in distinct]
+    target_position_all = np.stack([s.position_m for s in target_states])  # (U, steps+1)
+    target_velocity_all = np.stack([s.velocity_m_s for s in target_states])
+    sensed_position = np.zeros(m_count, dtype=complex)
+    sensed_velocity = np.zeros(m_count, dtype=complex)
+    sensed_stamp = np.zeros(m_count)
+    sensor_samples = np.zeros(m_count, dtype=np.int64)
+    control_ticks = np.zeros(m_count, dtype=np.int64)
+
+    cost = RunningCost(_per_mission(missions, lambda m: m.cost.rho_t0_m), n)
+    record_every = max(1, int(round(record_period_s / dt)))
+    recorded: dict[str, list] = defaultdict(list)
+    progress_every = max(1, steps // 100)
+    reported = 0
+    eye = np.eye(n, dtype=bool)
+
+    for k in range(steps + 1):
+        t = k * dt
+        true_target_position = target_position_all[target_index, k]
+
+        network.broadcast(t, position, heading, turn_rate)
+        network.deliver(t)
+
+        sensing = t + EPS_S >= sensor_samples * sensor_period
+        if sensing.any():
+            sensed_position = np.where(sensing, true_target_position, sensed_position)
+            sensed_velocity = np.where(sensing, target_velocity_all[target_index, k], sensed_velocity)
+            sensed_stamp = np.where(sensing, t, sensed_stamp)
+            sensor_samples += sensing
+
+        ticking = t + EPS_S >= control_ticks * control_period
+        if ticking.any():
+            network.know_continuously(t, position, heading, turn_rate)
+            tables = network.tables
+            believed_position = np.where(eye, position[:, None, :], tables.position_m)
+            believed_heading = np.where(eye, heading[:, None, :], tables.heading_rad)
+            target_position = sensed_position
+            if predict.any():
+                age = np.where(eye, 0.0, t - tables.stamp_s)
+                p_pos, p_head = propagate_arc(
+                    believed_position, believed_heading, tables.turn_rate_rad_s, speed[:, :, None], age
+                )
+                believed_position = np.where(predict[:, None, None], p_pos, believed_position)
+                believed_heading = np.where(predict[:, None, None], p_head, believed_heading)
+                target_position = np.where(
+                    predict, sensed_position + sensed_velocity * (t - sensed_stamp), sensed_position
+                )
+            new_command = turn_rate_command(
+                law,
+                own_index,
+                position,
+                heading,
+                believed_position,
+                believed_heading,
+                target_position[:, None],
+                sensed_velocity[:, None],
+                speed,
+                gains["K"],
+                gains["alpha"],
+                gains["omega0"],
+                gains["Ks"],
+            )
+            command = np.where(ticking[:, None], new_command, command)
+            control_ticks += ticking
+
+        centroid = position.mean(axis=1)
+        centroid_distance = np.abs(centroid - true_target_position)
+        vehicle_distance = np.abs(position - true_target_position[:, None])
+        cost.add(centroid_distance, vehicle_distance)
+
+        if record and (k % record_every == 0 or k == steps):
+            terms = cost.terms()
+            recorded["time_s"].append(t)
+            recorded["position_m"].append(position)
+            recorded["heading_rad"].append(heading)
+            recorded["turn_rate_rad_s"].append(turn_rate)
+            recorded["command_rad_s"].append(command)
+            recorded["target_position_m"].append(true_target_position)
+            recorded["target_velocity_m_s"].append(target_velocity_all[target_index, k])
+            recorded["centroid_m"].append(centroid)
+            recorded["running_J"].append(terms.J)
+
+        if k < steps:
+            position, heading, turn_rate = step(position, heading, turn_rate, command, speed, lag)
+        if progress is not None and (k % progress_every == 0 or k == steps) and k > reported:
+            progress(m_count * (k - reported))
+            reported = k
+
+    terms = cost.terms()
+    arrays = {key: np.asarray(value) for key, value in recorded.items()}
+    results = []
+    for i, mission in enumerate(missions):
+        per_mission = {}
+        if record:
+            per_mission = {
+                key: (value if key == "time_s" else np.ascontiguousarray(value[:, i]))
+                for key, value in arrays.items()
+            }
+        results.append(
+            MissionResult(
+                mission=mission,
+                J=float(terms.J[i]),
+                J_centroid=float(terms.J_centroid[i]),
+                J_vehicles=float(terms.J_vehicles[i]),
+                messages={
+                    "sent": int(network.sent[i]),
+                    "delivered": int(network.delivered[i]),
+                    "lost": int(network.lost[i]),
+                    "stale": int(network.stale[i]),
+                },
+                **per_mission,
+            )
+        )
+    return results

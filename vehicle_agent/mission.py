@@ -1,0 +1,417 @@
+"""Mission files: the schema, its defaults, validation and loading.
+
+A mission is a YAML mapping.  Every key below is understood; a key left out takes the default
+shown (``vehicles.initial`` and ``control.law`` have none); an unknown key is an error that
+names it and suggests the nearest known key.  Any problem raises :class:`MissionError`, whose
+message is one line: ``FILE: KEY: what is wrong``.
+
+The schema lives here, in ``vehicle_agent``, because the agent runs alone on a companion
+computer and must read its mission (gains, law, periods) without the ground station; the GCS
+and the SITL import it from here.
+
+Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
+
+    name: mission               # free text, used for run folders
+    duration_s: 300.0           # mission length
+    dt_s: 0.01                  # integration step of the in-process simulator
+    seed: 0                     # random initial states, message loss, jitter
+    home: {lat_deg: 47.397742, lon_deg: 8.545594}   # origin of the mission frame
+    target:
+      start_m: [5.0, 5.0]       # mission frame: x east, y north
+      speed_m_s: 0.3
+      heading_rad: 0.0          # counter-clockwise from east
+      turns: []                 # [{start_s, end_s, rate_rad_s}], piecewise-constant turn rate
+      sensor_period_s: 1.0      # onboard target sensor; 0 = continuous
+    vehicles:
+      speed_m_s: 1.0
+      steering_tau_s: 1.0       # first-order steering lag (31); 0 = ideal unicycle (1)
+      initial: REQUIRED         # [{position_m: [x, y], heading_rad}] or
+                                # {random: {count: N, within_m: 5.0}} (uniform in a disc about
+                                # the origin, uniform headings, drawn from seed)
+    control:
+      law: REQUIRED             # klein (three vehicles only) | beacon
+      K: 0.5                    # centroid matching gain, (4) and (14)
+      alpha: 0.3                # tracking weight (11), per metre at unit speed
+      omega0: 0.2               # beacon turn rate (34), rad/s; orbit radius V/omega0
+      Ks: 0.1                   # beacon dissipation gain (34)
+      rate_hz: 50.0             # agent control loop; 0 = every integration step
+      estimator: hold           # hold (the paper) | predict (propagate held states to now)
+    comms:
+      period_s: 1.0             # each vehicle broadcasts its state this often; 0 = continuous
+      delay_s: 0.5              # every message arrives this much later ...
+      jitter_s: 0.0             # ... plus a uniform random extra in [0, jitter_s]
+      loss: 0.0                 # probability that one message to one receiver is lost
+    cost:
+      rho_t0_m: 10.0            # reference tracking distance of (30)
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+
+class MissionError(ValueError):
+    """A mission file or mapping is malformed.  ``str()`` is one line: ``source: key: problem``."""
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{source}: {key}: {problem}" if key else f"{source}: {problem}")
+
+
+# --------------------------------------------------------------------------------------------
+# Value parsers.  Each takes (value, source, key) and returns the parsed value or raises.
+
+
+Parser = Callable[[Any, str, str], Any]
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def number(
+    minimum: float | None = None,
+    maximum: float | None = None,
+    *,
+    exclusive_minimum: bool = False,
+    exclusive_maximum: bool = False,
+) -> Parser:
+    """A finite real number within the given bounds (ints accepted, bools refused)."""
+
+    def parse(value: Any, source: str, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MissionError(source, key, f"must be a number, got {_describe(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise MissionError(source, key, f"must be finite, got {value}")
+        if minimum is not None and (value <= minimum if exclusive_minimum else value < minimum):
+            relation = ">" if exclusive_minimum else ">="
+            raise MissionError(source, key, f"must be {relation} {minimum:g}, got {value:g}")
+        if maximum is not None and (value >= maximum if exclusive_maximum else value > maximum):
+            relation = "<" if exclusive_maximum else "<="
+            raise MissionError(source, key, f"must be {relation} {maximum:g}, got {value:g}")
+        return value
+
+    return parse
+
+
+def integer(minimum: int | None = None) -> Parser:
+    def parse(value: Any, source: str, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise MissionError(source, key, f"must be an integer, got {_describe(value)}")
+        if minimum is not None and value < minimum:
+            raise MissionError(source, key, f"must be >= {minimum}, got {value}")
+        return int(value)
+
+    return parse
+
+
+def choice(*options: str) -> Parser:
+    def parse(value: Any, source: str, key: str) -> str:
+        if value not in options:
+            hint = difflib.get_close_matches(str(value), options, n=1)
+            suggestion = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise MissionError(
+                source, key, f"must be one of {', '.join(options)}, got {_describe(value)}{suggestion}"
+            )
+        return str(value)
+
+    return parse
+
+
+def text(value: Any, source: str, key: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise MissionError(source, key, f"must be a non-empty string, got {_describe(value)}")
+    return value
+
+
+def xy(value: Any, source: str, key: str) -> tuple[float, float]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise MissionError(source, key, f"must be a pair [x, y] in metres, got {_describe(value)}")
+    parse = number()
+    return (parse(value[0], source, f"{key}[0]"), parse(value[1], source, f"{key}[1]"))
+
+
+def section(cls: type) -> Parser:
+    def parse(value: Any, source: str, key: str) -> Any:
+        return _build(cls, value, source, key)
+
+    return parse
+
+
+def list_of(cls: type) -> Parser:
+    def parse(value: Any, source: str, key: str) -> tuple:
+        if not isinstance(value, list):
+            raise MissionError(source, key, f"must be a list, got {_describe(value)}")
+        return tuple(_build(cls, item, source, f"{key}[{i}]") for i, item in enumerate(value))
+
+    return parse
+
+
+def spec(parse: Parser, default: Any = ..., doc: str = "") -> Any:
+    """A schema field: its parser, its default (``...`` = required) and its documentation."""
+    if default is ...:
+        return field(metadata={"parse": parse, "doc": doc})
+    return field(default=default, metadata={"parse": parse, "doc": doc})
+
+
+def _build(cls: type, data: Any, source: str, key: str) -> Any:
+    """Build dataclass ``cls`` from mapping ``data``, checking every key."""
+    if not isinstance(data, dict):
+        raise MissionError(source, key or "(top level)", f"must be a mapping, got {_describe(data)}")
+    schema = [f for f in fields(cls) if "parse" in f.metadata]
+    known = [f.name for f in schema]
+    for name in data:
+        if name not in known:
+            hint = difflib.get_close_matches(str(name), known, n=1, cutoff=0.5)
+            where = f"{key}.{name}" if key else str(name)
+            suggestion = f"; did you mean {hint[0]!r}?" if hint else f"; known keys: {', '.join(known)}"
+            raise MissionError(source, where, f"unknown key{suggestion}")
+    values = {}
+    for f in schema:
+        where = f"{key}.{f.name}" if key else f.name
+        if f.name in data:
+            values[f.name] = f.metadata["parse"](data[f.name], source, where)
+        elif f.default is not MISSING:
+            continue  # the documented default applies
+        else:
+            raise MissionError(source, where, "is required")
+    return cls(**values)
+
+
+# --------------------------------------------------------------------------------------------
+# The schema.
+
+
+@dataclass(frozen=True)
+class Home:
+    lat_deg: float = spec(number(-90.0, 90.0), 47.397742, "latitude of the mission origin")
+    lon_deg: float = spec(number(-180.0, 180.0), 8.545594, "longitude of the mission origin")
+
+
+@dataclass(frozen=True)
+class TurnSegment:
+    start_s: float = spec(number(0.0), doc="segment start, mission time")
+    end_s: float = spec(number(0.0), doc="segment end, mission time")
+    rate_rad_s: float = spec(number(), doc="target turn rate during the segment, left positive")
+
+
+@dataclass(frozen=True)
+class Target:
+    start_m: tuple[float, float] = spec(xy, (5.0, 5.0), "initial position, mission frame")
+    speed_m_s: float = spec(number(0.0), 0.3, "ground speed")
+    heading_rad: float = spec(number(), 0.0, "initial heading, CCW from east")
+    turns: tuple[TurnSegment, ...] = spec(list_of(TurnSegment), (), "turn-rate segments")
+    sensor_period_s: float = spec(number(0.0), 1.0, "onboard target sensor period; 0 = continuous")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    position_m: tuple[float, float] = spec(xy, doc="initial position, mission frame")
+    heading_rad: float = spec(number(), doc="initial heading, CCW from east")
+
+
+@dataclass(frozen=True)
+class RandomInitial:
+    count: int = spec(integer(1), doc="number of vehicles")
+    within_m: float = spec(number(0.0), 5.0, "radius of the disc about the origin")
+
+
+@dataclass(frozen=True)
+class RandomInitialWrapper:
+    random: RandomInitial = spec(section(RandomInitial), doc="draw initial states from seed")
+
+
+def initial_states(value: Any, source: str, key: str) -> tuple[InitialState, ...] | RandomInitial:
+    if isinstance(value, list):
+        if not value:
+            raise MissionError(source, key, "must list at least one vehicle")
+        return list_of(InitialState)(value, source, key)
+    if isinstance(value, dict):
+        return _build(RandomInitialWrapper, value, source, key).random
+    raise MissionError(
+        source,
+        key,
+        "must be a list of {position_m, heading_rad} or {random: {count, within_m}}, "
+        f"got {_describe(value)}",
+    )
+
+
+@dataclass(frozen=True)
+class Vehicles:
+    initial: tuple[InitialState, ...] | RandomInitial = spec(initial_states, doc="initial states")
+    speed_m_s: float = spec(number(0.0, exclusive_minimum=True), 1.0, "constant airspeed")
+    steering_tau_s: float = spec(number(0.0), 1.0, "steering lag (31); 0 = ideal unicycle")
+
+
+@dataclass(frozen=True)
+class Control:
+    law: str = spec(choice("klein", "beacon"), doc="spacing term: klein (28) or beacon (34)")
+    K: float = spec(number(0.0, exclusive_minimum=True), 0.5, "centroid matching gain")
+    alpha: float = spec(number(0.0, exclusive_minimum=True), 0.3, "tracking weight (11)")
+    omega0: float = spec(number(0.0, exclusive_minimum=True), 0.2, "beacon turn rate (34), rad/s")
+    Ks: float = spec(number(0.0), 0.1, "beacon dissipation gain (34)")
+    rate_hz: float = spec(number(0.0), 50.0, "control loop rate; 0 = every integration step")
+    estimator: str = spec(choice("hold", "predict"), "hold", "neighbour/target estimator")
+
+
+@dataclass(frozen=True)
+class Comms:
+    period_s: float = spec(number(0.0), 1.0, "broadcast period; 0 = continuous")
+    delay_s: float = spec(number(0.0), 0.5, "delivery delay of every message")
+    jitter_s: float = spec(number(0.0), 0.0, "extra uniform delay in [0, jitter_s]")
+    loss: float = spec(number(0.0, 1.0, exclusive_maximum=True), 0.0, "loss probability per receiver")
+
+
+@dataclass(frozen=True)
+class Cost:
+    rho_t0_m: float = spec(number(0.0), 10.0, "reference tracking distance (30)")
+
+
+@dataclass(frozen=True)
+class Mission:
+    vehicles: Vehicles = spec(section(Vehicles), doc="the team")
+    control: Control = spec(section(Control), doc="the control law")
+    name: str = spec(text, "mission", "free text, names run folders")
+    duration_s: float = spec(number(0.0, exclusive_minimum=True), 300.0, "mission length")
+    dt_s: float = spec(number(0.0, exclusive_minimum=True), 0.01, "in-process integration step")
+    seed: int = spec(integer(0), 0, "seed of every random draw")
+    home: Home = spec(section(Home), Home(), "mission origin")
+    target: Target = spec(section(Target), Target(), "the ground target")
+    comms: Comms = spec(section(Comms), Comms(), "the radio network")
+    cost: Cost = spec(section(Cost), Cost(), "the cost (29)/(30)")
+    source: str = field(default="<mission>", compare=False, repr=False)
+
+    @property
+    def vehicle_count(self) -> int:
+        initial = self.vehicles.initial
+        return initial.count if isinstance(initial, RandomInitial) else len(initial)
+
+    def initial_states(self) -> tuple[np.ndarray, np.ndarray]:
+        """Initial ``(position_m, heading_rad)``: (N,) complex and (N,) float.
+
+        Random initial states are uniform in the disc ``within_m`` about the origin with
+        uniform headings, drawn from ``seed`` (stream 0; other streams are for the network).
+        """
+        initial = self.vehicles.initial
+        if isinstance(initial, RandomInitial):
+            rng = np.random.default_rng([self.seed, 0])
+            radius = initial.within_m * np.sqrt(rng.uniform(size=initial.count))
+            bearing = rng.uniform(0.0, 2.0 * np.pi, size=initial.count)
+            heading = rng.uniform(-np.pi, np.pi, size=initial.count)
+            return radius * np.exp(1j * bearing), heading
+        position = np.array([s.position_m[0] + 1j * s.position_m[1] for s in initial])
+        heading = np.array([s.heading_rad for s in initial], dtype=float)
+        return position, heading
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved mission (every default filled in) as plain YAML-ready data."""
+        return _to_plain(self)
+
+
+def _to_plain(value: Any) -> Any:
+    if is_dataclass(value):
+        if isinstance(value, RandomInitial):
+            return {"random": {f.name: getattr(value, f.name) for f in fields(value)}}
+        return {f.name: _to_plain(getattr(value, f.name)) for f in fields(value) if f.name != "source"}
+    if isinstance(value, tuple):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+def _check_consistency(mission: Mission) -> None:
+    """Checks that involve more than one key."""
+    src = mission.source
+    n = mission.vehicle_count
+    if mission.control.law == "klein" and n != 3:
+        raise MissionError(
+            src, "control.law", f"klein's spacing law (28) needs exactly 3 vehicles, the mission has {n}"
+        )
+    comms = mission.comms
+    if comms.period_s == 0.0 and (comms.delay_s > 0.0 or comms.jitter_s > 0.0 or comms.loss > 0.0):
+        raise MissionError(
+            src,
+            "comms.period_s",
+            "is 0 (continuous), which cannot be combined with a non-zero delay_s, jitter_s or loss",
+        )
+    for i, turn in enumerate(mission.target.turns):
+        if turn.end_s <= turn.start_s:
+            raise MissionError(src, f"target.turns[{i}]", "end_s must be after start_s")
+    if mission.dt_s > mission.duration_s:
+        raise MissionError(src, "dt_s", f"must not exceed duration_s ({mission.duration_s:g})")
+    if mission.control.rate_hz > 0 and 1.0 / mission.control.rate_hz < mission.dt_s * (1 - 1e-9):
+        raise MissionError(
+            src, "control.rate_hz", f"control period is shorter than dt_s ({mission.dt_s:g} s)"
+        )
+
+
+def mission_from_dict(data: Any, source: str = "<mission>") -> Mission:
+    """Validate ``data`` (a parsed YAML mapping) and build a :class:`Mission`."""
+    mission = _build(Mission, data, source, "")
+    mission = replace(mission, source=source)
+    _check_consistency(mission)
+    return mission
+
+
+def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> Mission:
+    """Read and validate a mission file; ``overrides`` maps dotted keys to values."""
+    source = str(path)
+    try:
+        raw = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissionError(source, "", "no such file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise MissionError(source, "", f"cannot be read ({error})") from None
+    try:
+        data = yaml.safe_load(raw)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f"line {mark.line + 1} column {mark.column + 1}: " if mark else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise MissionError(source, "", f"not valid YAML: {where}{problem}") from None
+    if overrides:
+        data = apply_overrides(data, overrides, source)
+    return mission_from_dict(data, source)
+
+
+def apply_overrides(data: Any, overrides: dict[str, Any], source: str) -> dict[str, Any]:
+    """Return a deep copy of mapping ``data`` with dotted keys set (``{"comms.delay_s": 1.0}``)."""
+    if not isinstance(data, dict):
+        raise MissionError(source, "(top level)", f"must be a mapping, got {_describe(data)}")
+    result = _deep_copy(data)
+    for dotted, value in overrides.items():
+        node = result
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                raise MissionError(source, dotted, f"{part!r} is not a mapping")
+            node = child
+        node[parts[-1]] = _deep_copy(value)
+    return result
+
+
+def with_overrides(mission: Mission, overrides: dict[str, Any]) -> Mission:
+    """A copy of ``mission`` with dotted keys changed, validated like a file."""
+    data = apply_overrides(mission.to_dict(), overrides, mission.source)
+    return mission_from_dict(data, mission.source)
+
+
+def _deep_copy(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _deep_copy(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_deep_copy(v) for v in value]
+    return value
