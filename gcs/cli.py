@@ -1,0 +1,138 @@
+"""The ``swarmtrack`` command line.
+
+    swarmtrack sim MISSION.yaml [MORE.yaml ...] [--json]   fly missions in-process, print J
+    swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
+
+Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from vehicle_agent.mission import MissionError, load_mission
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Progress:
+    """tqdm bars, one per phase, on stderr (silent when ``enabled`` is False)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self._bar = None
+
+    def __call__(self, total: int, label: str):
+        from tqdm import tqdm
+
+        self.close()
+        self._bar = tqdm(total=total, desc=label, unit="step", unit_scale=True, disable=not self.enabled,
+                         file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+        bar = self._bar
+
+        def update(steps: int) -> None:
+            bar.update(steps)
+            if bar.n >= bar.total:
+                bar.close()
+
+        return update
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sitl.simulator import simulate, work_units
+
+    missions = [load_mission(path) for path in args.missions]
+    progress = _Progress(enabled=not args.quiet)
+    results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"))
+    progress.close()
+    summaries = [r.summary() for r in results]
+    if args.json:
+        print(json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=2))
+    else:
+        for s in summaries:
+            print(f"{s['source']}: J = {s['J']:.4f}  (centroid {s['J_centroid']:.4f} + vehicles {s['J_vehicles']:.4f})"
+                  f"  law {s['law']}, {s['vehicles']} vehicles")
+    return 0
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from gcs.paper import run_study
+
+    if args.seeds < 2:
+        raise MissionError("--seeds", "", f"must be at least 2 for a spread, got {args.seeds}")
+    started = time.monotonic()
+    progress = _Progress(enabled=not args.quiet)
+    results = run_study(Path(args.out), Path(args.missions), seeds=args.seeds, dt_check=not args.no_dt_check,
+                        progress_factory=progress)
+    progress.close()
+    out = Path(args.out)
+    print(f"paper study written to {out}/ in {time.monotonic() - started:.0f} s: fig1.png ... fig8.png, "
+          "results.md, results.json")
+    for law, configs in results["configurations"].items():
+        row = ", ".join(f"{c} {e['paper_like']['J']:.2f} (mean {e['random']['J']['mean']:.2f})"
+                        for c, e in configs.items())
+        print(f"  {law}: J {row}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from gcs.paper import DEFAULT_MISSIONS_DIR
+
+    parser = argparse.ArgumentParser(
+        prog="swarmtrack",
+        description="Cooperative target tracking by a UAV team under limited communication: "
+        "in-process simulation and the seed paper's study.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    sim = sub.add_parser("sim", help="fly mission files in the in-process simulator and print their cost",
+                         description="Fly one or more mission files as one vectorised batch and print, for each, "
+                         "the cost J of eq. (29) and its centroid and vehicle terms.")
+    sim.add_argument("missions", nargs="+", metavar="MISSION.yaml", help="mission files (see missions/)")
+    sim.add_argument("--json", action="store_true", help="print JSON: an object, or a list for several files")
+    sim.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(run=_cmd_sim)
+
+    paper = sub.add_parser("paper", help="reproduce the paper's study: Figs. 1-8, results.md, results.json",
+                           description="Fly the paper's scenarios (missions/paper/), from the paper-like start and "
+                           "from random starts, at dt and dt/2, the Fig. 8 grid and the stationary-target splay check; "
+                           "write fig1.png ... fig8.png, results.md and results.json.")
+    paper.add_argument("--out", default="logs/paper", help="output folder (default: %(default)s)")
+    paper.add_argument("--seeds", type=int, default=20, help="random starts per configuration (default: %(default)s)")
+    paper.add_argument("--missions", default=str(DEFAULT_MISSIONS_DIR),
+                       help="folder holding paper/*.yaml (default: the shipped missions/)")
+    paper.add_argument("--no-dt-check", action="store_true", help="skip the second pass at dt/2 (faster)")
+    paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    paper.set_defaults(run=_cmd_paper)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except MissionError as error:
+        print(f"swarmtrack: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("swarmtrack: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
