@@ -16,8 +16,9 @@ documentation); :func:`step` is the integrator every simulator here uses.  With 
 have closed forms, and :func:`step` uses them exactly.  The position integral of
 ``exp(i theta(s))`` has no closed form when ``tau > 0``; :func:`step` takes the exact circular
 arc through the step's start and end headings and adds the first-order correction for the
-lag's curvature of ``theta(s)``.  It is exact (to rounding) on circular arcs, whatever dt, and
-third-order accurate in dt during lag transients (``tests/sitl/test_dynamics.py`` measures both).
+lag's curvature of ``theta(s)``.  It is exact (to rounding) on circular arcs, whatever dt; during
+lag transients its position error at 20 s converges at fourth order in dt, about 7e-12 m at
+dt = 0.01 s for a 0.5 rad/s command step with tau = 1 s (``tests/sitl/test_dynamics.py``).
 """
 
 from __future__ import annotations

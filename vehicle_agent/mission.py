@@ -38,7 +38,7 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
       estimator: hold           # hold (the paper) | predict (propagate held states to now)
     comms:
       period_s: 1.0             # each vehicle broadcasts its state this often; 0 = continuous
-      delay_s: 0.5              # every message arrives this much later ...
+      delay_s: 0.0              # every message arrives this much later ...
       jitter_s: 0.0             # ... plus a uniform random extra in [0, jitter_s]
       loss: 0.0                 # probability that one message to one receiver is lost
     cost:
@@ -49,6 +49,8 @@ from __future__ import annotations
 
 import difflib
 import math
+import numbers
+import re
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -89,7 +91,7 @@ def number(
     """A finite real number within the given bounds (ints accepted, bools refused)."""
 
     def parse(value: Any, source: str, key: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
             raise MissionError(source, key, f"must be a number, got {_describe(value)}")
         value = float(value)
         if not math.isfinite(value):
@@ -107,7 +109,7 @@ def number(
 
 def integer(minimum: int | None = None) -> Parser:
     def parse(value: Any, source: str, key: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
             raise MissionError(source, key, f"must be an integer, got {_describe(value)}")
         if minimum is not None and value < minimum:
             raise MissionError(source, key, f"must be >= {minimum}, got {value}")
@@ -268,7 +270,7 @@ class Control:
 @dataclass(frozen=True)
 class Comms:
     period_s: float = spec(number(0.0), 1.0, "broadcast period; 0 = continuous")
-    delay_s: float = spec(number(0.0), 0.5, "delivery delay of every message")
+    delay_s: float = spec(number(0.0), 0.0, "delivery delay of every message")
     jitter_s: float = spec(number(0.0), 0.0, "extra uniform delay in [0, jitter_s]")
     loss: float = spec(number(0.0, 1.0, exclusive_maximum=True), 0.0, "loss probability per receiver")
 
@@ -355,6 +357,29 @@ def _check_consistency(mission: Mission) -> None:
         )
 
 
+class _MissionLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 floats: ``1e-3`` and ``5E2`` are numbers, not strings
+    (YAML 1.1, which PyYAML follows, demands a dot in the mantissa)."""
+
+
+_MissionLoader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:float"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_MissionLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
 def mission_from_dict(data: Any, source: str = "<mission>") -> Mission:
     """Validate ``data`` (a parsed YAML mapping) and build a :class:`Mission`."""
     mission = _build(Mission, data, source, "")
@@ -373,7 +398,7 @@ def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> M
     except (OSError, UnicodeDecodeError) as error:
         raise MissionError(source, "", f"cannot be read ({error})") from None
     try:
-        data = yaml.safe_load(raw)
+        data = yaml.load(raw, Loader=_MissionLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f"line {mark.line + 1} column {mark.column + 1}: " if mark else ""
