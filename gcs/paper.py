@@ -10,6 +10,8 @@ The study flies, with the in-process simulator:
   run's J is not a stable figure;
 * optionally all of the above again at half the integration step (``dt_check``), to show
   which configurations are sensitive to the step;
+* the paper-like runs with vehicle 1 started 1 um further east, to show which closed loops
+  are sensitive to tiny perturbations (those give no stable single-run J);
 * the Fig. 8 grid: 8 delays x 8 steering time constants x 2 laws, periodic communication;
 * the stationary-target check of the beacon law's claimed splay state, for N = 3, 5, 8.
 """
@@ -68,6 +70,18 @@ def random_variants(mission: Mission, seeds: Sequence[int]) -> list[Mission]:
         )
         for seed in seeds
     ]
+
+
+PERTURBATION_M = 1e-6
+
+
+def perturbed(mission: Mission, offset_m: float = PERTURBATION_M) -> Mission:
+    """``mission`` with vehicle 1 started ``offset_m`` further east: a probe of sensitivity."""
+    initial = mission.to_dict()["vehicles"]["initial"]
+    if isinstance(initial, dict):
+        raise ValueError("perturbed() needs listed initial states, not random ones")
+    initial[0]["position_m"][0] += offset_m
+    return with_overrides(mission, {"vehicles.initial": initial})
 
 
 def fig8_missions(
@@ -210,6 +224,8 @@ def run_study(
     random_runs = run(random_missions, f"{seeds} random starts x 10", record=False)
     random_by_key = {k: random_runs[i * seeds:(i + 1) * seeds] for i, k in enumerate(keys)}
 
+    perturbed_runs = dict(zip(keys, run([perturbed(base[k]) for k in keys], "1 um perturbation", record=False)))
+
     half_by_key: dict = {}
     if dt_check:
         halved = [with_overrides(m, {"dt_s": m.dt_s / 2}) for m in [base[k] for k in keys] + random_missions]
@@ -250,6 +266,7 @@ def run_study(
             "paper_like": _terms(paper_runs[(law, config)]),
             "random": {name: _stats([getattr(r, name) for r in random_by_key[(law, config)]])
                        for name in ("J", "J_centroid", "J_vehicles")},
+            "perturbed_1um": _terms(perturbed_runs[(law, config)]),
             "paper_like_late_centroid_error_m": float(
                 np.mean(paper_runs[(law, config)].centroid_distance_m[paper_runs[(law, config)].time_s >= 200.0])
             ),
@@ -276,8 +293,8 @@ def results_markdown(results: dict) -> str:
         "",
         "## J per configuration and law",
         "",
-        "| law | configuration | J paper-like (centroid + vehicles) | J random: mean ± std [min, max] | ratio of means to config. 1 | J at dt/2: paper-like, random mean | late centroid error (t ≥ 200 s) |",
-        "|---|---|---|---|---|---|---|",
+        "| law | configuration | J paper-like (centroid + vehicles) | J random: mean ± std [min, max] | ratio of means to config. 1 | J at dt/2: paper-like, random mean | J with a 1 µm perturbation | late centroid error (t ≥ 200 s) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for law, configs in results["configurations"].items():
         reference = configs["periodic"]["random"]["J"]["mean"]
@@ -289,7 +306,8 @@ def results_markdown(results: dict) -> str:
             lines.append(
                 f"| {law} | {TITLES[config]} | {p['J']:.2f} ({p['J_centroid']:.2f} + {p['J_vehicles']:.2f}) | "
                 f"{r['mean']:.2f} ± {r['std']:.2f} [{r['min']:.2f}, {r['max']:.2f}] | {r['mean'] / reference:.2f} | "
-                f"{half_text} | {entry['paper_like_late_centroid_error_m']:.2f} m |"
+                f"{half_text} | {entry['perturbed_1um']['J']:.2f} ({(entry['perturbed_1um']['J'] / p['J'] - 1) * 100:+.1f} %) | "
+                f"{entry['paper_like_late_centroid_error_m']:.2f} m |"
             )
     fig8 = results["fig8"]
     for law, rows in fig8["J"].items():

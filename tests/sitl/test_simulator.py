@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.paper import measure_splay, paper_missions, random_variants, splay_missions
+from gcs.paper import measure_splay, paper_missions, perturbed, random_variants, splay_missions
 from sitl.simulator import simulate
 from sitl.target import TargetTrajectory
 from vehicle_agent import laws
@@ -184,3 +184,14 @@ def test_larger_teams_balance_on_the_circle_but_not_evenly(splay):
         assert five.centroid_error_m < 0.2
         assert five.mean_radius_m == pytest.approx(5.0, abs=0.1)
         assert five.phase_gap_error_rad > 0.5
+
+
+def test_which_configurations_are_sensitive_to_tiny_perturbations(base):
+    """Moving one start by 1 um: Klein's law with steering lag (configurations 3, 4) is close
+    to chaotic (measured: J moves by 10-13 %), the beacon law is not (< 0.01 %).  The
+    multi-process fidelity check must therefore use a beacon configuration."""
+    keys = [("klein", "lag"), ("klein", "both"), ("beacon", "both"), ("beacon", "lag")]
+    results = simulate([base[k] for k in keys] + [perturbed(base[k]) for k in keys], record=False)
+    change = {k: abs(results[i + len(keys)].J / results[i].J - 1.0) for i, k in enumerate(keys)}
+    assert change[("klein", "lag")] > 0.01 and change[("klein", "both")] > 0.01
+    assert change[("beacon", "both")] < 1e-3 and change[("beacon", "lag")] < 1e-3
