@@ -2,6 +2,7 @@
 
     swarmtrack sim MISSION.yaml [MORE.yaml ...] [--json]   fly missions in-process, print J
     swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
+    swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
 
 Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
 """
@@ -15,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from sitl.cli import OneLineParser, add_sitl_commands
+from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
 EXIT_USAGE = 2
@@ -89,12 +92,12 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from gcs.paper import DEFAULT_MISSIONS_DIR
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="swarmtrack",
         description="Cooperative target tracking by a UAV team under limited communication: "
         "in-process simulation and the seed paper's study.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
 
     sim = sub.add_parser("sim", help="fly mission files in the in-process simulator and print their cost",
@@ -116,6 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--no-dt-check", action="store_true", help="skip the second pass at dt/2 (faster)")
     paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     paper.set_defaults(run=_cmd_paper)
+
+    sitl = sub.add_parser("sitl", help="SITL processes: a simulated aircraft, the ground target",
+                          description="Software-in-the-loop processes that stand in for the world.")
+    sitl_sub = sitl.add_subparsers(dest="sitl_command", metavar="PROCESS", parser_class=OneLineParser)
+    sitl_sub.required = True
+    add_sitl_commands(sitl_sub)
     return parser
 
 
@@ -124,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.run(args)
-    except MissionError as error:
+    except (MissionError, ConnectionStringError) as error:
         print(f"swarmtrack: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

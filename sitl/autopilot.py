@@ -1,0 +1,512 @@
+"""The kinematic autopilot emulator: one simulated constant-speed aircraft that speaks MAVLink 2
+like a PX4 autopilot.  This module is the logic (no sockets); ``sitl.vehicle_process`` runs it.
+
+Identity: sysid = ``--sysid``, compid 1 (MAV_COMP_ID_AUTOPILOT1), HEARTBEAT type
+MAV_TYPE_FIXED_WING, autopilot MAV_AUTOPILOT_PX4, PX4's custom-mode encoding
+(``main_mode << 16 | sub_mode << 24``) so that MAVSDK, MAVProxy and QGroundControl name its modes.
+
+What it sends, per link, at rates in mission time (changed per link by MAV_CMD_SET_MESSAGE_INTERVAL):
+
+    HEARTBEAT 1 Hz, SYS_STATUS 1 Hz, SYSTEM_TIME 1 Hz, ATTITUDE 10 Hz,
+    LOCAL_POSITION_NED 10 Hz, GLOBAL_POSITION_INT 10 Hz; STATUSTEXT on events.
+
+What it answers (anything for another sysid/compid is ignored):
+
+    COMMAND_LONG / COMMAND_INT -> COMMAND_ACK, always:
+        COMPONENT_ARM_DISARM (400)          arm / disarm
+        DO_SET_MODE (176)                   OFFBOARD (6) or AUTO_LOITER (4, 3)
+        SET_MESSAGE_INTERVAL (511)          per-link rate; -1 stops, 0 restores the default
+        GET_MESSAGE_INTERVAL (510)          + MESSAGE_INTERVAL
+        REQUEST_MESSAGE (512)               HOME_POSITION, AUTOPILOT_VERSION, any telemetry above
+        GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520)
+        anything else                       MAV_RESULT_UNSUPPORTED
+    SET_MODE                                as DO_SET_MODE
+    PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (REAL32 parameters)
+    MISSION_REQUEST_LIST -> MISSION_COUNT 0 (no mission: ground stations don't stall)
+    SET_POSITION_TARGET_LOCAL_NED           yaw_rate (any type_mask with bit 11 clear, LOCAL_NED
+                                            or BODY_NED frames); without yaw_rate, a velocity
+                                            setpoint steers onto the velocity's course
+    SET_ATTITUDE_TARGET                     bank phi from the quaternion -> yaw rate g tan(phi)/V
+                                            (coordinated turn); or the body yaw rate if the
+                                            attitude is ignored
+
+The aircraft flies at constant speed ``SIM_SPEED``: setpoint velocities set the course, never the
+speed.  Disarmed, it sits at its start.  Armed, it loiters (a clockwise circle of radius
+``NAV_LOITER_RAD``) until switched to OFFBOARD, where it turns at the commanded rate (clipped to
+``SIM_TURN_MAX``, through the first-order lag ``SIM_TAU``).  If setpoints stop for longer than
+``COM_OF_LOSS_T`` (default 3 s), it falls back to loiter, says so in HEARTBEAT and STATUSTEXT, and
+resumes OFFBOARD when setpoints return.
+
+Frames: the physics runs in the mission frame (``vehicle_agent.frames``); LOCAL_POSITION_NED is
+relative to the vehicle's own start point (its "EKF origin"), as a real autopilot's local frame
+is; GLOBAL_POSITION_INT is from the mission home, flat earth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.dynamics import LagCoefficients, step
+from vehicle_agent import frames
+
+GRAVITY_M_S2 = 9.80665
+
+PX4_MAIN_AUTO = 4
+PX4_SUB_AUTO_LOITER = 3
+PX4_MAIN_OFFBOARD = 6
+MODE_NAMES = {(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "AUTO_LOITER", (PX4_MAIN_OFFBOARD, 0): "OFFBOARD"}
+
+#: Default telemetry: message id -> rate (Hz, mission time).
+DEFAULT_RATES_HZ = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+}
+
+YAW_RATE_IGNORE = mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+VELOCITY_IGNORE = (
+    mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+)
+BODY_FRAMES = {mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mavlink2.MAV_FRAME_BODY_FRD}
+LOCAL_FRAMES = {mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED, mavlink2.MAV_FRAME_LOCAL_FRD}
+#: Gain (1/s) that turns a course error into a turn rate for velocity-only setpoints.
+COURSE_GAIN_1_S = 1.0
+
+
+@dataclass
+class Parameter:
+    value: float
+    minimum: float
+    maximum: float
+    description: str
+    writable: bool = True
+
+
+@dataclass
+class VehicleConfig:
+    """Everything a simulated aircraft starts with (from flags or a mission file)."""
+
+    sysid: int = 1
+    speed_m_s: float = 1.0
+    tau_s: float = 0.0
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0
+    altitude_m: float = 50.0
+    start_position_m: complex = 0j
+    start_heading_rad: float = 0.0
+    physics_rate_hz: float = 100.0
+    max_turn_rate_rad_s: float = 3.0
+    setpoint_timeout_s: float = 3.0
+    loiter_radius_m: float = 5.0
+
+
+@dataclass
+class LinkSession:
+    """Per-link telemetry schedule: message id -> interval (mission s; None = off) and next due."""
+
+    interval_s: dict[int, float | None] = field(default_factory=lambda: {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()})
+    next_due_s: dict[int, float] = field(default_factory=dict)
+
+    def due(self, now_s: float) -> list[int]:
+        ready = []
+        for msg_id, interval in self.interval_s.items():
+            if interval is None:
+                continue
+            nxt = self.next_due_s.get(msg_id, -math.inf)
+            if now_s >= nxt:
+                ready.append(msg_id)
+                # Keep the phase unless we fell far behind (e.g. after a pause).
+                self.next_due_s[msg_id] = nxt + interval if now_s - nxt < interval else now_s + interval
+        return ready
+
+    def next_event_s(self) -> float:
+        times = [t for k, t in self.next_due_s.items() if self.interval_s.get(k) is not None]
+        return min(times) if times else math.inf
+
+
+class KinematicAutopilot:
+    """State machine + physics of one aircraft.  Feed it messages with :meth:`handle`, move its
+    world with :meth:`advance_to`, and ask :meth:`telemetry` for what a link is due."""
+
+    def __init__(self, config: VehicleConfig, boot_time_s: float, epoch_unix_s: float = 0.0) -> None:
+        self.config = config
+        self.sysid = config.sysid
+        self.boot_time_s = boot_time_s
+        self.epoch_unix_s = epoch_unix_s  # UNIX time of mission time 0 (SYSTEM_TIME, HOME_POSITION)
+        self.params: dict[str, Parameter] = {
+            "SIM_SPEED": Parameter(config.speed_m_s, 0.01, 100.0, "airspeed, m/s (constant)"),
+            "SIM_TAU": Parameter(config.tau_s, 0.0, 30.0, "steering lag time constant, s (0 = ideal)"),
+            "SIM_TURN_MAX": Parameter(config.max_turn_rate_rad_s, 0.01, 20.0, "turn-rate limit, rad/s"),
+            "COM_OF_LOSS_T": Parameter(config.setpoint_timeout_s, 0.1, 60.0, "setpoint timeout before loiter, s"),
+            "NAV_LOITER_RAD": Parameter(config.loiter_radius_m, 1.0, 1000.0, "loiter radius, m"),
+            "SIM_RATE_HZ": Parameter(config.physics_rate_hz, 100.0, 1000.0, "physics rate, Hz of mission time", False),
+            "MAV_SYS_ID": Parameter(float(config.sysid), 1.0, 255.0, "system id", False),
+        }
+        self.position_m = complex(config.start_position_m)
+        self.heading_rad = float(config.start_heading_rad)
+        self.turn_rate_rad_s = 0.0
+        self.time_s = boot_time_s
+        self.armed = False
+        self.mode = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+        self.resume_offboard = False
+        self.setpoint_turn_rate_rad_s: float | None = None
+        self.setpoint_course_rad: float | None = None
+        self.last_setpoint_s = -math.inf
+        self.counters: dict[str, int] = {"setpoints": 0, "setpoints_unsupported": 0, "commands": 0,
+                                         "commands_unsupported": 0, "ignored_other_target": 0, "unhandled": 0}
+        self.pending_statustext: list[tuple[int, str]] = []
+        self._lag = LagCoefficients(config.tau_s, 1.0 / config.physics_rate_hz)
+        self._lag_tau = config.tau_s
+
+    # ---------------------------------------------------------------- physics
+
+    @property
+    def speed_m_s(self) -> float:
+        return self.params["SIM_SPEED"].value
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.params["SIM_RATE_HZ"].value
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get(self.mode, f"MODE_{self.mode[0]}_{self.mode[1]}")
+
+    def commanded_turn_rate_rad_s(self) -> float:
+        """What the physics is asked to turn at now (mission frame, left positive)."""
+        if not self.armed:
+            return 0.0
+        if self.mode == (PX4_MAIN_OFFBOARD, 0):
+            if self.setpoint_turn_rate_rad_s is not None:
+                command = self.setpoint_turn_rate_rad_s
+            elif self.setpoint_course_rad is not None:
+                command = COURSE_GAIN_1_S * float(frames.wrap_pi(self.setpoint_course_rad - self.heading_rad))
+            else:
+                command = 0.0
+        else:
+            command = -self.speed_m_s / self.params["NAV_LOITER_RAD"].value  # clockwise loiter
+        limit = self.params["SIM_TURN_MAX"].value
+        return min(max(command, -limit), limit)
+
+    def advance_to(self, now_s: float) -> None:
+        """Integrate in fixed physics steps up to ``now_s`` (mission time).  Before mission
+        time 0, and while disarmed, the aircraft holds its state."""
+        tau = self.params["SIM_TAU"].value
+        if tau != self._lag_tau:
+            self._lag, self._lag_tau = LagCoefficients(tau, self.dt_s), tau
+        dt = self.dt_s
+        while self.time_s + dt <= now_s:
+            if self.time_s >= 0.0 and self.armed:
+                self._check_setpoint_timeout(self.time_s)
+                position, heading, turn_rate = step(
+                    np.asarray(self.position_m), np.asarray(self.heading_rad), np.asarray(self.turn_rate_rad_s),
+                    self.commanded_turn_rate_rad_s(), self.speed_m_s, self._lag,
+                )
+                self.position_m, self.heading_rad, self.turn_rate_rad_s = complex(position), float(heading), float(turn_rate)
+            self.time_s += dt
+
+    def _check_setpoint_timeout(self, now_s: float) -> None:
+        timeout = self.params["COM_OF_LOSS_T"].value
+        if self.mode == (PX4_MAIN_OFFBOARD, 0) and now_s - self.last_setpoint_s > timeout:
+            self.mode = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+            self.resume_offboard = True
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"Setpoints lost for {timeout:g} s: loitering")
+
+    def _say(self, severity: int, text: str) -> None:
+        self.pending_statustext.append((severity, text[:50]))
+
+    # ---------------------------------------------------------------- messages in
+
+    def handle(self, msg, session: LinkSession, now_s: float) -> list:
+        """React to one received message; returns the replies for the link it came on."""
+        kind = msg.get_type()
+        target_system = getattr(msg, "target_system", None)
+        if target_system not in (None, 0, self.sysid):
+            self.counters["ignored_other_target"] += 1
+            return []
+        target_component = getattr(msg, "target_component", None)
+        if target_component not in (None, 0, mavlink2.MAV_COMP_ID_AUTOPILOT1):
+            self.counters["ignored_other_target"] += 1
+            return []
+        handler = getattr(self, f"_on_{kind.lower()}", None)
+        if handler is None:
+            self.counters["unhandled"] += 1
+            return []
+        return handler(msg, session, now_s)
+
+    def _on_command_long(self, msg, session: LinkSession, now_s: float) -> list:
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        return self._command(msg.command, params, session, now_s)
+
+    def _on_command_int(self, msg, session: LinkSession, now_s: float) -> list:
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        return self._command(msg.command, params, session, now_s)
+
+    def _command(self, command: int, p: list[float], session: LinkSession, now_s: float) -> list:
+        self.counters["commands"] += 1
+        extra: list = []
+        result = mavlink2.MAV_RESULT_ACCEPTED
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._set_armed(p[0] > 0.5)
+        elif command == mavlink2.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(int(p[0]), int(p[1]), int(p[2]), now_s)
+        elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(session, int(p[0]), p[1], now_s)
+        elif command == mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL:
+            msg_id = int(p[0])
+            interval = session.interval_s.get(msg_id)
+            extra.append(mavlink2.MAVLink_message_interval_message(msg_id, -1 if interval is None else int(interval * 1e6)))
+        elif command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            reply = self.message(int(p[0]), now_s)
+            if reply is None:
+                result = mavlink2.MAV_RESULT_DENIED
+            else:
+                extra.append(reply)
+        elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            extra.append(self.message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, now_s))
+        elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            extra.append(self.message(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_s))
+        else:
+            self.counters["commands_unsupported"] += 1
+            result = mavlink2.MAV_RESULT_UNSUPPORTED
+        ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
+        return [ack] + extra
+
+    def _set_armed(self, armed: bool) -> None:
+        if armed != self.armed:
+            self.armed = armed
+            if not armed:
+                self.turn_rate_rad_s = 0.0
+            self._say(mavlink2.MAV_SEVERITY_INFO, "Armed" if armed else "Disarmed")
+
+    def _set_mode(self, base_mode: int, main_mode: int, sub_mode: int, now_s: float) -> int:
+        if not base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink2.MAV_RESULT_DENIED
+        if main_mode == PX4_MAIN_OFFBOARD:
+            if now_s - self.last_setpoint_s > self.params["COM_OF_LOSS_T"].value:
+                self._say(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
+                return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+            new = (PX4_MAIN_OFFBOARD, 0)
+        elif main_mode == PX4_MAIN_AUTO and sub_mode in (0, PX4_SUB_AUTO_LOITER):
+            new = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+        else:
+            return mavlink2.MAV_RESULT_DENIED
+        self.resume_offboard = False
+        if new != self.mode:
+            self.mode = new
+            self._say(mavlink2.MAV_SEVERITY_INFO, f"Mode {self.mode_name}")
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, session: LinkSession, msg_id: int, interval_us: float, now_s: float) -> int:
+        if msg_id not in DEFAULT_RATES_HZ:
+            return mavlink2.MAV_RESULT_DENIED
+        if interval_us < 0:
+            session.interval_s[msg_id] = None
+        elif interval_us == 0:
+            session.interval_s[msg_id] = 1.0 / DEFAULT_RATES_HZ[msg_id]
+        else:
+            session.interval_s[msg_id] = max(interval_us * 1e-6, 1e-3)
+        session.next_due_s[msg_id] = now_s
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _on_set_mode(self, msg, session: LinkSession, now_s: float) -> list:
+        main_mode = (msg.custom_mode >> 16) & 0xFF
+        sub_mode = (msg.custom_mode >> 24) & 0xFF
+        self._set_mode(msg.base_mode | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode, now_s)
+        return []
+
+    def _on_param_request_list(self, msg, session: LinkSession, now_s: float) -> list:
+        return [self._param_value(name) for name in self.params]
+
+    def _on_param_request_read(self, msg, session: LinkSession, now_s: float) -> list:
+        name = _param_name(msg.param_id)
+        names = list(self.params)
+        if msg.param_index >= 0:
+            if msg.param_index >= len(names):
+                return []
+            name = names[msg.param_index]
+        return [self._param_value(name)] if name in self.params else []
+
+    def _on_param_set(self, msg, session: LinkSession, now_s: float) -> list:
+        name = _param_name(msg.param_id)
+        param = self.params.get(name)
+        if param is None:
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
+            return []
+        value = float(msg.param_value)
+        if not param.writable:
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{name} is read-only")
+        elif not (math.isfinite(value) and param.minimum <= value <= param.maximum):
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{name} must be in [{param.minimum:g}, {param.maximum:g}]")
+        else:
+            param.value = value
+        return [self._param_value(name)]  # the (possibly unchanged) value, as PX4 does
+
+    def _param_value(self, name: str):
+        names = list(self.params)
+        return mavlink2.MAVLink_param_value_message(
+            name.encode(), self.params[name].value, mavlink2.MAV_PARAM_TYPE_REAL32, len(names), names.index(name)
+        )
+
+    def _on_mission_request_list(self, msg, session: LinkSession, now_s: float) -> list:
+        return [mavlink2.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                       getattr(msg, "mission_type", 0))]
+
+    def _on_set_position_target_local_ned(self, msg, session: LinkSession, now_s: float) -> list:
+        mask = msg.type_mask
+        if not mask & YAW_RATE_IGNORE:
+            if not math.isfinite(msg.yaw_rate):
+                return self._bad_setpoint()
+            self._accept_setpoint(now_s, turn_rate=float(frames.yaw_rate_to_turn_rate(msg.yaw_rate)))
+        elif not mask & VELOCITY_IGNORE and (msg.vx or msg.vy):
+            if not (math.isfinite(msg.vx) and math.isfinite(msg.vy)):
+                return self._bad_setpoint()
+            course_yaw = math.atan2(msg.vy, msg.vx)
+            if msg.coordinate_frame in BODY_FRAMES:
+                course_yaw += float(frames.heading_to_yaw(self.heading_rad))
+            elif msg.coordinate_frame not in LOCAL_FRAMES:
+                return self._bad_setpoint()
+            self._accept_setpoint(now_s, course=float(frames.yaw_to_heading(course_yaw)))
+        else:
+            return self._bad_setpoint()
+        return []
+
+    def _on_set_attitude_target(self, msg, session: LinkSession, now_s: float) -> list:
+        mask = msg.type_mask
+        speed = self.speed_m_s
+        if not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+            w, x, y, z = msg.q
+            if not all(math.isfinite(v) for v in msg.q) or (w * w + x * x + y * y + z * z) < 1e-6:
+                return self._bad_setpoint()
+            roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+            roll = max(min(roll, math.radians(89.0)), math.radians(-89.0))
+            yaw_rate = GRAVITY_M_S2 * math.tan(roll) / speed  # coordinated turn
+        elif not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE:
+            if not math.isfinite(msg.body_yaw_rate):
+                return self._bad_setpoint()
+            yaw_rate = msg.body_yaw_rate
+        else:
+            return self._bad_setpoint()
+        self._accept_setpoint(now_s, turn_rate=float(frames.yaw_rate_to_turn_rate(yaw_rate)))
+        return []
+
+    def _accept_setpoint(self, now_s: float, turn_rate: float | None = None, course: float | None = None) -> None:
+        self.counters["setpoints"] += 1
+        self.setpoint_turn_rate_rad_s = turn_rate
+        self.setpoint_course_rad = course
+        self.last_setpoint_s = now_s
+        if self.resume_offboard and self.mode != (PX4_MAIN_OFFBOARD, 0):
+            self.mode = (PX4_MAIN_OFFBOARD, 0)
+            self.resume_offboard = False
+            self._say(mavlink2.MAV_SEVERITY_INFO, "Setpoints resumed: OFFBOARD")
+
+    def _bad_setpoint(self) -> list:
+        self.counters["setpoints_unsupported"] += 1
+        return []
+
+    # ---------------------------------------------------------------- messages out
+
+    def telemetry(self, session: LinkSession, now_s: float) -> list:
+        """Messages due on a link now, then any pending STATUSTEXT (the caller sends those to
+        every link and clears them)."""
+        return [m for m in (self.message(msg_id, now_s) for msg_id in session.due(now_s)) if m is not None]
+
+    def take_statustexts(self) -> list:
+        texts = [mavlink2.MAVLink_statustext_message(severity, text.encode()) for severity, text in self.pending_statustext]
+        self.pending_statustext.clear()
+        return texts
+
+    def boot_ms(self, now_s: float) -> int:
+        return max(0, int((now_s - self.boot_time_s) * 1000.0)) & 0xFFFFFFFF
+
+    def message(self, msg_id: int, now_s: float):
+        """Build telemetry message ``msg_id`` from the current state (None if we don't have it)."""
+        builder: Callable | None = {
+            mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+            mavlink2.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink2.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }.get(msg_id)
+        return builder(now_s) if builder else None
+
+    def _heartbeat(self, now_s: float):
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        base |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED if self.mode[0] == PX4_MAIN_OFFBOARD else mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+        custom = (self.mode[0] << 16) | (self.mode[1] << 24)
+        status = mavlink2.MAV_STATE_ACTIVE if self.armed else mavlink2.MAV_STATE_STANDBY
+        return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_PX4,
+                                                  base, custom, status, 3)
+
+    def _sys_status(self, now_s: float):
+        sensors = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                   | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
+        return mavlink2.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def _system_time(self, now_s: float):
+        return mavlink2.MAVLink_system_time_message(self.clock_unix_us(now_s), self.boot_ms(now_s))
+
+    def _ned_velocity(self) -> tuple[float, float]:
+        velocity = self.speed_m_s * np.exp(1j * self.heading_rad) if self.armed and self.time_s >= 0 else 0j
+        return float(velocity.imag), float(velocity.real)  # north, east
+
+    def _attitude(self, now_s: float):
+        yaw_rate = float(frames.turn_rate_to_yaw_rate(self.turn_rate_rad_s))
+        roll = math.atan(self.speed_m_s * yaw_rate / GRAVITY_M_S2) if self.armed else 0.0
+        return mavlink2.MAVLink_attitude_message(self.boot_ms(now_s), roll, 0.0, float(frames.heading_to_yaw(self.heading_rad)),
+                                                 0.0, 0.0, yaw_rate)
+
+    def _local_position(self, now_s: float):
+        north, east = frames.mission_to_ned(self.position_m - self.config.start_position_m)
+        vn, ve = self._ned_velocity()
+        return mavlink2.MAVLink_local_position_ned_message(self.boot_ms(now_s), float(north), float(east),
+                                                           -self.config.altitude_m, vn, ve, 0.0)
+
+    def _global_position(self, now_s: float):
+        lat, lon = frames.local_to_global(self.position_m, self.config.home_lat_deg, self.config.home_lon_deg)
+        vn, ve = self._ned_velocity()
+        hdg = int(round(math.degrees(float(frames.heading_to_yaw(self.heading_rad))) * 100)) % 36000
+        return mavlink2.MAVLink_global_position_int_message(
+            self.boot_ms(now_s), int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+            int(round((self.config.home_alt_m + self.config.altitude_m) * 1000)), int(round(self.config.altitude_m * 1000)),
+            int(round(vn * 100)), int(round(ve * 100)), 0, hdg)
+
+    def _home_position(self, now_s: float):
+        north, east = frames.mission_to_ned(-self.config.start_position_m)  # home in the local frame
+        return mavlink2.MAVLink_home_position_message(
+            int(round(self.config.home_lat_deg * 1e7)), int(round(self.config.home_lon_deg * 1e7)),
+            int(round(self.config.home_alt_m * 1000)), float(north), float(east), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            int(self.clock_unix_us(now_s)))
+
+    def clock_unix_us(self, now_s: float) -> int:
+        return int((self.epoch_unix_s + now_s) * 1e6)
+
+    def _autopilot_version(self, now_s: float):
+        caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
+        version = (0 << 24) | (1 << 16) | (0 << 8) | 255  # swarmtrack SITL 0.1.0, release
+        return mavlink2.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return raw.split("\x00", 1)[0].strip()

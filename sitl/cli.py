@@ -1,0 +1,210 @@
+"""Command line of the SITL processes: ``swarmtrack sitl vehicle|target`` and ``python -m sitl``.
+
+Bad flags, connection strings or mission files print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from sitl.autopilot import VehicleConfig
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.links import ConnectionStringError, parse_connection
+from vehicle_agent.mission import MissionError, load_mission
+
+EXIT_USAGE = 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``prog: error: ...``), status 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _floats(count: int, what: str):
+    def parse(text: str) -> tuple[float, ...]:
+        parts = text.split(",")
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != count or not all(v == v and abs(v) != float("inf") for v in values):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return values
+
+    return parse
+
+
+def _connection(text: str) -> str:
+    try:
+        parse_connection(text)
+    except ConnectionStringError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _sysid(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 254:
+        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
+    return int(text)
+
+
+def add_clock_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--speedup", type=_positive, default=1.0,
+                        help="mission time runs this many times faster than real time (default: %(default)s)")
+    parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+                        help="UNIX time of mission time 0, shared by every process of a mission (default: now)")
+    parser.add_argument("--duration-s", type=_positive, default=None,
+                        help="stop at this mission time (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
+
+
+def add_sitl_commands(sub) -> None:
+    """Add ``vehicle`` and ``target`` to a subparsers object."""
+    vehicle = sub.add_parser(
+        "vehicle", help="one simulated aircraft (kinematic autopilot emulator speaking MAVLink 2)",
+        description="One simulated constant-speed aircraft: unicycle with a first-order steering lag, "
+        "stepped at 100 Hz of mission time, speaking MAVLink 2 like a PX4 autopilot (HEARTBEAT, SYS_STATUS, "
+        "SYSTEM_TIME, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT; commands, parameters, "
+        "SET_POSITION_TARGET_LOCAL_NED yaw-rate and SET_ATTITUDE_TARGET bank setpoints). Speed is constant: "
+        "setpoints steer, they never change speed. By default vehicle k sends to udpout:127.0.0.1:14540+k-1 "
+        "(its agent or MAVSDK) and udpout:127.0.0.1:14550 (a ground station), as PX4 SITL instances do.",
+    )
+    vehicle.add_argument("--sysid", type=_sysid, default=None, help="MAVLink system id (default: --vehicle, or 1)")
+    vehicle.add_argument("--out", action="append", type=_connection, metavar="CONNECTION",
+                         help="where to send telemetry and accept commands from; repeatable "
+                         "(default: udpout:127.0.0.1:14540+sysid-1 and udpout:127.0.0.1:14550)")
+    vehicle.add_argument("--mission", metavar="FILE", help="take speed, lag, home and start from a mission file")
+    vehicle.add_argument("--vehicle", type=int, default=None, metavar="K",
+                         help="with --mission: which vehicle of the mission this is (1-based)")
+    vehicle.add_argument("--speed-m-s", type=_positive, default=None, help="airspeed (default: mission, or 1.0)")
+    vehicle.add_argument("--tau-s", type=_non_negative, default=None, help="steering lag (default: mission, or 0)")
+    vehicle.add_argument("--home", type=_floats(2, "LAT,LON in degrees"), default=None, metavar="LAT,LON",
+                         help="mission-frame origin (default: mission, or 47.397742,8.545594)")
+    vehicle.add_argument("--start", type=_floats(3, "X,Y,HEADING (m, m, rad)"), default=None, metavar="X,Y,HEADING",
+                         help="start in the mission frame: x east, y north (m), heading CCW from east (rad)")
+    vehicle.add_argument("--alt-m", type=_non_negative, default=50.0, help="flight altitude above home (default: 50)")
+    vehicle.add_argument("--turn-max-rad-s", type=_positive, default=3.0, help="turn-rate limit (default: 3.0)")
+    vehicle.add_argument("--setpoint-timeout-s", type=_positive, default=3.0,
+                         help="setpoint silence before falling back to loiter (default: 3.0)")
+    vehicle.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
+    add_clock_flags(vehicle)
+    vehicle.set_defaults(run=_cmd_vehicle)
+
+    target = sub.add_parser(
+        "target", help="the mission's ground target: FOLLOW_TARGET sensor feed and its position",
+        description="Play the mission's ground target: FOLLOW_TARGET at the mission's sensor period to every "
+        "--out (the agents' sensor connections) and GLOBAL_POSITION_INT under its own sysid for ground stations.",
+    )
+    target.add_argument("--mission", metavar="FILE", required=True, help="mission file (target and home)")
+    target.add_argument("--out", action="append", type=_connection, required=True, metavar="CONNECTION",
+                        help="an agent's sensor connection; repeatable")
+    target.add_argument("--sysid", type=_sysid, default=200, help="the target's system id (default: %(default)s)")
+    add_clock_flags(target)
+    target.set_defaults(run=_cmd_target)
+
+
+def vehicle_config_from_args(args: argparse.Namespace) -> VehicleConfig:
+    """Flags over mission over defaults."""
+    config = VehicleConfig()
+    if args.vehicle is not None and not args.mission:
+        raise MissionError("--vehicle", "", "needs --mission FILE")
+    if args.mission:
+        mission = load_mission(args.mission)
+        index = args.vehicle if args.vehicle is not None else (args.sysid or 1)
+        if not 1 <= index <= mission.vehicle_count:
+            raise MissionError("--vehicle", "", f"must be 1-{mission.vehicle_count} for {args.mission}, got {index}")
+        positions, headings = mission.initial_states()
+        config.sysid = index
+        config.speed_m_s = mission.vehicles.speed_m_s
+        config.tau_s = mission.vehicles.steering_tau_s
+        config.home_lat_deg, config.home_lon_deg = mission.home.lat_deg, mission.home.lon_deg
+        config.start_position_m = complex(positions[index - 1])
+        config.start_heading_rad = float(headings[index - 1])
+    if args.sysid is not None:
+        config.sysid = args.sysid
+    if args.speed_m_s is not None:
+        config.speed_m_s = args.speed_m_s
+    if args.tau_s is not None:
+        config.tau_s = args.tau_s
+    if args.home is not None:
+        config.home_lat_deg, config.home_lon_deg = args.home
+        if not (-90 <= args.home[0] <= 90 and -180 <= args.home[1] <= 180):
+            raise MissionError("--home", "", f"latitude must be in [-90, 90] and longitude in [-180, 180], got {args.home}")
+    if args.start is not None:
+        config.start_position_m = complex(args.start[0], args.start[1])
+        config.start_heading_rad = args.start[2]
+    if not 100.0 <= args.rate_hz <= 1000.0:
+        raise MissionError("--rate-hz", "", f"must be in [100, 1000], got {args.rate_hz:g}")
+    config.physics_rate_hz = args.rate_hz
+    config.altitude_m = args.alt_m
+    config.max_turn_rate_rad_s = args.turn_max_rad_s
+    config.setpoint_timeout_s = args.setpoint_timeout_s
+    return config
+
+
+def _cmd_vehicle(args: argparse.Namespace) -> int:
+    from sitl.vehicle_process import StopFlag, configure_logging, default_outs, run_vehicle
+
+    configure_logging(args.verbose)
+    config = vehicle_config_from_args(args)
+    stop = StopFlag()
+    stop.install()
+    run_vehicle(config, args.out or default_outs(config.sysid), MissionClock(args.epoch, args.speedup),
+                duration_s=args.duration_s, stop=stop)
+    return 0
+
+
+def _cmd_target(args: argparse.Namespace) -> int:
+    from sitl.target_emulator import run_target
+    from sitl.vehicle_process import StopFlag, configure_logging
+
+    configure_logging(args.verbose)
+    mission = load_mission(args.mission)
+    stop = StopFlag()
+    stop.install()
+    run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,
+               duration_s=args.duration_s, stop=stop)
+    return 0
+
+
+def run_command(args: argparse.Namespace, prog: str) -> int:
+    """Run a parsed SITL command with the project's error conventions."""
+    try:
+        return args.run(args)
+    except (MissionError, ConnectionStringError) as error:
+        print(f"{prog}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = OneLineParser(prog="python -m sitl", description="swarmtrack SITL processes")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    sub.required = True
+    add_sitl_commands(sub)
+    return run_command(parser.parse_args(argv), parser.prog)

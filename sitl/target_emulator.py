@@ -1,0 +1,104 @@
+"""``swarmtrack sitl target``: the mission's ground target and its onboard sensor feed.
+
+On the wire (MAVLink 2, sysid ``--sysid``, default 200, compid 1):
+
+* ``FOLLOW_TARGET`` to every ``--out`` link at the mission's ``target.sensor_period_s``
+  (mission time t = 0, P, 2P, ...; a period of 0 means every 20 ms): the true position
+  (lat/lon from the mission home, flat earth), NED velocity, ``est_capabilities`` = position |
+  velocity, and ``timestamp`` = the sample's mission time in milliseconds;
+* ``HEARTBEAT`` (MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_INVALID) at 1 Hz and
+  ``GLOBAL_POSITION_INT`` at 5 Hz, so that a ground station shows the target on its map.
+
+Nothing is sent for mission time before 0 except the heartbeat and position (the target waits
+at its start).  Whatever arrives on its links is read, counted and dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.target import TargetTrajectory
+from sitl.vehicle_process import StopFlag
+from vehicle_agent import frames
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.links import MavlinkEncoder, open_link
+from vehicle_agent.mission import Mission
+
+TARGET_SYSID = 200
+CONTINUOUS_SENSOR_PERIOD_S = 0.02
+HEARTBEAT_PERIOD_S = 1.0
+POSITION_PERIOD_S = 0.2
+log = logging.getLogger("swarmtrack.sitl.target")
+
+
+def follow_target_message(trajectory: TargetTrajectory, mission: Mission, time_s: float):
+    """FOLLOW_TARGET for the target's true state at mission time ``time_s`` (>= 0)."""
+    state = trajectory.state(max(time_s, 0.0))
+    lat, lon = frames.local_to_global(state.position_m, mission.home.lat_deg, mission.home.lon_deg)
+    north, east = frames.mission_to_ned(state.velocity_m_s)
+    nan3 = [0.0, 0.0, 0.0]
+    return mavlink2.MAVLink_follow_target_message(
+        int(round(max(time_s, 0.0) * 1000.0)), 0b011, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), 0.0,
+        [float(north), float(east), 0.0], nan3, [1.0, 0.0, 0.0, 0.0], nan3, nan3, 0)
+
+
+def _global_position(trajectory: TargetTrajectory, mission: Mission, time_s: float):
+    state = trajectory.state(max(time_s, 0.0))
+    lat, lon = frames.local_to_global(state.position_m, mission.home.lat_deg, mission.home.lon_deg)
+    north, east = frames.mission_to_ned(state.velocity_m_s if time_s >= 0 else 0j)
+    hdg = int(round(math.degrees(float(frames.heading_to_yaw(state.heading_rad))) * 100)) % 36000
+    return mavlink2.MAVLink_global_position_int_message(
+        int(max(time_s, 0.0) * 1000) & 0xFFFFFFFF, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+        0, 0, int(round(float(north) * 100)), int(round(float(east) * 100)), 0, hdg)
+
+
+def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: int = TARGET_SYSID,
+               duration_s: float | None = None, stop: StopFlag | None = None) -> dict:
+    stop = stop or StopFlag()
+    trajectory = TargetTrajectory(mission.target)
+    links = [open_link(text) for text in outs]
+    encoder = MavlinkEncoder(sysid, 1)
+    period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
+    samples_sent = 0
+    next_heartbeat = next_position = -math.inf
+    log.info("sitl target %d: sensor every %g s to %s", sysid, period, ", ".join(str(link.endpoint) for link in links))
+
+    def broadcast(message) -> None:
+        data = encoder.pack(message)
+        for link in links:
+            link.send_bytes(data)
+
+    try:
+        while not stop.stopped:
+            now = clock.now_s()
+            if duration_s is not None and now >= duration_s:
+                break
+            for link in links:
+                link.receive()  # counted in link.stats, otherwise ignored
+            if now >= next_heartbeat:
+                broadcast(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GROUND_ROVER,
+                                                             mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
+                next_heartbeat = now + HEARTBEAT_PERIOD_S
+            if now >= next_position:
+                broadcast(_global_position(trajectory, mission, now))
+                next_position = now + POSITION_PERIOD_S
+            while now >= 0.0 and samples_sent * period <= now:
+                broadcast(follow_target_message(trajectory, mission, samples_sent * period))
+                samples_sent += 1
+            next_sample = samples_sent * period if now >= 0.0 else 0.0
+            next_event = min(next_heartbeat, next_position, next_sample)
+            wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
+            select.select([link.fileno() for link in links], [], [], wait_s)
+    finally:
+        for link in links:
+            link.close()
+    counters = {"sysid": sysid, "samples_sent": samples_sent,
+                "links": {str(link.endpoint): {k: v for k, v in vars(link.stats).items() if k != "by_type_in"}
+                          for link in links}}
+    log.info("sitl target stopped: %s", json.dumps(counters))
+    return counters

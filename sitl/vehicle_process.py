@@ -1,0 +1,114 @@
+"""``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets.
+
+The process runs :class:`sitl.autopilot.KinematicAutopilot` against the mission clock: every
+loop it integrates the physics up to the clock's mission time, reads every waiting datagram on
+every link, answers, and sends the telemetry each link is due.  It sleeps in ``select`` until
+the next packet or the next due message.  SIGINT or SIGTERM stops it cleanly; on exit it logs
+one line of counters (datagrams, bad frames, setpoints, commands) to stderr.
+
+Port layout (as PX4 SITL's multi-instance one): vehicle with sysid k sends, by default, to
+``udpout:127.0.0.1:{14540 + k - 1}`` (its agent or an offboard API such as MAVSDK) and to
+``udpout:127.0.0.1:14550`` (a ground station), and accepts commands from whoever answers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+import signal
+import sys
+from dataclasses import dataclass
+
+from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.links import MavlinkEncoder, UdpLink, open_link
+
+OFFBOARD_BASE_PORT = 14540
+GCS_PORT = 14550
+log = logging.getLogger("swarmtrack.sitl.vehicle")
+
+
+def default_outs(sysid: int) -> list[str]:
+    """The PX4-style default links of vehicle ``sysid``."""
+    return [f"udpout:127.0.0.1:{OFFBOARD_BASE_PORT + sysid - 1}", f"udpout:127.0.0.1:{GCS_PORT}"]
+
+
+@dataclass
+class _Channel:
+    link: UdpLink
+    session: LinkSession
+    encoder: MavlinkEncoder
+
+    def send(self, messages: list) -> None:
+        for message in messages:
+            self.link.send_bytes(self.encoder.pack(message))
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; the loop checks it."""
+
+    def __init__(self) -> None:
+        self.stopped = False
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._stop)
+
+    def _stop(self, signum, frame) -> None:
+        self.stopped = True
+
+
+def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, duration_s: float | None = None,
+                stop: StopFlag | None = None) -> dict:
+    """Fly until ``stop`` is set (or mission time passes ``duration_s``); returns the counters."""
+    stop = stop or StopFlag()
+    links = [open_link(text) for text in outs]
+    channels = [_Channel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
+    autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
+    log.info("sitl vehicle %d: %s, speed %.2f m/s, tau %.2f s, start (%.1f, %.1f) m heading %.2f rad, speedup %g",
+             config.sysid, ", ".join(str(link.endpoint) for link in links), config.speed_m_s, config.tau_s,
+             config.start_position_m.real, config.start_position_m.imag, config.start_heading_rad, clock.speedup)
+    by_fd = {channel.link.fileno(): channel for channel in channels}
+    last_mode = autopilot.mode_name
+    try:
+        while not stop.stopped:
+            now = clock.now_s()
+            if duration_s is not None and now >= duration_s:
+                break
+            autopilot.advance_to(now)
+            for channel in channels:
+                for message in channel.link.receive():
+                    channel.send(autopilot.handle(message, channel.session, now))
+            texts = autopilot.take_statustexts()
+            for channel in channels:
+                channel.send(texts)
+                channel.send(autopilot.telemetry(channel.session, now))
+            for text in texts:
+                log.info("sitl vehicle %d: %s", config.sysid, text.text)
+            if autopilot.mode_name != last_mode:
+                last_mode = autopilot.mode_name
+            next_event = min([channel.session.next_event_s() for channel in channels]
+                             + [autopilot.time_s + autopilot.dt_s])
+            wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
+            if not math.isfinite(wait_s):
+                wait_s = 0.05
+            select.select(list(by_fd), [], [], wait_s)
+    finally:
+        for link in links:
+            link.close()
+    counters = {
+        "sysid": config.sysid,
+        "mission_time_s": round(clock.now_s(), 3),
+        "autopilot": dict(autopilot.counters),
+        "links": {str(c.link.endpoint): {k: v for k, v in vars(c.link.stats).items() if k != "by_type_in"}
+                  for c in channels},
+    }
+    log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))
+    return counters
+
+
+def configure_logging(verbose: bool) -> None:
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO if verbose else logging.WARNING,
+                        format="%(asctime)s %(message)s")

@@ -1,0 +1,66 @@
+"""The mission clock, shared by every process of a mission.
+
+Mission time is ``(wall_time - epoch) * speedup`` seconds: every process of one mission is
+given the same ``epoch`` (UNIX seconds, the instant mission time is 0) and ``speedup``, so they
+agree on mission time without talking to each other.  Before the epoch mission time is
+negative: the pre-flight phase (connect, set rates, arm, stream setpoints).  Logic never reads
+the wall clock itself; it is handed a clock.  ``ManualClock`` is a clock a test advances.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Protocol
+
+
+class Clock(Protocol):
+    speedup: float
+
+    def now_s(self) -> float:
+        """Mission time, seconds."""
+
+    def wall_delay_s(self, mission_s: float) -> float:
+        """Wall seconds that ``mission_s`` of mission time take."""
+
+
+class MissionClock:
+    """Real time times ``speedup``, from ``epoch_unix_s`` (default: now)."""
+
+    def __init__(self, epoch_unix_s: float | None = None, speedup: float = 1.0,
+                 wall: Callable[[], float] = time.time) -> None:
+        if not speedup > 0.0:
+            raise ValueError(f"speedup must be > 0, got {speedup}")
+        self._wall = wall
+        self.epoch_unix_s = wall() if epoch_unix_s is None else float(epoch_unix_s)
+        self.speedup = float(speedup)
+
+    def now_s(self) -> float:
+        return (self._wall() - self.epoch_unix_s) * self.speedup
+
+    def wall_delay_s(self, mission_s: float) -> float:
+        return mission_s / self.speedup
+
+    def unix_time_s(self, mission_s: float) -> float:
+        """The simulated UNIX time of a mission instant (epoch + mission time)."""
+        return self.epoch_unix_s + mission_s
+
+
+class ManualClock:
+    """A clock that only moves when told to (tests, in-process replays)."""
+
+    def __init__(self, start_s: float = 0.0, speedup: float = 1.0) -> None:
+        self.t_s = float(start_s)
+        self.speedup = speedup
+        self.epoch_unix_s = 0.0
+
+    def now_s(self) -> float:
+        return self.t_s
+
+    def advance(self, dt_s: float) -> None:
+        self.t_s += dt_s
+
+    def wall_delay_s(self, mission_s: float) -> float:
+        return mission_s / self.speedup
+
+    def unix_time_s(self, mission_s: float) -> float:
+        return self.epoch_unix_s + mission_s
