@@ -133,6 +133,7 @@ def test_parameters_list_read_set_and_change_the_simulation(sitl):
     assert client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_SPEED").param_value == 1.0
 
     client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    client.drain()
     client.conn.mav.param_set_send(1, 1, b"SIM_SPEED", 2.5, mavlink.MAV_PARAM_TYPE_REAL32)
     echoed = client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_SPEED")
     assert echoed.param_value == pytest.approx(2.5)
@@ -140,6 +141,7 @@ def test_parameters_list_read_set_and_change_the_simulation(sitl):
     t, p = _ground_track(client, 2.0)
     speed = np.abs(np.diff(p)) / np.diff(t)
     assert np.median(speed) == pytest.approx(2.5, rel=0.05)  # the running simulation flies faster
+    client.drain()
     fix = client.recv("GLOBAL_POSITION_INT")
     assert math.hypot(fix.vx, fix.vy) / 100.0 == pytest.approx(2.5, abs=0.02)
 
@@ -270,3 +272,104 @@ def test_local_and_global_positions_agree(sitl):
     assert (local.x, local.y) == pytest.approx((0.0, 0.0), abs=1e-6)  # local origin: its start point
     assert fix.hdg == 0  # heading pi/2 (north) is yaw 0
     assert fix.relative_alt == 50_000
+
+
+def test_turn_rate_limit_parameter_caps_the_command(sitl):
+    client, _ = sitl("--tau-s", "0", "--turn-max-rad-s", "0.5")
+    _arm_and_offboard(client, 2.0)
+    rates = []
+    for _ in range(20):
+        client.yaw_rate_setpoint(2.0)
+        rates += [m.yawspeed for m in client.collect("ATTITUDE", 0.05)]
+    assert np.median(rates[-8:]) == pytest.approx(0.5, abs=1e-6)
+    client.conn.mav.param_set_send(1, 1, b"SIM_TURN_MAX", 1.5, mavlink.MAV_PARAM_TYPE_REAL32)
+    client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_TURN_MAX")
+    client.drain()
+    rates = []
+    for _ in range(20):
+        client.yaw_rate_setpoint(2.0)
+        rates += [m.yawspeed for m in client.collect("ATTITUDE", 0.05)]
+    assert np.median(rates[-8:]) == pytest.approx(1.5, abs=1e-6)
+
+
+def test_velocity_only_setpoint_steers_onto_its_course(sitl):
+    """SET_POSITION_TARGET_LOCAL_NED with velocity but yaw rate ignored: the aircraft turns
+    onto the velocity's course (here due east, yaw pi/2) at its own constant speed."""
+    client, _ = sitl("--start", "0,0,1.5708", "--speed-m-s", "3")  # heading north
+    mask = 0b0000110111000111  # position, acceleration, yaw and yaw rate ignored
+    assert client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+
+    def east():
+        client.conn.mav.set_position_target_local_ned_send(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                           0, 0, 0, 0.0, 5.0, 0, 0, 0, 0, 0, 0)
+
+    east()
+    assert client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
+    for _ in range(100):
+        east()
+        client.collect("ATTITUDE", 0.05)
+    client.drain()
+    attitude = client.recv("ATTITUDE")
+    assert attitude.yaw == pytest.approx(math.pi / 2, abs=0.01)
+    fix = client.recv("GLOBAL_POSITION_INT")
+    assert (fix.vx, fix.vy) == pytest.approx((0, 300), abs=3)  # cm/s: 3 m/s east, not 5
+
+
+def test_mission_file_and_vehicle_index_set_the_start(sitl, tmp_path):
+    """``--mission FILE --vehicle K`` takes home, speed, lag and vehicle K's start."""
+    mission = tmp_path / "m.yaml"
+    mission.write_text(
+        "home: {lat_deg: 10.0, lon_deg: 20.0}\n"
+        "control: {law: beacon}\n"
+        "vehicles:\n  speed_m_s: 4.0\n  steering_tau_s: 0.5\n  initial:\n"
+        "    - {position_m: [0, 0], heading_rad: 0}\n    - {position_m: [30, -40], heading_rad: 3.1416}\n"
+    )
+    client, _ = sitl("--mission", str(mission), "--vehicle", "2")
+    hb = client.recv("HEARTBEAT")
+    assert hb.get_srcSystem() == 2  # sysid defaults to the vehicle index
+    fix = client.recv("GLOBAL_POSITION_INT", condition=lambda m: m.get_srcSystem() == 2)
+    assert complex(frames.global_to_local(fix.lat / 1e7, fix.lon / 1e7, 10.0, 20.0)) == pytest.approx(30 - 40j, abs=0.02)
+    assert fix.hdg == pytest.approx(27000, abs=1)  # heading west
+    client.conn.mav.param_request_read_send(2, 1, b"SIM_SPEED", -1)
+    assert client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_SPEED").param_value == 4.0
+    client.conn.mav.param_request_read_send(2, 1, b"SIM_TAU", -1)
+    assert client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_TAU").param_value == 0.5
+
+
+def test_speedup_and_shared_epoch_set_the_mission_clock(sitl):
+    """``--speedup 5 --epoch E``: mission time (SYSTEM_TIME.time_unix_usec - E) runs 5x wall time."""
+    import time as wall
+
+    epoch = wall.time() - 2.0
+    client, _ = sitl("--speedup", "5", "--epoch", repr(epoch))
+    first = client.recv("SYSTEM_TIME")
+    first_wall = wall.time()
+    client.collect("SYSTEM_TIME", 1.5)
+    last = client.recv("SYSTEM_TIME")
+    last_wall = wall.time()
+    mission = (last.time_unix_usec - first.time_unix_usec) / 1e6
+    assert mission / (last_wall - first_wall) == pytest.approx(5.0, rel=0.15)
+    # Mission time now is (wall - epoch) * speedup, the same in every process given that epoch.
+    assert (last.time_unix_usec / 1e6 - epoch) == pytest.approx((last_wall - epoch) * 5.0, abs=1.0)
+
+
+def test_garbage_on_the_port_is_counted_and_the_vehicle_keeps_flying(sitl):
+    import random
+    import socket
+
+    client, child = sitl("-v")
+    client.recv("HEARTBEAT")
+    (vehicle_address,) = client.conn.clients  # where the vehicle's datagrams come from
+    rng = random.Random(1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _ in range(500):
+            s.sendto(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))), vehicle_address)
+        s.sendto(b"\xfd\x09\x00\x00\x00\xff\xbe\x00\x00\x00", vehicle_address)  # truncated v2 frame
+    assert client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    client.recv("HEARTBEAT", condition=lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    from tests.processes import ChildProcesses
+
+    _, err = ChildProcesses().stop(child)
+    stats = err.strip().splitlines()[-1]
+    bad = int(stats.split('"bad_frames": ')[1].split(",")[0])
+    assert bad >= 400  # nearly every garbage datagram is at least one bad frame

@@ -130,6 +130,7 @@ def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes
         assert client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_SPEED").param_value == 2.5
         client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         client.collect("GLOBAL_POSITION_INT", 0.5)
+        client.drain()
         fix = client.recv("GLOBAL_POSITION_INT")
         assert math.hypot(fix.vx, fix.vy) / 100.0 == pytest.approx(2.5, abs=0.02)
     finally:
