@@ -3,7 +3,8 @@
 On the wire (MAVLink 2, sysid ``--sysid``, default 200, compid 1):
 
 * ``FOLLOW_TARGET`` to every ``--out`` link at the mission's ``target.sensor_period_s``
-  (mission time t = 0, P, 2P, ...; a period of 0 means every 20 ms): the true position
+  (mission time t = 0, P, 2P, ...; a period of 0 means every 20 ms; a process started late, or
+  stalled, skips the samples it missed rather than replaying them): the true position
   (lat/lon from the mission home, flat earth), NED velocity, ``est_capabilities`` = position |
   velocity, and ``timestamp`` = the sample's mission time in milliseconds;
 * ``HEARTBEAT`` (MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_INVALID) at 1 Hz and
@@ -64,7 +65,7 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
     links = [open_link(text) for text in outs]
     encoder = MavlinkEncoder(sysid, 1)
     period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
-    samples_sent = 0
+    samples_sent = skipped = next_index = 0
     next_heartbeat = next_position = -math.inf
     log.info("sitl target %d: sensor every %g s to %s", sysid, period, ", ".join(str(link.endpoint) for link in links))
 
@@ -87,17 +88,22 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
             if now >= next_position:
                 broadcast(_global_position(trajectory, mission, now))
                 next_position = now + POSITION_PERIOD_S
-            while now >= 0.0 and samples_sent * period <= now:
-                broadcast(follow_target_message(trajectory, mission, samples_sent * period))
-                samples_sent += 1
-            next_sample = samples_sent * period if now >= 0.0 else 0.0
+            if now >= 0.0:
+                latest = int(math.floor(now / period + 1e-9))
+                if latest >= next_index:
+                    # A sensor reports what is true now: a late loop skips samples, never replays them.
+                    skipped += latest - next_index
+                    broadcast(follow_target_message(trajectory, mission, latest * period))
+                    samples_sent += 1
+                    next_index = latest + 1
+            next_sample = next_index * period if now >= 0.0 else 0.0
             next_event = min(next_heartbeat, next_position, next_sample)
             wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
             select.select([link.fileno() for link in links], [], [], wait_s)
     finally:
         for link in links:
             link.close()
-    counters = {"sysid": sysid, "samples_sent": samples_sent,
+    counters = {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
                 "links": {str(link.endpoint): {k: v for k, v in vars(link.stats).items() if k != "by_type_in"}
                           for link in links}}
     log.info("sitl target stopped: %s", json.dumps(counters))

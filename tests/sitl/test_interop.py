@@ -135,3 +135,21 @@ def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes
         assert math.hypot(fix.vx, fix.vy) / 100.0 == pytest.approx(2.5, abs=0.02)
     finally:
         client.close()
+
+
+def test_the_readme_mavsdk_snippet_flies_a_sitl_vehicle(processes, tmp_path):
+    """The README's snippet, verbatim but for its port, against ``swarmtrack sitl vehicle``."""
+    from tests.processes import REPO
+
+    readme = (REPO / "README.md").read_text()
+    snippet = readme.split("<!-- mavsdk-snippet -->", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    port = _free_udp_port()
+    assert "PORT = 14540" in snippet
+    script = tmp_path / "snippet.py"
+    script.write_text(snippet.replace("PORT = 14540", f"PORT = {port}").replace("0.0.0.0", "127.0.0.1"))
+    processes.start("gcs", "sitl", "vehicle", "--out", f"udpout:127.0.0.1:{port}", "--tau-s", "1.0")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    yaws = [float(line.split()[1]) for line in run.stdout.splitlines() if line.startswith("yaw")]
+    assert len(yaws) > 30
+    assert yaws[-1] < yaws[0] - 60.0  # turned left (yaw decreasing) by well over 60 degrees
