@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from sitl.cli import OneLineParser, add_sitl_commands
+from vehicle_agent.cli import add_agent_command
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -89,6 +90,41 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_mission_run(args: argparse.Namespace) -> int:
+    from gcs.mission_runner import run_mission
+
+    mission = load_mission(args.mission)
+    out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    for dead in summary["died"]:
+        print(f"swarmtrack: error: {dead['process']} died (exit {dead['exit_code']}); see {dead['log']}", file=sys.stderr)
+    return status
+
+
+def format_summary(summary: dict) -> str:
+    def number(value, fmt="{:.3f}"):
+        return fmt.format(value) if isinstance(value, (int, float)) else "n/a"
+
+    relay = summary.get("relay") or {}
+    totals = relay.get("totals", {})
+    delay = relay.get("delay_error_ms", {})
+    lines = [
+        f"mission {summary['name']}: {'completed' if summary['completed'] else 'INCOMPLETE'} in {summary['wall_time_s']:.1f} s "
+        f"wall (speedup {summary['speedup']:g}), {summary['vehicles']} vehicles, {summary['law']} law, "
+        f"{summary['estimator']} estimator",
+        f"  J = {number(summary['J'])}  (centroid {number(summary['J_centroid'])} + vehicles {number(summary['J_vehicles'])})",
+        f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
+        f"dropped {totals.get('dropped', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
+        f"p99 {number(delay.get('p99'))} ms",
+        f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
+    ]
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from gcs.paper import DEFAULT_MISSIONS_DIR
 
@@ -119,6 +155,25 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--no-dt-check", action="store_true", help="skip the second pass at dt/2 (faster)")
     paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     paper.set_defaults(run=_cmd_paper)
+
+    add_agent_command(sub)
+
+    mission = sub.add_parser("mission", help="multi-process SITL missions",
+                             description="Run whole missions: every vehicle, agent, the target, the relay "
+                             "and the logger as separate processes.")
+    mission_sub = mission.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=OneLineParser)
+    mission_sub.required = True
+    run = mission_sub.add_parser("run", help="run a mission file as a multi-process SITL mission",
+                                 description="Start the target emulator, the relay, N SITL vehicles, N agents and "
+                                 "the logger; show progress in mission time; stop everything at the end, on Ctrl-C or "
+                                 "when a child dies; write mission.rrd, mission.tlog, summary.json and the resolved "
+                                 "mission to the run folder and print a summary.")
+    run.add_argument("mission", metavar="MISSION.yaml")
+    run.add_argument("--speedup", type=float, default=1.0, help="mission time / wall time (default: %(default)s)")
+    run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
+    run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
+    run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(run=_cmd_mission_run)
 
     sitl = sub.add_parser("sitl", help="SITL processes: a simulated aircraft, the ground target",
                           description="Software-in-the-loop processes that stand in for the world.")

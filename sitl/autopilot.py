@@ -8,7 +8,9 @@ MAV_TYPE_FIXED_WING, autopilot MAV_AUTOPILOT_PX4, PX4's custom-mode encoding
 What it sends, per link, at rates in mission time (changed per link by MAV_CMD_SET_MESSAGE_INTERVAL):
 
     HEARTBEAT 1 Hz, SYS_STATUS 1 Hz, SYSTEM_TIME 1 Hz, ATTITUDE 10 Hz,
-    LOCAL_POSITION_NED 10 Hz, GLOBAL_POSITION_INT 10 Hz; STATUSTEXT on events.
+    LOCAL_POSITION_NED 10 Hz, GLOBAL_POSITION_INT 10 Hz, POSITION_TARGET_LOCAL_NED 10 Hz (the
+    setpoint being flown: velocity along the heading, yaw_rate = the commanded turn, NED, after
+    the turn-rate limit; as PX4 reports it); STATUSTEXT on events.
 
 What it answers (anything for another sysid/compid is ignored):
 
@@ -69,6 +71,7 @@ DEFAULT_RATES_HZ = {
     mavlink2.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
     mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
 }
 
 YAW_RATE_IGNORE = mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
@@ -428,6 +431,9 @@ class KinematicAutopilot:
         return texts
 
     def boot_ms(self, now_s: float) -> int:
+        """Milliseconds since boot of a mission instant.  State messages (ATTITUDE, positions)
+        are stamped with the physics time of the state they carry, so that a receiver that maps
+        boot time to mission time with SYSTEM_TIME knows exactly when the state was true."""
         return max(0, int((now_s - self.boot_time_s) * 1000.0)) & 0xFFFFFFFF
 
     def message(self, msg_id: int, now_s: float):
@@ -439,6 +445,7 @@ class KinematicAutopilot:
             mavlink2.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
             mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target,
             mavlink2.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }.get(msg_id)
@@ -470,13 +477,13 @@ class KinematicAutopilot:
     def _attitude(self, now_s: float):
         yaw_rate = float(frames.turn_rate_to_yaw_rate(self.turn_rate_rad_s))
         roll = math.atan(self.speed_m_s * yaw_rate / GRAVITY_M_S2) if self.armed else 0.0
-        return mavlink2.MAVLink_attitude_message(self.boot_ms(now_s), roll, 0.0, float(frames.heading_to_yaw(self.heading_rad)),
+        return mavlink2.MAVLink_attitude_message(self.boot_ms(self.time_s), roll, 0.0, float(frames.heading_to_yaw(self.heading_rad)),
                                                  0.0, 0.0, yaw_rate)
 
     def _local_position(self, now_s: float):
         north, east = frames.mission_to_ned(self.position_m - self.config.start_position_m)
         vn, ve = self._ned_velocity()
-        return mavlink2.MAVLink_local_position_ned_message(self.boot_ms(now_s), float(north), float(east),
+        return mavlink2.MAVLink_local_position_ned_message(self.boot_ms(self.time_s), float(north), float(east),
                                                            -self.config.altitude_m, vn, ve, 0.0)
 
     def _global_position(self, now_s: float):
@@ -484,9 +491,16 @@ class KinematicAutopilot:
         vn, ve = self._ned_velocity()
         hdg = int(round(math.degrees(float(frames.heading_to_yaw(self.heading_rad))) * 100)) % 36000
         return mavlink2.MAVLink_global_position_int_message(
-            self.boot_ms(now_s), int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+            self.boot_ms(self.time_s), int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
             int(round((self.config.home_alt_m + self.config.altitude_m) * 1000)), int(round(self.config.altitude_m * 1000)),
             int(round(vn * 100)), int(round(ve * 100)), 0, hdg)
+
+    def _position_target(self, now_s: float):
+        vn, ve = self._ned_velocity()
+        yaw_rate = float(frames.turn_rate_to_yaw_rate(self.commanded_turn_rate_rad_s()))
+        return mavlink2.MAVLink_position_target_local_ned_message(
+            self.boot_ms(now_s), mavlink2.MAV_FRAME_LOCAL_NED, 1479, 0.0, 0.0, 0.0, vn, ve, 0.0, 0.0, 0.0, 0.0,
+            0.0, yaw_rate)
 
     def _home_position(self, now_s: float):
         north, east = frames.mission_to_ned(-self.config.start_position_m)  # home in the local frame

@@ -10,76 +10,20 @@ import sys
 from typing import Sequence
 
 from sitl.autopilot import VehicleConfig
+from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-exported)
+    EXIT_USAGE,
+    OneLineParser,
+    _connection,
+    _floats,
+    _non_negative,
+    _positive,
+    _sysid,
+    add_clock_flags,
+    run_command,
+)
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ConnectionStringError, parse_connection
+from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
-
-EXIT_USAGE = 2
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (``prog: error: ...``), status 2."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def _floats(count: int, what: str):
-    def parse(text: str) -> tuple[float, ...]:
-        parts = text.split(",")
-        try:
-            values = tuple(float(p) for p in parts)
-        except ValueError:
-            values = ()
-        if len(values) != count or not all(v == v and abs(v) != float("inf") for v in values):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return values
-
-    return parse
-
-
-def _connection(text: str) -> str:
-    try:
-        parse_connection(text)
-    except ConnectionStringError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-    return text
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _sysid(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 254:
-        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
-    return int(text)
-
-
-def add_clock_flags(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--speedup", type=_positive, default=1.0,
-                        help="mission time runs this many times faster than real time (default: %(default)s)")
-    parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
-                        help="UNIX time of mission time 0, shared by every process of a mission (default: now)")
-    parser.add_argument("--duration-s", type=_positive, default=None,
-                        help="stop at this mission time (default: run until SIGINT/SIGTERM)")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
 
 
 def add_sitl_commands(sub) -> None:
@@ -167,7 +111,8 @@ def vehicle_config_from_args(args: argparse.Namespace) -> VehicleConfig:
 
 
 def _cmd_vehicle(args: argparse.Namespace) -> int:
-    from sitl.vehicle_process import StopFlag, configure_logging, default_outs, run_vehicle
+    from sitl.vehicle_process import default_outs, run_vehicle
+    from vehicle_agent.process import StopFlag, configure_logging
 
     configure_logging(args.verbose)
     config = vehicle_config_from_args(args)
@@ -180,7 +125,7 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
 
 def _cmd_target(args: argparse.Namespace) -> int:
     from sitl.target_emulator import run_target
-    from sitl.vehicle_process import StopFlag, configure_logging
+    from vehicle_agent.process import StopFlag, configure_logging
 
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
@@ -189,17 +134,6 @@ def _cmd_target(args: argparse.Namespace) -> int:
     run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,
                duration_s=args.duration_s, stop=stop)
     return 0
-
-
-def run_command(args: argparse.Namespace, prog: str) -> int:
-    """Run a parsed SITL command with the project's error conventions."""
-    try:
-        return args.run(args)
-    except (MissionError, ConnectionStringError) as error:
-        print(f"{prog}: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
 
 
 def main(argv: Sequence[str] | None = None) -> int:

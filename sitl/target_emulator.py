@@ -24,11 +24,11 @@ import select
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.target import TargetTrajectory
-from sitl.vehicle_process import StopFlag
 from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, open_link
 from vehicle_agent.mission import Mission
+from vehicle_agent.process import StopFlag
 
 TARGET_SYSID = 200
 CONTINUOUS_SENSOR_PERIOD_S = 0.02

@@ -17,13 +17,12 @@ import json
 import logging
 import math
 import select
-import signal
-import sys
 from dataclasses import dataclass
 
 from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, UdpLink, open_link
+from vehicle_agent.process import StopFlag, configure_logging  # noqa: F401 (re-exported for the CLIs)
 
 OFFBOARD_BASE_PORT = 14540
 GCS_PORT = 14550
@@ -44,20 +43,6 @@ class _Channel:
     def send(self, messages: list) -> None:
         for message in messages:
             self.link.send_bytes(self.encoder.pack(message))
-
-
-class StopFlag:
-    """Set by SIGINT/SIGTERM; the loop checks it."""
-
-    def __init__(self) -> None:
-        self.stopped = False
-
-    def install(self) -> None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._stop)
-
-    def _stop(self, signum, frame) -> None:
-        self.stopped = True
 
 
 def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, duration_s: float | None = None,
@@ -107,8 +92,3 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
     }
     log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))
     return counters
-
-
-def configure_logging(verbose: bool) -> None:
-    logging.basicConfig(stream=sys.stderr, level=logging.INFO if verbose else logging.WARNING,
-                        format="%(asctime)s %(message)s")

@@ -1,0 +1,5 @@
+import sys
+
+from vehicle_agent.cli import main
+
+sys.exit(main())

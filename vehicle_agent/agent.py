@@ -1,0 +1,342 @@
+"""``swarmtrack agent``: the program on each vehicle's companion computer.
+
+Links (pymavlink connection strings, ``vehicle_agent.links``):
+
+* ``--autopilot``: its autopilot (our SITL, or ArduPilot/PX4 over UDP or serial);
+* ``--swarm``: the radio network (in SITL, the relay), carrying every agent's ODOMETRY;
+* ``--target``: the onboard target sensor feed (FOLLOW_TARGET);
+* ``--log`` (optional): the mission logger, which gets NAMED_VALUE_FLOAT ``cmd_rate``,
+  ``nbr_age_<k>`` and ``msg_delay``.
+
+What it does, on the mission clock (``vehicle_agent.clock``):
+
+1. waits for its autopilot's HEARTBEAT; sets ATTITUDE and GLOBAL_POSITION_INT to the control
+   rate and asks for SYSTEM_TIME (to map the autopilot's boot time onto mission time);
+2. arms and switches to the profile's guided/offboard mode (``vehicle_agent.profiles``),
+   streaming setpoints before the switch, retrying each command until it is acknowledged;
+3. every control tick (``control.rate_hz``) computes the turn rate of eq. (2) from its own
+   state (the latest fix, carried forward to now along its arc), its neighbour table
+   (``vehicle_agent.neighbours``: hold or predict) and its target estimate, and sends the
+   setpoint;
+4. broadcasts its own state as ODOMETRY at t = 0, P, 2P, ... (``comms.period_s``; 0 = every
+   tick), stamped with the mission time the state describes;
+5. drops peers silent for ``--silence-timeout-s`` from its centroid, and logs it; a peer that
+   speaks again rejoins.
+
+The neighbour table starts with the mission's initial states and the target estimate with the
+target's t = 0 state (both known from the mission file before take-off), as the in-process
+simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from vehicle_agent import frames
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.kinematics import propagate_arc
+from vehicle_agent.laws import turn_rate_command
+from vehicle_agent.links import MavlinkEncoder, open_link
+from vehicle_agent.mission import Mission
+from vehicle_agent.neighbours import NeighbourTable, estimate_target
+from vehicle_agent.profiles import Profile
+from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, TargetSample, decode_follow_target, \
+    decode_odometry, encode_odometry
+
+log = logging.getLogger("swarmtrack.agent")
+COMMAND_RETRY_S = 1.0
+PRE_SWITCH_STREAM_S = 1.0
+
+
+@dataclass
+class AgentConfig:
+    sysid: int
+    mission: Mission
+    profile: Profile
+    autopilot: str
+    swarm: str
+    target: str
+    log_link: str | None = None
+    silence_timeout_s: float = 5.0
+    altitude_m: float = 50.0
+
+
+@dataclass
+class OwnFix:
+    """The latest own state from the autopilot, stamped with the mission time it describes."""
+
+    position_m: complex | None = None
+    heading_rad: float | None = None
+    turn_rate_rad_s: float = 0.0
+    stamp_s: float | None = None
+    boot_to_mission_s: float | None = None  # mission time = boot ms / 1000 + this
+
+
+@dataclass
+class AgentStatus:
+    phase: str = "waiting for autopilot"
+    armed: bool = False
+    in_mode: bool = False
+    counters: dict = field(default_factory=lambda: {
+        "ticks": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0, "target_samples": 0,
+        "target_rejected": 0, "peers_dropped": 0, "peers_rejoined": 0, "commands_sent": 0, "acks": 0})
+
+
+class Agent:
+    """One vehicle's agent: state, control and protocol, driven by :meth:`step`."""
+
+    def __init__(self, config: AgentConfig, clock: MissionClock) -> None:
+        self.config = config
+        self.clock = clock
+        self.mission = config.mission
+        self.control = config.mission.control
+        self.speed_m_s = config.mission.vehicles.speed_m_s
+        self.autopilot = open_link(config.autopilot)
+        self.swarm = open_link(config.swarm)
+        self.target_link = open_link(config.target)
+        self.log_link = open_link(config.log_link) if config.log_link else None
+        self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)
+        self.status = AgentStatus()
+        self.fix = OwnFix()
+        self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
+        positions, headings = self.mission.initial_states()
+        self.table.seed([PeerState(k + 1, complex(p), float(h), 0.0, self.speed_m_s, 0.0)
+                         for k, (p, h) in enumerate(zip(positions, headings))])
+        start = self.mission.target
+        self.target_sample = TargetSample(complex(*start.start_m), start.speed_m_s * np.exp(1j * start.heading_rad), 0.0)
+        self.command_rad_s = 0.0
+        self.control_period_s = 1.0 / self.control.rate_hz if self.control.rate_hz > 0 else 0.02
+        self.next_tick_s = math.ceil(clock.now_s() / self.control_period_s) * self.control_period_s
+        self.broadcasts = 0
+        self.active_peers: set[int] = set(self.table.entries)
+        self._pending_command: tuple[int, list[float]] | None = None
+        self._command_sent_s = -math.inf
+        self._streaming_since_s: float | None = None
+        self._last_delay_s = math.nan
+
+    # ------------------------------------------------------------ links
+
+    def _send(self, link, message) -> None:
+        link.send_bytes(self.encoder.pack(message))
+
+    def _command(self, command: int, params: list[float], now_s: float) -> None:
+        """Send one command to the autopilot; the same command again only after a second of
+        wall time (the caller keeps asking until the HEARTBEAT or the ACK shows it took)."""
+        if (self._pending_command != (command, params)
+                or self.clock.wall_delay_s(now_s - self._command_sent_s) >= COMMAND_RETRY_S):
+            p = params + [0.0] * (7 - len(params))
+            self._send(self.autopilot, mavlink2.MAVLink_command_long_message(self.config.sysid, 1, command, 0, *p))
+            self._pending_command, self._command_sent_s = (command, params), now_s
+            self.status.counters["commands_sent"] += 1
+
+    def _read_autopilot(self, now_s: float) -> None:
+        for msg in self.autopilot.receive():
+            if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
+                continue
+            kind = msg.get_type()
+            if kind == "HEARTBEAT":
+                self.status.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.status.in_mode = msg.custom_mode == self.config.profile.custom_mode
+                if self.status.phase == "waiting for autopilot":
+                    self.status.phase = "configuring"
+                    log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
+            elif kind == "SYSTEM_TIME" and msg.time_unix_usec > 0:
+                self.fix.boot_to_mission_s = (msg.time_unix_usec / 1e6 - self.clock.epoch_unix_s) - msg.time_boot_ms / 1e3
+            elif kind == "ATTITUDE" and self.fix.boot_to_mission_s is not None:
+                if math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed):
+                    self.fix.heading_rad = float(frames.yaw_to_heading(msg.yaw))
+                    self.fix.turn_rate_rad_s = float(frames.yaw_rate_to_turn_rate(msg.yawspeed))
+            elif kind == "GLOBAL_POSITION_INT" and self.fix.boot_to_mission_s is not None:
+                self.fix.position_m = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
+                                                                     self.mission.home.lat_deg, self.mission.home.lon_deg))
+                self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
+            elif kind == "COMMAND_ACK" and self._pending_command and msg.command == self._pending_command[0]:
+                self.status.counters["acks"] += 1
+                if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
+                    # Take the ACK as done; the next HEARTBEAT confirms (or undoes) it.
+                    if msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+                        self.status.armed = True
+                    elif msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
+                        self.status.in_mode = True
+                else:
+                    log.warning("agent %d: autopilot refused command %d (result %d)", self.config.sysid,
+                                msg.command, msg.result)
+            elif kind == "STATUSTEXT":
+                log.info("agent %d: autopilot says: %s", self.config.sysid, msg.text)
+
+    def _read_swarm(self, now_s: float) -> None:
+        for msg in self.swarm.receive():
+            if msg.get_type() != "ODOMETRY" or msg.get_srcComponent() != AGENT_COMPONENT_ID:
+                continue
+            state = decode_odometry(msg, self.clock.epoch_unix_s)
+            if state is None or not 1 <= state.sysid <= self.mission.vehicle_count or abs(state.stamp_s - now_s) > 3600:
+                self.status.counters["peer_rejected"] += 1
+                continue
+            if self.table.update(state, now_s):
+                self.status.counters["peer_states"] += 1
+                self._last_delay_s = now_s - state.stamp_s
+
+    def _read_target(self, now_s: float) -> None:
+        for msg in self.target_link.receive():
+            if msg.get_type() != "FOLLOW_TARGET":
+                continue
+            sample = decode_follow_target(msg, self.mission.home.lat_deg, self.mission.home.lon_deg)
+            if sample is None or sample.stamp_s > now_s + 1.0:
+                self.status.counters["target_rejected"] += 1
+                continue
+            if sample.stamp_s >= self.target_sample.stamp_s:
+                self.target_sample = sample
+                self.status.counters["target_samples"] += 1
+
+    # ------------------------------------------------------------ state and control
+
+    def own_state(self, at_s: float) -> PeerState | None:
+        """Own state carried forward from the latest fix to ``at_s`` along its arc."""
+        fix = self.fix
+        if fix.position_m is None or fix.heading_rad is None or fix.stamp_s is None:
+            return None
+        moving = at_s >= 0.0 and self.status.armed
+        age = max(at_s - fix.stamp_s, 0.0) if moving and fix.stamp_s >= 0.0 else 0.0
+        position, heading = propagate_arc(fix.position_m, fix.heading_rad, fix.turn_rate_rad_s, self.speed_m_s, age)
+        return PeerState(self.config.sysid, complex(position), float(heading), fix.turn_rate_rad_s, self.speed_m_s, at_s)
+
+    def compute_command(self, now_s: float, own: PeerState) -> float:
+        positions, headings, own_index, sysids = self.table.believed(now_s, own, self.control.estimator)
+        peers = set(sysids) - {self.config.sysid}
+        for gone in self.active_peers - peers:
+            self.status.counters["peers_dropped"] += 1
+            log.warning("agent %d: peer %d silent for over %.1f s, dropped from the centroid",
+                        self.config.sysid, gone, self.config.silence_timeout_s)
+        for back in peers - self.active_peers:
+            self.status.counters["peers_rejoined"] += 1
+            log.warning("agent %d: peer %d heard again, back in the centroid", self.config.sysid, back)
+        self.active_peers = peers
+        law = self.control.law
+        if law == "klein" and len(sysids) != 3:
+            law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
+        target = estimate_target(self.target_sample, now_s, self.control.estimator)
+        return float(turn_rate_command(law, own_index, own.position_m, own.heading_rad, positions, headings, target,
+                                       self.target_sample.velocity_m_s, self.speed_m_s, self.control.K,
+                                       self.control.alpha, self.control.omega0, self.control.Ks))
+
+    def _advance_startup(self, now_s: float) -> None:
+        profile = self.config.profile
+        if self.status.phase == "configuring":
+            rate_us = int(1e6 * self.control_period_s)
+            for msg_id, interval in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, rate_us),
+                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_us),
+                                     (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1_000_000)):
+                self._send(self.autopilot, mavlink2.MAVLink_command_long_message(
+                    self.config.sysid, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
+            self.status.phase = "arming" if profile.arm_before_mode else "mode"
+        if self.status.phase == "arming":
+            if self.status.armed:
+                self.status.phase = "mode"
+            else:
+                self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
+        if self.status.phase == "mode":
+            if self._streaming_since_s is None:
+                self._streaming_since_s = now_s
+            if self.status.in_mode:
+                self.status.phase = "flying" if self.status.armed else "arming-after-mode"
+                log.info("agent %d: in %s mode, flying", self.config.sysid, profile.name)
+            elif self.clock.wall_delay_s(now_s - self._streaming_since_s) >= PRE_SWITCH_STREAM_S:
+                self._command(mavlink2.MAV_CMD_DO_SET_MODE, list(profile.mode_params), now_s)
+        if self.status.phase == "arming-after-mode":
+            if self.status.armed:
+                self.status.phase = "flying"
+            else:
+                self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
+
+    def step(self) -> float:
+        """Do everything due now; return the mission time of the next thing to do."""
+        now = self.clock.now_s()
+        self._read_autopilot(now)
+        self._read_swarm(now)
+        self._read_target(now)
+        if self.status.phase not in ("waiting for autopilot", "flying"):
+            self._advance_startup(now)
+        if now >= self.next_tick_s:
+            tick = self.next_tick_s
+            self.next_tick_s = max(tick + self.control_period_s, math.floor(now / self.control_period_s) * self.control_period_s + self.control_period_s)
+            own = self.own_state(now)
+            if own is not None:
+                self.status.counters["ticks"] += 1
+                self.command_rad_s = self.compute_command(now, own)
+            if self.status.phase != "waiting for autopilot":
+                self._send(self.autopilot, self.config.profile.setpoint(
+                    self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
+                self.status.counters["setpoints"] += 1
+            if self.log_link is not None:
+                self._report(now)
+        self._broadcast_due(now)
+        return min(self.next_tick_s, self._next_broadcast_s())
+
+    def _next_broadcast_s(self) -> float:
+        period = self.mission.comms.period_s
+        return self.broadcasts * period if period > 0 else self.next_tick_s
+
+    def _broadcast_due(self, now_s: float) -> None:
+        period = self.mission.comms.period_s
+        if now_s < 0.0:
+            return
+        if period > 0:
+            if now_s < self.broadcasts * period:
+                return
+            # The state at the broadcast instant (we may be a little late): stamp = k P.
+            latest = math.floor(now_s / period + 1e-9)
+            stamp = latest * period
+            self.broadcasts = latest + 1
+        else:
+            stamp = now_s
+            self.broadcasts += 1
+        own = self.own_state(stamp)
+        if own is None:
+            return
+        self._send(self.swarm, encode_odometry(own, self.clock.epoch_unix_s, self.config.altitude_m))
+        self.status.counters["broadcasts"] += 1
+
+    def _report(self, now_s: float) -> None:
+        values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
+        values += [(f"nbr_age_{s}", now_s - e.state.stamp_s) for s, e in self.table.entries.items()]
+        for name, value in values:
+            if math.isfinite(value):
+                self._send(self.log_link, mavlink2.MAVLink_named_value_float_message(
+                    int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF, name.encode()[:10], float(value)))
+
+    def links(self) -> list:
+        return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]
+
+    def close(self) -> dict:
+        for link in self.links():
+            link.close()
+        return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                "stale_peer_states": self.table.stale,
+                "links": {str(link.endpoint): {k: v for k, v in vars(link.stats).items() if k != "by_type_in"}
+                          for link in self.links()}}
+
+
+def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None) -> dict:
+    agent = Agent(config, clock)
+    log.info("agent %d: autopilot %s, swarm %s, target %s, law %s, estimator %s, profile %s", config.sysid,
+             config.autopilot, config.swarm, config.target, agent.control.law, agent.control.estimator,
+             config.profile.name)
+    fds = [link.fileno() for link in agent.links()]
+    try:
+        while not stop.stopped:
+            if duration_s is not None and clock.now_s() >= duration_s:
+                break
+            next_s = agent.step()
+            wait_s = min(max(clock.wall_delay_s(next_s - clock.now_s()), 0.0), 0.05)
+            select.select(fds, [], [], wait_s)
+    finally:
+        counters = agent.close()
+        log.info("agent %d stopped: %s", config.sysid, json.dumps(counters))
+    return counters

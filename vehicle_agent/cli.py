@@ -1,0 +1,150 @@
+"""Command-line conventions shared by every swarmtrack program, and ``swarmtrack agent``
+(also ``python -m vehicle_agent``).
+
+Conventions: a usage error, a bad connection string or a bad mission file is one line on
+stderr (``prog: error: ...``) and exit status 2; Ctrl-C exits 130.  Clock flags are the same
+in every process: ``--speedup``, ``--epoch`` (UNIX time of mission time 0) and ``--duration-s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from vehicle_agent.links import ConnectionStringError, parse_connection
+from vehicle_agent.mission import MissionError
+
+EXIT_USAGE = 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``prog: error: ...``), status 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _floats(count: int, what: str):
+    def parse(text: str) -> tuple[float, ...]:
+        parts = text.split(",")
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != count or not all(v == v and abs(v) != float("inf") for v in values):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return values
+
+    return parse
+
+
+def _connection(text: str) -> str:
+    try:
+        parse_connection(text)
+    except ConnectionStringError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _sysid(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 254:
+        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
+    return int(text)
+
+
+def add_clock_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--speedup", type=_positive, default=1.0,
+                        help="mission time runs this many times faster than real time (default: %(default)s)")
+    parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+                        help="UNIX time of mission time 0, shared by every process of a mission (default: now)")
+    parser.add_argument("--duration-s", type=_positive, default=None,
+                        help="stop at this mission time (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
+
+
+def run_command(args: argparse.Namespace, prog: str) -> int:
+    """Run a parsed command with the project's error conventions."""
+    try:
+        return args.run(args)
+    except (MissionError, ConnectionStringError, ValueError) as error:
+        print(f"{prog}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+def add_agent_command(sub) -> None:
+    agent = sub.add_parser(
+        "agent", help="the vehicle agent: control law, neighbour table, MAVLink to its autopilot and peers",
+        description="Run one vehicle's agent: wait for its autopilot, arm and enter the profile's guided/offboard "
+        "mode, stream turn-rate setpoints at the mission's control rate, broadcast its state as ODOMETRY every "
+        "comms.period_s on the swarm link, and track the target from the FOLLOW_TARGET feed.",
+    )
+    agent.add_argument("--sysid", type=_sysid, required=True, help="this vehicle's system id (1..N, its index in the mission)")
+    agent.add_argument("--mission", required=True, metavar="FILE", help="mission file (law, gains, periods, initial states)")
+    agent.add_argument("--autopilot", type=_connection, required=True, metavar="CONNECTION",
+                       help="the autopilot, e.g. udpin:127.0.0.1:14540 (SITL), /dev/ttyACM0,57600")
+    agent.add_argument("--swarm", type=_connection, required=True, metavar="CONNECTION",
+                       help="the radio network, e.g. udpout:127.0.0.1:14600 (the relay)")
+    agent.add_argument("--target", type=_connection, required=True, metavar="CONNECTION",
+                       help="the target sensor feed (FOLLOW_TARGET), e.g. udpin:127.0.0.1:14800")
+    agent.add_argument("--log", type=_connection, default=None, metavar="CONNECTION",
+                       help="optional: the mission logger (NAMED_VALUE_FLOAT cmd_rate, msg_delay, nbr_age_k)")
+    agent.add_argument("--profile", default="kinematic",
+                       choices=["kinematic", "px4", "ardupilot-copter", "ardupilot-plane"],
+                       help="how to command the autopilot (default: %(default)s, our SITL)")
+    agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
+                       help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
+    agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
+    add_clock_flags(agent)
+    agent.set_defaults(run=_cmd_agent)
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from vehicle_agent.agent import AgentConfig, run_agent
+    from vehicle_agent.clock import MissionClock
+    from vehicle_agent.mission import load_mission
+    from vehicle_agent.process import StopFlag, configure_logging
+    from vehicle_agent.profiles import get_profile
+
+    configure_logging(args.verbose)
+    mission = load_mission(args.mission)
+    if args.sysid > mission.vehicle_count:
+        raise MissionError("--sysid", "", f"{args.mission} has {mission.vehicle_count} vehicles, got sysid {args.sysid}")
+    config = AgentConfig(sysid=args.sysid, mission=mission, profile=get_profile(args.profile), autopilot=args.autopilot,
+                         swarm=args.swarm, target=args.target, log_link=args.log,
+                         silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m)
+    stop = StopFlag()
+    stop.install()
+    run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = OneLineParser(prog="python -m vehicle_agent", description="swarmtrack vehicle agent")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    sub.required = True
+    add_agent_command(sub)
+    args = parser.parse_args(["agent", *(argv if argv is not None else sys.argv[1:])])
+    return run_command(args, "swarmtrack agent")

@@ -1,0 +1,84 @@
+"""An agent's neighbour table and its estimators: what this vehicle believes about the others.
+
+The table holds, per peer sysid, the newest state heard (by measurement stamp; an older state
+arriving late is counted stale and dropped) and when it was heard.  A peer silent for longer
+than ``silence_timeout_s`` is left out of the centroid (and logged by the agent) until it speaks
+again.  ``believed`` turns the table into the arrays the control laws take, with the agent's own
+true state in its own entry:
+
+* ``hold``: each peer's last state as it was (the paper);
+* ``predict``: each peer's last state propagated to now along the arc of its reported turn rate
+  at its reported speed (``vehicle_agent.kinematics``), and the target moved on with its
+  reported velocity.
+
+Mission-frame positions are complex metres; times are mission seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vehicle_agent.kinematics import propagate_arc
+from vehicle_agent.state_codec import PeerState, TargetSample
+
+
+@dataclass
+class PeerEntry:
+    state: PeerState
+    heard_s: float  # mission time the newest state arrived
+
+
+@dataclass
+class NeighbourTable:
+    own_sysid: int
+    silence_timeout_s: float
+    entries: dict[int, PeerEntry] = field(default_factory=dict)
+    stale: int = 0
+    accepted: int = 0
+
+    def seed(self, states: list[PeerState]) -> None:
+        """Pre-flight knowledge (the mission's initial states), stamped as given."""
+        for state in states:
+            if state.sysid != self.own_sysid:
+                self.entries[state.sysid] = PeerEntry(state, state.stamp_s)
+
+    def update(self, state: PeerState, now_s: float) -> bool:
+        """Take a peer's state; False (and counted stale) if we already hold a newer one."""
+        if state.sysid == self.own_sysid:
+            return False
+        entry = self.entries.get(state.sysid)
+        if entry is not None and state.stamp_s < entry.state.stamp_s:
+            self.stale += 1
+            return False
+        self.entries[state.sysid] = PeerEntry(state, now_s)
+        self.accepted += 1
+        return True
+
+    def active_peers(self, now_s: float) -> list[int]:
+        """Peers heard within the silence timeout (or still holding their pre-flight seed)."""
+        return sorted(s for s, e in self.entries.items() if now_s - e.heard_s <= self.silence_timeout_s)
+
+    def believed(self, now_s: float, own: PeerState, estimator: str) -> tuple[np.ndarray, np.ndarray, int, list[int]]:
+        """``(positions (n,) complex, headings (n,), own_index, sysids)`` for the laws, over the
+        active peers and this vehicle, in sysid order."""
+        sysids = sorted(set(self.active_peers(now_s)) | {self.own_sysid})
+        positions = np.empty(len(sysids), dtype=complex)
+        headings = np.empty(len(sysids))
+        for i, sysid in enumerate(sysids):
+            state = own if sysid == self.own_sysid else self.entries[sysid].state
+            if estimator == "predict" and sysid != self.own_sysid:
+                position, heading = propagate_arc(state.position_m, state.heading_rad, state.turn_rate_rad_s,
+                                                  state.speed_m_s, now_s - state.stamp_s)
+                positions[i], headings[i] = complex(position), float(heading)
+            else:
+                positions[i], headings[i] = state.position_m, state.heading_rad
+        return positions, headings, sysids.index(self.own_sysid), sysids
+
+
+def estimate_target(sample: TargetSample, now_s: float, estimator: str) -> complex:
+    """Where the target is believed to be now: the sample (hold) or moved on (predict)."""
+    if estimator == "predict":
+        return sample.position_m + sample.velocity_m_s * (now_s - sample.stamp_s)
+    return sample.position_m
