@@ -282,6 +282,11 @@ def test_turn_rate_limit_parameter_caps_the_command(sitl):
         client.yaw_rate_setpoint(2.0)
         rates += [m.yawspeed for m in client.collect("ATTITUDE", 0.05)]
     assert np.median(rates[-8:]) == pytest.approx(0.5, abs=1e-6)
+    # POSITION_TARGET_LOCAL_NED reports the setpoint being flown, after the limit.
+    client.drain()
+    client.yaw_rate_setpoint(2.0)
+    target = client.recv("POSITION_TARGET_LOCAL_NED")
+    assert target.yaw_rate == pytest.approx(0.5, abs=1e-6) and target.type_mask == 1479
     client.conn.mav.param_set_send(1, 1, b"SIM_TURN_MAX", 1.5, mavlink.MAV_PARAM_TYPE_REAL32)
     client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_TURN_MAX")
     client.drain()
