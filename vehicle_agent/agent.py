@@ -120,6 +120,8 @@ class Agent:
         self._command_sent_s = -math.inf
         self._streaming_since_s: float | None = None
         self._last_delay_s = math.nan
+        self.relative_altitude_m = 0.0
+        self._next_heartbeat_s = -math.inf
 
     # ------------------------------------------------------------ links
 
@@ -157,6 +159,7 @@ class Agent:
                 self.fix.position_m = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
                                                                      self.mission.home.lat_deg, self.mission.home.lon_deg))
                 self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
+                self.relative_altitude_m = msg.relative_alt / 1000.0
             elif kind == "COMMAND_ACK" and self._pending_command and msg.command == self._pending_command[0]:
                 self.status.counters["acks"] += 1
                 if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
@@ -202,8 +205,9 @@ class Agent:
         fix = self.fix
         if fix.position_m is None or fix.heading_rad is None or fix.stamp_s is None:
             return None
-        moving = at_s >= 0.0 and self.status.armed
-        age = max(at_s - fix.stamp_s, 0.0) if moving and fix.stamp_s >= 0.0 else 0.0
+        # The aircraft moves only when armed and at mission time >= 0 (it holds still before);
+        # carry the fix over the moving part of [stamp, at_s], backwards too if the fix is newer.
+        age = (max(at_s, 0.0) - max(fix.stamp_s, 0.0)) if self.status.armed else 0.0
         position, heading = propagate_arc(fix.position_m, fix.heading_rad, fix.turn_rate_rad_s, self.speed_m_s, age)
         return PeerState(self.config.sysid, complex(position), float(heading), fix.turn_rate_rad_s, self.speed_m_s, at_s)
 
@@ -245,15 +249,22 @@ class Agent:
             if self._streaming_since_s is None:
                 self._streaming_since_s = now_s
             if self.status.in_mode:
-                self.status.phase = "flying" if self.status.armed else "arming-after-mode"
-                log.info("agent %d: in %s mode, flying", self.config.sysid, profile.name)
+                self.status.phase = "arming-after-mode"
+                log.info("agent %d: in %s's mode", self.config.sysid, profile.name)
             elif self.clock.wall_delay_s(now_s - self._streaming_since_s) >= PRE_SWITCH_STREAM_S:
                 self._command(mavlink2.MAV_CMD_DO_SET_MODE, list(profile.mode_params), now_s)
         if self.status.phase == "arming-after-mode":
             if self.status.armed:
-                self.status.phase = "flying"
+                self.status.phase = "takeoff" if profile.takeoff_first else "flying"
             else:
                 self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
+        if self.status.phase == "takeoff":
+            if self.relative_altitude_m >= 0.95 * self.config.altitude_m:
+                self.status.phase = "flying"
+                log.info("agent %d: at %.1f m, flying", self.config.sysid, self.relative_altitude_m)
+            else:
+                self._command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan,
+                                                             self.config.altitude_m], now_s)
 
     def step(self) -> float:
         """Do everything due now; return the mission time of the next thing to do."""
@@ -277,7 +288,13 @@ class Agent:
             if self.log_link is not None:
                 self._report(now)
         self._broadcast_due(now)
-        return min(self.next_tick_s, self._next_broadcast_s())
+        if self.clock.wall_delay_s(now - self._next_heartbeat_s) >= 0.0:
+            # A component's 1 Hz HEARTBEAT: also lets the relay learn this agent before t = 0.
+            heartbeat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                          mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+            self._send(self.swarm, heartbeat)
+            self._next_heartbeat_s = now + self.clock.speedup * 1.0
+        return min(self.next_tick_s, self._next_broadcast_s(), self._next_heartbeat_s)
 
     def _next_broadcast_s(self) -> float:
         period = self.mission.comms.period_s

@@ -36,6 +36,7 @@ class NeighbourTable:
     silence_timeout_s: float
     entries: dict[int, PeerEntry] = field(default_factory=dict)
     stale: int = 0
+    duplicates: int = 0
     accepted: int = 0
 
     def seed(self, states: list[PeerState]) -> None:
@@ -45,19 +46,25 @@ class NeighbourTable:
                 self.entries[state.sysid] = PeerEntry(state, state.stamp_s)
 
     def update(self, state: PeerState, now_s: float) -> bool:
-        """Take a peer's state; False (and counted stale) if we already hold a newer one."""
+        """Take a peer's state; False if we already hold a newer one (counted stale) or the same
+        one (counted duplicate, but it still counts as hearing from the peer)."""
         if state.sysid == self.own_sysid:
             return False
         entry = self.entries.get(state.sysid)
         if entry is not None and state.stamp_s < entry.state.stamp_s:
             self.stale += 1
             return False
+        if entry is not None and state.stamp_s == entry.state.stamp_s:
+            entry.heard_s = now_s  # a repeat (or the t = 0 broadcast of a seeded state): heard, nothing new
+            self.duplicates += 1
+            return False
         self.entries[state.sysid] = PeerEntry(state, now_s)
         self.accepted += 1
         return True
 
     def active_peers(self, now_s: float) -> list[int]:
-        """Peers heard within the silence timeout (or still holding their pre-flight seed)."""
+        """Peers heard within the silence timeout; a pre-flight seed counts as heard at its stamp
+        (t = 0), so a peer that never speaks is dropped ``silence_timeout_s`` into the mission."""
         return sorted(s for s, e in self.entries.items() if now_s - e.heard_s <= self.silence_timeout_s)
 
     def believed(self, now_s: float, own: PeerState, estimator: str) -> tuple[np.ndarray, np.ndarray, int, list[int]]:
