@@ -157,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     paper.set_defaults(run=_cmd_paper)
 
     add_agent_command(sub)
+    # The logger and the replay bring in rerun: they parse their own flags (see main), so that
+    # no other command pays for importing it.  These entries are for the command list.
+    for name, text in DELEGATED_HELP.items():
+        sub.add_parser(name, help=text, add_help=False)
 
     mission = sub.add_parser("mission", help="multi-process SITL missions",
                              description="Run whole missions: every vehicle, agent, the target, the relay "
@@ -183,7 +187,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+DELEGATED_HELP = {
+    "logger": "the mission logger: mission.tlog, mission.rrd (rerun) and cost.json from live MAVLink",
+    "replay": "rebuild mission.rrd (and the cost) from a mission.tlog",
+}
+
+
+def _delegated(command: str, rest: list[str]) -> int:
+    if command == "logger":
+        from gcs.logger_process import main as logger_main
+
+        return logger_main(rest)
+    from gcs.replay import main as replay_main
+
+    return replay_main(rest)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATED_HELP:
+        return _delegated(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,0 +1,287 @@
+"""``swarmtrack logger``: the mission logger process.
+
+It listens on one UDP socket (``--listen``, default ``udpin:127.0.0.1:14700``) where everything
+of a mission arrives as raw MAVLink 2 datagrams: the SITL vehicles' telemetry (sysid k, compid
+1), the target emulator (sysid 200), the relay's undelayed tap of the agents' ``ODOMETRY`` and
+the agents' ``NAMED_VALUE_FLOAT`` diagnostics (sysid k, compid 191).  It never sends anything.
+
+Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
+
+* ``mission.tlog``: every valid frame, unchanged, each after an 8-byte big-endian timestamp in
+  UNIX microseconds of the *mission clock* at reception (``epoch + mission time``), so
+  ``mavlogdump.py``, MAVExplorer and MAVProxy read it and ``timestamp - epoch`` is mission time
+  (``gcs.tlog``).  Flushed at least every 0.5 s of wall time: a ``kill -9`` loses at most that.
+* ``mission.rrd``: the rerun recording (``gcs.recording``: map, distances, running cost J(t) of
+  eq. (29) from truth, turn rates, delays and neighbour ages, STATUSTEXT), with a default
+  blueprint; ``rerun mission.rrd`` opens it.  Flushed about once a second; after a kill -9 it has
+  no footer but rerun still reads it.  ``--spawn`` also opens a viewer on it live (the one that
+  comes with rerun-sdk), ``--connect [URL]`` streams to a running one.
+* ``cost.json`` (or ``--stats-file``): ``{"J", "J_centroid", "J_vehicles", "J_by_vehicle",
+  "samples", "frames", "bad_frames", "by_type", "by_sysid", ...}``, rewritten atomically (temporary
+  file + ``os.replace``) about once a second and at exit (``"running": false`` then).
+
+Undecodable bytes (bad CRC, bad prefix, truncated frames) are counted in ``bad_frames`` and
+dropped; unknown message ids are valid frames (logged to the tlog, ignored by the recording).
+SIGINT and SIGTERM stop it cleanly: the tlog, the recording and the stats are flushed and closed.
+Give it the mission's ``--epoch`` and ``--speedup``, as every other process of the mission.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import select
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
+from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
+from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, run_command
+from sitl.vehicle_process import StopFlag, configure_logging
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.links import ConnectionStringError, open_link, parse_connection
+from vehicle_agent.mission import Mission, load_mission
+
+DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
+TLOG_NAME = "mission.tlog"
+RRD_NAME = "mission.rrd"
+STATS_NAME = "cost.json"
+TLOG_FLUSH_PERIOD_S = 0.5
+STATS_PERIOD_S = 1.0
+IDLE_WAIT_S = 0.05
+log = logging.getLogger("swarmtrack.gcs.logger")
+
+
+class LoggerError(RuntimeError):
+    """The logger cannot start (output folder, files); the message is one line."""
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as JSON to ``path`` through a temporary file and ``os.replace``: readers
+    see the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+class _Counters:
+    def __init__(self) -> None:
+        self.frames = 0
+        self.recording_errors = 0
+        self.by_type: dict[str, int] = {}
+        self.by_sysid: dict[str, int] = {}
+
+    def count(self, name: str, sysid: int) -> None:
+        self.frames += 1
+        self.by_type[name] = self.by_type.get(name, 0) + 1
+        key = str(sysid)
+        self.by_sysid[key] = self.by_sysid.get(key, 0) + 1
+
+
+def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: MissionClock, *,
+               target_sysid: int = TARGET_SYSID, stats_file: str | Path | None = None,
+               duration_s: float | None = None, stop: StopFlag | None = None, spawn: bool = False,
+               connect_url: str | None = None, cost_rate_hz: float = DEFAULT_COST_RATE_HZ,
+               monotonic: Callable[[], float] = time.monotonic) -> dict[str, Any]:
+    """Log until ``stop`` is set (or mission time passes ``duration_s``); returns the final stats.
+
+    ``listen``: a ``udpin:`` connection string.  ``out_dir`` must exist.  ``clock``: the
+    mission clock (its epoch stamps the tlog).  ``monotonic``: wall seconds for the flush and
+    stats periods.
+    """
+    stop = stop or StopFlag()
+    out = Path(out_dir)
+    tlog_path, rrd_path = out / TLOG_NAME, out / RRD_NAME
+    stats_path = Path(stats_file) if stats_file is not None else out / STATS_NAME
+    for folder in {out, stats_path.parent}:
+        if not folder.is_dir():
+            raise LoggerError(f"{folder}: no such folder")
+    link = open_link(listen)
+    try:
+        tlog = TlogWriter(tlog_path, flush_period_s=TLOG_FLUSH_PERIOD_S, monotonic=monotonic)
+    except TlogError as error:
+        link.close()
+        raise LoggerError(str(error)) from None
+    try:
+        recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
+                                     epoch_unix_s=clock.epoch_unix_s, spawn=spawn, connect_url=connect_url)
+    except (OSError, RuntimeError, ValueError) as error:
+        tlog.close()
+        link.close()
+        raise LoggerError(f"cannot record ({str(error).splitlines()[0]})") from None
+    for warning in recording.warnings:
+        log.warning("logger: %s", warning)
+    warned = len(recording.warnings)
+    counters = _Counters()
+    started_s = clock.now_s()
+
+    def stats(running: bool) -> dict[str, Any]:
+        data: dict[str, Any] = recording.summary().to_dict()
+        data.update(
+            running=running, mission=mission.source, mission_name=mission.name, vehicles=mission.vehicle_count,
+            target_sysid=target_sysid, rho_t0_m=mission.cost.rho_t0_m, cost_rate_hz=cost_rate_hz,
+            listen=str(link.endpoint), tlog=str(tlog_path), rrd=str(rrd_path),
+            epoch_unix_s=clock.epoch_unix_s, speedup=clock.speedup,
+            started_mission_time_s=round(started_s, 6), mission_time_s=round(clock.now_s(), 6),
+            last_frame_mission_time_s=recording.last_time_s,
+            frames=counters.frames, bad_frames=link.stats.bad_frames, datagrams=link.stats.datagrams_in,
+            recording_errors=counters.recording_errors,
+            bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes,
+            by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),
+            warnings=list(recording.warnings),
+        )
+        return data
+
+    log.info("logger: %s -> %s (%s, %s, %s); mission %s, %d vehicles, target sysid %d, speedup %g",
+             link.endpoint, out, TLOG_NAME, RRD_NAME, stats_path.name, mission.name, mission.vehicle_count,
+             target_sysid, clock.speedup)
+    next_stats = monotonic() + STATS_PERIOD_S
+    try:
+        write_json_atomic(stats_path, stats(True))
+        while not stop.stopped:
+            if duration_s is not None and clock.now_s() >= duration_s:
+                break
+            select.select([link.fileno()], [], [], IDLE_WAIT_S)
+            messages = link.receive()
+            if messages:
+                stamp_us = int(round(clock.unix_time_s(clock.now_s()) * 1e6))
+                for message in messages:
+                    frame = bytes(message.get_msgbuf())
+                    written_us = tlog.write(stamp_us, frame)
+                    counters.count(message.get_type(), frame_source(frame)[0])
+                    try:
+                        recording.handle(message, mission_time_s(written_us, clock.epoch_unix_s))
+                    except Exception:  # noqa: BLE001 (the tlog is the record: keep logging it)
+                        counters.recording_errors += 1
+                        if counters.recording_errors == 1:
+                            log.exception("logger: recording failed on %s (counted, logging goes on)",
+                                          message.get_type())
+            tlog.maybe_flush()
+            if monotonic() >= next_stats:
+                recording.flush()  # to the file itself: rerun's file sink buffers until told
+                write_json_atomic(stats_path, stats(True))
+                next_stats = monotonic() + STATS_PERIOD_S
+    finally:
+        try:
+            tlog.close()
+        finally:
+            try:
+                recording.close()
+            finally:
+                link.close()
+                final = stats(False)
+                write_json_atomic(stats_path, final)
+    for warning in recording.warnings[warned:]:
+        log.warning("logger: %s", warning)
+    log.info("logger stopped: %d frames (%d bad), J = %s over %d samples", final["frames"], final["bad_frames"],
+             final["J"], final["samples"])
+    return final
+
+
+# ---------------------------------------------------------------------- command line
+
+
+def _connection(text: str) -> str:
+    try:
+        endpoint = parse_connection(text)
+    except ConnectionStringError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    if endpoint.kind != "udpin":
+        raise argparse.ArgumentTypeError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
+    return text
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _sysid(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 254:
+        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
+    return int(text)
+
+
+def viewer_url(text: str) -> str:
+    """A rerun viewer address: a full ``rerun+http://HOST:PORT/proxy`` URL, or ``HOST:PORT``."""
+    if "://" in text:
+        if not text.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            raise argparse.ArgumentTypeError(f"expected rerun+http://HOST:PORT/proxy or HOST:PORT, got {text!r}")
+        return text
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected rerun+http://HOST:PORT/proxy or HOST:PORT, got {text!r}")
+    return f"rerun+http://{host or '127.0.0.1'}:{port}/proxy"
+
+
+def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", type=_connection, default=DEFAULT_LISTEN, metavar="CONNECTION",
+                        help="where the mission's MAVLink arrives (default: %(default)s)")
+    parser.add_argument("--mission", required=True, metavar="FILE",
+                        help="mission file: home, team size, rho_t0 and duration of the cost")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="output folder, created if needed (default: logs/<mission name>)")
+    parser.add_argument("--stats-file", default=None, metavar="FILE",
+                        help="where to keep the running cost and counters (default: DIR/cost.json)")
+    parser.add_argument("--target-sysid", type=_sysid, default=TARGET_SYSID,
+                        help="the target emulator's system id (default: %(default)s)")
+    parser.add_argument("--cost-rate-hz", type=_positive, default=DEFAULT_COST_RATE_HZ,
+                        help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer on the live recording")
+    parser.add_argument("--connect", nargs="?", const=DEFAULT_GRPC_URL, default=None, type=viewer_url, metavar="URL",
+                        help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
+    add_clock_flags(parser)
+
+
+def _cmd_logger(args: argparse.Namespace) -> int:
+    configure_logging(args.verbose)
+    mission = load_mission(args.mission)
+    out = Path(args.out) if args.out else Path("logs") / mission.name
+    try:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise LoggerError(f"{out}: cannot create the output folder ({error.strerror or error})") from None
+        stop = StopFlag()
+        stop.install()
+        run_logger(mission, args.listen, out, MissionClock(args.epoch, args.speedup), target_sysid=args.target_sysid,
+                   stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
+                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz)
+    except (LoggerError, TlogError) as error:
+        print(f"{args.error_prog}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    return 0
+
+
+DESCRIPTION = ("Log a mission: listen for its MAVLink (SITL vehicles, target emulator, the relay's tap of the "
+               "agents' traffic) and write mission.tlog (every frame, mission-clock timestamps), mission.rrd (rerun "
+               "recording: map, distances, running cost J(t) of eq. (29), turn rates, delays) and cost.json.")
+
+
+def add_logger_command(subparsers) -> argparse.ArgumentParser:
+    """Add ``logger`` to a subparsers object (``swarmtrack logger ...``)."""
+    parser = subparsers.add_parser("logger", help="log a mission to mission.tlog, mission.rrd and cost.json",
+                                   description=DESCRIPTION)
+    add_logger_arguments(parser)
+    parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = OneLineParser(prog="python -m gcs.logger_process", description=DESCRIPTION)
+    add_logger_arguments(parser)
+    parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
+    return run_command(parser.parse_args(argv), parser.prog)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

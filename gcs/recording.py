@@ -1,0 +1,655 @@
+"""The rerun recording of a mission (``mission.rrd``), built from the MAVLink traffic.
+
+:class:`MissionRecording` is fed decoded pymavlink messages with the mission time at which each
+was received (``handle(msg, mission_time_s)``); the live logger (``gcs.logger_process``) and the
+replay of a tlog (``gcs.replay``) both drive it, so they build the same recording.  Everything
+is logged on one timeline, ``mission_time`` (a duration, seconds from mission time 0); the
+wall-clock ``log_time`` timeline is turned off (it would be meaningless in a replay).
+
+Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
+
+* vehicle k (sysid k = 1..N, autopilot compid 1): ``GLOBAL_POSITION_INT`` -> position through
+  ``global_to_local`` about the mission home (never LOCAL_POSITION_NED, whose origin is the
+  autopilot's own); ``ATTITUDE.yawspeed`` -> actual turn rate ``u = -yawspeed``;
+  ``POSITION_TARGET_LOCAL_NED.yaw_rate`` -> the autopilot's active turn-rate setpoint;
+* the target (``target_sysid``, default 200): ``GLOBAL_POSITION_INT`` (or, until one arrives,
+  ``FOLLOW_TARGET``); every ``FOLLOW_TARGET`` is also drawn as what the agents' sensor saw;
+* agent k (sysid k, compid 191): ``ODOMETRY`` (the state it broadcast) and ``NAMED_VALUE_FLOAT``
+  ``cmd_rate`` (its commanded turn rate, rad/s, mission frame), ``msg_delay`` (s) and
+  ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``.
+
+The running cost J(t) of eq. (29) (``sitl.cost.RunningCost``) is sampled on a fixed grid of
+mission time, t = 0, 1/``cost_rate_hz``, ... up to ``mission.duration_s``, once every vehicle
+1..N and the target have been seen.  A sample at grid time g uses each system's latest report
+received at or before g, dead-reckoned to g with the report's velocity (at most 0.5 s ahead):
+telemetry comes at 10 Hz on the same grid, so holding the latest report would make the truth
+about one period late (0.1 m at 1 m/s); dead-reckoning leaves the millisecond latency of the
+link.  Other message types (and unknown ids) are ignored.
+
+Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``)::
+
+    map                                  static Transform3D scale (1, -1, 1): north up on screen
+    map/home                             static point at the origin (the mission home)
+    map/target/position|path|rho_t0      Points2D, LineStrips2D path, circle of radius rho_t0
+    map/target/sensed                    Points2D, FOLLOW_TARGET samples
+    map/vehicles/k/position|velocity     Points2D (label "UAV k"), Arrows2D (m/s)
+    map/vehicles/k/trail/history|recent  LineStrips2D: the path (re-logged every few seconds)
+                                         and its last stretch (every update), together the trail
+    map/vehicles/k/broadcast             Points2D, the agent's ODOMETRY position
+    map/centroid/position, map/centroid/trail/history|recent
+    distance/centroid, distance/vehicle_k, distance/rho_t0      Scalars, m (at the cost samples)
+    cost/J, cost/J_centroid, cost/J_vehicles                    Scalars, eq. (29) so far
+    turn_rate/vehicle_k/actual|setpoint|commanded               Scalars, rad/s, left positive
+    comms/msg_delay/vehicle_k, comms/nbr_age/vehicle_k/peer_j   Scalars, s
+    comms/odometry_age/vehicle_k         Scalars, s: reception time - ODOMETRY stamp (needs epoch)
+    named_values/who/NAME                Scalars, other NAMED_VALUE_FLOAT
+    log/who                              TextLog: STATUSTEXT, first heartbeat, arming/mode changes
+    log/recording                        TextLog: the final cost
+
+rerun's 2-D views draw y downwards; the static transform on ``map`` flips the view so north is
+up, while every logged value stays in mission coordinates.  The default blueprint
+(:func:`mission_blueprint`) opens the map beside time-series views of distances, cost, turn
+rates (a tab per vehicle) and delays/ages, with the text log under the map.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+import uuid
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.autopilot import MODE_NAMES
+from sitl.cost import RunningCost
+from sitl.target import TargetTrajectory
+from vehicle_agent import frames
+from vehicle_agent.mission import Mission
+from vehicle_agent.state_codec import decode_follow_target, decode_odometry
+
+TIMELINE = "mission_time"
+TARGET_SYSID = 200
+DEFAULT_COST_RATE_HZ = 10.0
+AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+#: Vehicle colours (RGB), the paper's blue, green, cyan first.
+PALETTE = [(31, 119, 180), (44, 160, 44), (23, 190, 207), (255, 127, 14), (148, 103, 189),
+           (140, 86, 75), (227, 119, 194), (188, 189, 34), (127, 127, 127), (174, 199, 232)]
+TARGET_COLOR = (214, 39, 40)
+CENTROID_COLOR = (230, 230, 230)
+CIRCLE_POINTS = 96
+TRAIL_MIN_SPACING_M = 0.05
+TRAIL_HISTORY_PERIOD_S = 5.0
+#: A cost sample dead-reckons each system's latest report with its velocity this far at most
+#: (a silent vehicle is then held where it was last going, not flown off to infinity).
+MAX_EXTRAPOLATION_S = 0.5
+FILE_FLUSH_TICK_S = 1.0
+CLOSE_FLUSH_TIMEOUT_S = 5.0
+DEFAULT_VIEWER_PORT = 9876
+DEFAULT_GRPC_URL = f"rerun+http://127.0.0.1:{DEFAULT_VIEWER_PORT}/proxy"
+_ENTITY_UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]")
+
+
+def vehicle_color(k: int) -> tuple[int, int, int]:
+    """RGB colour of vehicle ``k`` (1-based)."""
+    return PALETTE[(k - 1) % len(PALETTE)]
+
+
+def _dim(color: tuple[int, int, int], factor: float = 0.6) -> tuple[int, int, int]:
+    return tuple(int(c * factor) for c in color)  # type: ignore[return-value]
+
+
+def map_bounds(mission: Mission) -> rrb.VisualBounds2D:
+    """The map's initial view: the vehicles' starts and the target's planned path, with a margin
+    of the beacon orbit radius and rho_t0 (a live viewer would otherwise frame the first few
+    points only).  In the view's space, which is the mission frame with y negated."""
+    positions, _ = mission.initial_states()
+    path = TargetTrajectory(mission.target).state(np.linspace(0.0, mission.duration_s, 200)).position_m
+    points = np.concatenate([np.atleast_1d(positions), path])
+    margin = max(mission.cost.rho_t0_m, mission.vehicles.speed_m_s / mission.control.omega0) + 2.0
+    return rrb.VisualBounds2D(x_range=[points.real.min() - margin, points.real.max() + margin],
+                              y_range=[-points.imag.max() - margin, -points.imag.min() + margin])
+
+
+def mission_blueprint(mission: Mission) -> rrb.Blueprint:
+    """The viewer layout: map and events on the left, time series on the right."""
+    turn_rates = [rrb.TimeSeriesView(name=f"Turn rate UAV {k} (rad/s)", origin=f"/turn_rate/vehicle_{k}")
+                  for k in range(1, mission.vehicle_count + 1)]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(name="Map (x east, y north, m)", origin="/", contents=["+ /map/**"],
+                                  visual_bounds=map_bounds(mission)),
+                rrb.TextLogView(name="Events", origin="/log"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="Distance to target (m)", origin="/distance"),
+                rrb.TimeSeriesView(name="Running cost J(t), eq. (29)", origin="/cost"),
+                rrb.Tabs(*turn_rates, name="Turn rates"),
+                rrb.TimeSeriesView(name="Delays and neighbour ages (s)", origin="/comms"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=TIMELINE),
+        collapse_panels=True,
+    )
+
+
+class _Trail:
+    """A growing path drawn as two line strips: ``history`` (every kept point, re-logged every
+    ``history_period_s``) and ``recent`` (from the last history point to now, every update).
+    Logging the whole path on every update would make the recording quadratic in its length."""
+
+    def __init__(self, rec: rr.RecordingStream, path: str, color: tuple[int, int, int]) -> None:
+        self.rec = rec
+        self.path = path
+        self.color = color
+        self.points: list[tuple[float, float]] = []
+        self.history_count = 0
+        self.next_history_s = -math.inf
+        self.current: tuple[float, float] | None = None
+
+    def add(self, time_s: float, position_m: complex) -> None:
+        xy = (float(position_m.real), float(position_m.imag))
+        self.current = xy
+        if not self.points or math.hypot(xy[0] - self.points[-1][0], xy[1] - self.points[-1][1]) >= TRAIL_MIN_SPACING_M:
+            self.points.append(xy)
+        if time_s >= self.next_history_s:
+            self._log_history()
+            self.next_history_s = time_s + TRAIL_HISTORY_PERIOD_S
+        recent = self.points[max(self.history_count - 1, 0):]
+        if recent[-1] != xy:
+            recent = recent + [xy]
+        self.rec.log(f"{self.path}/recent", rr.LineStrips2D([recent], colors=[self.color],
+                                                             radii=rr.Radius.ui_points(1.5)))
+
+    def _log_history(self) -> None:
+        self.history_count = len(self.points)
+        self.rec.log(f"{self.path}/history", rr.LineStrips2D([self.points], colors=[self.color],
+                                                              radii=rr.Radius.ui_points(1.5)))
+
+    def finish(self) -> None:
+        """Log the complete path as ``history`` and clear ``recent`` (at the current time)."""
+        if not self.points:
+            return
+        if self.current is not None and self.points[-1] != self.current:
+            self.points.append(self.current)
+        self._log_history()
+        self.rec.log(f"{self.path}/recent", rr.Clear(recursive=False))
+
+
+@dataclass(frozen=True)
+class _Report:
+    """The latest truth of one system: position (m) and velocity (m/s), mission frame, as of
+    ``time_s`` (its reception, or the sample time a FOLLOW_TARGET carries)."""
+
+    position_m: complex
+    velocity_m_s: complex
+    time_s: float
+
+    def at(self, time_s: float) -> complex:
+        """The position dead-reckoned to ``time_s`` (at most ``MAX_EXTRAPOLATION_S`` ahead)."""
+        return self.position_m + self.velocity_m_s * min(max(time_s - self.time_s, 0.0), MAX_EXTRAPOLATION_S)
+
+
+@dataclass
+class CostSummary:
+    """J of eq. (29) over the samples so far; None before the first sample."""
+
+    J: float | None = None
+    J_centroid: float | None = None
+    J_vehicles: float | None = None
+    J_by_vehicle: dict[str, float] = field(default_factory=dict)
+    samples: int = 0
+    first_sample_s: float | None = None
+    last_sample_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+class MissionRecording:
+    """A mission's rerun recording, fed decoded MAVLink messages.
+
+    ``mission``: home, team size N, ``cost.rho_t0_m`` and ``duration_s`` come from it.
+    ``rrd_path``: the ``.rrd`` file (overwritten), or None with ``connect_url``/``spawn`` only,
+    or when ``stream`` is given (a caller-made ``rr.RecordingStream`` with its own sinks).
+    ``epoch_unix_s``: UNIX time of mission time 0; needed only for the ODOMETRY age series.
+    ``spawn``: also start a rerun viewer (if one is installed) and stream to it;
+    ``connect_url``: also stream to a running viewer (``rerun+http://HOST:PORT/proxy``).
+    """
+
+    def __init__(self, mission: Mission, rrd_path: str | Path | None = None, *, target_sysid: int = TARGET_SYSID,
+                 cost_rate_hz: float = DEFAULT_COST_RATE_HZ, epoch_unix_s: float | None = None,
+                 stream: rr.RecordingStream | None = None, spawn: bool = False, connect_url: str | None = None,
+                 application_id: str = "swarmtrack") -> None:
+        if not cost_rate_hz > 0:
+            raise ValueError(f"cost_rate_hz must be > 0, got {cost_rate_hz}")
+        self.mission = mission
+        self.vehicle_count = mission.vehicle_count
+        self.target_sysid = target_sysid
+        self.rho_t0_m = float(mission.cost.rho_t0_m)
+        self.sample_period_s = 1.0 / float(cost_rate_hz)
+        self.epoch_unix_s = epoch_unix_s
+        self.rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self.warnings: list[str] = []
+        self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
+        self.rec.send_recording_name(mission.name)
+        self._cost = RunningCost(np.asarray(self.rho_t0_m), self.vehicle_count)
+        self._summary = CostSummary()
+        self._vehicle_report: dict[int, _Report] = {}
+        self._target_report: _Report | None = None
+        self._target_from_gpi = False
+        self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
+        self._trails: dict[str, _Trail] = {}
+        self._styled: set[str] = set()
+        self._heartbeat_state: dict[tuple[int, int], tuple] = {}
+        self._now_s: float | None = None
+        self.last_time_s: float | None = None
+        self.messages = 0
+        self.closed = False
+        self._log_static()
+
+    # ------------------------------------------------------------------ set-up
+
+    def _open_stream(self, application_id: str, spawn: bool, connect_url: str | None) -> rr.RecordingStream:
+        if self.rrd_path is not None and not self.rrd_path.parent.is_dir():
+            raise ValueError(f"{self.rrd_path}: no such folder {str(self.rrd_path.parent)!r}")
+        live_viewer = spawn or connect_url is not None
+        # rerun writes one chunk per entity per batcher flush, each with ~1.7 kB of Arrow schema:
+        # for a file alone, flush once a second (rerun's default, 0.2 s, is for live viewers).
+        batcher = None if live_viewer else rr.ChunkBatcherConfig(flush_tick=FILE_FLUSH_TICK_S)
+        rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4(), batcher_config=batcher)
+        rec.set_log_time_enabled(False)
+        sinks: list = []
+        if self.rrd_path is not None:
+            sinks.append(rr.FileSink(str(self.rrd_path)))
+        urls: list[str] = []
+        if spawn and not _has_display():
+            self.warnings.append("not spawning a rerun viewer: no display (DISPLAY or WAYLAND_DISPLAY); "
+                                 "recording to the file only")
+        elif spawn:
+            try:
+                # the viewer ships with rerun-sdk, beside this interpreter (a venv need not be on PATH)
+                viewer = Path(sys.executable).with_name("rerun")
+                rr.spawn(port=DEFAULT_VIEWER_PORT, connect=False, recording=rec,
+                         executable_path=str(viewer) if viewer.exists() else None)
+                urls.append(DEFAULT_GRPC_URL)
+            except Exception as error:  # noqa: BLE001 (no viewer installed: keep the file)
+                self.warnings.append(f"cannot spawn a rerun viewer ({_first_line(error)}); recording to the file only")
+        if connect_url is not None and connect_url not in urls:
+            urls.append(connect_url)
+        sinks.extend(rr.GrpcSink(url) for url in urls)
+        if not sinks:
+            raise ValueError("a recording needs an rrd_path, connect_url or spawn")
+        rec.set_sinks(*sinks, default_blueprint=mission_blueprint(self.mission))
+        return rec
+
+    def _log_static(self) -> None:
+        rec = self.rec
+        rec.log("map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        rec.log("map/home", rr.Points2D([[0.0, 0.0]], colors=[(120, 120, 120)], radii=rr.Radius.ui_points(2.0)),
+                static=True)
+
+    def _style(self, path: str, color: tuple[int, ...], name: str, width: float = 1.5) -> None:
+        if path not in self._styled:
+            self._styled.add(path)
+            self.rec.log(path, rr.SeriesLines(colors=[color], names=[name], widths=[width]), static=True)
+
+    def _scalar(self, path: str, value: float, color: tuple[int, ...], name: str) -> None:
+        self._style(path, color, name)
+        self.rec.log(path, rr.Scalars(float(value)))
+
+    def _trail(self, path: str, color: tuple[int, int, int]) -> _Trail:
+        trail = self._trails.get(path)
+        if trail is None:
+            trail = self._trails[path] = _Trail(self.rec, path, color)
+        return trail
+
+    def _set_time(self, time_s: float) -> None:
+        if time_s != self._now_s:
+            self._now_s = time_s
+            self.rec.set_time(TIMELINE, duration=time_s)
+
+    def who(self, sysid: int) -> str:
+        """Entity name of a system: ``vehicle_k``, ``target`` or ``sysid_<s>``."""
+        if sysid == self.target_sysid:
+            return "target"
+        if 1 <= sysid <= self.vehicle_count:
+            return f"vehicle_{sysid}"
+        return f"sysid_{sysid}"
+
+    # ------------------------------------------------------------------ input
+
+    def handle(self, msg, mission_time_s: float) -> None:
+        """Record one decoded message received at ``mission_time_s`` (seconds)."""
+        if self.closed or not math.isfinite(mission_time_s):
+            return
+        self._sample_until(mission_time_s, inclusive=False)
+        self.last_time_s = mission_time_s if self.last_time_s is None else max(self.last_time_s, mission_time_s)
+        handler = getattr(self, f"_on_{msg.get_type().lower()}", None)
+        if handler is None:
+            return
+        self.messages += 1
+        self._set_time(mission_time_s)
+        handler(msg, msg.get_srcSystem(), msg.get_srcComponent(), mission_time_s)
+
+    def _is_vehicle(self, sysid: int) -> bool:
+        return 1 <= sysid <= self.vehicle_count and sysid != self.target_sysid
+
+    def _global_position(self, lat_e7: int, lon_e7: int) -> complex | None:
+        if not (-90e7 <= lat_e7 <= 90e7 and -180e7 <= lon_e7 <= 180e7):
+            return None
+        home = self.mission.home
+        if lat_e7 == 0 and lon_e7 == 0 and (abs(home.lat_deg) > 1.0 or abs(home.lon_deg) > 1.0):
+            return None  # (0, 0): an autopilot without a position fix
+        return complex(frames.global_to_local(lat_e7 / 1e7, lon_e7 / 1e7, home.lat_deg, home.lon_deg))
+
+    def _on_global_position_int(self, msg, sysid: int, compid: int, t: float) -> None:
+        position = self._global_position(msg.lat, msg.lon)
+        if position is None:
+            return
+        xy = [[position.real, position.imag]]
+        velocity = complex(frames.ned_to_mission([msg.vx / 100.0, msg.vy / 100.0]))  # cm/s NED -> m/s mission
+        if sysid == self.target_sysid:
+            self._target_from_gpi = True
+            self._update_target(_Report(position, velocity, t), t)
+        elif self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID:
+            color = vehicle_color(sysid)
+            base = f"map/vehicles/{sysid}"
+            self.rec.log(f"{base}/position", rr.Points2D(xy, colors=[color], radii=rr.Radius.ui_points(5.0),
+                                                         labels=[f"UAV {sysid}"]))
+            self.rec.log(f"{base}/velocity", rr.Arrows2D(origins=xy, vectors=[[velocity.real, velocity.imag]],
+                                                         colors=[color], radii=rr.Radius.ui_points(1.0)))
+            self._trail(f"{base}/trail", color).add(t, position)
+            self._vehicle_report[sysid] = _Report(position, velocity, t)
+            self._check_all_seen(t)
+
+    def _update_target(self, report: _Report, t: float) -> None:
+        self._target_report = report
+        position = report.position_m
+        xy = [[position.real, position.imag]]
+        self.rec.log("map/target/position", rr.Points2D(xy, colors=[TARGET_COLOR], radii=rr.Radius.ui_points(6.0),
+                                                         labels=["target"]))
+        self._trail("map/target/path", TARGET_COLOR).add(t, position)
+        angle = np.linspace(0.0, 2.0 * np.pi, CIRCLE_POINTS + 1)
+        circle = np.stack([position.real + self.rho_t0_m * np.cos(angle),
+                           position.imag + self.rho_t0_m * np.sin(angle)], axis=-1)
+        self.rec.log("map/target/rho_t0", rr.LineStrips2D([circle], colors=[TARGET_COLOR + (110,)],
+                                                          radii=rr.Radius.ui_points(1.0)))
+        self._check_all_seen(t)
+
+    def _on_follow_target(self, msg, sysid: int, compid: int, t: float) -> None:
+        if sysid != self.target_sysid:
+            return
+        home = self.mission.home
+        sample = decode_follow_target(msg, home.lat_deg, home.lon_deg)
+        if sample is None:
+            return
+        xy = [[sample.position_m.real, sample.position_m.imag]]
+        self.rec.log("map/target/sensed", rr.Points2D(xy, colors=[_dim(TARGET_COLOR, 0.8)],
+                                                      radii=rr.Radius.ui_points(3.0)))
+        if not self._target_from_gpi:
+            self._update_target(_Report(sample.position_m, sample.velocity_m_s, min(sample.stamp_s, t)), t)
+
+    def _on_attitude(self, msg, sysid: int, compid: int, t: float) -> None:
+        if self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID and math.isfinite(msg.yawspeed):
+            self._scalar(f"turn_rate/vehicle_{sysid}/actual", float(frames.yaw_rate_to_turn_rate(msg.yawspeed)),
+                         vehicle_color(sysid), "actual")
+
+    def _on_position_target_local_ned(self, msg, sysid: int, compid: int, t: float) -> None:
+        if not self._is_vehicle(sysid) or msg.type_mask & mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE:
+            return
+        if math.isfinite(msg.yaw_rate):
+            self._scalar(f"turn_rate/vehicle_{sysid}/setpoint", float(frames.yaw_rate_to_turn_rate(msg.yaw_rate)),
+                         (240, 240, 240), "autopilot setpoint")
+
+    def _on_named_value_float(self, msg, sysid: int, compid: int, t: float) -> None:
+        name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
+        name = name.split("\x00", 1)[0].strip()
+        value = float(msg.value)
+        if not name or not math.isfinite(value):
+            return
+        who = self.who(sysid)
+        if self._is_vehicle(sysid):
+            color = vehicle_color(sysid)
+            if name == "cmd_rate":
+                return self._scalar(f"turn_rate/{who}/commanded", value, (255, 127, 14), "agent command")
+            if name == "msg_delay":
+                return self._scalar(f"comms/msg_delay/{who}", value, color, f"delay at UAV {sysid}")
+            peer = name[len("nbr_age_"):] if name.startswith("nbr_age_") else ""
+            if peer.isdigit():
+                return self._scalar(f"comms/nbr_age/{who}/peer_{int(peer)}", value, vehicle_color(int(peer)),
+                                    f"UAV {sysid}: age of {int(peer)}")
+        self._scalar(f"named_values/{who}/{_ENTITY_UNSAFE.sub('_', name)}", value, (200, 200, 200), name)
+
+    def _on_odometry(self, msg, sysid: int, compid: int, t: float) -> None:
+        if not self._is_vehicle(sysid):
+            return
+        state = decode_odometry(msg, self.epoch_unix_s if self.epoch_unix_s is not None else 0.0)
+        if state is None:
+            return
+        color = vehicle_color(sysid)
+        self.rec.log(f"map/vehicles/{sysid}/broadcast",
+                     rr.Points2D([[state.position_m.real, state.position_m.imag]], colors=[_dim(color)],
+                                 radii=rr.Radius.ui_points(3.0)))
+        if self.epoch_unix_s is not None:
+            self._scalar(f"comms/odometry_age/vehicle_{sysid}", t - state.stamp_s, _dim(color),
+                         f"ODOMETRY age UAV {sysid}")
+
+    def _on_statustext(self, msg, sysid: int, compid: int, t: float) -> None:
+        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
+        text = text.split("\x00", 1)[0]
+        self.rec.log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {text}", level=_level(msg.severity)))
+
+    def _on_heartbeat(self, msg, sysid: int, compid: int, t: float) -> None:
+        armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+        if msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4:
+            mode = MODE_NAMES.get(((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF),
+                                  f"custom mode {msg.custom_mode}")
+        else:
+            mode = f"custom mode {msg.custom_mode}"
+        state = (armed, mode, msg.type, msg.autopilot)
+        key = (sysid, compid)
+        previous = self._heartbeat_state.get(key)
+        if previous == state:
+            return
+        self._heartbeat_state[key] = state
+        what = "first heartbeat" if previous is None else "heartbeat"
+        detail = f"{'armed' if armed else 'disarmed'}, {mode}" if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID else \
+            f"type {msg.type}"
+        self.rec.log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {what}: {detail}",
+                                                          level=rr.TextLogLevel.INFO))
+
+    # ------------------------------------------------------------------ the cost
+
+    def _check_all_seen(self, t: float) -> None:
+        if self._next_sample is not None or self._target_report is None:
+            return
+        if len(self._vehicle_report) == self.vehicle_count:
+            self._next_sample = max(0, math.ceil(t / self.sample_period_s - 1e-9))
+
+    def _sample_until(self, time_s: float, inclusive: bool) -> None:
+        """Take every cost sample on the grid before ``time_s`` (or at it, if ``inclusive``)."""
+        if self._next_sample is None:
+            return
+        end_s = self.mission.duration_s + 1e-9
+        while True:
+            grid_s = self._next_sample * self.sample_period_s
+            if grid_s > end_s or grid_s > time_s or (grid_s == time_s and not inclusive):
+                return
+            self._take_sample(grid_s)
+            self._next_sample += 1
+
+    def _take_sample(self, time_s: float) -> None:
+        positions = np.array([self._vehicle_report[k].at(time_s) for k in range(1, self.vehicle_count + 1)])
+        target = self._target_report.at(time_s)
+        centroid = complex(positions.mean())
+        centroid_distance = abs(centroid - target)
+        vehicle_distance = np.abs(positions - target)
+        self._cost.add(np.asarray(centroid_distance), vehicle_distance)
+        terms = self._cost.terms()
+        self._set_time(time_s)
+        self._scalar("distance/centroid", centroid_distance, CENTROID_COLOR, "centroid")
+        for k in range(1, self.vehicle_count + 1):
+            self._scalar(f"distance/vehicle_{k}", vehicle_distance[k - 1], vehicle_color(k), f"UAV {k}")
+        self._scalar("distance/rho_t0", self.rho_t0_m, TARGET_COLOR, "rho_t0")
+        self._scalar("cost/J", float(terms.J), (250, 250, 250), "J")
+        self._scalar("cost/J_centroid", float(terms.J_centroid), (140, 140, 140), "J centroid")
+        self._scalar("cost/J_vehicles", float(terms.J_vehicles), (255, 127, 14), "J vehicles")
+        self.rec.log("map/centroid/position", rr.Points2D([[centroid.real, centroid.imag]], colors=[CENTROID_COLOR],
+                                                          radii=rr.Radius.ui_points(4.0), labels=["centroid"]))
+        self._trail("map/centroid/trail", CENTROID_COLOR).add(time_s, centroid)
+        summary = self._summary
+        summary.J, summary.J_centroid, summary.J_vehicles = float(terms.J), float(terms.J_centroid), float(terms.J_vehicles)
+        per_vehicle = np.sqrt(self._cost.vehicle_sum / self._cost.samples)
+        summary.J_by_vehicle = {str(k): float(per_vehicle[k - 1]) for k in range(1, self.vehicle_count + 1)}
+        summary.samples = self._cost.samples
+        summary.first_sample_s = time_s if summary.first_sample_s is None else summary.first_sample_s
+        summary.last_sample_s = time_s
+
+    def summary(self) -> CostSummary:
+        """The cost so far (a copy)."""
+        s = self._summary
+        return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
+                           s.last_sample_s)
+
+    # ------------------------------------------------------------------ output
+
+    def flush(self) -> None:
+        """Push what is batched towards the sinks (non-blocking)."""
+        if not self.closed:
+            self.rec.flush(timeout_sec=0.0)
+
+    def close(self) -> CostSummary:
+        """Take the cost samples due up to the last message, log the complete trails and the
+        final cost, and finish the file (rerun writes its footer).  Idempotent."""
+        if self.closed:
+            return self.summary()
+        try:
+            if self.last_time_s is not None:
+                self._sample_until(self.last_time_s, inclusive=True)
+            self._set_time(self.last_time_s if self.last_time_s is not None else 0.0)
+            for trail in self._trails.values():
+                trail.finish()
+            s = self._summary
+            if s.samples:
+                text = (f"final cost J = {s.J:.4f} (centroid {s.J_centroid:.4f} + vehicles {s.J_vehicles:.4f}) "
+                        f"over {s.samples} samples, t = {s.first_sample_s:g} .. {s.last_sample_s:g} s")
+            else:
+                text = "no cost: not every vehicle and the target were seen"
+            self.rec.log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.samples
+                                                     else rr.TextLogLevel.WARN))
+        finally:
+            self.closed = True
+            try:
+                # A viewer that went away (or never came) makes rerun's flush raise; the file
+                # sink is flushed all the same, and disconnect() writes its footer.
+                self.rec.flush(timeout_sec=CLOSE_FLUSH_TIMEOUT_S)
+            except Exception as error:  # noqa: BLE001 (rerun raises bare RuntimeErrors)
+                self.warnings.append(f"recording not fully delivered to the viewer ({_first_line(error)})")
+            self.rec.disconnect()
+        return self.summary()
+
+    def __enter__(self) -> MissionRecording:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def _has_display() -> bool:
+    """Whether a viewer window can open (always assumed off Linux/BSD)."""
+    if not sys.platform.startswith(("linux", "freebsd", "openbsd")):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _level(severity: int) -> str:
+    """MAV_SEVERITY -> rerun text-log level."""
+    if severity <= mavlink2.MAV_SEVERITY_CRITICAL:
+        return rr.TextLogLevel.CRITICAL
+    if severity == mavlink2.MAV_SEVERITY_ERROR:
+        return rr.TextLogLevel.ERROR
+    if severity == mavlink2.MAV_SEVERITY_WARNING:
+        return rr.TextLogLevel.WARN
+    if severity <= mavlink2.MAV_SEVERITY_INFO:
+        return rr.TextLogLevel.INFO
+    return rr.TextLogLevel.DEBUG
+
+
+# ---------------------------------------------------------------------- reading recordings back
+
+
+@dataclass
+class EntityData:
+    """What a recording holds for one entity: ``times_s`` (R,) mission times of its temporal
+    rows, ``columns`` name -> R values (``"Scalars:scalars"``, ``"Points2D:positions"``, ...,
+    each value a list as rerun stores it), and ``static`` name -> value for static data."""
+
+    times_s: np.ndarray
+    columns: dict[str, list]
+    static: dict[str, Any]
+
+    def scalars(self) -> np.ndarray:
+        """(R,) the ``Scalars`` values (the first of each row)."""
+        return np.array([row[0] if row else math.nan for row in self.columns.get("Scalars:scalars", [])], dtype=float)
+
+    def last(self, column: str) -> Any:
+        values = self.columns.get(column) or []
+        return values[-1] if values else None
+
+
+def read_recording(path: str | Path) -> dict[str, EntityData]:
+    """Read the (first) recording of an ``.rrd`` file: entity path (``"/distance/vehicle_1"``)
+    -> :class:`EntityData`, rows sorted by mission time.  Uses rerun's own reader
+    (``rerun.chunk.RrdReader``); a file without a footer (a killed writer) is read by scanning."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        reader = RrdReader(str(path))
+        chunks = list(reader.stream())
+    raw: dict[str, dict[str, Any]] = {}
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        entity = raw.setdefault(chunk.entity_path, {"times": [], "columns": {}, "static": {}})
+        data_columns = [f.name for f in batch.schema
+                        if f.metadata and f.metadata.get(b"rerun:kind") == b"data"]
+        if TIMELINE in batch.schema.names:
+            times = batch.column(TIMELINE).cast(pa.int64()).to_numpy(zero_copy_only=False) / 1e9
+            start = len(entity["times"])
+            entity["times"].extend(times.tolist())
+            for name in data_columns:
+                column = entity["columns"].setdefault(name, [None] * start)
+                column.extend(batch.column(name).to_pylist())
+            for name, column in entity["columns"].items():
+                if len(column) < len(entity["times"]):
+                    column.extend([None] * (len(entity["times"]) - len(column)))
+        elif chunk.is_static:
+            for name in data_columns:
+                values = batch.column(name).to_pylist()
+                if values:
+                    entity["static"][name] = values[-1]
+    result = {}
+    for path_, entity in raw.items():
+        times = np.asarray(entity["times"], dtype=float)
+        order = np.argsort(times, kind="stable")
+        columns = {name: [values[i] for i in order] for name, values in entity["columns"].items()}
+        result[path_] = EntityData(times_s=times[order], columns=columns, static=entity["static"])
+    return result

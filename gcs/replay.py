@@ -1,0 +1,166 @@
+"""``swarmtrack replay mission.tlog -o mission.rrd --mission FILE``: rebuild a rerun recording
+(and the cost of eq. (29)) from a telemetry log.
+
+Every record of the tlog is fed, in file order, to the same :class:`gcs.recording.MissionRecording`
+the live logger uses, at mission time ``timestamp - epoch``.  A tlog written by ``swarmtrack
+logger`` is stamped on the mission clock (``epoch + mission time``), so with the mission's epoch
+the replay reproduces the live recording and its cost exactly.
+
+The epoch: ``--epoch UNIX_S`` if given (the live run's ``epoch_unix_s``, which ``cost.json``
+records).  Otherwise it is inferred from the target's ``FOLLOW_TARGET`` messages, whose
+``timestamp`` is the mission time of the sample in milliseconds: epoch = min over them of
+(record time - sample time).  The minimum is the sample that reached the logger soonest, so
+the estimate is late by that one delivery latency only (well under a millisecond of wall time
+on one machine, times the speed-up).  A tlog without FOLLOW_TARGET from the target needs
+``--epoch``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from gcs.logger_process import write_json_atomic
+from gcs.recording import DEFAULT_COST_RATE_HZ, TARGET_SYSID, MissionRecording
+from gcs.tlog import TlogError, TlogReadStats, frame_source, mission_time_s, read_tlog
+from sitl.cli import EXIT_USAGE, OneLineParser, run_command
+from vehicle_agent.mission import Mission, load_mission
+
+
+class ReplayError(ValueError):
+    """A tlog that cannot be replayed; the message is one line naming the file."""
+
+
+def infer_epoch(tlog_path: str | Path, target_sysid: int = TARGET_SYSID) -> float:
+    """The mission epoch (UNIX s) of a tlog stamped on the mission clock, from the target's
+    FOLLOW_TARGET samples (see the module docstring).  Raises :class:`ReplayError` if none."""
+    best: float | None = None
+    stats = TlogReadStats()
+    for record in read_tlog(tlog_path, stats):
+        message = record.message
+        if message.get_type() == "FOLLOW_TARGET" and message.get_srcSystem() == target_sysid:
+            estimate = record.timestamp_us / 1e6 - message.timestamp / 1000.0
+            best = estimate if best is None else min(best, estimate)
+    if stats.records == 0:
+        raise ReplayError(f"{tlog_path}: no MAVLink records (not a tlog?)")
+    if best is None:
+        raise ReplayError(f"{tlog_path}: no FOLLOW_TARGET from sysid {target_sysid} to infer the epoch from; "
+                          "give --epoch UNIX_S")
+    return best
+
+
+def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epoch_unix_s: float | None = None,
+           target_sysid: int = TARGET_SYSID, cost_rate_hz: float = DEFAULT_COST_RATE_HZ) -> dict[str, Any]:
+    """Write the recording of ``tlog_path`` to ``rrd_path``; returns the cost and counters (the
+    keys of the live logger's ``cost.json``)."""
+    tlog_path = Path(tlog_path)
+    epoch_source = "--epoch"
+    if epoch_unix_s is None:
+        epoch_unix_s = infer_epoch(tlog_path, target_sysid)
+        epoch_source = "FOLLOW_TARGET"
+    read_stats = TlogReadStats()
+    try:
+        recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
+                                     epoch_unix_s=epoch_unix_s)
+    except (OSError, RuntimeError, ValueError) as error:
+        raise ReplayError(f"cannot record ({str(error).splitlines()[0]})") from None
+    by_sysid: dict[str, int] = {}
+    first_s = last_s = None
+    try:
+        for record in read_tlog(tlog_path, read_stats):
+            t = mission_time_s(record.timestamp_us, epoch_unix_s)
+            first_s = t if first_s is None else first_s
+            last_s = t
+            key = str(frame_source(record.frame)[0])
+            by_sysid[key] = by_sysid.get(key, 0) + 1
+            recording.handle(record.message, t)
+    finally:
+        summary = recording.close()
+    if read_stats.records == 0:
+        raise ReplayError(f"{tlog_path}: no MAVLink records (not a tlog?)")
+    data: dict[str, Any] = summary.to_dict()
+    data.update(
+        tlog=str(tlog_path), rrd=str(rrd_path), mission=mission.source, mission_name=mission.name,
+        vehicles=mission.vehicle_count, target_sysid=target_sysid, rho_t0_m=mission.cost.rho_t0_m,
+        cost_rate_hz=cost_rate_hz, epoch_unix_s=epoch_unix_s, epoch_source=epoch_source,
+        first_frame_mission_time_s=first_s, last_frame_mission_time_s=last_s,
+        frames=read_stats.records, bad_frames=read_stats.bad_regions, bad_bytes=read_stats.bad_bytes,
+        truncated_bytes=read_stats.truncated_bytes, by_type=dict(sorted(read_stats.by_type.items())),
+        by_sysid=dict(sorted(by_sysid.items(), key=lambda kv: int(kv[0]))),
+    )
+    return data
+
+
+# ---------------------------------------------------------------------- command line
+
+
+def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tlog", metavar="MISSION.tlog", help="a telemetry log (e.g. from swarmtrack logger)")
+    parser.add_argument("-o", "--output", default=None, metavar="FILE.rrd",
+                        help="the recording to write (default: the tlog's name with .rrd)")
+    parser.add_argument("--mission", required=True, metavar="FILE", help="the mission file the tlog was flown with")
+    parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+                        help="UNIX time of mission time 0 (default: inferred from the target's FOLLOW_TARGET)")
+    parser.add_argument("--target-sysid", type=int, default=TARGET_SYSID,
+                        help="the target emulator's system id (default: %(default)s)")
+    parser.add_argument("--cost-rate-hz", type=float, default=DEFAULT_COST_RATE_HZ,
+                        help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--stats-file", default=None, metavar="FILE", help="also write the cost and counters as JSON")
+    parser.add_argument("--json", action="store_true", help="print the cost and counters as JSON")
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    mission = load_mission(args.mission)
+    tlog = Path(args.tlog)
+    output = Path(args.output) if args.output else tlog.with_suffix(".rrd")
+    try:
+        if not 1 <= args.target_sysid <= 254:
+            raise ReplayError(f"--target-sysid: expected a system id 1-254, got {args.target_sysid}")
+        if not args.cost_rate_hz > 0:
+            raise ReplayError(f"--cost-rate-hz: expected a positive number, got {args.cost_rate_hz:g}")
+        if not tlog.is_file():
+            raise ReplayError(f"{tlog}: no such file")
+        if output.resolve() == tlog.resolve():
+            raise ReplayError(f"{output}: would overwrite the tlog")
+        data = replay(tlog, output, mission, epoch_unix_s=args.epoch, target_sysid=args.target_sysid,
+                      cost_rate_hz=args.cost_rate_hz)
+    except (ReplayError, TlogError) as error:
+        print(f"{args.error_prog}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.stats_file:
+        write_json_atomic(Path(args.stats_file), data)
+    if args.json:
+        print(json.dumps(data, indent=2, sort_keys=True))
+    else:
+        cost = (f"J = {data['J']:.4f} (centroid {data['J_centroid']:.4f} + vehicles {data['J_vehicles']:.4f}) over "
+                f"{data['samples']} samples" if data["samples"] else "no cost (not every vehicle and the target seen)")
+        print(f"{tlog}: {data['frames']} frames, mission time {data['first_frame_mission_time_s']:.2f} .. "
+              f"{data['last_frame_mission_time_s']:.2f} s -> {output}; {cost}")
+    return 0
+
+
+DESCRIPTION = ("Rebuild a mission's rerun recording and its cost (29) from a telemetry log: every frame in order, at "
+               "mission time = tlog timestamp - epoch.")
+
+
+def add_replay_command(subparsers) -> argparse.ArgumentParser:
+    """Add ``replay`` to a subparsers object (``swarmtrack replay mission.tlog -o mission.rrd``)."""
+    parser = subparsers.add_parser("replay", help="rebuild mission.rrd (and the cost) from mission.tlog",
+                                   description=DESCRIPTION)
+    add_replay_arguments(parser)
+    parser.set_defaults(run=_cmd_replay, error_prog=parser.prog)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = OneLineParser(prog="python -m gcs.replay", description=DESCRIPTION)
+    add_replay_arguments(parser)
+    parser.set_defaults(run=_cmd_replay, error_prog=parser.prog)
+    return run_command(parser.parse_args(argv), parser.prog)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

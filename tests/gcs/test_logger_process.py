@@ -1,0 +1,252 @@
+"""The mission logger as a real process (``python -m gcs.logger_process``) on loopback UDP, fed by
+a real SITL vehicle and target emulator, by raw datagrams, and stopped by SIGTERM or SIGKILL;
+and the replay of its tlog (``python -m gcs.replay``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from gcs.recording import read_recording
+from gcs.tlog import TlogReadStats, read_tlog
+from sitl.target import TargetTrajectory
+from tests.processes import REPO, ChildProcesses
+from vehicle_agent.mission import load_mission
+
+SPEEDUP = 4.0
+MISSION_YAML = """\
+name: logger-test
+duration_s: 60.0
+vehicles:
+  initial:
+    - {position_m: [0.0, 0.0], heading_rad: 0.0}
+control: {law: beacon}
+target: {sensor_period_s: 0.5}
+cost: {rho_t0_m: 2.0}
+"""
+
+
+@pytest.fixture
+def processes():
+    children = ChildProcesses()
+    yield children
+    children.stop_all()
+
+
+@pytest.fixture
+def mission_file(tmp_path) -> Path:
+    path = tmp_path / "mission.yaml"
+    path.write_text(MISSION_YAML)
+    return path
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def read_stats(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def wait_for(condition, timeout_s: float, what: str, child=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        if child is not None and child.poll() is not None:
+            raise AssertionError(f"child exited with {child.returncode} while waiting for {what}: {child.stderr.read()}")
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def start_logger(processes: ChildProcesses, mission_file: Path, out: Path, port: int, epoch: float, *extra: str):
+    child = processes.start("gcs.logger_process", "--listen", f"udpin:127.0.0.1:{port}", "--mission", str(mission_file),
+                            "--out", str(out), "--speedup", str(SPEEDUP), "--epoch", repr(epoch), *extra)
+    wait_for(lambda: read_stats(out / "cost.json"), 20.0, "the logger to start", child)
+    return child
+
+
+def replay(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gcs.replay", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=60)
+
+
+def test_logger_records_a_sitl_vehicle_and_the_target(processes, mission_file, tmp_path):
+    out = tmp_path / "run"
+    port = free_udp_port()
+    epoch = time.time() + 1.0
+    clock = ["--speedup", str(SPEEDUP), "--epoch", repr(epoch)]
+    logger = start_logger(processes, mission_file, out, port, epoch)
+    vehicle = processes.start("sitl", "vehicle", "--mission", str(mission_file), "--vehicle", "1",
+                              "--out", f"udpout:127.0.0.1:{port}", *clock)
+    target = processes.start("sitl", "target", "--mission", str(mission_file), "--out", f"udpout:127.0.0.1:{port}",
+                             *clock)
+    wait_for(lambda: (s := read_stats(out / "cost.json")) and s["samples"] >= 40, 20.0, "4 s of cost samples", logger)
+    processes.stop(logger)
+    assert logger.returncode == 0, logger.stderr
+    processes.stop(vehicle)
+    processes.stop(target)
+
+    stats = read_stats(out / "cost.json")
+    assert stats["running"] is False and stats["epoch_unix_s"] == epoch
+    assert math.isfinite(stats["J"]) and stats["J"] > 0 and stats["samples"] >= 40
+    assert stats["J"] == pytest.approx(stats["J_centroid"] + stats["J_vehicles"], rel=1e-12)
+    assert stats["bad_frames"] == 0 and stats["frames"] == stats["datagrams"]
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "FOLLOW_TARGET"} <= set(stats["by_type"])
+    assert set(stats["by_sysid"]) == {"1", "200"}
+
+    # the tlog: every frame, stamped on the mission clock
+    read = TlogReadStats()
+    records = list(read_tlog(out / "mission.tlog", read))
+    assert len(records) == stats["frames"] and read.bad_regions == 0 and read.truncated_bytes == 0
+    stamps = [r.timestamp_us for r in records]
+    assert stamps == sorted(stamps)
+    kinds = {(r.message.get_type(), r.message.get_srcSystem()) for r in records}
+    assert {("HEARTBEAT", 1), ("GLOBAL_POSITION_INT", 1), ("FOLLOW_TARGET", 200), ("GLOBAL_POSITION_INT", 200)} <= kinds
+    for r in records:
+        if r.message.get_type() == "FOLLOW_TARGET":  # received just after the sample's mission time
+            assert 0.0 <= r.timestamp_us / 1e6 - epoch - r.message.timestamp / 1000.0 < 0.5
+    dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "FOLLOW_TARGET",
+                           str(out / "mission.tlog")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0 and dump.stdout.count("FOLLOW_TARGET {") == stats["by_type"]["FOLLOW_TARGET"]
+
+    # the recording: the map and the series; the (disarmed) vehicle sits at its start, (0, 0)
+    data = read_recording(out / "mission.rrd")
+    for path in ("/map/vehicles/1/position", "/map/vehicles/1/trail/history", "/map/target/position",
+                 "/map/target/path/history", "/map/target/rho_t0", "/map/centroid/position", "/distance/vehicle_1",
+                 "/distance/centroid", "/cost/J", "/cost/J_centroid", "/cost/J_vehicles", "/turn_rate/vehicle_1/actual",
+                 "/log/vehicle_1"):
+        assert path in data, path
+    distance = data["/distance/vehicle_1"]
+    truth = np.abs(TargetTrajectory(load_mission(mission_file).target).state(distance.times_s).position_m)
+    np.testing.assert_allclose(distance.scalars(), truth, atol=0.03)  # reports dead-reckoned to the samples
+    np.testing.assert_allclose(data["/turn_rate/vehicle_1/actual"].scalars(), 0.0)
+    assert data["/cost/J"].scalars()[-1] == pytest.approx(stats["J"], rel=1e-12)
+    assert data["/map/vehicles/1/position"].last("Points2D:positions")[0] == pytest.approx([0.0, 0.0], abs=0.02)
+
+    # replaying the tlog with the mission's epoch rebuilds the same cost; without, nearly the same
+    exact = replay(str(out / "mission.tlog"), "-o", str(tmp_path / "replay.rrd"), "--mission", str(mission_file),
+                   "--epoch", repr(epoch), "--json")
+    assert exact.returncode == 0, exact.stderr
+    rebuilt = json.loads(exact.stdout)
+    assert rebuilt["J"] == stats["J"] and rebuilt["samples"] == stats["samples"]
+    assert rebuilt["frames"] == stats["frames"] and rebuilt["by_sysid"] == stats["by_sysid"]
+    assert read_recording(tmp_path / "replay.rrd")["/cost/J"].scalars()[-1] == stats["J"]
+    inferred = replay(str(out / "mission.tlog"), "--mission", str(mission_file), "--json")
+    assert inferred.returncode == 0, inferred.stderr
+    guessed = json.loads(inferred.stdout)
+    assert guessed["epoch_source"] == "FOLLOW_TARGET" and abs(guessed["epoch_unix_s"] - epoch) < 0.05
+    assert guessed["J"] == pytest.approx(stats["J"], rel=0.02)
+    assert (out / "mission.rrd").exists() and guessed["rrd"] == str(out / "mission.rrd")
+
+
+def test_after_kill_9_the_tlog_written_so_far_is_readable(processes, mission_file, tmp_path):
+    out = tmp_path / "run"
+    port = free_udp_port()
+    epoch = time.time() + 0.5
+    logger = start_logger(processes, mission_file, out, port, epoch)
+    processes.start("sitl", "vehicle", "--mission", str(mission_file), "--vehicle", "1",
+                    "--out", f"udpout:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--epoch", repr(epoch))
+    wait_for(lambda: (s := read_stats(out / "cost.json")) and s["frames"] >= 100, 20.0, "100 frames", logger)
+    time.sleep(0.6)  # > the logger's flush period
+    os.kill(logger.pid, signal.SIGKILL)
+    logger.wait(timeout=10)
+    assert logger.returncode == -signal.SIGKILL
+    stats = read_stats(out / "cost.json")  # the last periodic one, intact (written atomically)
+    assert stats["running"] is True
+    read = TlogReadStats()
+    records = list(read_tlog(out / "mission.tlog", read))
+    assert len(records) >= stats["frames"] >= 100 and read.bad_regions == 0
+    assert {r.message.get_srcSystem() for r in records} == {1}
+    assert (out / "mission.tlog").stat().st_size > 0
+    data = read_recording(out / "mission.rrd")  # no footer, still readable by scanning
+    assert "/map" in data and "/map/vehicles/1/position" in data
+
+
+def test_garbage_datagrams_are_counted_and_the_logger_keeps_logging(processes, mission_file, tmp_path):
+    out = tmp_path / "run"
+    port = free_udp_port()
+    logger = start_logger(processes, mission_file, out, port, time.time())
+    encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    valid = []
+    rng = np.random.default_rng(7)
+    garbage = [bytes(rng.integers(0, 256, size=int(n), dtype=np.uint8)) for n in rng.integers(1, 200, size=15)]
+    heartbeat = bytes(mavlink2.MAVLink_heartbeat_message(1, 12, 0, 0, 3, 3).pack(encoder))
+    bad_crc = bytearray(heartbeat)
+    bad_crc[-1] ^= 0xFF
+    garbage += [heartbeat[:7], bytes(bad_crc), b"\xfd" * 40, b"\xfe\x09garbage"]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        for i, junk in enumerate(garbage):
+            sock.sendto(junk, ("127.0.0.1", port))
+            frame = bytes(mavlink2.MAVLink_named_value_float_message(i, b"cmd_rate", 0.1 * i).pack(encoder))
+            valid.append(frame)
+            sock.sendto(frame, ("127.0.0.1", port))
+        tail = bytes(mavlink2.MAVLink_heartbeat_message(1, 12, 0, 0, 3, 3).pack(encoder))
+        valid.append(tail)
+        sock.sendto(tail + b"\x00\x01trailing junk", ("127.0.0.1", port))  # a good frame, then junk
+    wait_for(lambda: (s := read_stats(out / "cost.json")) and s["frames"] >= len(valid), 10.0, "the valid frames",
+             logger)
+    assert logger.poll() is None  # still running
+    processes.stop(logger)
+    assert logger.returncode == 0, logger.stderr
+    stats = read_stats(out / "cost.json")
+    assert stats["frames"] == len(valid) and stats["bad_frames"] >= len(garbage)
+    assert stats["by_type"] == {"NAMED_VALUE_FLOAT": len(garbage), "HEARTBEAT": 1}
+    assert [r.frame for r in read_tlog(out / "mission.tlog")] == valid  # exactly the valid frames, unchanged
+    commanded = read_recording(out / "mission.rrd")["/turn_rate/vehicle_1/commanded"].scalars()
+    np.testing.assert_allclose(commanded, [0.1 * i for i in range(len(garbage))], atol=1e-6)
+
+
+def test_bad_inputs_print_one_line_and_exit_2(mission_file, tmp_path):
+    def run(module: str, *args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True,
+                              timeout=60)
+
+    missing = run("gcs.logger_process", "--mission", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "o"))
+    sending = run("gcs.logger_process", "--mission", str(mission_file), "--listen", "udpout:127.0.0.1:9")
+    no_tlog = run("gcs.replay", str(tmp_path / "nope.tlog"), "--mission", str(mission_file))
+    from gcs.tlog import TlogWriter
+
+    with TlogWriter(tmp_path / "no_target.tlog") as writer:
+        encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        writer.write(1_700_000_000_000_000, mavlink2.MAVLink_heartbeat_message(1, 12, 0, 0, 3, 3).pack(encoder))
+    no_epoch = run("gcs.replay", str(tmp_path / "no_target.tlog"), "--mission", str(mission_file))
+    for done, text in ((missing, "nope.yaml: no such file"), (sending, "the logger listens"),
+                       (no_tlog, "nope.tlog: no such file"), (no_epoch, "give --epoch")):
+        assert done.returncode == 2, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1 and text in done.stderr, done.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_commands_hang_off_a_subparsers_object():
+    from gcs.logger_process import add_logger_command
+    from gcs.replay import add_replay_command
+    from sitl.cli import OneLineParser
+
+    parser = OneLineParser(prog="swarmtrack")
+    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
+    add_logger_command(sub)
+    add_replay_command(sub)
+    logger = parser.parse_args(["logger", "--mission", "m.yaml", "--connect", "10.0.0.5:9876", "--speedup", "4"])
+    assert logger.connect == "rerun+http://10.0.0.5:9876/proxy" and logger.listen == "udpin:127.0.0.1:14700"
+    assert logger.error_prog == "swarmtrack logger" and logger.speedup == 4.0 and not logger.spawn
+    replayed = parser.parse_args(["replay", "mission.tlog", "-o", "mission.rrd", "--mission", "m.yaml"])
+    assert (replayed.tlog, replayed.output, replayed.epoch) == ("mission.tlog", "mission.rrd", None)
+    assert replayed.error_prog == "swarmtrack replay"

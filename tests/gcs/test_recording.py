@@ -1,0 +1,255 @@
+"""The rerun recording (``gcs/recording.py``): synthetic MAVLink in, the .rrd read back with
+rerun's own reader (``rerun.chunk.RrdReader``, through ``gcs.recording.read_recording``)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from gcs.recording import MissionRecording, read_recording
+from sitl.cost import mission_cost
+from vehicle_agent import frames
+from vehicle_agent.mission import mission_from_dict
+
+EPOCH_S = 1_700_000_000.0
+
+
+def make_mission(count: int = 3, rho_t0_m: float = 3.0, duration_s: float = 2.0):
+    initial = [{"position_m": [0.0, 0.0], "heading_rad": 0.0} for _ in range(count)]
+    return mission_from_dict({"name": "rec-test", "duration_s": duration_s, "vehicles": {"initial": initial},
+                              "control": {"law": "beacon"}, "cost": {"rho_t0_m": rho_t0_m}})
+
+
+def decoded(message, sysid: int, compid: int = 1):
+    """``message`` as a receiver sees it: packed by (sysid, compid), parsed by pymavlink."""
+    packed = message.pack(mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid))
+    (out,) = mavlink2.MAVLink(None).parse_buffer(packed)
+    return out
+
+
+class Feed:
+    """Builds truth messages from mission-frame positions, remembering the truth each one carries
+    (the position its integer lat/lon decodes to, as the recording must compute it)."""
+
+    def __init__(self, mission) -> None:
+        self.home = mission.home
+        self.events: list[tuple[float, int, complex, complex]] = []  # (arrival s, sysid, position, velocity)
+
+    def gpi(self, sysid: int, position_m: complex, arrival_s: float, velocity_ne=(0.0, 0.0)):
+        lat, lon = frames.local_to_global(position_m, self.home.lat_deg, self.home.lon_deg)
+        lat_e7, lon_e7 = int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7))
+        truth = complex(frames.global_to_local(lat_e7 / 1e7, lon_e7 / 1e7, self.home.lat_deg, self.home.lon_deg))
+        assert abs(truth - position_m) < 0.02  # the 1e-7 deg quantisation
+        vn_cm_s, ve_cm_s = int(round(velocity_ne[0] * 100)), int(round(velocity_ne[1] * 100))
+        self.events.append((arrival_s, sysid, truth, complex(ve_cm_s / 100.0, vn_cm_s / 100.0)))
+        return decoded(mavlink2.MAVLink_global_position_int_message(0, lat_e7, lon_e7, 0, 0, vn_cm_s, ve_cm_s, 0, 0),
+                       sysid)
+
+
+def fly(recording: MissionRecording, feed: Feed):
+    """Three vehicles and a target, 10 Hz each, t = -0.3 .. 2.6 s; vehicle 3 from t = 0.3 s."""
+    for i in range(30):
+        t = -0.3 + 0.1 * i
+        recording.handle(feed.gpi(1, complex(t, 0.0), t + 0.013, (0.0, 1.0)), t + 0.013)
+        recording.handle(feed.gpi(2, complex(3.0, 2.0 * t), t + 0.026, (2.0, 0.0)), t + 0.026)
+        if t > 0.25:
+            recording.handle(feed.gpi(3, complex(-2.0, 1.0), t + 0.039), t + 0.039)
+        recording.handle(feed.gpi(200, complex(5.0 + 0.3 * t, 5.0), t + 0.05, (0.0, 0.3)), t + 0.05)
+
+
+def expected_samples(events, vehicle_count: int, target_sysid: int, period_s: float, duration_s: float):
+    """The grid samples over ``events``, each system's latest report dead-reckoned to the sample
+    time with its velocity, for at most 0.5 s (independent of the recording's code)."""
+    events = sorted(events)
+    last_arrival = events[-1][0]
+    times, centroid, vehicles = [], [], []
+    k = 0
+    while k * period_s <= min(duration_s, last_arrival) + 1e-9:
+        g = k * period_s
+        k += 1
+        latest = {}
+        for arrival, sysid, position, velocity in events:
+            if arrival <= g:
+                latest[sysid] = position + velocity * min(g - arrival, 0.5)
+        if target_sysid not in latest or any(v not in latest for v in range(1, vehicle_count + 1)):
+            continue
+        positions = np.array([latest[v] for v in range(1, vehicle_count + 1)])
+        times.append(g)
+        centroid.append(abs(positions.mean() - latest[target_sysid]))
+        vehicles.append(np.abs(positions - latest[target_sysid]))
+    return np.array(times), np.array(centroid), np.array(vehicles)
+
+
+@pytest.fixture
+def flown(tmp_path):
+    mission = make_mission()
+    path = tmp_path / "mission.rrd"
+    recording = MissionRecording(mission, path, epoch_unix_s=EPOCH_S)
+    feed = Feed(mission)
+    fly(recording, feed)
+    summary = recording.close()
+    return mission, feed, summary, read_recording(path), path
+
+
+def test_distance_series_are_the_known_distances_on_the_cost_grid(flown):
+    mission, feed, summary, data, _ = flown
+    times, centroid, vehicles = expected_samples(feed.events, 3, 200, 0.1, mission.duration_s)
+    # vehicle 3 first reports at 0.339 s: the first sample is at 0.4 s; the mission ends at 2.0 s
+    assert times[0] == pytest.approx(0.4) and times[-1] == pytest.approx(2.0) and len(times) == 17
+    for k in (1, 2, 3):
+        series = data[f"/distance/vehicle_{k}"]
+        np.testing.assert_allclose(series.times_s, times, atol=1e-9)
+        np.testing.assert_allclose(series.scalars(), vehicles[:, k - 1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(data["/distance/centroid"].scalars(), centroid, rtol=0, atol=1e-9)
+    # and against the geometry itself, at t = 1.0 s: the dead-reckoned reports are late only by their
+    # latency (13 ms at 1 m/s, 26 ms at 2 m/s, 50 ms at 0.3 m/s in this feed), not by a whole period
+    i = int(np.argmin(np.abs(times - 1.0)))
+    target = complex(5.0 + 0.3 * 1.0, 5.0)
+    assert data["/distance/vehicle_1"].scalars()[i] == pytest.approx(abs(complex(1.0, 0.0) - target), abs=0.04)
+    assert data["/distance/vehicle_2"].scalars()[i] == pytest.approx(abs(complex(3.0, 2.0) - target), abs=0.07)
+    np.testing.assert_allclose(data["/distance/rho_t0"].scalars(), 3.0)
+
+
+def test_final_cost_equals_mission_cost_of_the_same_samples(flown):
+    mission, feed, summary, data, _ = flown
+    times, centroid, vehicles = expected_samples(feed.events, 3, 200, 0.1, mission.duration_s)
+    expected = mission_cost(centroid, vehicles, 3.0)
+    assert summary.samples == len(times) == len(data["/cost/J"].times_s)
+    assert summary.J == pytest.approx(float(expected.J), rel=0, abs=1e-9)
+    assert summary.J_centroid == pytest.approx(float(expected.J_centroid), rel=0, abs=1e-9)
+    assert summary.J_vehicles == pytest.approx(float(expected.J_vehicles), rel=0, abs=1e-9)
+    assert data["/cost/J"].scalars()[-1] == pytest.approx(float(expected.J), rel=0, abs=1e-9)
+    # the recording's own series, read back, give the same J: the file is self-consistent
+    from_file = mission_cost(data["/distance/centroid"].scalars(),
+                             np.stack([data[f"/distance/vehicle_{k}"].scalars() for k in (1, 2, 3)], axis=-1), 3.0)
+    assert float(from_file.J) == pytest.approx(data["/cost/J"].scalars()[-1], rel=0, abs=1e-9)
+    assert data["/cost/J_centroid"].scalars()[-1] + data["/cost/J_vehicles"].scalars()[-1] == pytest.approx(
+        data["/cost/J"].scalars()[-1], abs=1e-12)
+    # J(t) is the running cost: its first value is the first sample's cost alone
+    first = mission_cost(centroid[:1], vehicles[:1], 3.0)
+    assert data["/cost/J"].scalars()[0] == pytest.approx(float(first.J), abs=1e-9)
+    assert sum(summary.J_by_vehicle.values()) == pytest.approx(summary.J_vehicles, abs=1e-12)
+
+
+def test_map_positions_trails_centroid_and_the_rho_t0_circle(flown):
+    mission, feed, summary, data, _ = flown
+    for path in ("/map", "/map/home", "/map/target/position", "/map/target/path/history", "/map/target/rho_t0",
+                 "/map/centroid/position", "/map/centroid/trail/history", "/map/vehicles/1/position",
+                 "/map/vehicles/1/velocity", "/map/vehicles/1/trail/history", "/map/vehicles/3/trail/recent"):
+        assert path in data, path
+    assert data["/map"].static["Transform3D:scale"] == [pytest.approx([1.0, -1.0, 1.0])]  # north up on screen
+    v1 = [e for e in feed.events if e[1] == 1]  # (arrival, sysid, position, velocity)
+    positions = data["/map/vehicles/1/position"].columns["Points2D:positions"]
+    assert len(positions) == len(v1)
+    assert positions[-1][0] == pytest.approx([v1[-1][2].real, v1[-1][2].imag], abs=1e-5)
+    assert data["/map/vehicles/1/position"].times_s[0] == pytest.approx(-0.3 + 0.013)
+    assert data["/map/vehicles/1/position"].last("Points2D:labels") == ["UAV 1"]
+    assert data["/map/vehicles/2/velocity"].last("Arrows2D:vectors")[0] == pytest.approx([0.0, 2.0])  # east, north
+    # the final trail is the whole path (points at least 5 cm apart), ending where the vehicle is
+    trail = np.array(data["/map/vehicles/1/trail/history"].last("LineStrips2D:strips")[0])
+    assert trail[0] == pytest.approx([v1[0][2].real, v1[0][2].imag], abs=1e-5)
+    assert trail[-1] == pytest.approx([v1[-1][2].real, v1[-1][2].imag], abs=1e-5)
+    assert len(trail) == len(v1)
+    circle = np.array(data["/map/target/rho_t0"].last("LineStrips2D:strips")[0])
+    target = [e for e in feed.events if e[1] == 200][-1][2]
+    np.testing.assert_allclose(np.hypot(circle[:, 0] - target.real, circle[:, 1] - target.imag), 3.0, atol=1e-5)
+    centroid = data["/map/centroid/position"].columns["Points2D:positions"]
+    assert len(centroid) == summary.samples
+
+
+def test_turn_rates_delays_ages_odometry_and_text(tmp_path):
+    mission = make_mission(count=2, duration_s=10.0)
+    path = tmp_path / "mission.rrd"
+    recording = MissionRecording(mission, path, epoch_unix_s=EPOCH_S)
+    typemask_rate = 1479  # velocity + yaw rate, as MAVSDK and ArduCopter GUIDED send it
+    for i in range(5):
+        t = 0.1 * i
+        recording.handle(decoded(mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.2 - i), 1), t)
+        recording.handle(decoded(mavlink2.MAVLink_position_target_local_ned_message(
+            0, mavlink2.MAV_FRAME_LOCAL_NED, typemask_rate, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0.1 * i), 1), t)
+        recording.handle(decoded(mavlink2.MAVLink_position_target_local_ned_message(
+            0, mavlink2.MAV_FRAME_LOCAL_NED, typemask_rate | 2048, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 9.0), 2), t)  # no rate
+        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(0, b"cmd_rate", 0.5 + i), 1, 191), t)
+        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(0, b"msg_delay", 0.25), 2, 191), t)
+        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(0, b"nbr_age_1", 0.7 + i), 2, 191), t)
+        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(0, b"battery", 12.5), 2, 191), t)
+    from vehicle_agent.state_codec import PeerState, encode_odometry
+
+    state = PeerState(sysid=2, position_m=complex(4.0, -1.0), heading_rad=0.3, turn_rate_rad_s=0.1, speed_m_s=1.0,
+                      stamp_s=0.5)
+    recording.handle(decoded(encode_odometry(state, EPOCH_S), 2, 191), 0.75)
+    recording.handle(decoded(mavlink2.MAVLink_statustext_message(mavlink2.MAV_SEVERITY_WARNING,
+                                                                 b"Setpoints lost for 3 s: loitering"), 1), 0.8)
+    armed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for t, base, custom in ((0.8, 1, 4 << 16 | 3 << 24), (0.9, 1, 4 << 16 | 3 << 24), (1.0, armed, 6 << 16)):
+        recording.handle(decoded(mavlink2.MAVLink_heartbeat_message(1, mavlink2.MAV_AUTOPILOT_PX4, base, custom, 3, 3), 1), t)
+    recording.handle(decoded(mavlink2.MAVLink_system_time_message(1, 2), 1), 1.0)  # ignored
+    summary = recording.close()
+    assert summary.samples == 0 and summary.J is None  # no positions: no cost
+    data = read_recording(path)
+    actual = data["/turn_rate/vehicle_1/actual"]
+    np.testing.assert_allclose(actual.scalars(), [0.2 + i for i in range(5)], atol=1e-6)  # u = -yawspeed
+    np.testing.assert_allclose(actual.times_s, [0.1 * i for i in range(5)], atol=1e-9)
+    np.testing.assert_allclose(data["/turn_rate/vehicle_1/setpoint"].scalars(), [-0.1 * i for i in range(5)], atol=1e-6)
+    assert "/turn_rate/vehicle_2/setpoint" not in data  # yaw rate ignored by its type_mask
+    np.testing.assert_allclose(data["/turn_rate/vehicle_1/commanded"].scalars(), [0.5 + i for i in range(5)], atol=1e-6)
+    np.testing.assert_allclose(data["/comms/msg_delay/vehicle_2"].scalars(), 0.25)
+    np.testing.assert_allclose(data["/comms/nbr_age/vehicle_2/peer_1"].scalars(), [0.7 + i for i in range(5)], atol=1e-6)
+    np.testing.assert_allclose(data["/named_values/vehicle_2/battery"].scalars(), 12.5)
+    assert data["/comms/odometry_age/vehicle_2"].scalars() == pytest.approx([0.25], abs=1e-6)
+    assert data["/map/vehicles/2/broadcast"].last("Points2D:positions")[0] == pytest.approx([4.0, -1.0], abs=1e-5)
+    texts = data["/log/vehicle_1"].columns["TextLog:text"]
+    levels = data["/log/vehicle_1"].columns["TextLog:level"]
+    assert ["[1.1] Setpoints lost for 3 s: loitering"] in texts
+    assert levels[texts.index(["[1.1] Setpoints lost for 3 s: loitering"])] == ["WARN"]
+    assert ["[1.1] first heartbeat: disarmed, AUTO_LOITER"] in texts
+    assert ["[1.1] heartbeat: armed, OFFBOARD"] in texts and len(texts) == 3  # unchanged heartbeats are not logged
+    assert data["/log/recording"].last("TextLog:text")[0].startswith("no cost")
+    assert data["/turn_rate/vehicle_1/actual"].static["SeriesLines:names"] == ["actual"]
+
+
+def test_target_falls_back_to_follow_target_and_odd_input_is_harmless(tmp_path):
+    mission = make_mission(count=1, duration_s=10.0)
+    path = tmp_path / "mission.rrd"
+    recording = MissionRecording(mission, path)
+    feed = Feed(mission)
+    home = mission.home
+    lat, lon = frames.local_to_global(complex(6.0, 8.0), home.lat_deg, home.lon_deg)
+    follow = decoded(mavlink2.MAVLink_follow_target_message(
+        0, 0b011, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), 0.0, [0.3, 0.0, 0.0], [0.0] * 3,
+        [1.0, 0.0, 0.0, 0.0], [0.0] * 3, [0.0] * 3, 0), 200)
+    recording.handle(follow, 0.0)
+    recording.handle(feed.gpi(1, 0j, 0.0), 0.0)
+    unknown = bytes([0xFD, 3, 0, 0, 0, 1, 1]) + (54321).to_bytes(3, "little") + b"\x01\x02\x03\xaa\xbb"
+    for message in mavlink2.MAVLink(None).parse_buffer(unknown):
+        recording.handle(message, 0.05)
+    recording.handle(feed.gpi(9, 5j, 0.06), 0.06)  # a system outside the team: not a vehicle
+    recording.handle(decoded(mavlink2.MAVLink_global_position_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0), 1), 0.07)  # no fix
+    recording.handle(decoded(mavlink2.MAVLink_attitude_message(0, 0, 0, 0, 0, 0, 0.1), 1), math.nan)  # no time
+    summary = recording.close()
+    assert summary.samples == 1  # t = 0 only: the last message is at 0.07 s
+    assert summary.J_centroid == pytest.approx(10.0, abs=0.02)  # |(6, 8)|, from FOLLOW_TARGET
+    assert summary.J_vehicles == pytest.approx(7.0, abs=0.02)  # 10 - rho_t0
+    data = read_recording(path)
+    assert data["/map/target/sensed"].last("Points2D:positions")[0] == pytest.approx([6.0, 8.0], abs=0.02)
+    assert "/map/vehicles/9/position" not in data and "/turn_rate/vehicle_1/actual" not in data
+    assert data["/map/vehicles/1/position"].last("Points2D:positions")[0] == pytest.approx([0.0, 0.0], abs=0.02)
+
+
+def test_the_file_carries_a_blueprint_and_only_the_mission_timeline(flown):
+    from rerun.chunk import RrdReader
+
+    *_, path = flown
+    reader = RrdReader(str(path))
+    assert len(reader.recordings()) == 1 and reader.recordings()[0].application_id == "swarmtrack"
+    assert len(reader.blueprints()) == 1  # the default layout: map, distances, cost, turn rates, comms
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        timelines = {name for chunk in reader.stream() for name in chunk.timeline_names}
+    assert timelines == {"mission_time"}
+    blueprint_entities = {chunk.entity_path for chunk in reader.stream(store=reader.blueprints()[0])}
+    assert any(e.startswith("/view/") for e in blueprint_entities)
