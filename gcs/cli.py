@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from sitl.cli import OneLineParser, add_sitl_commands
+from sitl.relay_cli import add_relay_command
 from vehicle_agent.cli import add_agent_command
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
@@ -157,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     paper.set_defaults(run=_cmd_paper)
 
     add_agent_command(sub)
+    add_relay_command(sub)
     # The logger and the replay bring in rerun: they parse their own flags (see main), so that
     # no other command pays for importing it.  These entries are for the command list.
     for name, text in DELEGATED_HELP.items():

@@ -95,7 +95,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
     add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
                         "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(out_dir / "relay.json"),
-                        *clock, "-v"]))
+                        # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
+                        "--rt-priority", "10", *clock, "-v"]))
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m,
                                 "--autopilot", f"udpin:127.0.0.1:{autopilot_ports[k - 1]}",

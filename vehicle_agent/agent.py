@@ -53,6 +53,7 @@ from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, TargetSampl
 log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
 PRE_SWITCH_STREAM_S = 1.0
+REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
 
 
 @dataclass
@@ -122,6 +123,7 @@ class Agent:
         self._last_delay_s = math.nan
         self.relative_altitude_m = 0.0
         self._next_heartbeat_s = -math.inf
+        self._next_report_s = -math.inf
 
     # ------------------------------------------------------------ links
 
@@ -285,8 +287,9 @@ class Agent:
                 self._send(self.autopilot, self.config.profile.setpoint(
                     self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
                 self.status.counters["setpoints"] += 1
-            if self.log_link is not None:
+            if self.log_link is not None and now >= self._next_report_s:
                 self._report(now)
+                self._next_report_s = now + REPORT_PERIOD_S
         self._broadcast_due(now)
         if self.clock.wall_delay_s(now - self._next_heartbeat_s) >= 0.0:
             # A component's 1 Hz HEARTBEAT: also lets the relay learn this agent before t = 0.

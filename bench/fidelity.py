@@ -1,0 +1,63 @@
+"""Fidelity: J from the multi-process SITL stack against J from the in-process simulator.
+
+For each of the paper's scenarios (``missions/paper/*.yaml``, or the files given), runs
+``swarmtrack sim`` and ``swarmtrack mission run --speedup K`` on the same file and prints both
+J, their ratio, and the stack's delivery figures.  Klein's law with steering lag is close to
+chaotic (a 1 um change moves J by 10-13 %, see logs/paper/results.md), so agreement is only
+expected for the other configurations.
+
+    python bench/fidelity.py [--speedup 10] [--duration-s 300] [MISSION.yaml ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from gcs.mission_runner import run_mission
+from sitl.simulator import simulate
+from vehicle_agent.mission import load_mission, with_overrides
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper"
+
+
+def run(files: list[Path], speedup: float, duration_s: float | None) -> list[dict]:
+    rows = []
+    print(f"{'mission':28s} {'J sim':>8s} {'J stack':>8s} {'ratio':>7s}  wall s  delivered  p99 delay err ms")
+    for path in files:
+        mission = load_mission(path)
+        if duration_s is not None:
+            mission = with_overrides(mission, {"duration_s": duration_s})
+        (sim,) = simulate([mission], record=False)
+        with tempfile.TemporaryDirectory() as tmp:
+            mission_file = Path(tmp) / "mission.yaml"
+            import yaml
+
+            mission_file.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False))
+            summary, status = run_mission(mission, mission_file, Path(tmp) / "run", speedup=speedup, progress=False)
+        relay = summary.get("relay") or {}
+        j_stack = summary.get("J")
+        row = {"mission": mission.name, "J_sim": sim.J, "J_stack": j_stack, "status": status,
+               "ratio": (j_stack / sim.J) if j_stack else None, "wall_s": summary["wall_time_s"],
+               "delivered": relay.get("totals", {}).get("delivered"),
+               "delay_p99_ms": relay.get("delay_error_ms", {}).get("p99")}
+        rows.append(row)
+        ratio = f"{row['ratio']:.3f}" if row["ratio"] else "n/a"
+        print(f"{mission.name:28s} {sim.J:8.3f} {j_stack if j_stack is not None else float('nan'):8.3f} {ratio:>7s}  "
+              f"{row['wall_s']:6.1f}  {row['delivered']}  {row['delay_p99_ms']}")
+    return rows
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("missions", nargs="*", type=Path)
+    parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--duration-s", type=float, default=None)
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = parser.parse_args()
+    files = args.missions or sorted(PAPER.glob("*.yaml"))
+    rows = run(files, args.speedup, args.duration_s)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))

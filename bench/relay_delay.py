@@ -1,0 +1,208 @@
+"""Measure the relay's achieved delay: ``python -m sitl.relay_cli`` with N fake agents on 127.0.0.1.
+
+Each fake agent is a plain UDP socket sending ODOMETRY frames (the size an agent sends: NaN
+covariances, MAVLink 2 trailing-zero truncation) to the relay at ``--rate-hz``, phases spread
+evenly; every agent receives the others' frames back.  For every delivered copy the error is
+
+    error = receive time - (send time + delay)
+
+with the send time ``time.time()`` just before ``sendto`` and the receive time the kernel's
+SO_TIMESTAMPNS stamp of the datagram on the receiving socket (same clock; the bench's own
+wake-up latency is reported apart, as "user-space receive").  Prints count, median, p99 and max
+in ms, whether p99 < 1 ms, the relay's own stats-file figures (send time - due time), and the
+relay's CPU use.  ``--rt-priority N`` runs the relay under SCHED_FIFO (root or CAP_SYS_NICE):
+on a busy machine that, not the relay's loop, decides the tail.
+
+    python bench/relay_delay.py [--agents 3] [--rate-hz 50] [--delay-s 0.5] [--duration-s 20] [--rt-priority 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+REPO = Path(__file__).resolve().parents[1]
+MISSION = REPO / "missions" / "paper" / "beacon-both.yaml"
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+NAN_COVARIANCE = [math.nan] + [0.0] * 20
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _odometry(mav, stamp_us: int) -> bytes:
+    return mavlink2.MAVLink_odometry_message(
+        stamp_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, 12.5, -3.25, -50.0,
+        [0.92, 0.0, 0.0, 0.39], 1.0, 0.0, 0.0, 0.0, 0.0, -0.2, NAN_COVARIANCE, NAN_COVARIANCE, 0,
+        mavlink2.MAV_ESTIMATOR_TYPE_GPS, 100).pack(mav)
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc), NaN elsewhere."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def _ms(values: np.ndarray) -> dict:
+    if len(values) == 0:
+        return {"count": 0, "median": math.nan, "p99": math.nan, "max": math.nan}
+    return {"count": int(len(values)), "median": float(np.median(values) * 1e3),
+            "p99": float(np.percentile(values, 99) * 1e3), "max": float(values.max() * 1e3)}
+
+
+def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s: float = 20.0,
+        rt_priority: int = 0, quiet: bool = False) -> dict:
+    port = _free_udp_port()
+    workdir = tempfile.TemporaryDirectory(prefix="relay-bench-")
+    stats_path = Path(workdir.name) / "relay.json"
+    relay = subprocess.Popen([sys.executable, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{port}",
+                              "--mission", str(MISSION), "--delay-s", repr(delay_s), "--stats-file", str(stats_path),
+                              "--rt-priority", str(rt_priority)],
+                             cwd=REPO, stderr=subprocess.PIPE, text=True)
+    socks: list[socket.socket] = []
+    try:
+        deadline = time.monotonic() + 15.0
+        while not stats_path.exists():
+            if relay.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit(f"relay did not start: {relay.communicate()[1] if relay.poll() is not None else ''}")
+            time.sleep(0.02)
+        mavs = []
+        for k in range(agents):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", 0))
+            sock.setblocking(False)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            if SO_TIMESTAMPNS is not None:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            socks.append(sock)
+            mavs.append(mavlink2.MAVLink(None, srcSystem=k + 1, srcComponent=191))
+        relay_address = ("127.0.0.1", port)
+        for sock, mav in zip(socks, mavs):  # join: the relay learns every address
+            sock.sendto(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(mav), relay_address)
+        time.sleep(0.2)
+
+        sent_s: dict[bytes, float] = {}
+        kernel_errors: list[float] = []
+        user_errors: list[float] = []
+        unknown = 0
+        by_fd = {sock.fileno(): sock for sock in socks}
+        period_s = 1.0 / rate_hz
+        start = time.monotonic() + 0.05
+        next_send = [start + k * period_s / agents for k in range(agents)]
+        stop_sending = start + duration_s
+        stop_receiving = stop_sending + delay_s + 0.5
+        cpu_before = _cpu_s(relay.pid)
+        wall_before = time.monotonic()
+
+        def receive(sock: socket.socket) -> None:
+            nonlocal unknown
+            while True:
+                try:
+                    data, ancillary, _, _ = sock.recvmsg(2048, 64)
+                except BlockingIOError:
+                    return
+                user_stamp = time.time()
+                kernel_stamp = user_stamp
+                for level, kind, payload in ancillary:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+                        seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                        kernel_stamp = seconds + nanoseconds * 1e-9
+                sent = sent_s.get(data)
+                if sent is None:
+                    unknown += 1  # the join heartbeats
+                    continue
+                kernel_errors.append(kernel_stamp - (sent + delay_s))
+                user_errors.append(user_stamp - (sent + delay_s))
+
+        expected = 0
+        while (now := time.monotonic()) < stop_receiving:
+            for k in range(agents):
+                if next_send[k] <= now and next_send[k] < stop_sending:
+                    data = _odometry(mavs[k], int(time.time() * 1e6))  # unique: sysid, seq, stamp
+                    sent_s[data] = time.time()
+                    socks[k].sendto(data, relay_address)
+                    expected += agents - 1
+                    next_send[k] += period_s
+            upcoming = min((t for t in next_send if t < stop_sending), default=stop_receiving)
+            wait_s = max(0.0, min(upcoming, stop_receiving) - time.monotonic())
+            readable, _, _ = select.select(list(by_fd), [], [], wait_s)
+            for fd in readable:
+                receive(by_fd[fd])
+        relay_cpu_s = _cpu_s(relay.pid) - cpu_before
+        relay_wall_s = time.monotonic() - wall_before
+    finally:
+        if relay.poll() is None:
+            os.kill(relay.pid, signal.SIGTERM)
+        try:
+            _, stderr = relay.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.kill(relay.pid, signal.SIGKILL)
+            _, stderr = relay.communicate()
+        for sock in socks:
+            sock.close()
+    stats = json.loads(stats_path.read_text())
+    workdir.cleanup()
+    kernel = _ms(np.array(kernel_errors))
+    user = _ms(np.array(user_errors))
+    own = stats["delay_error_ms"]
+    result = {"agents": agents, "rate_hz": rate_hz, "delay_s": delay_s, "duration_s": duration_s,
+              "expected_copies": expected, "error_ms": kernel, "user_space_error_ms": user,
+              "p99_below_1ms": bool(kernel["p99"] < 1.0), "relay_delay_error_ms": own,
+              "relay_totals": stats["totals"], "relay_cpu_percent": 100.0 * relay_cpu_s / relay_wall_s,
+              "relay_exit_status": relay.returncode, "relay_rt_priority": stats["relay"]["rt_priority"]}
+    if not quiet:
+        stamp = "kernel SO_TIMESTAMPNS" if SO_TIMESTAMPNS is not None else "user-space (no SO_TIMESTAMPNS)"
+        print(f"relay delay benchmark: {agents} agents x {rate_hz:g} Hz ODOMETRY ({len(next(iter(sent_s)))} B), "
+              f"delay {delay_s:g} s, {duration_s:g} s, relay scheduling: "
+              f"{'SCHED_FIFO ' + str(result['relay_rt_priority']) if result['relay_rt_priority'] else 'normal'}")
+        print(f"  delivered copies       {kernel['count']} of {expected} expected")
+        print(f"  error = receive - (send + delay), receive stamped by {stamp}:")
+        print(f"    median {kernel['median']:.3f} ms   p99 {kernel['p99']:.3f} ms   max {kernel['max']:.3f} ms"
+              f"   -> p99 < 1 ms: {'yes' if result['p99_below_1ms'] else 'NO'}")
+        print(f"  same, user-space receive (includes this bench's wake-up): median {user['median']:.3f} ms   "
+              f"p99 {user['p99']:.3f} ms   max {user['max']:.3f} ms")
+        if not result["p99_below_1ms"] and not result["relay_rt_priority"]:
+            print("    (normal scheduling on a busy machine: the scheduler's wake-up latency dominates; "
+                  "try --rt-priority 10)")
+        print(f"  relay stats file (send - due): count {own['count']}   median {own['median']} ms   "
+              f"p99 {own['p99']} ms   max {own['max']} ms")
+        totals = stats["totals"]
+        print(f"  relay totals: received {totals['received']}, delivered {totals['delivered']}, "
+              f"send errors {totals['send_errors']}, bad frames {totals['bad_frames']}; "
+              f"relay CPU {result['relay_cpu_percent']:.1f} % of one core; exit status {relay.returncode}")
+    return result
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=3, help="fake agents (default: %(default)s)")
+    parser.add_argument("--rate-hz", type=float, default=50.0, help="ODOMETRY rate per agent (default: %(default)s)")
+    parser.add_argument("--delay-s", type=float, default=0.5, help="relay delay (default: %(default)s)")
+    parser.add_argument("--duration-s", type=float, default=20.0, help="sending time (default: %(default)s)")
+    parser.add_argument("--rt-priority", type=int, default=0,
+                        help="pass --rt-priority to the relay (SCHED_FIFO; default: %(default)s, normal scheduling)")
+    args = parser.parse_args()
+    if args.agents < 2 or not args.rate_hz > 0 or args.delay_s < 0 or not args.duration_s > 0:
+        parser.error("need --agents >= 2, --rate-hz > 0, --delay-s >= 0, --duration-s > 0")
+    run(agents=args.agents, rate_hz=args.rate_hz, delay_s=args.delay_s, duration_s=args.duration_s,
+        rt_priority=args.rt_priority)

@@ -1,0 +1,579 @@
+"""``swarmtrack relay``: the radio network between vehicle agents, as a delaying UDP relay.
+
+On the wire.  The relay listens on one UDP socket (``--listen udpin:HOST:PORT``, default
+``udpin:127.0.0.1:14600``); each agent sends its MAVLink 2 traffic there (``--swarm
+udpout:127.0.0.1:14600``) and receives the other agents' traffic back on the same socket pair.
+Every datagram is framed with pymavlink's ``v20.common`` parser (robust parsing; one datagram
+may carry several frames; MAVLink 1 frames are accepted too).  Bytes that are not a valid frame
+(bad prefix, bad CRC, truncated, unknown message id) are counted as bad frames and dropped.  A
+valid frame is forwarded as its **original bytes**, one frame per datagram, never re-encoded:
+sequence numbers, truncated payloads and MAVLink 2 signatures pass through byte-identical.
+
+Peers.  Any address (ip, port) that sends a datagram becomes a peer from that instant; the
+sysids of the frames it sends label it (a peer that has sent no valid frame yet is an
+address-only peer and still receives traffic).  When a sysid shows up from a new address (an
+agent restarted on another port) the old address loses that sysid, and is forgotten if it has
+none left.  A peer receives only frames the relay received after it joined.
+
+The network model is the mission's ``comms`` section (``vehicle_agent.mission``), as in the
+in-process simulator (``sitl.broadcast_model``): each frame from sender S is delivered to every
+*other* peer ``delay_s + U(0, jitter_s)`` mission seconds after the relay received it (drawn
+independently per copy), or lost with probability ``loss`` independently per receiver.  Mission
+seconds become wall seconds through the clock (``clock.wall_delay_s``: divided by the speedup).
+Random draws come from ``numpy.random.default_rng([seed, 2])`` (stream 2 of the mission seed).
+
+Taps (``--tap CONNECTION``, e.g. the GCS logger's ``udpout:127.0.0.1:14700``) get an undelayed
+copy of every valid frame the relay receives, immediately.
+
+Timing.  A copy is due ``wall_delay`` after the datagram's arrival, taken from the kernel's
+receive stamp (SO_TIMESTAMPNS, Linux) so that a late wake-up does not add to the delay.
+Deliveries wait on a heap keyed by their due time on a monotonic wall timer; the loop sleeps in
+``select`` until the next packet or until ``spin_s`` (1 ms) before the next due time, then polls
+(spins) to send on time; it asks Linux for 1 ns timer slack.  On a busy machine the scheduler,
+not the loop, dominates the error: ``rt_priority`` (``--rt-priority``) runs the relay under
+SCHED_FIFO when permitted.  Sends never block (a full buffer or an absent receiver is a counted
+send error).  For each delivered copy the achieved error, send time minus due time, goes into
+a 1 us histogram; the stats report its median, p99 and max in milliseconds.
+
+Counters per sender sysid and per message type (received, delivered copies, copies dropped by
+loss, bad frames) with peers, taps and the delay error are one JSON object
+(:meth:`RelayCore.stats`), rewritten atomically to ``--stats-file`` about once a second and at
+exit, and printed as one line to stderr at exit (SIGINT/SIGTERM stop the relay cleanly).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+import math
+import os
+import select
+import socket
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from vehicle_agent.clock import Clock
+from vehicle_agent.links import (
+    MAX_DATAGRAM,
+    ConnectionStringError,
+    Endpoint,
+    FrameDecoder,
+    LinkStats,
+    UdpLink,
+    open_link,
+    parse_connection,
+)
+from vehicle_agent.mission import Comms, Mission, MissionError
+from vehicle_agent.process import StopFlag
+
+DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
+RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
+SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery
+MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
+STATS_PERIOD_S = 1.0             # --stats-file rewrite period (wall seconds)
+STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
+STATS_MAX_DEFER_S = 2.0          # ... unless it has been deferred this long
+HISTOGRAM_BIN_S = 1e-6           # delay-error histogram resolution
+HISTOGRAM_RANGE_S = 0.1          # errors beyond 100 ms go to the overflow bin (max stays exact)
+SOCKET_BUFFER_BYTES = 1 << 20
+MAX_STAMP_AGE_S = 1.0            # a kernel receive stamp older than this (or in the future) is ignored
+# SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+PR_SET_TIMERSLACK = 29
+
+Address = tuple[str, int]
+log = logging.getLogger("swarmtrack.sitl.relay")
+
+
+@dataclass(frozen=True)
+class RelayComms:
+    """The network the relay plays: ``delay_s`` and ``jitter_s`` in mission seconds, ``loss``
+    a probability per copy in [0, 1), ``seed`` of the random draws."""
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("delay_s", "jitter_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"loss must be in [0, 1), got {self.loss}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+    @classmethod
+    def from_mission(cls, mission: Mission, delay_s: float | None = None, jitter_s: float | None = None,
+                     loss: float | None = None, seed: int | None = None) -> "RelayComms":
+        """The mission's ``comms`` and ``seed``, with the given values overriding them."""
+        comms: Comms = mission.comms
+        return cls(delay_s=comms.delay_s if delay_s is None else float(delay_s),
+                   jitter_s=comms.jitter_s if jitter_s is None else float(jitter_s),
+                   loss=comms.loss if loss is None else float(loss),
+                   seed=mission.seed if seed is None else int(seed))
+
+
+@dataclass
+class Peer:
+    """One address the relay delivers to; times in mission seconds."""
+
+    address: Address
+    joined_mission_s: float
+    sysids: set[int] = field(default_factory=set)
+    datagrams: int = 0
+    bad_frames: int = 0
+    delivered_to: int = 0
+    send_errors: int = 0
+    last_heard_mission_s: float = 0.0
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    delivered: int = 0
+    dropped_loss: int = 0
+    bad_frames: int = 0
+
+
+@dataclass
+class Delivery:
+    """One scheduled copy: ``data`` (original frame bytes) to ``address`` at ``due_wall_s``."""
+
+    due_wall_s: float
+    address: Address
+    data: bytes
+    sysid: int
+    msg_type: str
+
+
+class DelayErrorHistogram:
+    """Achieved delay errors (send time - due time, seconds) in 1 us bins up to 100 ms."""
+
+    def __init__(self, bin_s: float = HISTOGRAM_BIN_S, range_s: float = HISTOGRAM_RANGE_S) -> None:
+        self.bin_s = bin_s
+        self.bins = int(round(range_s / bin_s))
+        self.counts = np.zeros(self.bins + 1, dtype=np.int64)  # last bin: overflow
+        self.count = 0
+        self.sum_s = 0.0
+        self.max_s = 0.0
+        self.early = 0  # sent before due (never, by construction; counted to prove it)
+
+    def add(self, error_s: float) -> None:
+        if error_s < 0.0:
+            self.early += 1
+            error_s = 0.0
+        index = int(error_s / self.bin_s)
+        self.counts[index if index < self.bins else self.bins] += 1
+        self.count += 1
+        self.sum_s += error_s
+        if error_s > self.max_s:
+            self.max_s = error_s
+
+    def quantile_s(self, q: float) -> float:
+        """The q-quantile (0..1), to the bin's centre (never above the exact max)."""
+        if self.count == 0:
+            return math.nan
+        rank = max(1, math.ceil(q * self.count))
+        index = int(np.searchsorted(np.cumsum(self.counts), rank))
+        return self.max_s if index >= self.bins else min((index + 0.5) * self.bin_s, self.max_s)
+
+    def summary_ms(self) -> dict:
+        if self.count == 0:
+            return {"count": 0, "median": None, "p99": None, "max": None, "mean": None, "early": 0}
+        return {"count": self.count,
+                "median": round(self.quantile_s(0.5) * 1e3, 4),
+                "p99": round(self.quantile_s(0.99) * 1e3, 4),
+                "max": round(self.max_s * 1e3, 4),
+                "mean": round(self.sum_s / self.count * 1e3, 4),
+                "early": self.early}
+
+
+class RelayCore:
+    """Peers, framing, the delivery schedule and the counters, without sockets or clocks.
+
+    Wall times are seconds of one monotonic timer, passed in by the caller; mission delays
+    become wall delays through ``clock.wall_delay_s``; ``clock.now_s()`` only stamps when peers
+    joined and were last heard (mission seconds) for the stats.
+    """
+
+    def __init__(self, comms: RelayComms, clock: Clock, rng: np.random.Generator | None = None) -> None:
+        self.comms = comms
+        self.clock = clock
+        self.rng = rng if rng is not None else np.random.default_rng([comms.seed, RNG_STREAM])
+        self.peers: dict[Address, Peer] = {}
+        self.address_of: dict[int, Address] = {}
+        self.by_sysid: dict[str, Counters] = {}
+        self.by_type: dict[str, Counters] = {}
+        self.datagrams = 0
+        self.send_errors = 0
+        self.delay_error = DelayErrorHistogram()
+        self._heap: list[tuple[float, int, Delivery]] = []
+        self._seq = 0
+        self._decoder = FrameDecoder()
+        self._scratch = LinkStats()
+
+    # -- receiving --------------------------------------------------------------------------
+
+    def receive(self, data: bytes, sender: Address, wall_s: float) -> list[bytes]:
+        """Take one datagram from ``sender`` received at ``wall_s``: learn the peer, schedule
+        a copy of each valid frame to every other peer; return the valid frames' bytes (for
+        the taps)."""
+        self.datagrams += 1
+        now_s = self.clock.now_s()
+        peer = self.peers.get(sender)
+        if peer is None:
+            peer = self.peers[sender] = Peer(sender, now_s)
+            log.info("relay: peer %s:%d joined", *sender)
+        peer.datagrams += 1
+        peer.last_heard_mission_s = now_s
+        bad_before = self._scratch.bad_frames
+        messages = self._decoder.decode_datagram(data, self._scratch)
+        bad = self._scratch.bad_frames - bad_before
+        frames: list[bytes] = []
+        for message in messages:
+            sysid = message.get_srcSystem()
+            if sysid not in peer.sysids:
+                self._learn(peer, sysid)
+            frame = bytes(message.get_msgbuf())
+            msg_type = message.get_type()
+            frames.append(frame)
+            self._schedule(frame, peer, sysid, msg_type, wall_s)
+        if bad:
+            peer.bad_frames += bad
+            label = str(next(iter(peer.sysids))) if len(peer.sysids) == 1 else "unknown"
+            self._counters(self.by_sysid, label).bad_frames += bad
+        return frames
+
+    def _learn(self, peer: Peer, sysid: int) -> None:
+        previous = self.address_of.get(sysid)
+        if previous is not None and previous != peer.address and previous in self.peers:
+            old = self.peers[previous]
+            old.sysids.discard(sysid)
+            if not old.sysids:
+                del self.peers[previous]
+                log.info("relay: sysid %d moved from %s:%d to %s:%d; the old address is forgotten",
+                         sysid, *previous, *peer.address)
+        peer.sysids.add(sysid)
+        self.address_of[sysid] = peer.address
+        log.info("relay: sysid %d is at %s:%d", sysid, *peer.address)
+
+    def _schedule(self, frame: bytes, sender: Peer, sysid: int, msg_type: str, wall_s: float) -> None:
+        comms = self.comms
+        by_sysid = self._counters(self.by_sysid, str(sysid))
+        by_type = self._counters(self.by_type, msg_type)
+        by_sysid.received += 1
+        by_type.received += 1
+        for address in self.peers:
+            if address == sender.address:
+                continue
+            if comms.loss > 0.0 and self.rng.random() < comms.loss:
+                by_sysid.dropped_loss += 1
+                by_type.dropped_loss += 1
+                continue
+            delay_s = comms.delay_s + (self.rng.uniform(0.0, comms.jitter_s) if comms.jitter_s > 0.0 else 0.0)
+            due = wall_s + self.clock.wall_delay_s(delay_s)
+            self._seq += 1
+            heapq.heappush(self._heap, (due, self._seq, Delivery(due, address, frame, sysid, msg_type)))
+
+    @staticmethod
+    def _counters(table: dict[str, Counters], key: str) -> Counters:
+        counters = table.get(key)
+        if counters is None:
+            counters = table[key] = Counters()
+        return counters
+
+    # -- delivering -------------------------------------------------------------------------
+
+    def next_due_wall_s(self) -> float:
+        """Due time of the earliest pending copy (wall seconds), ``inf`` if none."""
+        return self._heap[0][0] if self._heap else math.inf
+
+    def pop_due(self, wall_s: float) -> list[Delivery]:
+        """Every pending copy due at or before ``wall_s``, earliest first."""
+        due = []
+        heap = self._heap
+        while heap and heap[0][0] <= wall_s:
+            due.append(heapq.heappop(heap)[2])
+        return due
+
+    @property
+    def pending(self) -> int:
+        return len(self._heap)
+
+    def sent(self, delivery: Delivery, sent_wall_s: float, ok: bool) -> None:
+        """Account for one copy handed to the socket at ``sent_wall_s`` (``ok``) or refused."""
+        peer = self.peers.get(delivery.address)
+        if not ok:
+            self.send_errors += 1
+            if peer is not None:
+                peer.send_errors += 1
+            return
+        self.by_sysid[str(delivery.sysid)].delivered += 1
+        self.by_type[delivery.msg_type].delivered += 1
+        if peer is not None:
+            peer.delivered_to += 1
+        self.delay_error.add(sent_wall_s - delivery.due_wall_s)
+
+    # -- reporting --------------------------------------------------------------------------
+
+    def stats(self) -> dict:
+        """Counters as plain JSON-ready data (see the module docstring)."""
+        totals = Counters()
+        for counters in self.by_sysid.values():
+            totals.received += counters.received
+            totals.delivered += counters.delivered
+            totals.dropped_loss += counters.dropped_loss
+            totals.bad_frames += counters.bad_frames
+        return {
+            "comms": {"delay_s": self.comms.delay_s, "jitter_s": self.comms.jitter_s, "loss": self.comms.loss,
+                      "seed": self.comms.seed, "speedup": self.clock.speedup},
+            "totals": {"datagrams": self.datagrams, **vars(totals), "send_errors": self.send_errors,
+                       "pending": self.pending},
+            "by_sysid": {key: vars(c).copy() for key, c in sorted(self.by_sysid.items(), key=_sysid_order)},
+            "by_type": {key: {k: v for k, v in vars(c).items() if k != "bad_frames"}
+                        for key, c in sorted(self.by_type.items())},
+            "peers": [{"address": f"{p.address[0]}:{p.address[1]}", "sysids": sorted(p.sysids),
+                       "joined_mission_s": round(p.joined_mission_s, 3),
+                       "last_heard_mission_s": round(p.last_heard_mission_s, 3), "datagrams": p.datagrams,
+                       "bad_frames": p.bad_frames, "delivered_to": p.delivered_to, "send_errors": p.send_errors}
+                      for p in self.peers.values()],
+            "delay_error_ms": self.delay_error.summary_ms(),
+        }
+
+
+def _sysid_order(item: tuple[str, Counters]) -> tuple[int, str]:
+    key = item[0]
+    return (int(key), "") if key.isdigit() else (1 << 16, key)
+
+
+# -- the process ------------------------------------------------------------------------------
+
+
+def listen_endpoint(text: str) -> Endpoint:
+    """Parse ``--listen``: a ``udpin`` (or ``udp``) connection string."""
+    endpoint = parse_connection(text)
+    if endpoint.kind != "udpin":
+        raise ConnectionStringError(
+            f"connection string {text!r}: the relay listens on udpin:HOST:PORT, not {endpoint.kind}")
+    return endpoint
+
+
+def _bind(endpoint: Endpoint) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setblocking(False)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
+        sock.bind((endpoint.host, endpoint.port))
+    except OSError as error:
+        sock.close()
+        reason = os.strerror(error.errno) if error.errno else str(error)
+        raise ConnectionStringError(f"{endpoint}: cannot open ({reason})") from None
+    return sock
+
+
+class StampedReceiver:
+    """Non-blocking reads of the listen socket, each datagram with its arrival time on ``timer``.
+
+    With kernel stamps (SO_TIMESTAMPNS, Linux) the arrival time is the kernel's, carried over
+    to the monotonic ``timer`` by its age on the real-time clock (``realtime() - stamp``), so a
+    relay that wakes up late, or is busy sending, still schedules from the true arrival.
+    Elsewhere (or with ``kernel_stamps=False``) it is the time the datagram was read.
+    """
+
+    def __init__(self, sock: socket.socket, timer: Callable[[], float], realtime: Callable[[], float] = time.time,
+                 kernel_stamps: bool = True) -> None:
+        self.sock = sock
+        self.timer = timer
+        self.realtime = realtime
+        self.kernel_stamps = False
+        if kernel_stamps and SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                pass
+        self.stamped = 0  # datagrams whose arrival came from a kernel stamp
+
+    def read(self) -> tuple[bytes, Address, float] | None:
+        """The next waiting datagram as (data, sender, arrival on ``timer``), or None."""
+        while True:
+            try:
+                if not self.kernel_stamps:
+                    data, sender = self.sock.recvfrom(MAX_DATAGRAM)
+                    return data, sender, self.timer()
+                data, ancillary, _, sender = self.sock.recvmsg(MAX_DATAGRAM, 64)
+            except BlockingIOError:
+                return None
+            except ConnectionRefusedError:
+                continue  # an ICMP port-unreachable for an earlier send
+            arrival = self.timer()
+            for level, kind, payload in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                    age_s = self.realtime() - (seconds + nanoseconds * 1e-9)
+                    if 0.0 <= age_s < MAX_STAMP_AGE_S:
+                        arrival -= age_s
+                        self.stamped += 1
+            return data, sender, arrival
+
+
+def reduce_timer_slack() -> bool:
+    """Ask Linux for 1 ns timer slack on this thread (default 50 us), so ``select`` wakes closer
+    to its timeout.  Best effort: False where unavailable."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """Run this thread under SCHED_FIFO at ``priority`` (1-99), so that a busy machine does not
+    delay its wake-ups by milliseconds.  Needs root or CAP_SYS_NICE; False (and a warning) if
+    refused or unavailable.  The loop sleeps between deliveries, so it never hogs a core."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError) as error:
+        reason = os.strerror(error.errno) if isinstance(error, OSError) and error.errno else str(error)
+        log.warning("relay: cannot run at real-time priority %d (%s); normal scheduling", priority, reason)
+        return False
+
+
+def write_stats_file(path: str, stats: dict) -> None:
+    """Replace ``path`` atomically with ``stats`` as one line of JSON (tmp file, then os.replace)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(json.dumps(stats) + "\n")
+    os.replace(tmp, path)
+
+
+def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
+              stats_file: str | None = None, duration_s: float | None = None, stop: StopFlag | None = None,
+              timer: Callable[[], float] = time.monotonic, realtime: Callable[[], float] = time.time,
+              spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0) -> dict:
+    """Relay until ``stop.stopped`` (or mission time passes ``duration_s``); return the stats.
+
+    ``timer`` is the monotonic wall timer (seconds) that deliveries are scheduled on, and
+    ``realtime`` the clock of the kernel's receive stamps (see :class:`StampedReceiver`);
+    ``clock`` converts mission delays to wall delays and stamps mission times.  ``rt_priority``
+    > 0 asks for SCHED_FIFO at that priority (:func:`set_realtime_priority`).  Raises
+    :class:`ConnectionStringError` for a bad ``listen``/``taps`` string or a busy port and
+    :class:`MissionError` for an unwritable ``stats_file``.
+    """
+    stop = stop or StopFlag()
+    endpoint = listen_endpoint(listen)
+    sock = _bind(endpoint)
+    tap_links: list[UdpLink] = []
+    try:
+        for text in taps or ():
+            tap_links.append(open_link(text))
+    except ConnectionStringError:
+        sock.close()
+        for link in tap_links:
+            link.close()
+        raise
+    core = RelayCore(comms, clock)
+    receiver = StampedReceiver(sock, timer, realtime, kernel_stamps)
+    realtime_priority = rt_priority if rt_priority > 0 and set_realtime_priority(rt_priority) else 0
+    start_wall_s = timer()
+
+    def snapshot(running: bool) -> dict:
+        host, port = sock.getsockname()
+        stats = {"relay": {"listen": f"udpin:{host}:{port}", "pid": os.getpid(), "running": running,
+                           "mission_time_s": round(clock.now_s(), 3), "uptime_s": round(timer() - start_wall_s, 3),
+                           "kernel_stamps": receiver.kernel_stamps, "rt_priority": realtime_priority},
+                 **core.stats()}
+        stats["taps"] = {str(link.endpoint): {"messages_out": link.stats.messages_out,
+                                              "send_errors": link.stats.send_errors} for link in tap_links}
+        stats["totals"]["tapped"] = sum(link.stats.messages_out for link in tap_links)
+        stats["totals"]["tap_send_errors"] = sum(link.stats.send_errors for link in tap_links)
+        return stats
+
+    if stats_file:
+        try:
+            write_stats_file(stats_file, snapshot(True))
+        except OSError as error:
+            sock.close()
+            for link in tap_links:
+                link.close()
+            reason = os.strerror(error.errno) if error.errno else str(error)
+            raise MissionError("--stats-file", "", f"cannot write {stats_file!r} ({reason})") from None
+    log.info("relay on %s: delay %g s + U(0, %g s), loss %g, seed %d, speedup %g (wall delay %.6f s), taps: %s, "
+             "kernel receive stamps %s, %s", endpoint, comms.delay_s, comms.jitter_s, comms.loss, comms.seed,
+             clock.speedup, clock.wall_delay_s(comms.delay_s),
+             ", ".join(str(link.endpoint) for link in tap_links) or "none", "on" if receiver.kernel_stamps else "off",
+             f"SCHED_FIFO {realtime_priority}" if realtime_priority else "normal scheduling")
+
+    reduce_timer_slack()
+    listen_fd = sock.fileno()
+    fds = [listen_fd] + [link.fileno() for link in tap_links]
+    tap_fds = {link.fileno(): link for link in tap_links}
+    next_stats_s = start_wall_s + STATS_PERIOD_S
+    sendto = sock.sendto
+
+    try:
+        while True:
+            now = timer()
+            if core.next_due_wall_s() <= now:
+                for delivery in core.pop_due(now):
+                    sent_at = timer()
+                    try:
+                        sendto(delivery.data, delivery.address)
+                        core.sent(delivery, sent_at, True)
+                    except OSError:  # EAGAIN/ENOBUFS (full), ECONNREFUSED, EPERM...: count, go on
+                        core.sent(delivery, sent_at, False)
+                now = timer()
+            if stop.stopped or (duration_s is not None and clock.now_s() >= duration_s):
+                break
+            if stats_file and now >= next_stats_s and (
+                    core.next_due_wall_s() - now > STATS_QUIET_S or now >= next_stats_s + STATS_MAX_DEFER_S):
+                try:
+                    write_stats_file(stats_file, snapshot(True))
+                except OSError as error:
+                    log.warning("relay: cannot write %s (%s)", stats_file, error)
+                next_stats_s = now + STATS_PERIOD_S
+                now = timer()
+            wait_s = min(core.next_due_wall_s() - now - spin_s, MAX_WAIT_S)
+            if stats_file and next_stats_s > now:  # (an overdue, deferred rewrite waits for a gap)
+                wait_s = min(wait_s, next_stats_s - now)
+            readable, _, _ = select.select(fds, [], [], wait_s if wait_s > 0.0 else 0.0)
+            for fd in readable:
+                if fd != listen_fd:
+                    tap_fds[fd].receive()  # a udpin tap learns where to send; content dropped
+                    continue
+                while (datagram := receiver.read()) is not None:
+                    data, sender, arrival = datagram
+                    frames = core.receive(data, sender, arrival)
+                    for link in tap_links:
+                        for frame in frames:
+                            try:
+                                link.send_bytes(frame)  # counts its own sends and send errors
+                            except OSError:
+                                link.stats.send_errors += 1
+                    if core.next_due_wall_s() <= timer():
+                        break  # deliveries first; the rest keep their kernel arrival stamps
+    finally:
+        stats = snapshot(False)
+        sock.close()
+        for link in tap_links:
+            link.close()
+        if stats_file:
+            try:
+                write_stats_file(stats_file, stats)
+            except OSError as error:
+                log.warning("relay: cannot write %s (%s)", stats_file, error)
+    return stats
