@@ -8,7 +8,9 @@ On the wire (MAVLink 2, sysid ``--sysid``, default 200, compid 1):
   (lat/lon from the mission home, flat earth), NED velocity, ``est_capabilities`` = position |
   velocity, and ``timestamp`` = the sample's mission time in milliseconds;
 * ``HEARTBEAT`` (MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_INVALID) at 1 Hz and
-  ``GLOBAL_POSITION_INT`` at 5 Hz, so that a ground station shows the target on its map.
+  ``GLOBAL_POSITION_INT`` at 5 Hz, so that a ground station shows the target on its map;
+  from mission time 0, ``SYSTEM_TIME`` at 1 Hz (its boot time is mission time, so a logger can
+  stamp GLOBAL_POSITION_INT with the instant it describes).
 
 Nothing is sent for mission time before 0 except the heartbeat and position (the target waits
 at its start).  Whatever arrives on its links is read, counted and dropped.
@@ -54,7 +56,7 @@ def _global_position(trajectory: TargetTrajectory, mission: Mission, time_s: flo
     north, east = frames.mission_to_ned(state.velocity_m_s if time_s >= 0 else 0j)
     hdg = int(round(math.degrees(float(frames.heading_to_yaw(state.heading_rad))) * 100)) % 36000
     return mavlink2.MAVLink_global_position_int_message(
-        int(max(time_s, 0.0) * 1000) & 0xFFFFFFFF, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+        int(round(max(time_s, 0.0) * 1000)) & 0xFFFFFFFF, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
         0, 0, int(round(float(north) * 100)), int(round(float(east) * 100)), 0, hdg)
 
 
@@ -84,6 +86,9 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
             if now >= next_heartbeat:
                 broadcast(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GROUND_ROVER,
                                                              mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
+                if now >= 0.0:  # boot time is mission time (from 0): SYSTEM_TIME maps one to UNIX time
+                    broadcast(mavlink2.MAVLink_system_time_message(int(clock.unix_time_s(now) * 1e6),
+                                                                   int(now * 1000.0) & 0xFFFFFFFF))
                 next_heartbeat = now + HEARTBEAT_PERIOD_S
             if now >= next_position:
                 broadcast(_global_position(trajectory, mission, now))

@@ -27,6 +27,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 DEFAULT_BAUD = 57600
 MAX_DATAGRAM = 65535
+#: Receive queue per UDP link (the kernel caps it at net.core.rmem_max unless we may force it).
+RECEIVE_BUFFER_BYTES = 8 << 20
 
 
 class ConnectionStringError(ValueError):
@@ -164,7 +166,10 @@ class UdpLink:
         self._decoder = FrameDecoder()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        try:  # a deep receive queue rides out a busy receiver; FORCE needs CAP_NET_ADMIN
+            self._sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), RECEIVE_BUFFER_BYTES)
+        except OSError:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         try:
             if endpoint.kind == "udpin":
                 self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
