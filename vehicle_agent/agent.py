@@ -258,6 +258,8 @@ class Agent:
         if self.status.phase == "arming-after-mode":
             if self.status.armed:
                 self.status.phase = "takeoff" if profile.takeoff_first else "flying"
+                if self.status.phase == "flying":
+                    log.info("agent %d: armed and in %s's mode, flying", self.config.sysid, profile.name)
             else:
                 self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
         if self.status.phase == "takeoff":
