@@ -18,7 +18,7 @@ from typing import Sequence
 
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
-from vehicle_agent.cli import add_agent_command
+from vehicle_agent.cli import _positive, add_agent_command
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  "when a child dies; write mission.rrd, mission.tlog, summary.json and the resolved "
                                  "mission to the run folder and print a summary.")
     run.add_argument("mission", metavar="MISSION.yaml")
-    run.add_argument("--speedup", type=float, default=1.0, help="mission time / wall time (default: %(default)s)")
+    run.add_argument("--speedup", type=_positive, default=1.0, help="mission time / wall time (default: %(default)s)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
