@@ -85,7 +85,7 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     the multi-process J agrees with the in-process simulator's.  Measured: 0.4 % on 40 s."""
     path = mission_file(40.0)
     out = tmp_path / "run"
-    runner = _runner(path, out, "--speedup", "4", "--json")
+    runner = _runner(path, out, "--speedup", "2", "--json")
     try:
         stdout, stderr = _reap(runner)
     finally:
