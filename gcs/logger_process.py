@@ -8,7 +8,9 @@ the agents' ``NAMED_VALUE_FLOAT`` diagnostics (sysid k, compid 191).  It never s
 Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
 
 * ``mission.tlog``: every valid frame, unchanged, each after an 8-byte big-endian timestamp in
-  UNIX microseconds of the *mission clock* at reception (``epoch + mission time``), so
+  UNIX microseconds of the *mission clock* at reception (``epoch + mission time``; each datagram
+  its own arrival: the kernel's receive stamp, SO_TIMESTAMPNS, on Linux, else the time it was
+  read, all waiting datagrams being read before any is handled), so
   ``mavlogdump.py``, MAVExplorer and MAVProxy read it and ``timestamp - epoch`` is mission time
   (``gcs.tlog``).  Flushed at least every 0.5 s of wall time: a ``kill -9`` loses at most that.
 * ``mission.rrd``: the rerun recording (``gcs.recording``: map, distances, running cost J(t) of
@@ -33,6 +35,8 @@ import json
 import logging
 import os
 import select
+import socket
+import struct
 import sys
 import time
 from pathlib import Path
@@ -43,7 +47,7 @@ from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
 from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ConnectionStringError, open_link, parse_connection
+from vehicle_agent.links import ConnectionStringError, FrameDecoder, UdpLink, open_link, parse_connection
 from vehicle_agent.mission import Mission, load_mission
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
@@ -53,6 +57,13 @@ STATS_NAME = "cost.json"
 TLOG_FLUSH_PERIOD_S = 0.5
 STATS_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
+#: Datagrams read (and stamped) at most per batch before they are handled.
+MAX_BATCH = 2000
+MAX_DATAGRAM = 65535
+#: SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+#: A kernel stamp older than this (wall s) or in the future is ignored (the read time is used).
+MAX_STAMP_AGE_S = 30.0
 log = logging.getLogger("swarmtrack.gcs.logger")
 
 
@@ -66,6 +77,66 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     os.replace(tmp, path)
+
+
+class StampedReader:
+    """Reads every waiting datagram of a ``udpin`` link, each with its own arrival on the
+    mission clock, and decodes it (counting into ``link.stats`` as ``link.receive()`` does).
+
+    The arrival is the kernel's receive stamp where there is one (SO_TIMESTAMPNS, Linux, as
+    ``sitl.relay`` uses it): its age on the real-time clock (``realtime() - stamp``) times the
+    speed-up is taken off the mission time of the read.  Elsewhere it is the time of the read.
+    It reads through its own duplicate of the link's socket (the same socket, not a second one).
+    """
+
+    def __init__(self, link: UdpLink, clock: MissionClock, realtime: Callable[[], float] = time.time,
+                 kernel_stamps: bool = True) -> None:
+        self.link = link
+        self.clock = clock
+        self.realtime = realtime
+        self.sock = socket.socket(fileno=os.dup(link.fileno()))
+        self.sock.setblocking(False)
+        self.decoder = FrameDecoder()
+        self.kernel_stamps = False
+        if kernel_stamps and SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                pass
+        self.stamped = 0  # datagrams whose arrival came from a kernel stamp
+
+    def read(self, limit: int = MAX_BATCH) -> list[tuple[float, list]]:
+        """The waiting datagrams (at most ``limit``) as (arrival mission time s, messages)."""
+        batch: list[tuple[float, list]] = []
+        stats = self.link.stats
+        while len(batch) < limit:
+            try:
+                if self.kernel_stamps:
+                    data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, 64)
+                else:
+                    data, ancillary = self.sock.recv(MAX_DATAGRAM), ()
+            except BlockingIOError:
+                break
+            except ConnectionRefusedError:
+                continue
+            arrival_s = self.clock.now_s()
+            for level, kind, payload in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                    age_s = self.realtime() - (seconds + nanoseconds * 1e-9)
+                    if 0.0 <= age_s < MAX_STAMP_AGE_S:
+                        arrival_s -= age_s * self.clock.speedup
+                        self.stamped += 1
+            stats.datagrams_in += 1
+            stats.bytes_in += len(data)
+            messages = self.decoder.decode_datagram(data, stats)
+            if messages:
+                batch.append((arrival_s, messages))
+        return batch
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 class _Counters:
@@ -117,6 +188,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
         log.warning("logger: %s", warning)
     warned = len(recording.warnings)
     counters = _Counters()
+    reader = StampedReader(link, clock)
     started_s = clock.now_s()
 
     def stats(running: bool) -> dict[str, Any]:
@@ -130,7 +202,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             last_frame_mission_time_s=recording.last_time_s,
             frames=counters.frames, bad_frames=link.stats.bad_frames, datagrams=link.stats.datagrams_in,
             recording_errors=counters.recording_errors,
-            bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes,
+            bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=reader.stamped,
             by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),
             warnings=list(recording.warnings),
         )
@@ -146,9 +218,8 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
             select.select([link.fileno()], [], [], IDLE_WAIT_S)
-            messages = link.receive()
-            if messages:
-                stamp_us = int(round(clock.unix_time_s(clock.now_s()) * 1e6))
+            for arrival_s, messages in reader.read():
+                stamp_us = int(round(clock.unix_time_s(arrival_s) * 1e6))
                 for message in messages:
                     frame = bytes(message.get_msgbuf())
                     written_us = tlog.write(stamp_us, frame)
@@ -172,6 +243,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             try:
                 recording.close()
             finally:
+                reader.close()
                 link.close()
                 final = stats(False)
                 write_json_atomic(stats_path, final)

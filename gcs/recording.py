@@ -18,13 +18,32 @@ Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
   ``cmd_rate`` (its commanded turn rate, rad/s, mission frame), ``msg_delay`` (s) and
   ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``.
 
+Times.  Truth is stamped with the *source's* time, not its reception: every SITL vehicle and the
+target emulator send ``SYSTEM_TIME`` (``time_unix_usec`` = epoch + mission time on the mission
+clock, and ``time_boot_ms``), and stamp ``GLOBAL_POSITION_INT``/``ATTITUDE``/
+``POSITION_TARGET_LOCAL_NED`` ``time_boot_ms`` with the physics time of the state they carry; so
+for each (sysid, compid) the offset ``time_unix_usec - epoch - time_boot_ms`` maps its messages
+onto mission time (``epoch_unix_s`` is needed; a source without SYSTEM_TIME, or one whose
+mapping is implausible, is stamped at reception).  A late logger (busy, messages queued for
+seconds) thus records the same truth as a prompt one.
+
 The running cost J(t) of eq. (29) (``sitl.cost.RunningCost``) is sampled on a fixed grid of
-mission time, t = 0, 1/``cost_rate_hz``, ... up to ``mission.duration_s``, once every vehicle
-1..N and the target have been seen.  A sample at grid time g uses each system's latest report
-received at or before g, dead-reckoned to g with the report's velocity (at most 0.5 s ahead):
-telemetry comes at 10 Hz on the same grid, so holding the latest report would make the truth
-about one period late (0.1 m at 1 m/s); dead-reckoning leaves the millisecond latency of the
-link.  Other message types (and unknown ids) are ignored.
+mission time, t = 0, 1/``cost_rate_hz``, ... up to ``mission.duration_s``, from the time every
+vehicle 1..N and the target have reported.  The sample at grid time g is taken once every one of
+them has a report stamped at or after g (so it never extrapolates; a system ``STALE_S`` behind
+the newest is taken as silent and dead-reckoned), and uses each system's position at g
+interpolated linearly between its last report at or before g and its first after g (a short
+history per system; reports arriving out of order are put in their place).  At close, the
+remaining grid times up to the last message (and ``duration_s``) are sampled by dead-reckoning
+the newest reports with their velocity (at most ``MAX_EXTRAPOLATION_S``).  Other message types
+(and unknown ids) are ignored.
+
+Cost.  rerun costs ~0.1-0.3 ms per ``log`` call, about what a mission's telemetry leaves a logger
+on a busy machine; so map entities (points, arrows, trails' ``recent``, the rho_t0 circle) are
+throttled to ``MAP_RATE_HZ`` (5 Hz of mission time per entity; a trail's ``history`` keeps every
+point), per-message scalar series to ``SERIES_RATE_HZ`` (10 Hz per entity), and the newest row an
+entity's throttle held back is logged at close.  Scalar rows (the cost series at every sample)
+are buffered and sent with ``rr.send_columns`` about once per mission second.
 
 Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``)::
 
@@ -34,7 +53,7 @@ Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``
     map/target/sensed                    Points2D, FOLLOW_TARGET samples
     map/vehicles/k/position|velocity     Points2D (label "UAV k"), Arrows2D (m/s)
     map/vehicles/k/trail/history|recent  LineStrips2D: the path (re-logged every few seconds)
-                                         and its last stretch (every update), together the trail
+                                         and its last stretch (5 Hz), together the trail
     map/vehicles/k/broadcast             Points2D, the agent's ODOMETRY position
     map/centroid/position, map/centroid/trail/history|recent
     distance/centroid, distance/vehicle_k, distance/rho_t0      Scalars, m (at the cost samples)
@@ -54,6 +73,7 @@ rates (a tab per vehicle) and delays/ages, with the text log under the map.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import re
@@ -62,7 +82,7 @@ import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import rerun as rr
@@ -91,6 +111,21 @@ TRAIL_HISTORY_PERIOD_S = 5.0
 #: A cost sample dead-reckons each system's latest report with its velocity this far at most
 #: (a silent vehicle is then held where it was last going, not flown off to infinity).
 MAX_EXTRAPOLATION_S = 0.5
+#: A system whose newest report is this much (source time) behind the newest report of any
+#: system is taken as silent: the cost samples go on without waiting for it (dead-reckoning it).
+STALE_S = 3.0
+#: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
+MAX_TRACK_REPORTS = 600
+#: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
+#: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
+SOURCE_LEAD_S = 1.0
+SOURCE_LAG_S = 60.0
+#: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
+MAP_RATE_HZ = 5.0
+#: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
+SERIES_RATE_HZ = 10.0
+#: Scalar series are buffered and sent as columns (``rr.send_columns``) every this much mission time.
+SERIES_FLUSH_S = 1.0
 FILE_FLUSH_TICK_S = 1.0
 CLOSE_FLUSH_TIMEOUT_S = 5.0
 DEFAULT_VIEWER_PORT = 9876
@@ -146,11 +181,12 @@ def mission_blueprint(mission: Mission) -> rrb.Blueprint:
 
 class _Trail:
     """A growing path drawn as two line strips: ``history`` (every kept point, re-logged every
-    ``history_period_s``) and ``recent`` (from the last history point to now, every update).
-    Logging the whole path on every update would make the recording quadratic in its length."""
+    ``history_period_s``) and ``recent`` (from the last history point to now, at most
+    ``MAP_RATE_HZ``).  Logging the whole path on every update would make the recording
+    quadratic in its length."""
 
-    def __init__(self, rec: rr.RecordingStream, path: str, color: tuple[int, int, int]) -> None:
-        self.rec = rec
+    def __init__(self, owner: MissionRecording, path: str, color: tuple[int, int, int]) -> None:
+        self.owner = owner
         self.path = path
         self.color = color
         self.points: list[tuple[float, float]] = []
@@ -159,6 +195,7 @@ class _Trail:
         self.current: tuple[float, float] | None = None
 
     def add(self, time_s: float, position_m: complex) -> None:
+        """A new point at ``time_s`` (the recording's time is already set to it)."""
         xy = (float(position_m.real), float(position_m.imag))
         self.current = xy
         if not self.points or math.hypot(xy[0] - self.points[-1][0], xy[1] - self.points[-1][1]) >= TRAIL_MIN_SPACING_M:
@@ -166,15 +203,20 @@ class _Trail:
         if time_s >= self.next_history_s:
             self._log_history()
             self.next_history_s = time_s + TRAIL_HISTORY_PERIOD_S
+            self.owner._throttled(f"{self.path}/recent", time_s, self._log_recent(), force=True)
+        else:
+            self.owner._throttled(f"{self.path}/recent", time_s, self._log_recent())
+
+    def _log_recent(self) -> Callable[[], None]:
         recent = self.points[max(self.history_count - 1, 0):]
-        if recent[-1] != xy:
-            recent = recent + [xy]
-        self.rec.log(f"{self.path}/recent", rr.LineStrips2D([recent], colors=[self.color],
-                                                             radii=rr.Radius.ui_points(1.5)))
+        if recent[-1] != self.current:
+            recent = recent + [self.current]
+        return lambda: self.owner._log(f"{self.path}/recent", rr.LineStrips2D([recent], colors=[self.color],
+                                                                           radii=rr.Radius.ui_points(1.5)))
 
     def _log_history(self) -> None:
         self.history_count = len(self.points)
-        self.rec.log(f"{self.path}/history", rr.LineStrips2D([self.points], colors=[self.color],
+        self.owner._log(f"{self.path}/history", rr.LineStrips2D([self.points], colors=[self.color],
                                                               radii=rr.Radius.ui_points(1.5)))
 
     def finish(self) -> None:
@@ -184,13 +226,14 @@ class _Trail:
         if self.current is not None and self.points[-1] != self.current:
             self.points.append(self.current)
         self._log_history()
-        self.rec.log(f"{self.path}/recent", rr.Clear(recursive=False))
+        self.owner._log(f"{self.path}/recent", rr.Clear(recursive=False))
 
 
 @dataclass(frozen=True)
 class _Report:
-    """The latest truth of one system: position (m) and velocity (m/s), mission frame, as of
-    ``time_s`` (its reception, or the sample time a FOLLOW_TARGET carries)."""
+    """One truth report of a system: position (m) and velocity (m/s), mission frame, as of
+    ``time_s`` (the source's mission time of the state, or its reception when the source's
+    clock is unknown)."""
 
     position_m: complex
     velocity_m_s: complex
@@ -199,6 +242,79 @@ class _Report:
     def at(self, time_s: float) -> complex:
         """The position dead-reckoned to ``time_s`` (at most ``MAX_EXTRAPOLATION_S`` ahead)."""
         return self.position_m + self.velocity_m_s * min(max(time_s - self.time_s, 0.0), MAX_EXTRAPOLATION_S)
+
+
+class _Track:
+    """The recent truth reports of one system, sorted by stamp (out-of-order arrivals are
+    inserted in place; a second report with the same stamp replaces the first)."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.reports: list[_Report] = []
+        self.first_s = math.inf
+
+    @property
+    def latest(self) -> _Report:
+        return self.reports[-1]
+
+    def add(self, report: _Report) -> bool:
+        """Insert ``report``; True if it is the newest."""
+        self.first_s = min(self.first_s, report.time_s)
+        i = bisect.bisect_left(self.times, report.time_s)
+        if i < len(self.times) and self.times[i] == report.time_s:
+            self.reports[i] = report
+        else:
+            self.times.insert(i, report.time_s)
+            self.reports.insert(i, report)
+        return i == len(self.times) - 1
+
+    def position_at(self, time_s: float) -> complex:
+        """Linear interpolation between the last report at or before ``time_s`` and the first
+        after it; past the newest, its dead-reckoning; before the oldest, the oldest."""
+        i = bisect.bisect_right(self.times, time_s)
+        if i == 0:
+            return self.reports[0].position_m
+        a = self.reports[i - 1]
+        if i == len(self.reports) or a.time_s == time_s:
+            return a.at(time_s)
+        b = self.reports[i]
+        return a.position_m + (b.position_m - a.position_m) * ((time_s - a.time_s) / (b.time_s - a.time_s))
+
+    def drop_after(self, time_s: float) -> list[_Report]:
+        """Remove (and return) the reports stamped after ``time_s``."""
+        i = bisect.bisect_right(self.times, time_s)
+        dropped = self.reports[i:]
+        del self.times[i:]
+        del self.reports[i:]
+        return dropped
+
+    def prune(self, horizon_s: float) -> None:
+        """Drop the reports that no sample at or after ``horizon_s`` needs (all before the last
+        one at or before it), and keep at most ``MAX_TRACK_REPORTS``."""
+        i = bisect.bisect_right(self.times, horizon_s) - 1
+        i = max(i, len(self.times) - MAX_TRACK_REPORTS)
+        if i > 0:
+            del self.times[:i]
+            del self.reports[:i]
+
+
+class _Throttle:
+    """At most one row per entity per ``period_s`` of mission time (per grid bucket, so jittered
+    arrivals still give the full rate); rows older than the entity's last one are dropped."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.bucket: dict[str, int] = {}
+
+    def due(self, key: str, time_s: float) -> bool | None:
+        """True: log it now; False: the bucket has its row (keep this one pending); None: older
+        than the last row (drop it)."""
+        bucket = math.floor(time_s / self.period_s + 1e-9)
+        last = self.bucket.get(key)
+        if last is not None and bucket <= last:
+            return False if bucket == last else None
+        self.bucket[key] = bucket
+        return True
 
 
 @dataclass
@@ -223,7 +339,9 @@ class MissionRecording:
     ``mission``: home, team size N, ``cost.rho_t0_m`` and ``duration_s`` come from it.
     ``rrd_path``: the ``.rrd`` file (overwritten), or None with ``connect_url``/``spawn`` only,
     or when ``stream`` is given (a caller-made ``rr.RecordingStream`` with its own sinks).
-    ``epoch_unix_s``: UNIX time of mission time 0; needed only for the ODOMETRY age series.
+    ``epoch_unix_s``: UNIX time of mission time 0; needed to map the sources' SYSTEM_TIME onto
+    mission time (truth stamped at the source) and for the ODOMETRY age series; without it,
+    everything is stamped at reception.
     ``spawn``: also start a rerun viewer (if one is installed) and stream to it;
     ``connect_url``: also stream to a running viewer (``rerun+http://HOST:PORT/proxy``).
     """
@@ -240,20 +358,28 @@ class MissionRecording:
         self.rho_t0_m = float(mission.cost.rho_t0_m)
         self.sample_period_s = 1.0 / float(cost_rate_hz)
         self.epoch_unix_s = epoch_unix_s
+        self._epoch_us = epoch_unix_s * 1e6 if epoch_unix_s is not None else None
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self.warnings: list[str] = []
         self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
         self.rec.send_recording_name(mission.name)
         self._cost = RunningCost(np.asarray(self.rho_t0_m), self.vehicle_count)
         self._summary = CostSummary()
-        self._vehicle_report: dict[int, _Report] = {}
-        self._target_report: _Report | None = None
+        self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
+        self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
         self._target_from_gpi = False
         self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
         self._trails: dict[str, _Trail] = {}
+        self._map_throttle = _Throttle(1.0 / MAP_RATE_HZ)
+        self._series_throttle = _Throttle(1.0 / SERIES_RATE_HZ)
+        self._pending: dict[str, tuple[float, Callable[[], None]]] = {}  # throttled map rows not logged (yet)
+        self._pending_series: dict[str, tuple[float, float]] = {}
+        self._series: dict[str, list[tuple[float, float]]] = {}  # buffered scalar rows per entity
+        self._next_series_flush_s = -math.inf
         self._styled: set[str] = set()
         self._heartbeat_state: dict[tuple[int, int], tuple] = {}
         self._now_s: float | None = None
+        self._rr_time_s: float | None = None  # the time rerun was last given
         self.last_time_s: float | None = None
         self.messages = 0
         self.closed = False
@@ -303,22 +429,59 @@ class MissionRecording:
     def _style(self, path: str, color: tuple[int, ...], name: str, width: float = 1.5) -> None:
         if path not in self._styled:
             self._styled.add(path)
-            self.rec.log(path, rr.SeriesLines(colors=[color], names=[name], widths=[width]), static=True)
+            self._log(path, rr.SeriesLines(colors=[color], names=[name], widths=[width]), static=True)
 
-    def _scalar(self, path: str, value: float, color: tuple[int, ...], name: str) -> None:
+    def _scalar(self, path: str, value: float, color: tuple[int, ...], name: str, time_s: float | None = None,
+                throttle: bool = True) -> None:
+        """A row of a scalar series at ``time_s`` (default: the current time), at most
+        ``SERIES_RATE_HZ`` if ``throttle`` (the newest skipped row is logged at close)."""
+        t = self._now_s if time_s is None else time_s
+        if throttle:
+            due = self._series_throttle.due(path, t)
+            if not due:
+                if due is False:
+                    self._style(path, color, name)
+                    self._pending_series[path] = (t, float(value))
+                return
+            self._pending_series.pop(path, None)
         self._style(path, color, name)
-        self.rec.log(path, rr.Scalars(float(value)))
+        self._series.setdefault(path, []).append((t, float(value)))
+
+    def _flush_series(self) -> None:
+        """Send the buffered scalar rows, one column chunk per entity."""
+        for path, rows in self._series.items():
+            if rows:
+                rr.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=[r[0] for r in rows])],
+                                columns=rr.Scalars.columns(scalars=[r[1] for r in rows]), recording=self.rec)
+                rows.clear()
+
+    def _throttled(self, key: str, time_s: float, log: Callable[[], None], force: bool = False) -> None:
+        """Log a map row (``log()`` at ``time_s``) at most ``MAP_RATE_HZ``; the newest row
+        skipped is kept and logged at close, so the map ends where everything was last."""
+        due = self._map_throttle.due(key, time_s)
+        if due or (force and due is not None):
+            self._set_time(time_s)
+            log()
+            self._pending.pop(key, None)
+        elif due is False:
+            self._pending[key] = (time_s, log)
 
     def _trail(self, path: str, color: tuple[int, int, int]) -> _Trail:
         trail = self._trails.get(path)
         if trail is None:
-            trail = self._trails[path] = _Trail(self.rec, path, color)
+            trail = self._trails[path] = _Trail(self, path, color)
         return trail
 
     def _set_time(self, time_s: float) -> None:
-        if time_s != self._now_s:
-            self._now_s = time_s
-            self.rec.set_time(TIMELINE, duration=time_s)
+        """The time of the next rows (given to rerun only when a row is logged: most messages
+        log nothing, now that the map and the series are throttled)."""
+        self._now_s = time_s
+
+    def _log(self, path: str, entity: Any, static: bool = False) -> None:
+        if not static and self._now_s != self._rr_time_s:
+            self._rr_time_s = self._now_s
+            self.rec.set_time(TIMELINE, duration=self._now_s)
+        self.rec.log(path, entity, static=static)
 
     def who(self, sysid: int) -> str:
         """Entity name of a system: ``vehicle_k``, ``target`` or ``sysid_<s>``."""
@@ -334,7 +497,6 @@ class MissionRecording:
         """Record one decoded message received at ``mission_time_s`` (seconds)."""
         if self.closed or not math.isfinite(mission_time_s):
             return
-        self._sample_until(mission_time_s, inclusive=False)
         self.last_time_s = mission_time_s if self.last_time_s is None else max(self.last_time_s, mission_time_s)
         handler = getattr(self, f"_on_{msg.get_type().lower()}", None)
         if handler is None:
@@ -342,9 +504,49 @@ class MissionRecording:
         self.messages += 1
         self._set_time(mission_time_s)
         handler(msg, msg.get_srcSystem(), msg.get_srcComponent(), mission_time_s)
+        if mission_time_s >= self._next_series_flush_s:
+            self._flush_series()
+            self._next_series_flush_s = mission_time_s + SERIES_FLUSH_S
 
     def _is_vehicle(self, sysid: int) -> bool:
         return 1 <= sysid <= self.vehicle_count and sysid != self.target_sysid
+
+    def _source_time(self, sysid: int, compid: int, time_boot_ms: int, t: float) -> float:
+        """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid), through
+        that source's latest SYSTEM_TIME; its reception ``t`` if the source's clock is unknown
+        (or gives an implausible time)."""
+        offset = self._offsets.get((sysid, compid))
+        if offset is None:
+            return t
+        source_s = time_boot_ms / 1e3 + offset
+        return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
+
+    def _on_system_time(self, msg, sysid: int, compid: int, t: float) -> None:
+        if self._epoch_us is None or msg.time_unix_usec <= 0:
+            return  # no mission epoch, or a source without UNIX time
+        mission_s = (msg.time_unix_usec - self._epoch_us) / 1e6
+        if not t - SOURCE_LAG_S <= mission_s <= t + SOURCE_LEAD_S:
+            return  # not on the mission clock (e.g. a real autopilot's GPS time at another speed-up)
+        key = (sysid, compid)
+        known = key in self._offsets
+        self._offsets[key] = mission_s - msg.time_boot_ms / 1e3
+        if not known and sysid in self._tracks and (sysid == self.target_sysid or compid == AUTOPILOT_COMPID):
+            self._drop_receipt_stamps(sysid, mission_s)
+
+    def _drop_receipt_stamps(self, sysid: int, now_s: float) -> None:
+        """The source's clock just became known: its reports stamped (at reception) after the
+        time the source itself says it is now are dropped (they would hold the samples back)."""
+        track = self._tracks[sysid]
+        dropped = track.drop_after(now_s)
+        if not dropped:
+            return
+        if self._cost.samples == 0:  # no sample yet: when they start is decided again
+            self._next_sample = None
+            if not track.reports:
+                del self._tracks[sysid]
+            self._check_all_seen()
+        elif not track.reports:  # the samples have started: keep the newest, as of now
+            track.add(_Report(dropped[-1].position_m, dropped[-1].velocity_m_s, now_s))
 
     def _global_position(self, lat_e7: int, lon_e7: int) -> complex | None:
         if not (-90e7 <= lat_e7 <= 90e7 and -180e7 <= lon_e7 <= 180e7):
@@ -355,38 +557,67 @@ class MissionRecording:
         return complex(frames.global_to_local(lat_e7 / 1e7, lon_e7 / 1e7, home.lat_deg, home.lon_deg))
 
     def _on_global_position_int(self, msg, sysid: int, compid: int, t: float) -> None:
+        if sysid == self.target_sysid:
+            pass
+        elif not (self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID):
+            return
         position = self._global_position(msg.lat, msg.lon)
         if position is None:
             return
-        xy = [[position.real, position.imag]]
         velocity = complex(frames.ned_to_mission([msg.vx / 100.0, msg.vy / 100.0]))  # cm/s NED -> m/s mission
-        if sysid == self.target_sysid:
+        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t))
+        if sysid == self.target_sysid and not self._target_from_gpi:
             self._target_from_gpi = True
-            self._update_target(_Report(position, velocity, t), t)
-        elif self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID:
-            color = vehicle_color(sysid)
-            base = f"map/vehicles/{sysid}"
-            self.rec.log(f"{base}/position", rr.Points2D(xy, colors=[color], radii=rr.Radius.ui_points(5.0),
-                                                         labels=[f"UAV {sysid}"]))
-            self.rec.log(f"{base}/velocity", rr.Arrows2D(origins=xy, vectors=[[velocity.real, velocity.imag]],
-                                                         colors=[color], radii=rr.Radius.ui_points(1.0)))
-            self._trail(f"{base}/trail", color).add(t, position)
-            self._vehicle_report[sysid] = _Report(position, velocity, t)
-            self._check_all_seen(t)
+            self._tracks.pop(sysid, None)  # from now on the target's own truth, not FOLLOW_TARGET samples
+        self._update_truth(sysid, report)
 
-    def _update_target(self, report: _Report, t: float) -> None:
-        self._target_report = report
-        position = report.position_m
+    def _update_truth(self, sysid: int, report: _Report) -> None:
+        """A truth report of vehicle ``sysid`` or the target: into its track, onto the map (at
+        the report's time, if it is the newest), then the cost samples it completes."""
+        track = self._tracks.get(sysid)
+        if track is None:
+            track = self._tracks[sysid] = _Track()
+        if track.add(report):
+            if sysid == self.target_sysid:
+                self._map_target(report)
+            else:
+                self._map_vehicle(sysid, report)
+        if self._next_sample is None:
+            track.prune(track.latest.time_s - STALE_S - 1.0)
+            self._check_all_seen()
+        if self._next_sample is not None:
+            self._sample_ready(final=False)
+
+    def _map_vehicle(self, sysid: int, report: _Report) -> None:
+        t, position, velocity = report.time_s, report.position_m, report.velocity_m_s
+        color = vehicle_color(sysid)
+        base = f"map/vehicles/{sysid}"
         xy = [[position.real, position.imag]]
-        self.rec.log("map/target/position", rr.Points2D(xy, colors=[TARGET_COLOR], radii=rr.Radius.ui_points(6.0),
-                                                         labels=["target"]))
+        self._set_time(t)
+        self._throttled(f"{base}/position", t, lambda: self._log(
+            f"{base}/position", rr.Points2D(xy, colors=[color], radii=rr.Radius.ui_points(5.0), labels=[f"UAV {sysid}"])))
+        self._throttled(f"{base}/velocity", t, lambda: self._log(
+            f"{base}/velocity", rr.Arrows2D(origins=xy, vectors=[[velocity.real, velocity.imag]], colors=[color],
+                                            radii=rr.Radius.ui_points(1.0))))
+        self._trail(f"{base}/trail", color).add(t, position)
+
+    def _map_target(self, report: _Report) -> None:
+        t, position = report.time_s, report.position_m
+        xy = [[position.real, position.imag]]
+        self._set_time(t)
+        self._throttled("map/target/position", t, lambda: self._log(
+            "map/target/position", rr.Points2D(xy, colors=[TARGET_COLOR], radii=rr.Radius.ui_points(6.0),
+                                               labels=["target"])))
         self._trail("map/target/path", TARGET_COLOR).add(t, position)
-        angle = np.linspace(0.0, 2.0 * np.pi, CIRCLE_POINTS + 1)
-        circle = np.stack([position.real + self.rho_t0_m * np.cos(angle),
-                           position.imag + self.rho_t0_m * np.sin(angle)], axis=-1)
-        self.rec.log("map/target/rho_t0", rr.LineStrips2D([circle], colors=[TARGET_COLOR + (110,)],
-                                                          radii=rr.Radius.ui_points(1.0)))
-        self._check_all_seen(t)
+
+        def circle() -> None:
+            angle = np.linspace(0.0, 2.0 * np.pi, CIRCLE_POINTS + 1)
+            points = np.stack([position.real + self.rho_t0_m * np.cos(angle),
+                               position.imag + self.rho_t0_m * np.sin(angle)], axis=-1)
+            self._log("map/target/rho_t0", rr.LineStrips2D([points], colors=[TARGET_COLOR + (110,)],
+                                                              radii=rr.Radius.ui_points(1.0)))
+
+        self._throttled("map/target/rho_t0", t, circle)
 
     def _on_follow_target(self, msg, sysid: int, compid: int, t: float) -> None:
         if sysid != self.target_sysid:
@@ -395,23 +626,24 @@ class MissionRecording:
         sample = decode_follow_target(msg, home.lat_deg, home.lon_deg)
         if sample is None:
             return
+        stamp_s = min(sample.stamp_s, t)
         xy = [[sample.position_m.real, sample.position_m.imag]]
-        self.rec.log("map/target/sensed", rr.Points2D(xy, colors=[_dim(TARGET_COLOR, 0.8)],
-                                                      radii=rr.Radius.ui_points(3.0)))
+        self._throttled("map/target/sensed", stamp_s, lambda: self._log(
+            "map/target/sensed", rr.Points2D(xy, colors=[_dim(TARGET_COLOR, 0.8)], radii=rr.Radius.ui_points(3.0))))
         if not self._target_from_gpi:
-            self._update_target(_Report(sample.position_m, sample.velocity_m_s, min(sample.stamp_s, t)), t)
+            self._update_truth(sysid, _Report(sample.position_m, sample.velocity_m_s, stamp_s))
 
     def _on_attitude(self, msg, sysid: int, compid: int, t: float) -> None:
         if self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID and math.isfinite(msg.yawspeed):
             self._scalar(f"turn_rate/vehicle_{sysid}/actual", float(frames.yaw_rate_to_turn_rate(msg.yawspeed)),
-                         vehicle_color(sysid), "actual")
+                         vehicle_color(sysid), "actual", self._source_time(sysid, compid, msg.time_boot_ms, t))
 
     def _on_position_target_local_ned(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid) or msg.type_mask & mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE:
             return
         if math.isfinite(msg.yaw_rate):
             self._scalar(f"turn_rate/vehicle_{sysid}/setpoint", float(frames.yaw_rate_to_turn_rate(msg.yaw_rate)),
-                         (240, 240, 240), "autopilot setpoint")
+                         (240, 240, 240), "autopilot setpoint", self._source_time(sysid, compid, msg.time_boot_ms, t))
 
     def _on_named_value_float(self, msg, sysid: int, compid: int, t: float) -> None:
         name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
@@ -439,9 +671,9 @@ class MissionRecording:
         if state is None:
             return
         color = vehicle_color(sysid)
-        self.rec.log(f"map/vehicles/{sysid}/broadcast",
-                     rr.Points2D([[state.position_m.real, state.position_m.imag]], colors=[_dim(color)],
-                                 radii=rr.Radius.ui_points(3.0)))
+        xy = [[state.position_m.real, state.position_m.imag]]
+        self._throttled(f"map/vehicles/{sysid}/broadcast", t, lambda: self._log(
+            f"map/vehicles/{sysid}/broadcast", rr.Points2D(xy, colors=[_dim(color)], radii=rr.Radius.ui_points(3.0))))
         if self.epoch_unix_s is not None:
             self._scalar(f"comms/odometry_age/vehicle_{sysid}", t - state.stamp_s, _dim(color),
                          f"ODOMETRY age UAV {sysid}")
@@ -449,7 +681,7 @@ class MissionRecording:
     def _on_statustext(self, msg, sysid: int, compid: int, t: float) -> None:
         text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
         text = text.split("\x00", 1)[0]
-        self.rec.log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {text}", level=_level(msg.severity)))
+        self._log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {text}", level=_level(msg.severity)))
 
     def _on_heartbeat(self, msg, sysid: int, compid: int, t: float) -> None:
         armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -467,47 +699,65 @@ class MissionRecording:
         what = "first heartbeat" if previous is None else "heartbeat"
         detail = f"{'armed' if armed else 'disarmed'}, {mode}" if msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID else \
             f"type {msg.type}"
-        self.rec.log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {what}: {detail}",
+        self._log(f"log/{self.who(sysid)}", rr.TextLog(f"[{sysid}.{compid}] {what}: {detail}",
                                                           level=rr.TextLogLevel.INFO))
 
     # ------------------------------------------------------------------ the cost
 
-    def _check_all_seen(self, t: float) -> None:
-        if self._next_sample is not None or self._target_report is None:
+    def _check_all_seen(self) -> None:
+        if self._next_sample is not None or self.target_sysid not in self._tracks:
             return
-        if len(self._vehicle_report) == self.vehicle_count:
-            self._next_sample = max(0, math.ceil(t / self.sample_period_s - 1e-9))
+        if all(k in self._tracks for k in range(1, self.vehicle_count + 1)):
+            start_s = max(track.first_s for track in self._cost_tracks())
+            self._next_sample = max(0, math.ceil(start_s / self.sample_period_s - 1e-9))
 
-    def _sample_until(self, time_s: float, inclusive: bool) -> None:
-        """Take every cost sample on the grid before ``time_s`` (or at it, if ``inclusive``)."""
-        if self._next_sample is None:
-            return
+    def _cost_tracks(self) -> list[_Track]:
+        """The tracks of vehicles 1..N, then the target's."""
+        return [self._tracks[k] for k in range(1, self.vehicle_count + 1)] + [self._tracks[self.target_sysid]]
+
+    def _sample_ready(self, final: bool) -> None:
+        """Take the cost samples on the grid whose truth is known: every system has a report at
+        or after the grid time (or is silent, ``STALE_S``); at close (``final``) all the rest up
+        to the last message, dead-reckoning from the newest reports."""
+        tracks = self._cost_tracks()
+        latest = [track.latest.time_s for track in tracks]
+        oldest, newest = min(latest), max(latest)
         end_s = self.mission.duration_s + 1e-9
+        if final:
+            end_s = min(end_s, max(newest, self.last_time_s if self.last_time_s is not None else newest) + 1e-9)
+        taken = False
         while True:
             grid_s = self._next_sample * self.sample_period_s
-            if grid_s > end_s or grid_s > time_s or (grid_s == time_s and not inclusive):
-                return
-            self._take_sample(grid_s)
+            if grid_s > end_s or not (final or oldest >= grid_s or newest >= grid_s + STALE_S):
+                break
+            self._take_sample(grid_s, tracks)
             self._next_sample += 1
+            taken = True
+        if taken:
+            horizon_s = self._next_sample * self.sample_period_s
+            for track in tracks:
+                track.prune(horizon_s)
 
-    def _take_sample(self, time_s: float) -> None:
-        positions = np.array([self._vehicle_report[k].at(time_s) for k in range(1, self.vehicle_count + 1)])
-        target = self._target_report.at(time_s)
+    def _take_sample(self, time_s: float, tracks: list[_Track]) -> None:
+        positions = np.array([track.position_at(time_s) for track in tracks[:-1]])
+        target = tracks[-1].position_at(time_s)
         centroid = complex(positions.mean())
         centroid_distance = abs(centroid - target)
         vehicle_distance = np.abs(positions - target)
         self._cost.add(np.asarray(centroid_distance), vehicle_distance)
         terms = self._cost.terms()
         self._set_time(time_s)
-        self._scalar("distance/centroid", centroid_distance, CENTROID_COLOR, "centroid")
+        self._scalar("distance/centroid", centroid_distance, CENTROID_COLOR, "centroid", throttle=False)
         for k in range(1, self.vehicle_count + 1):
-            self._scalar(f"distance/vehicle_{k}", vehicle_distance[k - 1], vehicle_color(k), f"UAV {k}")
-        self._scalar("distance/rho_t0", self.rho_t0_m, TARGET_COLOR, "rho_t0")
-        self._scalar("cost/J", float(terms.J), (250, 250, 250), "J")
-        self._scalar("cost/J_centroid", float(terms.J_centroid), (140, 140, 140), "J centroid")
-        self._scalar("cost/J_vehicles", float(terms.J_vehicles), (255, 127, 14), "J vehicles")
-        self.rec.log("map/centroid/position", rr.Points2D([[centroid.real, centroid.imag]], colors=[CENTROID_COLOR],
-                                                          radii=rr.Radius.ui_points(4.0), labels=["centroid"]))
+            self._scalar(f"distance/vehicle_{k}", vehicle_distance[k - 1], vehicle_color(k), f"UAV {k}", throttle=False)
+        self._scalar("distance/rho_t0", self.rho_t0_m, TARGET_COLOR, "rho_t0", throttle=False)
+        self._scalar("cost/J", float(terms.J), (250, 250, 250), "J", throttle=False)
+        self._scalar("cost/J_centroid", float(terms.J_centroid), (140, 140, 140), "J centroid", throttle=False)
+        self._scalar("cost/J_vehicles", float(terms.J_vehicles), (255, 127, 14), "J vehicles", throttle=False)
+        xy = [[centroid.real, centroid.imag]]
+        self._throttled("map/centroid/position", time_s, lambda: self._log(
+            "map/centroid/position", rr.Points2D(xy, colors=[CENTROID_COLOR], radii=rr.Radius.ui_points(4.0),
+                                                 labels=["centroid"])))
         self._trail("map/centroid/trail", CENTROID_COLOR).add(time_s, centroid)
         summary = self._summary
         summary.J, summary.J_centroid, summary.J_vehicles = float(terms.J), float(terms.J_centroid), float(terms.J_vehicles)
@@ -528,6 +778,7 @@ class MissionRecording:
     def flush(self) -> None:
         """Push what is batched towards the sinks (non-blocking)."""
         if not self.closed:
+            self._flush_series()
             self.rec.flush(timeout_sec=0.0)
 
     def close(self) -> CostSummary:
@@ -536,8 +787,16 @@ class MissionRecording:
         if self.closed:
             return self.summary()
         try:
-            if self.last_time_s is not None:
-                self._sample_until(self.last_time_s, inclusive=True)
+            if self._next_sample is not None:
+                self._sample_ready(final=True)
+            for key, (time_s, log) in self._pending.items():  # the newest rows the throttle held back
+                self._set_time(time_s)
+                log()
+            self._pending.clear()
+            for path, (time_s, value) in self._pending_series.items():
+                self._series.setdefault(path, []).append((time_s, value))
+            self._pending_series.clear()
+            self._flush_series()
             self._set_time(self.last_time_s if self.last_time_s is not None else 0.0)
             for trail in self._trails.values():
                 trail.finish()
@@ -547,7 +806,7 @@ class MissionRecording:
                         f"over {s.samples} samples, t = {s.first_sample_s:g} .. {s.last_sample_s:g} s")
             else:
                 text = "no cost: not every vehicle and the target were seen"
-            self.rec.log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.samples
+            self._log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.samples
                                                      else rr.TextLogLevel.WARN))
         finally:
             self.closed = True

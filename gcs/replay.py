@@ -7,12 +7,17 @@ logger`` is stamped on the mission clock (``epoch + mission time``), so with the
 the replay reproduces the live recording and its cost exactly.
 
 The epoch: ``--epoch UNIX_S`` if given (the live run's ``epoch_unix_s``, which ``cost.json``
-records).  Otherwise it is inferred from the target's ``FOLLOW_TARGET`` messages, whose
+records).  Otherwise it is inferred from the target emulator, whose boot time is mission time:
+its ``SYSTEM_TIME`` gives epoch = time_unix_usec - time_boot_ms directly (to the millisecond it
+truncates to; the minimum over its first few is taken), however late the logger received it.
+A tlog without the target's SYSTEM_TIME falls back on its ``FOLLOW_TARGET`` messages, whose
 ``timestamp`` is the mission time of the sample in milliseconds: epoch = min over them of
-(record time - sample time).  The minimum is the sample that reached the logger soonest, so
-the estimate is late by that one delivery latency only (well under a millisecond of wall time
-on one machine, times the speed-up).  A tlog without FOLLOW_TARGET from the target needs
-``--epoch``.
+(record time - sample time), late by the soonest delivery latency (well under a millisecond of
+wall time on one machine, times the speed-up, when the logger keeps up).  A tlog with neither
+needs ``--epoch``.
+
+The epoch also maps every source's ``SYSTEM_TIME`` onto mission time, so the recording stamps
+truth with the time the source measured it (``gcs.recording``), not when the logger got it.
 """
 
 from __future__ import annotations
@@ -34,22 +39,44 @@ class ReplayError(ValueError):
     """A tlog that cannot be replayed; the message is one line naming the file."""
 
 
-def infer_epoch(tlog_path: str | Path, target_sysid: int = TARGET_SYSID) -> float:
-    """The mission epoch (UNIX s) of a tlog stamped on the mission clock, from the target's
-    FOLLOW_TARGET samples (see the module docstring).  Raises :class:`ReplayError` if none."""
-    best: float | None = None
+#: infer_epoch stops after this many SYSTEM_TIME messages from the target (each is exact to 1 ms).
+EPOCH_SYSTEM_TIMES = 10
+
+
+def infer_epoch_with_source(tlog_path: str | Path, target_sysid: int = TARGET_SYSID) -> tuple[float, str]:
+    """The mission epoch (UNIX s) of a tlog stamped on the mission clock and where it came from
+    (``"SYSTEM_TIME"`` or ``"FOLLOW_TARGET"``; see the module docstring).  Raises
+    :class:`ReplayError` if neither is there."""
+    from_system_time: list[float] = []
+    from_follow: float | None = None
     stats = TlogReadStats()
     for record in read_tlog(tlog_path, stats):
         message = record.message
-        if message.get_type() == "FOLLOW_TARGET" and message.get_srcSystem() == target_sysid:
+        if message.get_srcSystem() != target_sysid:
+            continue
+        kind = message.get_type()
+        if kind == "SYSTEM_TIME" and message.time_unix_usec > 0:
+            from_system_time.append(message.time_unix_usec / 1e6 - message.time_boot_ms / 1000.0)
+            if len(from_system_time) >= EPOCH_SYSTEM_TIMES:
+                break
+        elif kind == "FOLLOW_TARGET":
             estimate = record.timestamp_us / 1e6 - message.timestamp / 1000.0
-            best = estimate if best is None else min(best, estimate)
+            from_follow = estimate if from_follow is None else min(from_follow, estimate)
     if stats.records == 0:
         raise ReplayError(f"{tlog_path}: no MAVLink records (not a tlog?)")
-    if best is None:
-        raise ReplayError(f"{tlog_path}: no FOLLOW_TARGET from sysid {target_sysid} to infer the epoch from; "
-                          "give --epoch UNIX_S")
-    return best
+    if from_system_time:
+        return min(from_system_time), "SYSTEM_TIME"
+    if from_follow is None:
+        raise ReplayError(f"{tlog_path}: no SYSTEM_TIME or FOLLOW_TARGET from sysid {target_sysid} to infer the "
+                          "epoch from; give --epoch UNIX_S")
+    return from_follow, "FOLLOW_TARGET"
+
+
+def infer_epoch(tlog_path: str | Path, target_sysid: int = TARGET_SYSID) -> float:
+    """The mission epoch (UNIX s) of a tlog stamped on the mission clock, from the target's
+    SYSTEM_TIME or else its FOLLOW_TARGET samples (see the module docstring).  Raises
+    :class:`ReplayError` if none."""
+    return infer_epoch_with_source(tlog_path, target_sysid)[0]
 
 
 def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epoch_unix_s: float | None = None,
@@ -59,8 +86,7 @@ def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epo
     tlog_path = Path(tlog_path)
     epoch_source = "--epoch"
     if epoch_unix_s is None:
-        epoch_unix_s = infer_epoch(tlog_path, target_sysid)
-        epoch_source = "FOLLOW_TARGET"
+        epoch_unix_s, epoch_source = infer_epoch_with_source(tlog_path, target_sysid)
     read_stats = TlogReadStats()
     try:
         recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
@@ -103,7 +129,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the recording to write (default: the tlog's name with .rrd)")
     parser.add_argument("--mission", required=True, metavar="FILE", help="the mission file the tlog was flown with")
     parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
-                        help="UNIX time of mission time 0 (default: inferred from the target's FOLLOW_TARGET)")
+                        help="UNIX time of mission time 0 (default: inferred from the target's SYSTEM_TIME or "
+                             "FOLLOW_TARGET)")
     parser.add_argument("--target-sysid", type=int, default=TARGET_SYSID,
                         help="the target emulator's system id (default: %(default)s)")
     parser.add_argument("--cost-rate-hz", type=float, default=DEFAULT_COST_RATE_HZ,

@@ -152,7 +152,8 @@ def test_logger_records_a_sitl_vehicle_and_the_target(processes, mission_file, t
     inferred = replay(str(out / "mission.tlog"), "--mission", str(mission_file), "--json")
     assert inferred.returncode == 0, inferred.stderr
     guessed = json.loads(inferred.stdout)
-    assert guessed["epoch_source"] == "FOLLOW_TARGET" and abs(guessed["epoch_unix_s"] - epoch) < 0.05
+    # the target's SYSTEM_TIME gives the epoch to its millisecond truncation (of mission time)
+    assert guessed["epoch_source"] == "SYSTEM_TIME" and abs(guessed["epoch_unix_s"] - epoch) < 0.0011
     assert guessed["J"] == pytest.approx(stats["J"], rel=0.02)
     assert (out / "mission.rrd").exists() and guessed["rrd"] == str(out / "mission.rrd")
 
@@ -210,8 +211,13 @@ def test_garbage_datagrams_are_counted_and_the_logger_keeps_logging(processes, m
     assert stats["frames"] == len(valid) and stats["bad_frames"] >= len(garbage)
     assert stats["by_type"] == {"NAMED_VALUE_FLOAT": len(garbage), "HEARTBEAT": 1}
     assert [r.frame for r in read_tlog(out / "mission.tlog")] == valid  # exactly the valid frames, unchanged
+    # the burst arrived within milliseconds: the series is throttled to 10 Hz of mission time (each
+    # datagram has its own arrival stamp), its first row the first value and its last the newest
     commanded = read_recording(out / "mission.rrd")["/turn_rate/vehicle_1/commanded"].scalars()
-    np.testing.assert_allclose(commanded, [0.1 * i for i in range(len(garbage))], atol=1e-6)
+    sent = [0.1 * i for i in range(len(garbage))]
+    assert 2 <= len(commanded) <= len(sent)
+    assert commanded[0] == pytest.approx(sent[0], abs=1e-6) and commanded[-1] == pytest.approx(sent[-1], abs=1e-6)
+    assert all(any(abs(c - v) < 1e-6 for v in sent) for c in commanded) and list(commanded) == sorted(commanded)
 
 
 def test_bad_inputs_print_one_line_and_exit_2(mission_file, tmp_path):
@@ -250,3 +256,45 @@ def test_commands_hang_off_a_subparsers_object():
     replayed = parser.parse_args(["replay", "mission.tlog", "-o", "mission.rrd", "--mission", "m.yaml"])
     assert (replayed.tlog, replayed.output, replayed.epoch) == ("mission.tlog", "mission.rrd", None)
     assert replayed.error_prog == "swarmtrack replay"
+
+
+def test_each_datagram_gets_its_own_arrival_stamp_though_read_in_one_batch():
+    from gcs.logger_process import StampedReader
+    from vehicle_agent.clock import MissionClock
+    from vehicle_agent.links import open_link
+
+    port = free_udp_port()
+    link = open_link(f"udpin:127.0.0.1:{port}")
+    clock = MissionClock(time.time(), SPEEDUP)
+    for kernel_stamps in (True, False):
+        reader = StampedReader(link, clock, kernel_stamps=kernel_stamps)
+        encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        sent = []
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                # Linux turns receive stamping on lazily: the first datagram after may be stamped
+                # when it is read; one to warm up, dropped
+                sock.sendto(b"warm-up", ("127.0.0.1", port))
+                time.sleep(0.05)
+                reader.read()
+                warm = reader.stamped
+                for i in range(3):
+                    sent.append(clock.now_s())
+                    sock.sendto(bytes(mavlink2.MAVLink_named_value_float_message(i, b"x", i).pack(encoder)),
+                                ("127.0.0.1", port))
+                    time.sleep(0.05)
+            time.sleep(0.1)  # a busy logger: all three wait in the socket when it reads
+            read_at = clock.now_s()
+            batch = reader.read()
+        finally:
+            reader.close()
+        assert [m[0].time_boot_ms for _, m in batch] == [0, 1, 2]
+        arrivals = [a for a, _ in batch]
+        if reader.kernel_stamps:  # Linux: the kernel's stamps, 50 ms (x speed-up) apart, not the read time
+            assert reader.stamped - warm == 3
+            np.testing.assert_allclose(np.diff(arrivals), 0.05 * SPEEDUP, atol=0.02 * SPEEDUP)
+            assert all(0.0 <= a - s < 0.01 * SPEEDUP for a, s in zip(arrivals, sent))
+        else:  # read one after the other: in order, each its own stamp, all after the sends
+            assert arrivals == sorted(arrivals) and arrivals[0] >= read_at
+    assert link.stats.datagrams_in == 8 and link.stats.bad_frames == 2  # (the warm-ups are no MAVLink)
+    link.close()

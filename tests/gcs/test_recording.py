@@ -62,25 +62,40 @@ def fly(recording: MissionRecording, feed: Feed):
 
 
 def expected_samples(events, vehicle_count: int, target_sysid: int, period_s: float, duration_s: float):
-    """The grid samples over ``events``, each system's latest report dead-reckoned to the sample
-    time with its velocity, for at most 0.5 s (independent of the recording's code)."""
+    """The grid samples over ``events`` (independent of the recording's code): each system's
+    position at the sample time, interpolated linearly between its last report at or before it
+    and its first report after it (past its last report: dead-reckoned with that report's
+    velocity, for at most 0.5 s), from the time every system has reported."""
     events = sorted(events)
     last_arrival = events[-1][0]
+    by_system: dict[int, list] = {}
+    for arrival, sysid, position, velocity in events:
+        by_system.setdefault(sysid, []).append((arrival, position, velocity))
+    systems = list(range(1, vehicle_count + 1)) + [target_sysid]
+    start = max(by_system[s][0][0] for s in systems)
+
+    def at(sysid: int, g: float) -> complex:
+        reports = by_system[sysid]
+        before = [r for r in reports if r[0] <= g]
+        after = [r for r in reports if r[0] > g]
+        a = before[-1]
+        if not after or a[0] == g:
+            return a[1] + a[2] * min(g - a[0], 0.5)
+        b = after[0]
+        return a[1] + (b[1] - a[1]) * (g - a[0]) / (b[0] - a[0])
+
     times, centroid, vehicles = [], [], []
     k = 0
     while k * period_s <= min(duration_s, last_arrival) + 1e-9:
         g = k * period_s
         k += 1
-        latest = {}
-        for arrival, sysid, position, velocity in events:
-            if arrival <= g:
-                latest[sysid] = position + velocity * min(g - arrival, 0.5)
-        if target_sysid not in latest or any(v not in latest for v in range(1, vehicle_count + 1)):
+        if g < start - 1e-9:
             continue
-        positions = np.array([latest[v] for v in range(1, vehicle_count + 1)])
+        positions = np.array([at(v, g) for v in range(1, vehicle_count + 1)])
+        target = at(target_sysid, g)
         times.append(g)
-        centroid.append(abs(positions.mean() - latest[target_sysid]))
-        vehicles.append(np.abs(positions - latest[target_sysid]))
+        centroid.append(abs(positions.mean() - target))
+        vehicles.append(np.abs(positions - target))
     return np.array(times), np.array(centroid), np.array(vehicles)
 
 
@@ -144,7 +159,9 @@ def test_map_positions_trails_centroid_and_the_rho_t0_circle(flown):
     assert data["/map"].static["Transform3D:scale"] == [pytest.approx([1.0, -1.0, 1.0])]  # north up on screen
     v1 = [e for e in feed.events if e[1] == 1]  # (arrival, sysid, position, velocity)
     positions = data["/map/vehicles/1/position"].columns["Points2D:positions"]
-    assert len(positions) == len(v1)
+    # throttled to 5 Hz of mission time (one row per 0.2 s bucket), plus the newest report at close
+    buckets = {math.floor(e[0] / 0.2 + 1e-9) for e in v1}
+    assert len(buckets) <= len(positions) <= len(buckets) + 1 < len(v1)
     assert positions[-1][0] == pytest.approx([v1[-1][2].real, v1[-1][2].imag], abs=1e-5)
     assert data["/map/vehicles/1/position"].times_s[0] == pytest.approx(-0.3 + 0.013)
     assert data["/map/vehicles/1/position"].last("Points2D:labels") == ["UAV 1"]
@@ -157,8 +174,11 @@ def test_map_positions_trails_centroid_and_the_rho_t0_circle(flown):
     circle = np.array(data["/map/target/rho_t0"].last("LineStrips2D:strips")[0])
     target = [e for e in feed.events if e[1] == 200][-1][2]
     np.testing.assert_allclose(np.hypot(circle[:, 0] - target.real, circle[:, 1] - target.imag), 3.0, atol=1e-5)
-    centroid = data["/map/centroid/position"].columns["Points2D:positions"]
-    assert len(centroid) == summary.samples
+    centroid = data["/map/centroid/position"]
+    # a cost sample every 0.1 s, the centroid on the map every 0.2 s (and the last sample's at close)
+    sample_buckets = {math.floor(t / 0.2 + 1e-9) for t in data["/cost/J"].times_s}
+    assert len(sample_buckets) <= len(centroid.times_s) <= len(sample_buckets) + 1 < summary.samples
+    assert centroid.times_s[-1] == pytest.approx(summary.last_sample_s)
 
 
 def test_turn_rates_delays_ages_odometry_and_text(tmp_path):
