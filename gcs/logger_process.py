@@ -44,7 +44,7 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, run_command
+from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import ConnectionStringError, FrameDecoder, UdpLink, open_link, parse_connection
@@ -265,16 +265,6 @@ def _connection(text: str) -> str:
     if endpoint.kind != "udpin":
         raise argparse.ArgumentTypeError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
     return text
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def _sysid(text: str) -> int:

@@ -38,13 +38,6 @@ cost: {rho_t0_m: 2.0}
 
 
 @pytest.fixture
-def processes():
-    children = ChildProcesses()
-    yield children
-    children.stop_all()
-
-
-@pytest.fixture
 def mission_file(tmp_path) -> Path:
     path = tmp_path / "mission.yaml"
     path.write_text(MISSION_YAML)

@@ -14,7 +14,7 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-from tests.processes import ChildProcesses  # noqa: E402
+
 
 mavutil.set_dialect("common")
 mavlink = mavutil.mavlink
@@ -99,13 +99,6 @@ def unwrap_rate(times_s, yaws_rad) -> float:
     t = np.asarray(times_s)
     y = np.unwrap(np.asarray(yaws_rad))
     return float(np.polyfit(t, y, 1)[0]) if len(t) > 2 else math.nan
-
-
-@pytest.fixture
-def processes():
-    children = ChildProcesses()
-    yield children
-    children.stop_all()
 
 
 @pytest.fixture
