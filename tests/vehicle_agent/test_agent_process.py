@@ -31,7 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl.target import TargetTrajectory
 from sitl.target_emulator import follow_target_message
 from tests.processes import ChildProcesses
-from tests.sitl.conftest import Client, mavlink, processes  # noqa: F401 (the processes fixture)
+from tests.sitl.conftest import Client, mavlink
 from vehicle_agent import frames
 from vehicle_agent.laws import turn_rate_command
 from vehicle_agent.links import MavlinkEncoder
