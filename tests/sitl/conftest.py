@@ -64,9 +64,11 @@ class Client:
         self.pending = [m for m in self.pending if not self._matches(m, types, None)]
         return out
 
-    def drain(self) -> None:
-        """Forget everything unread (start a measurement afresh)."""
-        self._read(0.0)
+    def drain(self, max_messages: int = 200_000) -> None:
+        """Forget everything unread, queued in the socket too (start a measurement afresh)."""
+        for _ in range(max_messages):
+            if self.conn.recv_match(blocking=False) is None:
+                break
         self.pending.clear()
 
     def command(self, command: int, *params: float, sysid: int = 1, use_int: bool = False, timeout_s: float = 3.0):

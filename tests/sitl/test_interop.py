@@ -126,6 +126,7 @@ def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes
         names = {line.split()[0] for line in saved.read_text().splitlines() if line.strip()}
         assert {"SIM_SPEED", "SIM_TAU", "SIM_TURN_MAX", "COM_OF_LOSS_T", "NAV_LOITER_RAD"} <= names
 
+        client.drain()  # a minute of telemetry queued up while MAVProxy worked
         client.conn.mav.param_request_read_send(1, 1, b"SIM_SPEED", -1)
         assert client.recv("PARAM_VALUE", condition=lambda m: m.param_id == "SIM_SPEED").param_value == 2.5
         client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
