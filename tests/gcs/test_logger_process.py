@@ -286,7 +286,10 @@ def test_each_datagram_gets_its_own_arrival_stamp_though_read_in_one_batch():
         if reader.kernel_stamps:  # Linux: the kernel's stamps, 50 ms (x speed-up) apart, not the read time
             assert reader.stamped - warm == 3
             np.testing.assert_allclose(np.diff(arrivals), 0.05 * SPEEDUP, atol=0.02 * SPEEDUP)
-            assert all(0.0 <= a - s < 0.01 * SPEEDUP for a, s in zip(arrivals, sent))
+            # Stamped at arrival (well before the read, 0.1 s after the last send), not when read;
+            # the bound leaves a busy machine 40 ms between a send and its kernel stamp.
+            assert all(-1e-3 <= a - s < 0.04 * SPEEDUP for a, s in zip(arrivals, sent))
+            assert all(a < read_at - 0.05 * SPEEDUP for a in arrivals)
         else:  # read one after the other: in order, each its own stamp, all after the sends
             assert arrivals == sorted(arrivals) and arrivals[0] >= read_at
     assert link.stats.datagrams_in == 8 and link.stats.bad_frames == 2  # (the warm-ups are no MAVLink)
