@@ -109,7 +109,7 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
         for link in links:
             link.close()
     counters = {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
-                "links": {str(link.endpoint): {k: v for k, v in vars(link.stats).items() if k != "by_type_in"}
+                "links": {str(link.endpoint): link.stats.totals()
                           for link in links}}
     log.info("sitl target stopped: %s", json.dumps(counters))
     return counters

@@ -87,7 +87,7 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
         "sysid": config.sysid,
         "mission_time_s": round(clock.now_s(), 3),
         "autopilot": dict(autopilot.counters),
-        "links": {str(c.link.endpoint): {k: v for k, v in vars(c.link.stats).items() if k != "by_type_in"}
+        "links": {str(c.link.endpoint): c.link.stats.totals()
                   for c in channels},
     }
     log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))

@@ -341,7 +341,7 @@ class Agent:
             link.close()
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
                 "stale_peer_states": self.table.stale,
-                "links": {str(link.endpoint): {k: v for k, v in vars(link.stats).items() if k != "by_type_in"}
+                "links": {str(link.endpoint): link.stats.totals()
                           for link in self.links()}}
 
 

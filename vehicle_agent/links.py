@@ -109,6 +109,10 @@ class LinkStats:
     send_errors: int = 0
     by_type_in: dict[str, int] = field(default_factory=dict)
 
+    def totals(self) -> dict[str, int]:
+        """The counters without the per-type breakdown (what processes log on exit)."""
+        return {k: v for k, v in vars(self).items() if k != "by_type_in"}
+
 
 class FrameDecoder:
     """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on."""
