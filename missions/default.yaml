@@ -1,8 +1,11 @@
 # The shipped default mission: three vehicles, beacon spacing law, 0.5 s communication delay
 # and a 1 s steering lag (the paper's configuration 4 with the beacon term).
-#   swarmtrack mission run missions/default.yaml --speedup 5     (300 s of mission time in ~1 min)
+#   swarmtrack mission run missions/default.yaml --speedup 3     (150 s of mission time in ~1 min)
+# 150 s rather than the paper's 300 s: single runs of this loop over 300 s move J by a few per
+# cent for centimetre-level perturbations (swarmtrack sim on perturbed starts shows it), so a
+# multi-process run can only agree with the simulator as well as that; at 150 s, to ~0.5 %.
 name: default-beacon
-duration_s: 300.0
+duration_s: 150.0
 dt_s: 0.01
 seed: 0
 home: {lat_deg: 47.397742, lon_deg: 8.545594}

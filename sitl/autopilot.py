@@ -19,7 +19,8 @@ What it answers (anything for another sysid/compid is ignored):
         DO_SET_MODE (176)                   OFFBOARD (6) or AUTO_LOITER (4, 3)
         SET_MESSAGE_INTERVAL (511)          per-link rate; -1 stops, 0 restores the default
         GET_MESSAGE_INTERVAL (510)          + MESSAGE_INTERVAL
-        REQUEST_MESSAGE (512)               HOME_POSITION, AUTOPILOT_VERSION, any telemetry above
+        REQUEST_MESSAGE (512)               HOME_POSITION, GPS_GLOBAL_ORIGIN, AUTOPILOT_VERSION, any
+                                            telemetry above
         GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520)
         anything else                       MAV_RESULT_UNSUPPORTED
     SET_MODE                                as DO_SET_MODE
@@ -40,8 +41,10 @@ speed.  Disarmed, it sits at its start.  Armed, it loiters (a clockwise circle o
 resumes OFFBOARD when setpoints return.
 
 Frames: the physics runs in the mission frame (``vehicle_agent.frames``); LOCAL_POSITION_NED is
-relative to the vehicle's own start point (its "EKF origin"), as a real autopilot's local frame
-is; GLOBAL_POSITION_INT is from the mission home, flat earth.
+relative to the vehicle's "EKF origin", its start point rounded to the 1e-7 degree grid of
+GPS_GLOBAL_ORIGIN (sent on REQUEST_MESSAGE), as a real autopilot's local frame is: origin plus
+local position is then exact, while GLOBAL_POSITION_INT (from the mission home, flat earth) is
+quantised to 1e-7 degree (about 1.1 cm north, 0.75 cm east at 47 degrees).
 """
 
 from __future__ import annotations
@@ -157,6 +160,12 @@ class KinematicAutopilot:
             "MAV_SYS_ID": Parameter(float(config.sysid), 1.0, 255.0, "system id", False),
         }
         self.position_m = complex(config.start_position_m)
+        #: The EKF origin: the start point on GPS_GLOBAL_ORIGIN's 1e-7 degree grid, and where
+        #: that is in the mission frame (LOCAL_POSITION_NED is relative to it).
+        origin_lat, origin_lon = frames.local_to_global(self.position_m, config.home_lat_deg, config.home_lon_deg)
+        self.origin_lat_e7, self.origin_lon_e7 = int(round(float(origin_lat) * 1e7)), int(round(float(origin_lon) * 1e7))
+        self.origin_m = complex(frames.global_to_local(self.origin_lat_e7 / 1e7, self.origin_lon_e7 / 1e7,
+                                                       config.home_lat_deg, config.home_lon_deg))
         self.heading_rad = float(config.start_heading_rad)
         self.turn_rate_rad_s = 0.0
         self.time_s = boot_time_s
@@ -203,21 +212,26 @@ class KinematicAutopilot:
         return min(max(command, -limit), limit)
 
     def advance_to(self, now_s: float) -> None:
-        """Integrate in fixed physics steps up to ``now_s`` (mission time).  Before mission
-        time 0, and while disarmed, the aircraft holds its state."""
+        """Integrate exactly up to ``now_s`` (mission time): whole physics steps, then the partial
+        step that ends at ``now_s``, so a setpoint takes effect at the instant it arrives (not at
+        the next step boundary, which would add up to one step of actuation delay).  Motion starts
+        at mission time 0 exactly; before it, and while disarmed, the aircraft holds its state."""
         tau = self.params["SIM_TAU"].value
         if tau != self._lag_tau:
             self._lag, self._lag_tau = LagCoefficients(tau, self.dt_s), tau
         dt = self.dt_s
-        while self.time_s + dt <= now_s:
-            if self.time_s >= 0.0 and self.armed:
-                self._check_setpoint_timeout(self.time_s)
+        while self.time_s < now_s:
+            start = self.time_s
+            end = 0.0 if start < 0.0 < min(start + dt, now_s) else min(start + dt, now_s)
+            if start >= 0.0 and self.armed:
+                self._check_setpoint_timeout(start)
+                lag = self._lag if end == start + dt else LagCoefficients(tau, end - start)
                 position, heading, turn_rate = step(
                     np.asarray(self.position_m), np.asarray(self.heading_rad), np.asarray(self.turn_rate_rad_s),
-                    self.commanded_turn_rate_rad_s(), self.speed_m_s, self._lag,
+                    self.commanded_turn_rate_rad_s(), self.speed_m_s, lag,
                 )
                 self.position_m, self.heading_rad, self.turn_rate_rad_s = complex(position), float(heading), float(turn_rate)
-            self.time_s += dt
+            self.time_s = end
 
     def _check_setpoint_timeout(self, now_s: float) -> None:
         timeout = self.params["COM_OF_LOSS_T"].value
@@ -434,7 +448,7 @@ class KinematicAutopilot:
         """Milliseconds since boot of a mission instant.  State messages (ATTITUDE, positions)
         are stamped with the physics time of the state they carry, so that a receiver that maps
         boot time to mission time with SYSTEM_TIME knows exactly when the state was true."""
-        return max(0, int((now_s - self.boot_time_s) * 1000.0)) & 0xFFFFFFFF
+        return max(0, int(round((now_s - self.boot_time_s) * 1000.0))) & 0xFFFFFFFF
 
     def message(self, msg_id: int, now_s: float):
         """Build telemetry message ``msg_id`` from the current state (None if we don't have it)."""
@@ -447,6 +461,7 @@ class KinematicAutopilot:
             mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
             mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target,
             mavlink2.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }.get(msg_id)
         return builder(now_s) if builder else None
@@ -481,7 +496,7 @@ class KinematicAutopilot:
                                                  0.0, 0.0, yaw_rate)
 
     def _local_position(self, now_s: float):
-        north, east = frames.mission_to_ned(self.position_m - self.config.start_position_m)
+        north, east = frames.mission_to_ned(self.position_m - self.origin_m)
         vn, ve = self._ned_velocity()
         return mavlink2.MAVLink_local_position_ned_message(self.boot_ms(self.time_s), float(north), float(east),
                                                            -self.config.altitude_m, vn, ve, 0.0)
@@ -503,11 +518,16 @@ class KinematicAutopilot:
             0.0, yaw_rate)
 
     def _home_position(self, now_s: float):
-        north, east = frames.mission_to_ned(-self.config.start_position_m)  # home in the local frame
+        north, east = frames.mission_to_ned(-self.origin_m)  # home in the local frame
         return mavlink2.MAVLink_home_position_message(
             int(round(self.config.home_lat_deg * 1e7)), int(round(self.config.home_lon_deg * 1e7)),
             int(round(self.config.home_alt_m * 1000)), float(north), float(east), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
             int(self.clock_unix_us(now_s)))
+
+    def _gps_global_origin(self, now_s: float):
+        return mavlink2.MAVLink_gps_global_origin_message(self.origin_lat_e7, self.origin_lon_e7,
+                                                          int(round(self.config.home_alt_m * 1000)),
+                                                          int(self.clock_unix_us(now_s)))
 
     def clock_unix_us(self, now_s: float) -> int:
         return int((self.epoch_unix_s + now_s) * 1e6)

@@ -70,7 +70,7 @@ from vehicle_agent.links import (
     parse_connection,
 )
 from vehicle_agent.mission import Comms, Mission, MissionError
-from vehicle_agent.process import StopFlag
+from vehicle_agent.process import StopFlag, reduce_timer_slack
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
@@ -85,7 +85,6 @@ SOCKET_BUFFER_BYTES = 1 << 20
 MAX_STAMP_AGE_S = 1.0            # a kernel receive stamp older than this (or in the future) is ignored
 # SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
-PR_SET_TIMERSLACK = 29
 
 Address = tuple[str, int]
 log = logging.getLogger("swarmtrack.sitl.relay")
@@ -425,19 +424,6 @@ class StampedReceiver:
                         arrival -= age_s
                         self.stamped += 1
             return data, sender, arrival
-
-
-def reduce_timer_slack() -> bool:
-    """Ask Linux for 1 ns timer slack on this thread (default 50 us), so ``select`` wakes closer
-    to its timeout.  Best effort: False where unavailable."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        import ctypes
-
-        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
 
 
 def set_realtime_priority(priority: int) -> bool:

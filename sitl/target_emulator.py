@@ -21,16 +21,15 @@ from __future__ import annotations
 import json
 import logging
 import math
-import select
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
-from vehicle_agent.clock import MissionClock
+from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.links import MavlinkEncoder, open_link
 from vehicle_agent.mission import Mission
-from vehicle_agent.process import StopFlag
+from vehicle_agent.process import StopFlag, reduce_timer_slack
 
 TARGET_SYSID = 200
 CONTINUOUS_SENSOR_PERIOD_S = 0.02
@@ -69,6 +68,9 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
     period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
     samples_sent = skipped = next_index = 0
     next_heartbeat = next_position = -math.inf
+    prepared: tuple[int, object] | None = None  # (sample index, its FOLLOW_TARGET, built ahead)
+    fds = [link.fileno() for link in links]
+    reduce_timer_slack()
     log.info("sitl target %d: sensor every %g s to %s", sysid, period, ", ".join(str(link.endpoint) for link in links))
 
     def broadcast(message) -> None:
@@ -98,13 +100,16 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
                 if latest >= next_index:
                     # A sensor reports what is true now: a late loop skips samples, never replays them.
                     skipped += latest - next_index
-                    broadcast(follow_target_message(trajectory, mission, latest * period))
+                    if prepared is None or prepared[0] != latest:
+                        prepared = (latest, follow_target_message(trajectory, mission, latest * period))
+                    broadcast(prepared[1])
                     samples_sent += 1
                     next_index = latest + 1
             next_sample = next_index * period if now >= 0.0 else 0.0
+            if prepared is None or prepared[0] != next_index:  # built ahead, so it leaves on time
+                prepared = (next_index, follow_target_message(trajectory, mission, next_sample))
             next_event = min(next_heartbeat, next_position, next_sample)
-            wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
-            select.select([link.fileno() for link in links], [], [], wait_s)
+            wait_for_input_or(clock, next_event, fds, on_time=next_event == next_sample)
     finally:
         for link in links:
             link.close()

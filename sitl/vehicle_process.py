@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, UdpLink, open_link
-from vehicle_agent.process import StopFlag, configure_logging  # noqa: F401 (re-exported for the CLIs)
+from vehicle_agent.process import StopFlag, configure_logging, reduce_timer_slack  # noqa: F401 (re-exported for the CLIs)
 
 OFFBOARD_BASE_PORT = 14540
 GCS_PORT = 14550
@@ -56,6 +56,7 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
              config.sysid, ", ".join(str(link.endpoint) for link in links), config.speed_m_s, config.tau_s,
              config.start_position_m.real, config.start_position_m.imag, config.start_heading_rad, clock.speedup)
     by_fd = {channel.link.fileno(): channel for channel in channels}
+    reduce_timer_slack()
     last_mode = autopilot.mode_name
     try:
         while not stop.stopped:

@@ -10,14 +10,23 @@ Links (pymavlink connection strings, ``vehicle_agent.links``):
 
 What it does, on the mission clock (``vehicle_agent.clock``):
 
-1. waits for its autopilot's HEARTBEAT; sets ATTITUDE and GLOBAL_POSITION_INT to the control
-   rate and asks for SYSTEM_TIME (to map the autopilot's boot time onto mission time);
+1. waits for its autopilot's HEARTBEAT; sets ATTITUDE, LOCAL_POSITION_NED and
+   GLOBAL_POSITION_INT to the control rate, asks for SYSTEM_TIME (to map the autopilot's boot
+   time onto mission time) and GPS_GLOBAL_ORIGIN (to place LOCAL_POSITION_NED, float metres, in
+   the mission frame; until it comes, the position is GLOBAL_POSITION_INT's, quantised to ~1 cm);
 2. arms and switches to the profile's guided/offboard mode (``vehicle_agent.profiles``),
    streaming setpoints before the switch, retrying each command until it is acknowledged;
 3. every control tick (``control.rate_hz``) computes the turn rate of eq. (2) from its own
    state (the latest fix, carried forward to now along its arc), its neighbour table
    (``vehicle_agent.neighbours``: hold or predict) and its target estimate, and sends the
-   setpoint;
+   setpoint.  Ties: a message due at the tick's instant t itself (a peer state at k P + delay,
+   a target sample at k times the sensor period, exact in SITL) reaches us a fraction of a
+   millisecond after t; if it arrives within ``--input-guard-ms`` of wall time after t (0.5 ms by
+   default, at most a quarter of the control period) the tick's command is recomputed with it
+   at once (``tick_revisions``), as the in-process simulator uses every delivery due by t.
+   Without this a tie goes to the next tick, an extra delay of one control period that moves J
+   by several per cent on the paper's configurations; waiting for the guard before every tick
+   would instead delay every command;
 4. broadcasts its own state as ODOMETRY at t = 0, P, 2P, ... (``comms.period_s``; 0 = every
    tick), stamped with the mission time the state describes;
 5. drops peers silent for ``--silence-timeout-s`` from its centroid, and logs it; a peer that
@@ -33,19 +42,19 @@ from __future__ import annotations
 import json
 import logging
 import math
-import select
 from dataclasses import dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
-from vehicle_agent.clock import MissionClock
+from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.kinematics import propagate_arc
 from vehicle_agent.laws import turn_rate_command
 from vehicle_agent.links import MavlinkEncoder, open_link
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
+from vehicle_agent.process import reduce_timer_slack
 from vehicle_agent.profiles import Profile
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, TargetSample, decode_follow_target, \
     decode_odometry, encode_odometry
@@ -67,6 +76,7 @@ class AgentConfig:
     log_link: str | None = None
     silence_timeout_s: float = 5.0
     altitude_m: float = 50.0
+    input_guard_wall_s: float = 5e-4  # a fresh input this long (wall time) after a tick revises it
 
 
 @dataclass
@@ -78,6 +88,10 @@ class OwnFix:
     turn_rate_rad_s: float = 0.0
     stamp_s: float | None = None
     boot_to_mission_s: float | None = None  # mission time = boot ms / 1000 + this
+    #: The autopilot's EKF origin (GPS_GLOBAL_ORIGIN) in the mission frame, once known: then the
+    #: position comes from LOCAL_POSITION_NED (float metres) instead of GLOBAL_POSITION_INT
+    #: (1e-7 degree, about 1 cm: enough noise to move J by a few per cent on a sensitive mission).
+    origin_m: complex | None = None
 
 
 @dataclass
@@ -86,7 +100,7 @@ class AgentStatus:
     armed: bool = False
     in_mode: bool = False
     counters: dict = field(default_factory=lambda: {
-        "ticks": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0, "target_samples": 0,
+        "ticks": 0, "tick_revisions": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0, "target_samples": 0,
         "target_rejected": 0, "peers_dropped": 0, "peers_rejoined": 0, "commands_sent": 0, "acks": 0})
 
 
@@ -115,6 +129,10 @@ class Agent:
         self.command_rad_s = 0.0
         self.control_period_s = 1.0 / self.control.rate_hz if self.control.rate_hz > 0 else 0.02
         self.next_tick_s = math.ceil(clock.now_s() / self.control_period_s) * self.control_period_s
+        #: Mission seconds after a tick's instant in which a fresh input revises its command.
+        self._revise_until_s = -math.inf
+        self._origin_requested_s = -math.inf
+        self.input_guard_s = min(config.input_guard_wall_s * clock.speedup, 0.25 * self.control_period_s)
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.entries)
         self._pending_command: tuple[int, list[float]] | None = None
@@ -157,10 +175,18 @@ class Agent:
                 if math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed):
                     self.fix.heading_rad = float(frames.yaw_to_heading(msg.yaw))
                     self.fix.turn_rate_rad_s = float(frames.yaw_rate_to_turn_rate(msg.yawspeed))
+            elif kind == "GPS_GLOBAL_ORIGIN":
+                self.fix.origin_m = complex(frames.global_to_local(msg.latitude / 1e7, msg.longitude / 1e7,
+                                                                   self.mission.home.lat_deg, self.mission.home.lon_deg))
+            elif kind == "LOCAL_POSITION_NED" and self.fix.boot_to_mission_s is not None and self.fix.origin_m is not None:
+                if math.isfinite(msg.x) and math.isfinite(msg.y):
+                    self.fix.position_m = self.fix.origin_m + complex(frames.ned_to_mission([msg.x, msg.y]))
+                    self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
             elif kind == "GLOBAL_POSITION_INT" and self.fix.boot_to_mission_s is not None:
-                self.fix.position_m = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
-                                                                     self.mission.home.lat_deg, self.mission.home.lon_deg))
-                self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
+                if self.fix.origin_m is None:
+                    self.fix.position_m = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
+                                                                         self.mission.home.lat_deg, self.mission.home.lon_deg))
+                    self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
                 self.relative_altitude_m = msg.relative_alt / 1000.0
             elif kind == "COMMAND_ACK" and self._pending_command and msg.command == self._pending_command[0]:
                 self.status.counters["acks"] += 1
@@ -176,7 +202,9 @@ class Agent:
             elif kind == "STATUSTEXT":
                 log.info("agent %d: autopilot says: %s", self.config.sysid, msg.text)
 
-    def _read_swarm(self, now_s: float) -> None:
+    def _read_swarm(self, now_s: float) -> int:
+        """Take peer states from the swarm link; returns how many updated the table."""
+        fresh = 0
         for msg in self.swarm.receive():
             if msg.get_type() != "ODOMETRY" or msg.get_srcComponent() != AGENT_COMPONENT_ID:
                 continue
@@ -187,8 +215,12 @@ class Agent:
             if self.table.update(state, now_s):
                 self.status.counters["peer_states"] += 1
                 self._last_delay_s = now_s - state.stamp_s
+                fresh += 1
+        return fresh
 
-    def _read_target(self, now_s: float) -> None:
+    def _read_target(self, now_s: float) -> int:
+        """Take target samples from the sensor link; returns how many were newer."""
+        fresh = 0
         for msg in self.target_link.receive():
             if msg.get_type() != "FOLLOW_TARGET":
                 continue
@@ -199,6 +231,8 @@ class Agent:
             if sample.stamp_s >= self.target_sample.stamp_s:
                 self.target_sample = sample
                 self.status.counters["target_samples"] += 1
+                fresh += 1
+        return fresh
 
     # ------------------------------------------------------------ state and control
 
@@ -232,15 +266,27 @@ class Agent:
                                        self.target_sample.velocity_m_s, self.speed_m_s, self.control.K,
                                        self.control.alpha, self.control.omega0, self.control.Ks))
 
+    def _request_origin(self, now_s: float) -> None:
+        """Ask for GPS_GLOBAL_ORIGIN (again each second of wall time until it comes: an
+        autopilot without a position fix has no origin yet)."""
+        if self.clock.wall_delay_s(now_s - self._origin_requested_s) < COMMAND_RETRY_S:
+            return
+        self._origin_requested_s = now_s
+        self._send(self.autopilot, mavlink2.MAVLink_command_long_message(
+            self.config.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+            0, 0, 0, 0, 0, 0))
+
     def _advance_startup(self, now_s: float) -> None:
         profile = self.config.profile
         if self.status.phase == "configuring":
             rate_us = int(1e6 * self.control_period_s)
             for msg_id, interval in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, rate_us),
+                                     (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_us),
                                      (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_us),
                                      (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1_000_000)):
                 self._send(self.autopilot, mavlink2.MAVLink_command_long_message(
                     self.config.sysid, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
+            self._request_origin(now_s)
             self.status.phase = "arming" if profile.arm_before_mode else "mode"
         if self.status.phase == "arming":
             if self.status.armed:
@@ -274,36 +320,46 @@ class Agent:
         """Do everything due now; return the mission time of the next thing to do."""
         now = self.clock.now_s()
         self._read_autopilot(now)
-        self._read_swarm(now)
-        self._read_target(now)
+        fresh_inputs = self._read_swarm(now) + self._read_target(now)
         if self.status.phase not in ("waiting for autopilot", "flying"):
             self._advance_startup(now)
+        if self.fix.origin_m is None and self.status.phase != "waiting for autopilot":
+            self._request_origin(now)
+        self._broadcast_due(now)
         if now >= self.next_tick_s:
             tick = self.next_tick_s
             self.next_tick_s = max(tick + self.control_period_s, math.floor(now / self.control_period_s) * self.control_period_s + self.control_period_s)
-            own = self.own_state(now)
-            if own is not None:
-                self.status.counters["ticks"] += 1
-                self.command_rad_s = self.compute_command(now, own)
-            if self.status.phase != "waiting for autopilot":
-                self._send(self.autopilot, self.config.profile.setpoint(
-                    self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
-                self.status.counters["setpoints"] += 1
+            self._revise_until_s = tick + self.input_guard_s
+            self._control(now, revision=False)
             if self.log_link is not None and now >= self._next_report_s:
                 self._report(now)
                 self._next_report_s = now + REPORT_PERIOD_S
-        self._broadcast_due(now)
+        elif fresh_inputs and now <= self._revise_until_s:
+            # A message due at the tick's instant that the network handed over just after it
+            # (a tie): recompute the tick's command with it, as the simulator would have.
+            self._control(now, revision=True)
         if self.clock.wall_delay_s(now - self._next_heartbeat_s) >= 0.0:
             # A component's 1 Hz HEARTBEAT: also lets the relay learn this agent before t = 0.
             heartbeat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                                                           mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
             self._send(self.swarm, heartbeat)
             self._next_heartbeat_s = now + self.clock.speedup * 1.0
-        return min(self.next_tick_s, self._next_broadcast_s(), self._next_heartbeat_s)
+        return min(self.next_tick_s, self.next_broadcast_s(), self._next_heartbeat_s)
 
-    def _next_broadcast_s(self) -> float:
+    def next_broadcast_s(self) -> float:
         period = self.mission.comms.period_s
         return self.broadcasts * period if period > 0 else self.next_tick_s
+
+    def _control(self, now_s: float, revision: bool) -> None:
+        """Compute the turn-rate command from the state at ``now_s`` and send the setpoint."""
+        own = self.own_state(now_s)
+        if own is not None:
+            self.status.counters["tick_revisions" if revision else "ticks"] += 1
+            self.command_rad_s = self.compute_command(now_s, own)
+        if self.status.phase != "waiting for autopilot":
+            self._send(self.autopilot, self.config.profile.setpoint(
+                self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
+            self.status.counters["setpoints"] += 1
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
@@ -351,13 +407,15 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
              config.autopilot, config.swarm, config.target, agent.control.law, agent.control.estimator,
              config.profile.name)
     fds = [link.fileno() for link in agent.links()]
+    reduce_timer_slack()
     try:
         while not stop.stopped:
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
             next_s = agent.step()
-            wait_s = min(max(clock.wall_delay_s(next_s - clock.now_s()), 0.0), 0.05)
-            select.select(fds, [], [], wait_s)
+            # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
+            on_time = config.mission.comms.period_s > 0 and next_s == agent.next_broadcast_s()
+            wait_for_input_or(clock, next_s, fds, on_time=on_time)
     finally:
         counters = agent.close()
         log.info("agent %d stopped: %s", config.sysid, json.dumps(counters))

@@ -117,6 +117,10 @@ def add_agent_command(sub) -> None:
     agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
+    agent.add_argument("--input-guard-ms", type=_non_negative, default=0.5,
+                       help="a message arriving this many ms of wall time after a control tick at t revises that "
+                            "tick's command, so a message due at t is used at t (capped at a quarter of the control "
+                            "period; default 0.5)")
     add_clock_flags(agent)
     agent.set_defaults(run=_cmd_agent)
 
@@ -134,7 +138,8 @@ def _cmd_agent(args: argparse.Namespace) -> int:
         raise MissionError("--sysid", "", f"{args.mission} has {mission.vehicle_count} vehicles, got sysid {args.sysid}")
     config = AgentConfig(sysid=args.sysid, mission=mission, profile=get_profile(args.profile), autopilot=args.autopilot,
                          swarm=args.swarm, target=args.target, log_link=args.log,
-                         silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m)
+                         silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
+                         input_guard_wall_s=args.input_guard_ms / 1e3)
     stop = StopFlag()
     stop.install()
     run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s)

@@ -9,8 +9,15 @@ the wall clock itself; it is handed a clock.  ``ManualClock`` is a clock a test 
 
 from __future__ import annotations
 
+import select
 import time
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
+
+#: Before an event that must happen on time, poll instead of sleeping for this long (wall s):
+#: ``select`` wakes 0.1-0.7 ms late in Python on a busy machine, a spin to the deadline does not.
+SPIN_WALL_S = 0.001
+#: Longest single sleep (wall s), so that signals and stop flags are seen promptly.
+MAX_SLEEP_WALL_S = 0.05
 
 
 class Clock(Protocol):
@@ -64,3 +71,19 @@ class ManualClock:
 
     def unix_time_s(self, mission_s: float) -> float:
         return self.epoch_unix_s + mission_s
+
+
+def wait_for_input_or(clock: Clock, due_s: float, fds: Sequence[int], on_time: bool = False) -> None:
+    """Return when one of ``fds`` is readable or mission time reaches ``due_s`` (or after
+    :data:`MAX_SLEEP_WALL_S`).  With ``on_time``, sleep only until :data:`SPIN_WALL_S` before the
+    deadline and poll from there, so that the caller acts within tens of microseconds of it:
+    for scheduled transmissions (a broadcast at k P, a sensor sample), whose lateness would
+    otherwise add to the network's delay."""
+    wait_s = clock.wall_delay_s(due_s - clock.now_s())
+    if not on_time or wait_s > SPIN_WALL_S:
+        sleep_s = wait_s - SPIN_WALL_S if on_time else wait_s
+        select.select(fds, [], [], min(max(sleep_s, 0.0), MAX_SLEEP_WALL_S))
+        return
+    while clock.now_s() < due_s:
+        if select.select(fds, [], [], 0.0)[0]:
+            return

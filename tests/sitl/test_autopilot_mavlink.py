@@ -77,8 +77,17 @@ def test_request_message_home_and_autopilot_version(sitl):
     assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION).result == 0
     home = client.recv("HOME_POSITION")
     assert (home.latitude, home.longitude) == (round(HOME[0] * 1e7), round(HOME[1] * 1e7))
-    # Home in the vehicle's local frame, whose origin is its start point (100 m east, 50 m north).
-    assert (home.x, home.y) == pytest.approx((-50.0, -100.0), abs=1e-3)
+    # Home in the vehicle's local frame, whose origin is its start point (100 m east, 50 m north)
+    # on GPS_GLOBAL_ORIGIN's 1e-7 degree grid (1.1 cm north, 0.75 cm east here).
+    assert (home.x, home.y) == pytest.approx((-50.0, -100.0), abs=0.012)
+    assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN).result == 0
+    origin = client.recv("GPS_GLOBAL_ORIGIN")
+    origin_m = frames.global_to_local(origin.latitude / 1e7, origin.longitude / 1e7, *HOME)
+    assert (origin_m.imag, origin_m.real) == pytest.approx((50.0, 100.0), abs=0.012)
+    assert (home.x, home.y) == pytest.approx((-origin_m.imag, -origin_m.real), abs=1e-4)  # the same origin
+    # origin + LOCAL_POSITION_NED is the position, exactly (float32 metres), with no 1 cm grid
+    local = client.recv("LOCAL_POSITION_NED")
+    assert (origin_m.imag + local.x, origin_m.real + local.y) == pytest.approx((50.0, 100.0), abs=1e-4)
     assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
     version = client.recv("AUTOPILOT_VERSION")
     assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -269,7 +278,7 @@ def test_local_and_global_positions_agree(sitl):
     local = client.recv("LOCAL_POSITION_NED")
     position = complex(frames.global_to_local(fix.lat / 1e7, fix.lon / 1e7, *HOME))
     assert position == pytest.approx(100 + 50j, abs=0.02)  # GLOBAL_POSITION_INT is 1e-7 deg ~ 1 cm
-    assert (local.x, local.y) == pytest.approx((0.0, 0.0), abs=1e-6)  # local origin: its start point
+    assert (local.x, local.y) == pytest.approx((0.0, 0.0), abs=0.012)  # local origin: its start point, on the 1e-7 deg grid
     assert fix.hdg == 0  # heading pi/2 (north) is yaw 0
     assert fix.relative_alt == 50_000
 

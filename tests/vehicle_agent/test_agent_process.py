@@ -483,6 +483,118 @@ def test_broadcast_state_is_the_state_at_its_stamp_even_when_the_fix_is_newer(tm
     assert abs(float(frames.wrap_pi(state.heading_rad - float(heading)))) < 1e-5
 
 
+@pytest.mark.parametrize("late_wall_ms, revised", [(0.2, True), (3.0, False)])
+def test_a_sample_due_at_the_tick_but_handed_over_just_after_it_revises_that_tick(tmp_path, late_wall_ms, revised):
+    """Agent docstring, item 3 (ties): the simulator uses a target sample taken at t = 5 s in the
+    control tick at 5 s (``sitl/simulator.py``: deliveries and samples due by t, then control).
+    The sample reaches the agent a fraction of a millisecond after its tick; within the input
+    guard (0.5 ms of wall time) the tick's command is recomputed with it and sent again, later
+    than that it waits for the next tick, 20 ms on.  Speedup 5: 0.2 ms of wall time is 1 ms of
+    mission time, 3 ms is 15 ms."""
+    from vehicle_agent.agent import Agent, AgentConfig, OwnFix
+    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.profiles import get_profile
+
+    mission_path = tmp_path / "m.yaml"
+    mission_path.write_text(MISSION_YAML)
+    mission = load_mission(mission_path)
+    autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    autopilot.bind(("127.0.0.1", 0))
+    autopilot.setblocking(False)
+    sensor_port = free_udp_port()
+    config = AgentConfig(sysid=1, mission=mission, profile=get_profile("kinematic"),
+                         autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}",
+                         swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{sensor_port}")
+    clock = ManualClock(start_s=5.0, speedup=5.0)
+    agent = Agent(config, clock)
+    sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    parser = mavlink2.MAVLink(None)
+
+    def yaw_rates() -> list[float]:
+        rates = []
+        while True:
+            try:
+                data = autopilot.recv(65535)
+            except BlockingIOError:
+                return rates
+            rates += [m.yaw_rate for m in parser.parse_buffer(data) or () if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+    try:
+        agent.status.phase, agent.status.armed, agent.status.in_mode = "flying", True, True
+        agent.fix = OwnFix(position_m=1.0 + 2.0j, heading_rad=0.3, turn_rate_rad_s=0.0, stamp_s=5.0,
+                           boot_to_mission_s=0.0)
+        agent.step()  # the tick at 5 s, before the sample of 5 s is here (it holds the t = 0 state)
+        time.sleep(0.1)
+        before = yaw_rates()
+        assert len(before) == 1 and before[-1] != 0.0
+        trajectory = TargetTrajectory(mission.target)
+        sample = follow_target_message(trajectory, mission, 5.0)
+        sensor.sendto(sample.pack(mavlink2.MAVLink(None, srcSystem=200, srcComponent=1)), ("127.0.0.1", sensor_port))
+        time.sleep(0.05)  # it is in the agent's socket; on the mission clock it arrives late_wall_ms after 5 s
+        clock.advance(late_wall_ms * 1e-3 * clock.speedup)
+        agent.step()
+        time.sleep(0.05)
+        after = yaw_rates()
+    finally:
+        counters = agent.close()
+        autopilot.close()
+        sensor.close()
+    assert counters["target_samples"] == 1
+    assert counters["tick_revisions"] == (1 if revised else 0)
+    assert len(after) == (1 if revised else 0)
+    if revised:  # the command from the new sample: not the one sent at the tick
+        assert after[0] != pytest.approx(before[-1], abs=1e-6)
+
+
+def test_own_position_is_the_ekf_origin_plus_local_position_not_the_1e7_degree_grid(tmp_path):
+    """Agent docstring, item 1: GLOBAL_POSITION_INT carries 1e-7 degree (1.1 cm north here), so
+    once GPS_GLOBAL_ORIGIN is known the position is origin + LOCAL_POSITION_NED (float metres),
+    and a later GLOBAL_POSITION_INT no longer moves it.  Real messages over a real socket."""
+    from vehicle_agent.agent import Agent, AgentConfig
+    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.profiles import get_profile
+
+    mission_path = tmp_path / "m.yaml"
+    mission_path.write_text(MISSION_YAML)
+    mission = load_mission(mission_path)
+    home = (mission.home.lat_deg, mission.home.lon_deg)
+    port = free_udp_port()
+    config = AgentConfig(sysid=1, mission=mission, profile=get_profile("kinematic"), autopilot=f"udpin:127.0.0.1:{port}",
+                         swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{free_udp_port()}")
+    agent = Agent(config, ManualClock(start_s=1.0))
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    true_position = 3.21234 + 4.56789j
+    origin_lat, origin_lon = frames.local_to_global(0.004 + 0.003j, *home)  # off the grid: rounded
+    origin_e7 = (int(round(float(origin_lat) * 1e7)), int(round(float(origin_lon) * 1e7)))
+    origin_m = complex(frames.global_to_local(origin_e7[0] / 1e7, origin_e7[1] / 1e7, *home))
+    north, east = frames.mission_to_ned(true_position - origin_m)
+    lat, lon = frames.local_to_global(true_position, *home)
+    gpi = mavlink2.MAVLink_global_position_int_message(1000, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+                                                        538000, 50000, 0, 0, 0, 0)
+
+    def deliver(*messages) -> None:
+        for message in messages:
+            vehicle.sendto(message.pack(mav), ("127.0.0.1", port))
+        time.sleep(0.05)
+        agent.step()
+
+    try:
+        deliver(mavlink2.MAVLink_system_time_message(int(1e6), 0), gpi)
+        before_origin = agent.fix.position_m
+        deliver(mavlink2.MAVLink_gps_global_origin_message(*origin_e7, 488000, 0),
+                mavlink2.MAVLink_local_position_ned_message(1000, float(north), float(east), -50.0, 0, 0, 0))
+        with_origin = agent.fix.position_m
+        deliver(gpi)
+        after_gpi = agent.fix.position_m
+    finally:
+        agent.close()
+        vehicle.close()
+    assert 1e-3 < abs(before_origin - true_position) < 0.012  # the grid's error, up to ~1 cm
+    assert abs(with_origin - true_position) < 1e-5  # float32 metres
+    assert after_gpi == with_origin
+
+
 def _command_params(msg) -> list[float]:
     """param1..param7 of a COMMAND_LONG, or of a COMMAND_INT (whose 5-7 are x, y, z)."""
     if msg.get_type() == "COMMAND_INT":
