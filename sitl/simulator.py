@@ -94,6 +94,11 @@ def _step_count(mission: Mission) -> int:
     return max(1, int(round(mission.duration_s / mission.dt_s)))
 
 
+def batch_key(mission: Mission) -> tuple[float, int, int]:
+    """``(dt_s, steps, team size)``: missions with equal keys fly as one vectorised group."""
+    return (mission.dt_s, _step_count(mission), mission.vehicle_count)
+
+
 def simulate(
     missions: Sequence[Mission],
     *,
@@ -104,7 +109,7 @@ def simulate(
     """Fly a batch of missions; results come back in the order given."""
     groups: dict[tuple, list[int]] = defaultdict(list)
     for i, m in enumerate(missions):
-        groups[(m.dt_s, _step_count(m), m.vehicle_count)].append(i)
+        groups[batch_key(m)].append(i)
     results: list[MissionResult | None] = [None] * len(missions)
     for indices in groups.values():
         group = [missions[i] for i in indices]

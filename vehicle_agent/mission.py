@@ -391,6 +391,16 @@ def mission_from_dict(data: Any, source: str = "<mission>") -> Mission:
 def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> Mission:
     """Read and validate a mission file; ``overrides`` maps dotted keys to values."""
     source = str(path)
+    data = read_yaml(path)
+    if overrides:
+        data = apply_overrides(data, overrides, source)
+    return mission_from_dict(data, source)
+
+
+def read_yaml(path: str | Path) -> Any:
+    """Parse a YAML file the way mission files are parsed (YAML 1.2 floats); a missing,
+    unreadable or malformed file raises a one-line :class:`MissionError` naming it."""
+    source = str(path)
     try:
         raw = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -404,9 +414,7 @@ def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> M
         where = f"line {mark.line + 1} column {mark.column + 1}: " if mark else ""
         problem = getattr(error, "problem", None) or str(error).splitlines()[0]
         raise MissionError(source, "", f"not valid YAML: {where}{problem}") from None
-    if overrides:
-        data = apply_overrides(data, overrides, source)
-    return mission_from_dict(data, source)
+    return data
 
 
 def apply_overrides(data: Any, overrides: dict[str, Any], source: str) -> dict[str, Any]:
