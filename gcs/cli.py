@@ -2,6 +2,7 @@
 
     swarmtrack sim MISSION.yaml [MORE.yaml ...] [--json]   fly missions in-process, print J
     swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
+    swarmtrack sweep SPEC.yaml [--scheduler ADDRESS]       a parameter sweep on Dask
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
 
 Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
@@ -91,6 +92,19 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from gcs.sweep import sweep_command
+
+    return sweep_command(args.spec, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                         batch_missions=args.batch_missions, dry_run=args.dry_run, progress=not args.quiet)
+
+
+def _at_least_one(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return int(text)
+
+
 def _cmd_mission_run(args: argparse.Namespace) -> int:
     from gcs.mission_runner import run_mission
 
@@ -157,6 +171,28 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     paper.set_defaults(run=_cmd_paper)
 
+    sweep = sub.add_parser("sweep", help="a grid or random sample over mission keys, run on all cores or a Dask cluster",
+                           description="Expand SPEC.yaml (a base mission, and a grid and/or random sample over any "
+                           "mission keys: comms.delay_s, vehicles.steering_tau_s, comms.loss, control.K, N for the team "
+                           "size, seeds ...; the format is the docstring of gcs/sweep.py and missions/sweeps/ has an "
+                           "example), validate every mission, fly them in vectorised batches as Dask tasks and write "
+                           "results.csv (one row per mission: swept keys, seed, J, its terms, message counts), "
+                           "results.parquet when pyarrow is installed, heatmap.png (mean J over the first two keys), "
+                           "the resolved spec.yaml and mission.yaml, and summary.json. Ctrl-C writes what finished.",
+                           epilog=SWEEP_EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sweep.add_argument("spec", metavar="SPEC.yaml", help="sweep spec file")
+    sweep.add_argument("--out", metavar="DIR", help="output folder (default: logs/sweep-<name>-<date>-<time>)")
+    sweep.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run on this Dask scheduler, e.g. tcp://127.0.0.1:8786 (its workers need swarmtrack "
+                       "installed); default: a local cluster, one worker process per core")
+    sweep.add_argument("--workers", type=_at_least_one, metavar="N", help="local cluster size (default: every core)")
+    sweep.add_argument("--batch-missions", type=_at_least_one, metavar="M",
+                       help="at most M missions per task (default: the spec's batch_missions, else each group of "
+                       "equal dt, duration and team size split evenly over the workers, at most 256)")
+    sweep.add_argument("--dry-run", action="store_true", help="validate and expand the spec, print the count, run nothing")
+    sweep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(run=_cmd_sweep)
+
     add_agent_command(sub)
     add_relay_command(sub)
     # The logger and the replay bring in rerun: they parse their own flags (see main), so that
@@ -188,6 +224,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_sitl_commands(sitl_sub)
     return parser
 
+
+SWEEP_EXAMPLE = """example spec (paths relative to it; every key but mission optional):
+  mission: ../paper/beacon-periodic.yaml
+  overrides: {duration_s: 100.0, N: 3}           # set in every mission
+  grid:                                          # every combination
+    comms.delay_s: [0.0, 0.5, 1.0]
+    vehicles.steering_tau_s: [0.0, 1.0]
+  random: {control.K: {uniform: [0.1, 1.0]}, control.estimator: {choice: [hold, predict]}}
+  samples: 8                                     # random draws per grid point
+  sample_seed: 0
+  seeds: 4                                       # mission seeds s .. s+3, or a list [0, 7]
+"""
 
 DELEGATED_HELP = {
     "logger": "the mission logger: mission.tlog, mission.rrd (rerun) and cost.json from live MAVLink",
