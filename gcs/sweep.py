@@ -48,15 +48,18 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import logging
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import yaml
@@ -400,6 +403,24 @@ class SweepRun:
         return len(self.outcomes) / self.run_s if self.run_s > 0 else 0.0
 
 
+def _quiet_dask_logs() -> None:
+    """Only Dask's errors from now on, in this process (also run on each local worker)."""
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored meanwhile (main thread only): processes started here keep ignoring it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, workers: int | None = None,
                batch_missions: int = 0, progress: bool = True) -> SweepRun:
     """Fly ``points`` as Dask tasks: on ``Client(scheduler)``, or on a local cluster of
@@ -413,16 +434,19 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
 
     run = SweepRun()
     missions = [p.mission for p in points]
+    dask_log = logging.getLogger("distributed")
     started = time.perf_counter()
     with ExitStack() as stack:
+        stack.callback(dask_log.setLevel, dask_log.level)  # last out: after the cluster closed
         if scheduler:
             try:
                 client = stack.enter_context(Client(scheduler, timeout=10))
             except (OSError, TimeoutError, ValueError) as error:
                 raise MissionError("--scheduler", "", f"cannot connect to {scheduler!r}: {error}") from None
         else:
-            cluster = stack.enter_context(LocalCluster(n_workers=workers or local_cores(), threads_per_worker=1,
-                                                       processes=True, dashboard_address=None))
+            with _sigint_ignored():  # the workers inherit it: Ctrl-C is the parent's to handle
+                cluster = stack.enter_context(LocalCluster(n_workers=workers or local_cores(), threads_per_worker=1,
+                                                           processes=True, dashboard_address=None))
             client = stack.enter_context(Client(cluster))
         run.workers = len(client.scheduler_info()["workers"])
         run.startup_s = time.perf_counter() - started
@@ -446,6 +470,10 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
             run.interrupted = True
         run.run_s = time.perf_counter() - submitted
         if run.interrupted or run.error:
+            # Tasks cancelled and busy local workers killed at close: what was asked, not news.
+            if not scheduler:
+                client.run(_quiet_dask_logs)
+            _quiet_dask_logs()
             client.cancel(list(futures))
     return run
 
@@ -610,12 +638,11 @@ def write_outputs(sweep: SweepSpec, points: Sequence[SweepPoint], run: SweepRun,
 
 def format_summary(summary: dict, out_dir: Path) -> str:
     """The lines printed at the end of a sweep."""
-    finished = summary["finished"]
-    state = "" if summary["completed"] else f" ({finished} of {summary['missions']} finished)"
+    state = "" if summary["completed"] else f", {summary['finished']} finished,"
     lines = [
         f"sweep {summary['name']}: {summary['missions']} missions ({summary['shape']}){state} in "
         f"{summary['run_s']:.1f} s on {summary['workers']} workers, {summary['batches']} batches: "
-        f"{summary['missions_per_s']:.1f} missions/s (cluster start {summary['startup_s']:.1f} s)",
+        f"{summary['missions_per_s']:.1f} missions/s (start-up {summary['startup_s']:.1f} s)",
     ]
     if summary["J"]:
         lines.append("  J: min {min:.4g}, median {median:.4g}, max {max:.4g}".format(**summary["J"]))
