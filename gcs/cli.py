@@ -142,6 +142,7 @@ def format_summary(summary: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from gcs.paper import DEFAULT_MISSIONS_DIR
+    from gcs.sweep import SPEC_EXAMPLE, SWEEP_DESCRIPTION
 
     parser = OneLineParser(
         prog="swarmtrack",
@@ -171,15 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     paper.set_defaults(run=_cmd_paper)
 
-    sweep = sub.add_parser("sweep", help="a grid or random sample over mission keys, run on all cores or a Dask cluster",
-                           description="Expand SPEC.yaml (a base mission, and a grid and/or random sample over any "
-                           "mission keys: comms.delay_s, vehicles.steering_tau_s, comms.loss, control.K, N for the team "
-                           "size, seeds ...; the format is the docstring of gcs/sweep.py and missions/sweeps/ has an "
-                           "example), validate every mission, fly them in vectorised batches as Dask tasks and write "
-                           "results.csv (one row per mission: swept keys, seed, J, its terms, message counts), "
-                           "results.parquet when pyarrow is installed, heatmap.png (mean J over the first two keys), "
-                           "the resolved spec.yaml and mission.yaml, and summary.json. Ctrl-C writes what finished.",
-                           epilog=SWEEP_EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sweep = sub.add_parser("sweep", help="a grid or random sample over mission keys, on all cores or a Dask cluster",
+                           description=SWEEP_DESCRIPTION, epilog=SPEC_EXAMPLE,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     sweep.add_argument("spec", metavar="SPEC.yaml", help="sweep spec file")
     sweep.add_argument("--out", metavar="DIR", help="output folder (default: logs/sweep-<name>-<date>-<time>)")
     sweep.add_argument("--scheduler", metavar="ADDRESS",
@@ -189,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--batch-missions", type=_at_least_one, metavar="M",
                        help="at most M missions per task (default: the spec's batch_missions, else each group of "
                        "equal dt, duration and team size split evenly over the workers, at most 256)")
-    sweep.add_argument("--dry-run", action="store_true", help="validate and expand the spec, print the count, run nothing")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="validate and expand the spec, print the count, run nothing")
     sweep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(run=_cmd_sweep)
 
@@ -224,18 +220,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_sitl_commands(sitl_sub)
     return parser
 
-
-SWEEP_EXAMPLE = """example spec (paths relative to it; every key but mission optional):
-  mission: ../paper/beacon-periodic.yaml
-  overrides: {duration_s: 100.0, N: 3}           # set in every mission
-  grid:                                          # every combination
-    comms.delay_s: [0.0, 0.5, 1.0]
-    vehicles.steering_tau_s: [0.0, 1.0]
-  random: {control.K: {uniform: [0.1, 1.0]}, control.estimator: {choice: [hold, predict]}}
-  samples: 8                                     # random draws per grid point
-  sample_seed: 0
-  seeds: 4                                       # mission seeds s .. s+3, or a list [0, 7]
-"""
 
 DELEGATED_HELP = {
     "logger": "the mission logger: mission.tlog, mission.rrd (rerun) and cost.json from live MAVLink",

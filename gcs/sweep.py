@@ -53,8 +53,10 @@ import math
 import os
 import signal
 import sys
+import textwrap
 import threading
 import time
+import zlib
 from collections import defaultdict
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
@@ -69,6 +71,7 @@ from vehicle_agent.mission import (
     MissionError,
     Mission,
     RandomInitial,
+    describe,
     integer,
     load_mission,
     number,
@@ -85,9 +88,24 @@ RESULT_COLUMNS = ("J", "J_centroid", "J_vehicles", "messages_sent", "messages_de
                   "messages_stale")
 
 
-class SweepFailed(RuntimeError):
-    """A batch raised on the cluster; ``str()`` is one line."""
-
+SWEEP_DESCRIPTION = textwrap.fill(
+    "Expand SPEC.yaml (a base mission, and a grid and/or random sample over any mission keys: comms.delay_s, "
+    "vehicles.steering_tau_s, comms.loss, control.K, N for the team size, seeds ...; the format is the docstring of "
+    "gcs/sweep.py and missions/sweeps/ has an example), validate every mission, fly them in vectorised batches as "
+    "Dask tasks and write results.csv (one row per mission: swept keys, seed, J, its terms, message counts), "
+    "results.parquet when pyarrow is installed, heatmap.png (mean J over the first two keys), the resolved spec.yaml "
+    "and mission.yaml, and summary.json. Ctrl-C writes what finished and exits 130.", width=88)
+SPEC_EXAMPLE = """example spec (paths relative to it; every key but mission optional):
+  mission: ../paper/beacon-periodic.yaml
+  overrides: {duration_s: 100.0, N: 3}           # set in every mission
+  grid:                                          # every combination
+    comms.delay_s: [0.0, 0.5, 1.0]
+    vehicles.steering_tau_s: [0.0, 1.0]
+  random: {control.K: {uniform: [0.1, 1.0]}, control.estimator: {choice: [hold, predict]}}
+  samples: 8                                     # random draws per grid point
+  sample_seed: 0
+  seeds: 4                                       # mission seeds s .. s+3, or a list [0, 7]
+"""
 
 # --------------------------------------------------------------------------------------------
 # The spec file.
@@ -100,10 +118,10 @@ class Distribution:
     kind: str
     values: tuple
 
-    def draw(self, seed: int, stream: int, count: int) -> list:
-        """``count`` draws from stream ``stream`` of ``seed``: one stream per key, so adding a key
-        leaves the other keys' draws as they were."""
-        rng = np.random.default_rng([seed, stream])
+    def draw(self, seed: int, key: str, count: int) -> list:
+        """``count`` draws for ``key`` from ``seed``: each key has its own stream (named by the
+        key's CRC-32), so adding, removing or reordering keys leaves the others' draws alone."""
+        rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
         if self.kind == "uniform":
             return rng.uniform(self.values[0], self.values[1], size=count).tolist()
         return [self.values[i] for i in rng.integers(len(self.values), size=count)]
@@ -114,10 +132,10 @@ class Distribution:
 
 def _key_mapping(value: Any, source: str, key: str) -> dict[str, Any]:
     if not isinstance(value, dict) or not value:
-        raise MissionError(source, key, f"must be a non-empty mapping of mission keys, got {_short(value)}")
+        raise MissionError(source, key, f"must be a non-empty mapping of mission keys, got {describe(value)}")
     for name in value:
         if not isinstance(name, str) or not name:
-            raise MissionError(source, key, f"keys must be dotted mission keys, got {_short(name)}")
+            raise MissionError(source, key, f"keys must be dotted mission keys, got {describe(name)}")
     return dict(value)
 
 
@@ -125,7 +143,7 @@ def _grid(value: Any, source: str, key: str) -> dict[str, list]:
     grid = _key_mapping(value, source, key)
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
-            raise MissionError(source, f"{key}.{name}", f"must be a non-empty list of values, got {_short(values)}")
+            raise MissionError(source, f"{key}.{name}", f"must be a non-empty list of values, got {describe(values)}")
     return grid
 
 
@@ -136,14 +154,15 @@ def _random(value: Any, source: str, key: str) -> dict[str, Distribution]:
 
 def _distribution(value: Any, source: str, key: str) -> Distribution:
     if not (isinstance(value, dict) and len(value) == 1 and next(iter(value)) in ("uniform", "choice")):
-        raise MissionError(source, key, f"must be {{uniform: [lo, hi]}} or {{choice: [a, b, ...]}}, got {_short(value)}")
+        raise MissionError(source, key,
+                           f"must be {{uniform: [lo, hi]}} or {{choice: [a, b, ...]}}, got {describe(value)}")
     kind, values = next(iter(value.items()))
     if kind == "choice":
         if not isinstance(values, list) or not values:
-            raise MissionError(source, f"{key}.choice", f"must be a non-empty list, got {_short(values)}")
+            raise MissionError(source, f"{key}.choice", f"must be a non-empty list, got {describe(values)}")
         return Distribution("choice", tuple(values))
     if not isinstance(values, list) or len(values) != 2:
-        raise MissionError(source, f"{key}.uniform", f"must be [lo, hi], got {_short(values)}")
+        raise MissionError(source, f"{key}.uniform", f"must be [lo, hi], got {describe(values)}")
     lo, hi = (number()(v, source, f"{key}.uniform[{i}]") for i, v in enumerate(values))
     if not lo < hi:
         raise MissionError(source, f"{key}.uniform", f"needs lo < hi, got [{lo:g}, {hi:g}]")
@@ -336,7 +355,7 @@ def expand(sweep: SweepSpec) -> list[SweepPoint]:
     """Every mission of the sweep, validated: grid points x samples x seeds (seeds fastest)."""
     grid_axes = [[Assignment(key, value, f"grid.{key}[{i}]", f"grid.{key}") for i, value in enumerate(values)]
                  for key, values in sweep.grid.items()]
-    draws = [d.draw(sweep.sample_seed, stream, sweep.samples) for stream, d in enumerate(sweep.random.values())]
+    draws = [d.draw(sweep.sample_seed, key, sweep.samples) for key, d in sweep.random.items()]
     samples = [tuple(Assignment(key, column[j], f"random.{key} (sample {j})", f"random.{key}")
                      for key, column in zip(sweep.random, draws))
                for j in range(sweep.samples)] or [()]
@@ -345,7 +364,7 @@ def expand(sweep: SweepSpec) -> list[SweepPoint]:
     for index, parts in enumerate(itertools.product(itertools.product(*grid_axes), samples, seeds)):
         assignments = [a for part in parts for a in part]
         values = {a.key: a.value for a in assignments}
-        label = "mission {} ({})".format(index, ", ".join(f"{k}={_short(v)}" for k, v in values.items()))
+        label = "mission {} ({})".format(index, ", ".join(f"{k}={describe(v)}" for k, v in values.items()))
         mission = _mission(sweep.source, sweep.base, assignments, sweep.within_m, label)
         points.append(SweepPoint(index, {**values, "seed": mission.seed}, mission))
     return points
@@ -480,11 +499,6 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
 
 # --------------------------------------------------------------------------------------------
 # Outputs.
-
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _cell(value: Any) -> Any:

@@ -76,7 +76,8 @@ class MissionError(ValueError):
 Parser = Callable[[Any, str, str], Any]
 
 
-def _describe(value: Any) -> str:
+def describe(value: Any) -> str:
+    """``repr(value)``, cut to 40 characters: for error messages."""
     text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
 
@@ -92,7 +93,7 @@ def number(
 
     def parse(value: Any, source: str, key: str) -> float:
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            raise MissionError(source, key, f"must be a number, got {_describe(value)}")
+            raise MissionError(source, key, f"must be a number, got {describe(value)}")
         value = float(value)
         if not math.isfinite(value):
             raise MissionError(source, key, f"must be finite, got {value}")
@@ -110,7 +111,7 @@ def number(
 def integer(minimum: int | None = None) -> Parser:
     def parse(value: Any, source: str, key: str) -> int:
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-            raise MissionError(source, key, f"must be an integer, got {_describe(value)}")
+            raise MissionError(source, key, f"must be an integer, got {describe(value)}")
         if minimum is not None and value < minimum:
             raise MissionError(source, key, f"must be >= {minimum}, got {value}")
         return int(value)
@@ -124,7 +125,7 @@ def choice(*options: str) -> Parser:
             hint = difflib.get_close_matches(str(value), options, n=1)
             suggestion = f" (did you mean {hint[0]!r}?)" if hint else ""
             raise MissionError(
-                source, key, f"must be one of {', '.join(options)}, got {_describe(value)}{suggestion}"
+                source, key, f"must be one of {', '.join(options)}, got {describe(value)}{suggestion}"
             )
         return str(value)
 
@@ -133,13 +134,13 @@ def choice(*options: str) -> Parser:
 
 def text(value: Any, source: str, key: str) -> str:
     if not isinstance(value, str) or not value:
-        raise MissionError(source, key, f"must be a non-empty string, got {_describe(value)}")
+        raise MissionError(source, key, f"must be a non-empty string, got {describe(value)}")
     return value
 
 
 def xy(value: Any, source: str, key: str) -> tuple[float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise MissionError(source, key, f"must be a pair [x, y] in metres, got {_describe(value)}")
+        raise MissionError(source, key, f"must be a pair [x, y] in metres, got {describe(value)}")
     parse = number()
     return (parse(value[0], source, f"{key}[0]"), parse(value[1], source, f"{key}[1]"))
 
@@ -154,7 +155,7 @@ def section(cls: type) -> Parser:
 def list_of(cls: type) -> Parser:
     def parse(value: Any, source: str, key: str) -> tuple:
         if not isinstance(value, list):
-            raise MissionError(source, key, f"must be a list, got {_describe(value)}")
+            raise MissionError(source, key, f"must be a list, got {describe(value)}")
         return tuple(_build(cls, item, source, f"{key}[{i}]") for i, item in enumerate(value))
 
     return parse
@@ -170,7 +171,7 @@ def spec(parse: Parser, default: Any = ..., doc: str = "") -> Any:
 def _build(cls: type, data: Any, source: str, key: str) -> Any:
     """Build dataclass ``cls`` from mapping ``data``, checking every key."""
     if not isinstance(data, dict):
-        raise MissionError(source, key or "(top level)", f"must be a mapping, got {_describe(data)}")
+        raise MissionError(source, key or "(top level)", f"must be a mapping, got {describe(data)}")
     schema = [f for f in fields(cls) if "parse" in f.metadata]
     known = [f.name for f in schema]
     for name in data:
@@ -245,7 +246,7 @@ def initial_states(value: Any, source: str, key: str) -> tuple[InitialState, ...
         source,
         key,
         "must be a list of {position_m, heading_rad} or {random: {count, within_m}}, "
-        f"got {_describe(value)}",
+        f"got {describe(value)}",
     )
 
 
@@ -420,7 +421,7 @@ def read_yaml(path: str | Path) -> Any:
 def apply_overrides(data: Any, overrides: dict[str, Any], source: str) -> dict[str, Any]:
     """Return a deep copy of mapping ``data`` with dotted keys set (``{"comms.delay_s": 1.0}``)."""
     if not isinstance(data, dict):
-        raise MissionError(source, "(top level)", f"must be a mapping, got {_describe(data)}")
+        raise MissionError(source, "(top level)", f"must be a mapping, got {describe(data)}")
     result = _deep_copy(data)
     for dotted, value in overrides.items():
         node = result

@@ -79,9 +79,11 @@ def test_random_sample_is_reproducible_from_its_seed(tmp_path):
     assert [p.mission.control.K for p in first] == [p.values["control.K"] for p in first]
     other = points_of(tmp_path, {**spec, "sample_seed": 4})
     assert [p.mission.control.K for p in other] != gains
-    # one stream per key: dropping a key leaves the other key's draws as they were
+    # one stream per key: dropping or reordering keys leaves the other key's draws as they were
     alone = points_of(tmp_path, {**spec, "random": {"control.K": spec["random"]["control.K"]}})
     assert [p.mission.control.K for p in alone] == gains
+    swapped = points_of(tmp_path, {**spec, "random": dict(reversed(spec["random"].items()))})
+    assert [p.values for p in swapped] == [p.values for p in first]
 
 
 def test_grid_crossed_with_samples(tmp_path):
