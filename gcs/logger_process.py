@@ -96,7 +96,7 @@ class StampedReader:
         self.realtime = realtime
         self.sock = socket.socket(fileno=os.dup(link.fileno()))
         self.sock.setblocking(False)
-        self.decoder = FrameDecoder()
+        self.decoder = FrameDecoder(keep_unknown_ids=True)  # unknown ids go to the tlog too
         self.kernel_stamps = False
         if kernel_stamps and SO_TIMESTAMPNS is not None:
             try:
@@ -128,9 +128,7 @@ class StampedReader:
                     if 0.0 <= age_s < MAX_STAMP_AGE_S:
                         arrival_s -= age_s * self.clock.speedup
                         self.stamped += 1
-            stats.datagrams_in += 1
-            stats.bytes_in += len(data)
-            messages = self.decoder.decode_datagram(data, stats)
+            messages = self.decoder.decode_datagram(data, stats)  # (counts the datagram too)
             if messages:
                 batch.append((arrival_s, messages))
         return batch

@@ -23,9 +23,19 @@ What it does, on the mission clock (``vehicle_agent.clock``):
 5. drops peers silent for ``--silence-timeout-s`` from its centroid, and logs it; a peer that
    speaks again rejoins.
 
+What it cannot use it counts and drops, on the link it came on (``LinkStats``: bad frames by
+reason, then each message ``used``, ``ignored`` or ``rejected`` by reason): states are checked by
+``vehicle_agent.state_codec`` (``StateLimits``) before they reach the neighbour table, the target
+estimate or the own fix, so no NaN, no position 100 km away, no stamp from the future and no
+sysid outside the mission ever gets into a command; a command that still comes out non-finite
+is not sent (the previous one is held, ``bad_commands`` counts it).  Each link reads a bounded
+batch per step (``vehicle_agent.links``), so a flood on one port cannot stall the control loop.
+
 The neighbour table starts with the mission's initial states and the target estimate with the
 target's t = 0 state (both known from the mission file before take-off), as the in-process
-simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit.
+simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit (also
+written to ``--stats-file``, about once a second and at exit): the counters above, ``input``
+(what its links received and dropped), its neighbour table, target estimate and command.
 """
 
 from __future__ import annotations
@@ -43,17 +53,20 @@ from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.kinematics import propagate_arc
 from vehicle_agent.laws import turn_rate_command
-from vehicle_agent.links import MavlinkEncoder, open_link
+from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
+from vehicle_agent.process import StatsFile
 from vehicle_agent.profiles import Profile
-from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, TargetSample, decode_follow_target, \
-    decode_odometry, encode_odometry
+from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
+    check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
 
 log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
 PRE_SWITCH_STREAM_S = 1.0
 REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
+#: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (mission s).
+CLOCK_LAG_TOLERANCE_S = 2.0
 
 
 @dataclass
@@ -87,7 +100,8 @@ class AgentStatus:
     in_mode: bool = False
     counters: dict = field(default_factory=lambda: {
         "ticks": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0, "target_samples": 0,
-        "target_rejected": 0, "peers_dropped": 0, "peers_rejoined": 0, "commands_sent": 0, "acks": 0})
+        "target_rejected": 0, "fix_rejected": 0, "bad_commands": 0, "peers_dropped": 0, "peers_rejoined": 0,
+        "commands_sent": 0, "acks": 0})
 
 
 class Agent:
@@ -107,6 +121,8 @@ class Agent:
         self.status = AgentStatus()
         self.fix = OwnFix()
         self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
+        self.limits = StateLimits(sysids=frozenset(range(1, self.mission.vehicle_count + 1)))
+        self.clock_limits = StateLimits(max_age_s=CLOCK_LAG_TOLERANCE_S)
         positions, headings = self.mission.initial_states()
         self.table.seed([PeerState(k + 1, complex(p), float(h), 0.0, self.speed_m_s, 0.0)
                          for k, (p, h) in enumerate(zip(positions, headings))])
@@ -141,28 +157,51 @@ class Agent:
             self.status.counters["commands_sent"] += 1
 
     def _read_autopilot(self, now_s: float) -> None:
+        stats = self.autopilot.stats
         for msg in self.autopilot.receive():
-            if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
-                continue
-            kind = msg.get_type()
+            verdict = self._autopilot_message(msg, now_s)
+            if verdict.kind == "rejected":
+                self.status.counters["fix_rejected"] += 1
+            stats.count(verdict)
+
+    def _autopilot_message(self, msg, now_s: float) -> Verdict:
+        """Take one message from the autopilot link; what was done with it."""
+        if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
+            return ignored("other_system")
+        kind = msg.get_type()
+        fix = self.fix
+        try:
             if kind == "HEARTBEAT":
                 self.status.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.status.in_mode = msg.custom_mode == self.config.profile.custom_mode
                 if self.status.phase == "waiting for autopilot":
                     self.status.phase = "configuring"
                     log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
-            elif kind == "SYSTEM_TIME" and msg.time_unix_usec > 0:
-                self.fix.boot_to_mission_s = (msg.time_unix_usec / 1e6 - self.clock.epoch_unix_s) - msg.time_boot_ms / 1e3
-            elif kind == "ATTITUDE" and self.fix.boot_to_mission_s is not None:
-                if math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed):
-                    self.fix.heading_rad = float(frames.yaw_to_heading(msg.yaw))
-                    self.fix.turn_rate_rad_s = float(frames.yaw_rate_to_turn_rate(msg.yawspeed))
-            elif kind == "GLOBAL_POSITION_INT" and self.fix.boot_to_mission_s is not None:
-                self.fix.position_m = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
-                                                                     self.mission.home.lat_deg, self.mission.home.lon_deg))
-                self.fix.stamp_s = msg.time_boot_ms / 1e3 + self.fix.boot_to_mission_s
+            elif kind == "SYSTEM_TIME":
+                if msg.time_unix_usec == 0:
+                    return ignored("no_time")
+                autopilot_now_s = msg.time_unix_usec / 1e6 - self.clock.epoch_unix_s
+                check_stamp(autopilot_now_s, now_s, self.clock_limits)
+                fix.boot_to_mission_s = autopilot_now_s - msg.time_boot_ms / 1e3
+            elif kind in ("ATTITUDE", "GLOBAL_POSITION_INT") and fix.boot_to_mission_s is None:
+                return ignored("no_clock_yet")
+            elif kind == "ATTITUDE":
+                if not (math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed)):
+                    raise Rejected("non_finite")
+                turn_rate = float(frames.yaw_rate_to_turn_rate(msg.yawspeed))
+                check_turn_rate(turn_rate, self.limits)
+                fix.heading_rad, fix.turn_rate_rad_s = float(frames.yaw_to_heading(msg.yaw)), turn_rate
+            elif kind == "GLOBAL_POSITION_INT":
+                position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
+                                                          self.mission.home.lat_deg, self.mission.home.lon_deg))
+                check_position(position, self.limits)
+                stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
+                check_stamp(stamp, now_s, self.limits)
+                fix.position_m, fix.stamp_s = position, stamp
                 self.relative_altitude_m = msg.relative_alt / 1000.0
-            elif kind == "COMMAND_ACK" and self._pending_command and msg.command == self._pending_command[0]:
+            elif kind == "COMMAND_ACK":
+                if not self._pending_command or msg.command != self._pending_command[0]:
+                    return ignored("not_pending")
                 self.status.counters["acks"] += 1
                 if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
                     # Take the ACK as done; the next HEARTBEAT confirms (or undoes) it.
@@ -175,30 +214,53 @@ class Agent:
                                 msg.command, msg.result)
             elif kind == "STATUSTEXT":
                 log.info("agent %d: autopilot says: %s", self.config.sysid, msg.text)
+            else:
+                return ignored("unused_type")
+        except Rejected as refusal:
+            return rejected(refusal.reason)
+        return USED
 
     def _read_swarm(self, now_s: float) -> None:
+        stats = self.swarm.stats
         for msg in self.swarm.receive():
-            if msg.get_type() != "ODOMETRY" or msg.get_srcComponent() != AGENT_COMPONENT_ID:
-                continue
-            state = decode_odometry(msg, self.clock.epoch_unix_s)
-            if state is None or not 1 <= state.sysid <= self.mission.vehicle_count or abs(state.stamp_s - now_s) > 3600:
-                self.status.counters["peer_rejected"] += 1
-                continue
-            if self.table.update(state, now_s):
-                self.status.counters["peer_states"] += 1
-                self._last_delay_s = now_s - state.stamp_s
+            stats.count(self._swarm_message(msg, now_s))
+
+    def _swarm_message(self, msg, now_s: float) -> Verdict:
+        if msg.get_type() != "ODOMETRY":
+            return ignored("unused_type")
+        if msg.get_srcComponent() != AGENT_COMPONENT_ID:
+            return ignored("other_component")
+        try:
+            state = read_odometry(msg, self.clock.epoch_unix_s, now_s, self.limits)
+        except Rejected as refusal:
+            self.status.counters["peer_rejected"] += 1
+            return rejected(refusal.reason)
+        if state.sysid == self.config.sysid:
+            return ignored("own_sysid")
+        if not self.table.update(state, now_s):
+            return ignored("not_newer")
+        self.status.counters["peer_states"] += 1
+        self._last_delay_s = now_s - state.stamp_s
+        return USED
 
     def _read_target(self, now_s: float) -> None:
+        stats = self.target_link.stats
         for msg in self.target_link.receive():
-            if msg.get_type() != "FOLLOW_TARGET":
-                continue
-            sample = decode_follow_target(msg, self.mission.home.lat_deg, self.mission.home.lon_deg)
-            if sample is None or sample.stamp_s > now_s + 1.0:
-                self.status.counters["target_rejected"] += 1
-                continue
-            if sample.stamp_s >= self.target_sample.stamp_s:
-                self.target_sample = sample
-                self.status.counters["target_samples"] += 1
+            stats.count(self._target_message(msg, now_s))
+
+    def _target_message(self, msg, now_s: float) -> Verdict:
+        if msg.get_type() != "FOLLOW_TARGET":
+            return ignored("unused_type")
+        try:
+            sample = read_follow_target(msg, self.mission.home.lat_deg, self.mission.home.lon_deg, now_s, self.limits)
+        except Rejected as refusal:
+            self.status.counters["target_rejected"] += 1
+            return rejected(refusal.reason)
+        if sample.stamp_s < self.target_sample.stamp_s:
+            return ignored("not_newer")
+        self.target_sample = sample
+        self.status.counters["target_samples"] += 1
+        return USED
 
     # ------------------------------------------------------------ state and control
 
@@ -284,7 +346,11 @@ class Agent:
             own = self.own_state(now)
             if own is not None:
                 self.status.counters["ticks"] += 1
-                self.command_rad_s = self.compute_command(now, own)
+                command = self.compute_command(now, own)
+                if math.isfinite(command):
+                    self.command_rad_s = command
+                else:  # never send it: hold the last good command
+                    self.status.counters["bad_commands"] += 1
             if self.status.phase != "waiting for autopilot":
                 self._send(self.autopilot, self.config.profile.setpoint(
                     self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
@@ -336,17 +402,39 @@ class Agent:
     def links(self) -> list:
         return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]
 
+    def counters(self) -> dict:
+        """Everything the agent reports (its exit line and ``--stats-file``)."""
+        target = self.target_sample
+        return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
+                "neighbours": {str(sysid): {"position_m": [entry.state.position_m.real, entry.state.position_m.imag],
+                                            "heading_rad": entry.state.heading_rad,
+                                            "turn_rate_rad_s": entry.state.turn_rate_rad_s,
+                                            "speed_m_s": entry.state.speed_m_s, "stamp_s": entry.state.stamp_s,
+                                            "heard_s": entry.heard_s}
+                               for sysid, entry in sorted(self.table.entries.items())},
+                "target": {"position_m": [target.position_m.real, target.position_m.imag],
+                           "velocity_m_s": [target.velocity_m_s.real, target.velocity_m_s.imag],
+                           "stamp_s": target.stamp_s},
+                "input": input_summary(link.stats for link in self.links()),
+                "links": {str(link.endpoint): link.stats.totals() for link in self.links()}}
+
     def close(self) -> dict:
+        """Close the links; the final counters."""
         for link in self.links():
             link.close()
-        return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
-                "stale_peer_states": self.table.stale,
-                "links": {str(link.endpoint): link.stats.totals()
-                          for link in self.links()}}
+        return self.counters()
 
 
-def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None) -> dict:
+def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None,
+              stats_file: str | None = None) -> dict:
     agent = Agent(config, clock)
+    stats_out = StatsFile(stats_file, log=log)
+    try:
+        stats_out.first_write(agent.counters())
+    except ValueError:
+        agent.close()
+        raise
     log.info("agent %d: autopilot %s, swarm %s, target %s, law %s, estimator %s, profile %s", config.sysid,
              config.autopilot, config.swarm, config.target, agent.control.law, agent.control.estimator,
              config.profile.name)
@@ -356,9 +444,12 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
             next_s = agent.step()
+            if stats_out.due():
+                stats_out.write(agent.counters())
             wait_s = min(max(clock.wall_delay_s(next_s - clock.now_s()), 0.0), 0.05)
             select.select(fds, [], [], wait_s)
     finally:
         counters = agent.close()
+        stats_out.write(counters)
         log.info("agent %d stopped: %s", config.sysid, json.dumps(counters))
     return counters

@@ -83,6 +83,13 @@ def add_clock_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
 
 
+def add_stats_file_flag(parser: argparse.ArgumentParser) -> None:
+    """``--stats-file PATH``, the same in every process (``vehicle_agent.process.StatsFile``)."""
+    parser.add_argument("--stats-file", metavar="PATH", default=None,
+                        help="rewrite this JSON file (atomically) about once a second and at exit with the "
+                        "process's counters, what it received and dropped included (its 'input' entry)")
+
+
 def run_command(args: argparse.Namespace, prog: str) -> int:
     """Run a parsed command with the project's error conventions."""
     try:
@@ -118,6 +125,7 @@ def add_agent_command(sub) -> None:
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
     add_clock_flags(agent)
+    add_stats_file_flag(agent)
     agent.set_defaults(run=_cmd_agent)
 
 
@@ -137,7 +145,8 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m)
     stop = StopFlag()
     stop.install()
-    run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s)
+    run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s,
+              stats_file=args.stats_file)
     return 0
 
 

@@ -9,9 +9,24 @@ Connection strings are pymavlink's:
     /dev/ttyACM0[,BAUD] or serial:/dev/ttyACM0[:BAUD]   a serial device (default 57600 baud)
 
 What goes over the wire is MAVLink 2 (pymavlink's ``v20.common`` dialect does the framing and
-the CRCs).  UDP datagrams are decoded one by one: a corrupt or truncated datagram is counted
-(``stats.bad_frames``) and dropped, and never desynchronises the next one.  Each link keeps its
-own counters (``LinkStats``).  No module-level state, no environment variables.
+the CRCs; MAVLink 1 frames are decoded too, and counted).  UDP datagrams are decoded one by one:
+a corrupt or truncated datagram is counted (``stats.bad_frames``, by reason) and dropped, and
+never desynchronises the next one.  Frames of message ids outside the dialect are bad frames
+too (``unknown_id``: their CRC cannot be checked, so random bytes would pass as frames), except
+for a decoder asked to keep them (the logger's tlog).  A datagram longer than
+``MAX_PARSED_DATAGRAM_BYTES`` is counted ``oversized`` and dropped unparsed.
+
+Reading is bounded: one ``receive()`` handles at most ``MAX_DATAGRAMS_PER_READ`` datagrams or
+``READ_BUDGET_S`` of wall time, whichever comes first, and leaves the rest queued, so that a
+flood cannot starve the caller's loop.  What overflows the kernel's receive queue is counted by
+the kernel (SO_RXQ_OVFL, Linux) and reported as ``stats.kernel_drops``.
+
+What the process does with each decoded message is its own business, but it says so in the
+link's counters (``LinkStats.count``): ``used``, ``ignored`` (not for it, or a kind it does not
+use) or ``rejected`` (a kind it uses, with values it refuses: NaN, out of range, from the
+future, from an unknown system), each by reason; so ``used + ignored + rejected ==
+messages_in`` on every link whose messages a process classifies.  Each link keeps its own
+counters (``LinkStats``).  No module-level state, no environment variables.
 """
 
 from __future__ import annotations
@@ -20,15 +35,37 @@ import errno
 import os
 import re
 import socket
+import struct
+import sys
+import time
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Iterable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 DEFAULT_BAUD = 57600
 MAX_DATAGRAM = 65535
+#: Longest datagram parsed: 7 maximal MAVLink 2 frames, more than an MTU.  Longer ones are
+#: counted ``oversized`` and dropped unparsed (parsing 64 KiB of noise takes ~15 ms).
+MAX_PARSED_DATAGRAM_BYTES = 2048
+#: One ``receive()`` reads at most this many datagrams ...
+MAX_DATAGRAMS_PER_READ = 256
+#: ... or for at most this long (wall seconds), whichever comes first.
+READ_BUDGET_S = 0.002
+#: udpin: a live remote (heard within this many wall seconds) is not replaced by a new sender.
+REMOTE_HOLD_S = 2.0
 #: Receive queue per UDP link (the kernel caps it at net.core.rmem_max unless we may force it).
 RECEIVE_BUFFER_BYTES = 8 << 20
+_LINUX = sys.platform.startswith("linux")
+#: SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if _LINUX else None)
+#: SO_RXQ_OVFL (Linux): each datagram carries the socket's count of datagrams dropped so far.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if _LINUX else None)
+ANCILLARY_BYTES = 256
+#: pymavlink's bad-data reasons (by prefix) -> our bad-frame reasons.
+_BAD_REASONS = (("Bad prefix", "prefix"), ("invalid MAVLink prefix", "prefix"), ("invalid MAVLink CRC", "crc"),
+                ("invalid incompat_flags", "incompat_flags"), ("invalid MAVLink message length", "length"),
+                ("Invalid signature", "signature"))
 
 
 class ConnectionStringError(ValueError):
@@ -96,55 +133,186 @@ def _serial(device: str, baud: str, original: str) -> Endpoint:
     return Endpoint(kind="serial", device=device, baud=int(baud) if baud else DEFAULT_BAUD)
 
 
+@dataclass(frozen=True)
+class Verdict:
+    """What a process did with one decoded message: ``kind`` is ``used``, ``ignored`` (not for
+    it, or a kind it does not use) or ``rejected`` (a kind it uses, with values it refuses);
+    ``reason`` names the counter (``other_target``, ``non_finite``, ``from_the_future``, ...)."""
+
+    kind: str
+    reason: str = ""
+
+
+USED = Verdict("used")
+
+
+def ignored(reason: str) -> Verdict:
+    return Verdict("ignored", reason)
+
+
+def rejected(reason: str) -> Verdict:
+    return Verdict("rejected", reason)
+
+
 @dataclass
 class LinkStats:
-    """Counters of one link.  ``bad_frames`` counts undecodable byte runs (bad CRC, bad
-    prefix, truncated frame); they are dropped."""
+    """Counters of one link.
+
+    Datagrams: ``datagrams_in`` = those yielding at least one message + ``datagrams_unusable``
+    (only bad bytes, or ``oversized``: too long to parse); ``kernel_drops`` never reached us (the
+    receive queue was full).  Frames: ``messages_in`` decoded (``mavlink1_in`` of them MAVLink 1)
+    and ``bad_frames`` undecodable byte runs (``bad_by_reason``: prefix, crc, length, truncated,
+    unknown_id, incompat_flags, signature, payload), dropped.  Messages: ``used + ignored +
+    rejected`` as the process counted them (``LinkStats.count``), with reasons.  ``other_senders``
+    (udpin): datagrams from a sender other than the live remote, which kept its place."""
 
     datagrams_in: int = 0
     bytes_in: int = 0
+    datagrams_unusable: int = 0
+    oversized: int = 0
+    kernel_drops: int = 0
+    other_senders: int = 0
     messages_in: int = 0
+    mavlink1_in: int = 0
     bad_frames: int = 0
+    used: int = 0
+    ignored: int = 0
+    rejected: int = 0
     messages_out: int = 0
     send_errors: int = 0
+    bad_by_reason: dict[str, int] = field(default_factory=dict)
+    ignored_by_reason: dict[str, int] = field(default_factory=dict)
+    rejected_by_reason: dict[str, int] = field(default_factory=dict)
     by_type_in: dict[str, int] = field(default_factory=dict)
 
-    def totals(self) -> dict[str, int]:
+    def count(self, verdict: Verdict) -> None:
+        """Count what the process did with one decoded message."""
+        if verdict.kind == "used":
+            self.used += 1
+            return
+        table = self.ignored_by_reason if verdict.kind == "ignored" else self.rejected_by_reason
+        if verdict.kind == "ignored":
+            self.ignored += 1
+        else:
+            self.rejected += 1
+        table[verdict.reason] = table.get(verdict.reason, 0) + 1
+
+    def bad(self, reason: str) -> None:
+        """Count one undecodable byte run."""
+        self.bad_frames += 1
+        self.bad_by_reason[reason] = self.bad_by_reason.get(reason, 0) + 1
+
+    def totals(self) -> dict:
         """The counters without the per-type breakdown (what processes log on exit)."""
-        return {k: v for k, v in vars(self).items() if k != "by_type_in"}
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(self).items() if k != "by_type_in"}
+
+
+#: The receiving side of ``LinkStats`` (what ``input_summary`` adds up).
+INPUT_COUNTERS = ("datagrams_in", "datagrams_unusable", "oversized", "kernel_drops", "other_senders", "messages_in",
+                  "mavlink1_in", "bad_frames", "used", "ignored", "rejected")
+INPUT_REASONS = ("bad_by_reason", "ignored_by_reason", "rejected_by_reason")
+
+
+def input_summary(all_stats: Iterable[LinkStats]) -> dict:
+    """What a process received on all its links and did with it: the ``INPUT_COUNTERS`` summed,
+    the reason tables merged (the ``input`` entry of every process's stats)."""
+    summary: dict = {name: 0 for name in INPUT_COUNTERS}
+    summary.update({name: {} for name in INPUT_REASONS})
+    for stats in all_stats:
+        for name in INPUT_COUNTERS:
+            summary[name] += getattr(stats, name)
+        for name in INPUT_REASONS:
+            merged = summary[name]
+            for reason, n in getattr(stats, name).items():
+                merged[reason] = merged.get(reason, 0) + n
+    return summary
+
+
+def enable_receive_metadata(sock: socket.socket, kernel_stamps: bool = True) -> tuple[bool, bool]:
+    """Ask the kernel to attach, to each datagram, its receive stamp (SO_TIMESTAMPNS, if
+    ``kernel_stamps``) and the socket's drop count (SO_RXQ_OVFL); ``(stamps, drops)`` granted."""
+    granted = []
+    for option, wanted in ((SO_TIMESTAMPNS, kernel_stamps), (SO_RXQ_OVFL, True)):
+        ok = False
+        if wanted and option is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, 1)
+                ok = True
+            except OSError:
+                pass
+        granted.append(ok)
+    return granted[0], granted[1]
+
+
+def receive_metadata(ancillary) -> tuple[float | None, int | None]:
+    """``(kernel receive stamp in UNIX s, cumulative kernel drop count)`` from ``recvmsg``'s
+    ancillary data (None for what is not there)."""
+    stamp_s = drops = None
+    for level, kind, payload in ancillary:
+        if level != socket.SOL_SOCKET:
+            continue
+        if kind == SO_TIMESTAMPNS and len(payload) >= 16:
+            seconds, nanoseconds = struct.unpack("qq", payload[:16])
+            stamp_s = seconds + nanoseconds * 1e-9
+        elif kind == SO_RXQ_OVFL and len(payload) >= 4:
+            drops = struct.unpack("I", payload[:4])[0]
+    return stamp_s, drops
 
 
 class FrameDecoder:
-    """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on."""
+    """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on.
+    Unknown message ids are bad frames unless ``keep_unknown_ids`` (then ``UNKNOWN_<id>``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep_unknown_ids: bool = False) -> None:
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
+        self.keep_unknown_ids = keep_unknown_ids
 
     def decode(self, data: bytes, stats: LinkStats) -> list:
         """Decode bytes from a stream; partial frames wait for the next call."""
         messages = []
         for msg in self._mav.parse_buffer(data) or ():
             if isinstance(msg, mavlink2.MAVLink_bad_data):
-                stats.bad_frames += 1
+                stats.bad(_bad_reason(msg.reason))
+                continue
+            if isinstance(msg, mavlink2.MAVLink_unknown) and not self.keep_unknown_ids:
+                stats.bad("unknown_id")
                 continue
             messages.append(msg)
             stats.messages_in += 1
+            if msg.get_msgbuf()[0] == mavlink2.PROTOCOL_MARKER_V1:
+                stats.mavlink1_in += 1
             name = msg.get_type()
             stats.by_type_in[name] = stats.by_type_in.get(name, 0) + 1
         return messages
 
     def decode_datagram(self, data: bytes, stats: LinkStats) -> list:
-        """Decode one self-contained datagram; leftovers are a truncated frame: counted, dropped."""
+        """Decode one self-contained datagram (counted in ``stats``); leftovers are a truncated
+        frame: counted, dropped.  An oversized datagram is counted and not parsed."""
+        stats.datagrams_in += 1
+        stats.bytes_in += len(data)
+        if len(data) > MAX_PARSED_DATAGRAM_BYTES:
+            stats.oversized += 1
+            stats.datagrams_unusable += 1
+            return []
         messages = self.decode(data, stats)
         if self._mav.buf_len() > 0:
-            stats.bad_frames += 1
+            stats.bad("truncated")
+        if not messages:
+            stats.datagrams_unusable += 1
         # Reset the parser (pymavlink keeps partial frames across calls; a datagram never
         # continues in the next one).  tests/vehicle_agent/test_links.py guards these names.
         self._mav.buf = bytearray()
         self._mav.buf_index = 0
         self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         return messages
+
+
+def _bad_reason(text: str) -> str:
+    for prefix, reason in _BAD_REASONS:
+        if text.startswith(prefix):
+            return reason
+    return "payload"
 
 
 class Link(Protocol):
@@ -155,12 +323,14 @@ class Link(Protocol):
 
     def fileno(self) -> int: ...
     def send_bytes(self, data: bytes) -> None: ...
-    def receive(self) -> list: ...
+    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ) -> list: ...
     def close(self) -> None: ...
 
 
 class UdpLink:
-    """``udpin`` (bind, reply to the latest sender) or ``udpout`` (fixed destination)."""
+    """``udpin`` (bind, reply to the latest sender of a valid frame; a live one, heard within
+    ``REMOTE_HOLD_S``, keeps its place, so a stranger cannot take the link over) or ``udpout``
+    (fixed destination)."""
 
     def __init__(self, endpoint: Endpoint) -> None:
         if endpoint.kind not in ("udpin", "udpout"):
@@ -174,6 +344,8 @@ class UdpLink:
             self._sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), RECEIVE_BUFFER_BYTES)
         except OSError:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        enable_receive_metadata(self._sock, kernel_stamps=False)
+        self._remote_heard_s = -float("inf")
         try:
             if endpoint.kind == "udpin":
                 self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -205,24 +377,38 @@ class UdpLink:
                 raise
             self.stats.send_errors += 1
 
-    def receive(self) -> list:
-        """Every message waiting on the socket (non-blocking)."""
+    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ) -> list:
+        """The messages of the datagrams waiting on the socket (non-blocking): at most
+        ``max_datagrams`` datagrams, and no more once ``budget_s`` wall seconds have passed; the
+        rest stay queued for the next call."""
         messages = []
-        while True:
+        deadline_s = time.monotonic() + budget_s
+        for _ in range(max_datagrams):
             try:
-                data, sender = self._sock.recvfrom(MAX_DATAGRAM)
+                data, ancillary, _, sender = self._sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable from an earlier send
-            self.stats.datagrams_in += 1
-            self.stats.bytes_in += len(data)
+            _, drops = receive_metadata(ancillary)
+            if drops is not None:
+                self.stats.kernel_drops = drops
             decoded = self._decoder.decode_datagram(data, self.stats)
-            if decoded:
-                if self.endpoint.kind == "udpin":
-                    self.remote = sender
-                messages.extend(decoded)
+            if decoded and self.endpoint.kind == "udpin":
+                self._follow(sender)
+            messages.extend(decoded)
+            if time.monotonic() >= deadline_s:
+                break
         return messages
+
+    def _follow(self, sender: tuple[str, int]) -> None:
+        """udpin: reply to ``sender`` from now on, unless the current remote is still live."""
+        now_s = time.monotonic()
+        if sender != self.remote and self.remote is not None and now_s - self._remote_heard_s <= REMOTE_HOLD_S:
+            self.stats.other_senders += 1
+            return
+        self.remote = sender
+        self._remote_heard_s = now_s
 
     def close(self) -> None:
         self._sock.close()

@@ -1,11 +1,19 @@
-"""What every swarmtrack process needs to run as a process: a stop flag set by SIGINT/SIGTERM
-and logging to stderr.  (Installed by each program's ``main``, never at import.)"""
+"""What every swarmtrack process needs to run as a process: a stop flag set by SIGINT/SIGTERM,
+logging to stderr, and its ``--stats-file`` (installed by each program's ``main``, never at
+import)."""
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import signal
 import sys
+import time
+from typing import Callable
+
+#: --stats-file rewrite period (wall seconds).
+STATS_PERIOD_S = 1.0
 
 
 class StopFlag:
@@ -26,3 +34,58 @@ def configure_logging(verbose: bool) -> None:
     """INFO to stderr with ``-v``, WARNING otherwise."""
     logging.basicConfig(stream=sys.stderr, level=logging.INFO if verbose else logging.WARNING,
                         format="%(asctime)s %(message)s")
+
+
+def write_stats_file(path: str, stats: dict) -> None:
+    """Replace ``path`` atomically with ``stats`` as one line of JSON (tmp file, then os.replace):
+    a reader sees the old file or the new one, never half of one."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(json.dumps(stats) + "\n")
+    os.replace(tmp, path)
+
+
+class StatsFile:
+    """A process's ``--stats-file``: its counters as one JSON line, rewritten atomically about
+    every ``period_s`` wall seconds while it runs (when the loop asks, :meth:`due`) and at exit.
+    With no path it does nothing.  A failed rewrite is logged once per failure, never fatal."""
+
+    def __init__(self, path: str | None, period_s: float = STATS_PERIOD_S,
+                 timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None) -> None:
+        self.path = path
+        self.period_s = period_s
+        self.timer = timer
+        self.log = log or logging.getLogger("swarmtrack")
+        self._next_s = timer() + period_s
+
+    @property
+    def next_s(self) -> float:
+        """When the next periodic rewrite is due (on ``timer``)."""
+        return self._next_s
+
+    def first_write(self, stats: dict) -> None:
+        """The write at start: an unwritable path is a usage error (``MissionError``, exit 2)."""
+        from vehicle_agent.mission import MissionError
+
+        self._next_s = self.timer() + self.period_s
+        if self.path is None:
+            return
+        try:
+            write_stats_file(self.path, stats)
+        except OSError as error:
+            reason = os.strerror(error.errno) if error.errno else str(error)
+            raise MissionError("--stats-file", "", f"cannot write {self.path!r} ({reason})") from None
+
+    def due(self) -> bool:
+        """True when a periodic rewrite is due."""
+        return self.path is not None and self.timer() >= self._next_s
+
+    def write(self, stats: dict) -> None:
+        """Rewrite the file now (and restart the period)."""
+        self._next_s = self.timer() + self.period_s
+        if self.path is None:
+            return
+        try:
+            write_stats_file(self.path, stats)
+        except OSError as error:
+            self.log.warning("cannot write %s (%s)", self.path, os.strerror(error.errno) if error.errno else error)

@@ -18,6 +18,14 @@ Target: ``FOLLOW_TARGET`` (msg 144) from the target emulator (or a real onboard 
 
 Mission-frame states are ``(position_m complex, heading_rad, turn_rate_rad_s)``; conversions go
 through ``vehicle_agent.frames`` only.
+
+Validation lives here too, in one place: ``decode_*`` return None for a message that is not a
+state at all (wrong frame, missing capability bits, non-finite fields); ``read_odometry`` and
+``read_follow_target`` also check that the state is plausible now (``StateLimits``: within range
+of the mission home, a speed and a turn rate an aircraft can have, a stamp neither from the
+future nor from long ago, a sysid of the mission) and raise :class:`Rejected` with the reason an
+agent counts.  ``check_position``, ``check_stamp`` and ``check_turn_rate`` check the pieces of
+the agent's own fix the same way.  A state outside the limits is refused, never clipped.
 """
 
 from __future__ import annotations
@@ -31,6 +39,29 @@ from vehicle_agent import frames
 
 AGENT_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
+
+
+class Rejected(ValueError):
+    """A message whose state cannot be used; ``reason`` names the counter (``non_finite``,
+    ``wrong_frame``, ``no_position``, ``out_of_range``, ``too_fast``, ``turn_rate``,
+    ``from_the_future``, ``too_old``, ``unknown_sysid``)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class StateLimits:
+    """What a received state may be before an agent uses it.  Times are mission seconds;
+    ``sysids`` are the systems whose peer states are taken (None: any)."""
+
+    max_range_m: float = 100_000.0       # from the mission home (a mission spans metres to km)
+    max_speed_m_s: float = 100.0         # the SITL's SIM_SPEED maximum
+    max_turn_rate_rad_s: float = 20.0    # the SITL's SIM_TURN_MAX maximum
+    max_future_s: float = 1.0            # a stamp this far ahead of the receiver's clock is from the future
+    max_age_s: float = 3600.0            # ... and this far behind it, from long ago
+    sysids: frozenset[int] | None = None
 
 
 @dataclass(frozen=True)
@@ -67,14 +98,75 @@ def encode_odometry(state: PeerState, epoch_unix_s: float, altitude_m: float = 0
 def decode_odometry(msg, epoch_unix_s: float) -> PeerState | None:
     """The peer state in an ODOMETRY message, or None if it is not one we can use (wrong
     frame, non-finite values)."""
-    if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
+    try:
+        return _odometry_state(msg, epoch_unix_s)
+    except Rejected:
         return None
+
+
+def decode_follow_target(msg, home_lat_deg: float, home_lon_deg: float) -> TargetSample | None:
+    """The target sample in a FOLLOW_TARGET message (position and velocity required)."""
+    try:
+        return _follow_target_sample(msg, home_lat_deg, home_lon_deg)
+    except Rejected:
+        return None
+
+
+def read_odometry(msg, epoch_unix_s: float, now_s: float, limits: StateLimits) -> PeerState:
+    """The peer state in an ODOMETRY message if an agent may use it at mission time ``now_s``;
+    raises :class:`Rejected` otherwise."""
+    state = _odometry_state(msg, epoch_unix_s)
+    if limits.sysids is not None and state.sysid not in limits.sysids:
+        raise Rejected("unknown_sysid")
+    check_position(state.position_m, limits)
+    if not 0.0 <= state.speed_m_s <= limits.max_speed_m_s:
+        raise Rejected("too_fast")
+    check_turn_rate(state.turn_rate_rad_s, limits)
+    check_stamp(state.stamp_s, now_s, limits)
+    return state
+
+
+def read_follow_target(msg, home_lat_deg: float, home_lon_deg: float, now_s: float,
+                       limits: StateLimits) -> TargetSample:
+    """The target sample in a FOLLOW_TARGET message if an agent may use it at ``now_s``; raises
+    :class:`Rejected` otherwise."""
+    sample = _follow_target_sample(msg, home_lat_deg, home_lon_deg)
+    check_position(sample.position_m, limits)
+    if not abs(sample.velocity_m_s) <= limits.max_speed_m_s:
+        raise Rejected("too_fast")
+    check_stamp(sample.stamp_s, now_s, limits)
+    return sample
+
+
+def check_position(position_m: complex, limits: StateLimits) -> None:
+    """Raise :class:`Rejected` unless ``position_m`` is within ``max_range_m`` of home."""
+    if not abs(position_m) <= limits.max_range_m:  # (NaN fails too)
+        raise Rejected("out_of_range")
+
+
+def check_turn_rate(turn_rate_rad_s: float, limits: StateLimits) -> None:
+    if not abs(turn_rate_rad_s) <= limits.max_turn_rate_rad_s:
+        raise Rejected("turn_rate")
+
+
+def check_stamp(stamp_s: float, now_s: float, limits: StateLimits) -> None:
+    """Raise :class:`Rejected` for a stamp more than ``max_future_s`` after ``now_s`` or more
+    than ``max_age_s`` before it."""
+    if not stamp_s <= now_s + limits.max_future_s:
+        raise Rejected("from_the_future")
+    if not stamp_s >= now_s - limits.max_age_s:
+        raise Rejected("too_old")
+
+
+def _odometry_state(msg, epoch_unix_s: float) -> PeerState:
+    if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
+        raise Rejected("wrong_frame")
     values = (msg.x, msg.y, msg.vx, msg.yawspeed, *msg.q)
     if not all(math.isfinite(v) for v in values):
-        return None
+        raise Rejected("non_finite")
     w, _, _, z = msg.q
     if w * w + z * z < 1e-6:
-        return None
+        raise Rejected("non_finite")  # no heading in a null quaternion
     yaw = 2.0 * math.atan2(z, w)
     return PeerState(
         sysid=msg.get_srcSystem(),
@@ -86,13 +178,13 @@ def decode_odometry(msg, epoch_unix_s: float) -> PeerState | None:
     )
 
 
-def decode_follow_target(msg, home_lat_deg: float, home_lon_deg: float) -> TargetSample | None:
-    """The target sample in a FOLLOW_TARGET message (position and velocity required)."""
+def _follow_target_sample(msg, home_lat_deg: float, home_lon_deg: float) -> TargetSample:
     if msg.est_capabilities & 0b011 != 0b011:
-        return None
-    values = (msg.vel[0], msg.vel[1])
-    if not all(math.isfinite(v) for v in values) or not (-90e7 <= msg.lat <= 90e7 and -180e7 <= msg.lon <= 180e7):
-        return None
+        raise Rejected("no_position")
+    if not all(math.isfinite(v) for v in (msg.vel[0], msg.vel[1])):
+        raise Rejected("non_finite")
+    if not (-90e7 <= msg.lat <= 90e7 and -180e7 <= msg.lon <= 180e7):
+        raise Rejected("out_of_range")
     position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7, home_lat_deg, home_lon_deg))
     return TargetSample(position_m=position, velocity_m_s=complex(frames.ned_to_mission([msg.vel[0], msg.vel[1]])),
                         stamp_s=msg.timestamp / 1000.0)
