@@ -17,7 +17,9 @@ connect, set rates, arm, stream, switch mode) and ``--speedup``.
 The runner shows a progress bar in mission time, and stops everything (SIGTERM, then SIGKILL
 after a grace period, by pid) at the end, on Ctrl-C, or when a child dies; a dead child is
 reported and makes the exit status 1.  It then writes ``summary.json`` (J and its terms, message
-counts, achieved delay, each process's exit) and the resolved mission, and prints a summary.
+counts, achieved delay, each process's exit and ``input``: what it received and dropped, from the
+``--stats-file`` each child writes, ``OUT/processes/NAME.json``, the relay's ``OUT/relay.json``)
+and the resolved mission, and prints a summary.
 """
 
 from __future__ import annotations
@@ -94,23 +96,26 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
     add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
-                        "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(out_dir / "relay.json"),
+                        "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(stats_path(out_dir, "relay")),
                         # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
                         "--rt-priority", "10", *clock, "-v"]))
+    def stats_file(name: str) -> list[str]:
+        return ["--stats-file", str(stats_path(out_dir, name))]
+
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m,
                                 "--autopilot", f"udpin:127.0.0.1:{autopilot_ports[k - 1]}",
                                 "--swarm", f"udpout:127.0.0.1:{relay_port}",
                                 "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
-                                "--log", f"udpout:127.0.0.1:{log_port}", *clock, "-v"]))
+                                "--log", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file(f"agent{k}"), "-v"]))
     for k in range(1, n + 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
                                   "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                                  "--alt-m", str(40.0 + 5.0 * k), *clock, "-v"]))
+                                  "--alt-m", str(40.0 + 5.0 * k), *clock, *stats_file(f"vehicle{k}"), "-v"]))
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
                          *[a for p in sensor_ports for a in ("--out", f"udpout:127.0.0.1:{p}")],
-                         "--out", f"udpout:127.0.0.1:{log_port}", *clock, "-v"]))
+                         "--out", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file("target"), "-v"]))
     for k, p in enumerate(autopilot_ports, 1):
         plan.ports[f"autopilot{k}"] = p
     for k, p in enumerate(sensor_ports, 1):
@@ -165,6 +170,11 @@ class MissionRun:
                     child.process.wait()
                 if child.exit_code is None:
                     child.exit_code = child.process.returncode
+
+
+def stats_path(out_dir: Path, name: str) -> Path:
+    """Where child ``name`` keeps its ``--stats-file`` (the relay: ``relay.json``)."""
+    return out_dir / "relay.json" if name == "relay" else out_dir / "processes" / f"{name}.json"
 
 
 def _read_json(path: Path) -> dict:
@@ -233,7 +243,8 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,
         "relay": relay,
-        "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code}
+        "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
+                               "input": _read_json(stats_path(out_dir, c.name)).get("input")}
                       for c in plan.children},
         "ports": plan.ports,
         "files": {name: str(out_dir / name) for name in ("mission.rrd", "mission.tlog", "summary.json", "mission.yaml")},

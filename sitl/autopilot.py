@@ -39,6 +39,19 @@ speed.  Disarmed, it sits at its start.  Armed, it loiters (a clockwise circle o
 ``COM_OF_LOSS_T`` (default 3 s), it falls back to loiter, says so in HEARTBEAT and STATUSTEXT, and
 resumes OFFBOARD when setpoints return.
 
+Bad input.  :meth:`KinematicAutopilot.handle_counted` says what it did with each message (a
+``vehicle_agent.links.Verdict``: used, ignored, or rejected with a reason) and nothing it
+refuses reaches the state: a command whose parameters are not finite or out of their range is
+DENIED (ARM_DISARM takes param1 0 or 1; modes 0-255; message ids 0-2^24; a message interval is
+-1, 0, or 1 us to an hour), a PARAM_SET outside the parameter's range (NaN and infinities
+included) leaves it unchanged, and a setpoint with a non-finite value, or a turn rate or velocity
+beyond ``ABSURD_SETPOINT`` (no aircraft turns at 10^4 rad/s), or an attitude quaternion that is
+not a unit one (``QUATERNION_NORM_TOLERANCE``), is refused rather than clipped or normalised;
+within that, turn rates are clipped to ``SIM_TURN_MAX``.  STATUSTEXT warnings caused by input
+(unknown or read-only parameter, out of range, OFFBOARD refused) are sent at most once per
+``INPUT_WARNING_PERIOD_S`` of mission time per kind (the rest are counted), so a flood of bad
+requests is not echoed to every link.
+
 Frames: the physics runs in the mission frame (``vehicle_agent.frames``); LOCAL_POSITION_NED is
 relative to the vehicle's own start point (its "EKF origin"), as a real autopilot's local frame
 is; GLOBAL_POSITION_INT is from the mission home, flat earth.
@@ -55,6 +68,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.dynamics import LagCoefficients, step
 from vehicle_agent import frames
+from vehicle_agent.links import USED, Verdict, ignored, rejected
 
 GRAVITY_M_S2 = 9.80665
 
@@ -84,6 +98,14 @@ BODY_FRAMES = {mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, 
 LOCAL_FRAMES = {mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED, mavlink2.MAV_FRAME_LOCAL_FRD}
 #: Gain (1/s) that turns a course error into a turn rate for velocity-only setpoints.
 COURSE_GAIN_1_S = 1.0
+#: Setpoint turn rates (rad/s) and velocities (m/s) beyond this magnitude are refused, not clipped.
+ABSURD_SETPOINT = 1e4
+#: An attitude quaternion is a unit quaternion: one whose norm is further from 1 is refused.
+QUATERNION_NORM_TOLERANCE = 0.1
+#: Longest message interval accepted (us): an hour.
+MAX_INTERVAL_US = 3.6e9
+#: Input-caused STATUSTEXT warnings: at most one per kind per this many mission seconds.
+INPUT_WARNING_PERIOD_S = 1.0
 
 
 @dataclass
@@ -167,8 +189,11 @@ class KinematicAutopilot:
         self.setpoint_course_rad: float | None = None
         self.last_setpoint_s = -math.inf
         self.counters: dict[str, int] = {"setpoints": 0, "setpoints_unsupported": 0, "commands": 0,
-                                         "commands_unsupported": 0, "ignored_other_target": 0, "unhandled": 0}
+                                         "commands_unsupported": 0, "commands_denied": 0, "params_refused": 0,
+                                         "ignored_other_target": 0, "unhandled": 0, "setpoint_timeouts": 0,
+                                         "warnings_suppressed": 0}
         self.pending_statustext: list[tuple[int, str]] = []
+        self._last_warning_s: dict[str, float] = {}
         self._lag = LagCoefficients(config.tau_s, 1.0 / config.physics_rate_hz)
         self._lag_tau = config.tau_s
 
@@ -224,29 +249,49 @@ class KinematicAutopilot:
         if self.mode == (PX4_MAIN_OFFBOARD, 0) and now_s - self.last_setpoint_s > timeout:
             self.mode = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
             self.resume_offboard = True
+            self.counters["setpoint_timeouts"] += 1
             self._say(mavlink2.MAV_SEVERITY_WARNING, f"Setpoints lost for {timeout:g} s: loitering")
 
     def _say(self, severity: int, text: str) -> None:
         self.pending_statustext.append((severity, text[:50]))
 
+    def _warn_input(self, kind: str, text: str, now_s: float) -> None:
+        """A warning caused by input: sent at most once per ``INPUT_WARNING_PERIOD_S`` per kind."""
+        if now_s - self._last_warning_s.get(kind, -math.inf) < INPUT_WARNING_PERIOD_S:
+            self.counters["warnings_suppressed"] += 1
+            return
+        self._last_warning_s[kind] = now_s
+        self._say(mavlink2.MAV_SEVERITY_WARNING, text)
+
     # ---------------------------------------------------------------- messages in
 
     def handle(self, msg, session: LinkSession, now_s: float) -> list:
         """React to one received message; returns the replies for the link it came on."""
+        return self.handle_counted(msg, session, now_s)[0]
+
+    def handle_counted(self, msg, session: LinkSession, now_s: float) -> tuple[list, Verdict]:
+        """React to one received message: ``(replies for the link it came on, what was done
+        with it)``.  Handlers return their replies and raise :class:`_Refused` to reject (the
+        replies it carries, e.g. a DENIED ack, are still sent)."""
         kind = msg.get_type()
         target_system = getattr(msg, "target_system", None)
         if target_system not in (None, 0, self.sysid):
             self.counters["ignored_other_target"] += 1
-            return []
+            return [], ignored("other_target")
         target_component = getattr(msg, "target_component", None)
         if target_component not in (None, 0, mavlink2.MAV_COMP_ID_AUTOPILOT1):
             self.counters["ignored_other_target"] += 1
-            return []
+            return [], ignored("other_target")
         handler = getattr(self, f"_on_{kind.lower()}", None)
         if handler is None:
             self.counters["unhandled"] += 1
-            return []
-        return handler(msg, session, now_s)
+            return [], ignored("unhandled")
+        try:
+            return handler(msg, session, now_s), USED
+        except _Refused as refusal:
+            if refusal.reason == "bad_setpoint":
+                self.counters["setpoints_unsupported"] += 1
+            return refusal.replies, rejected(refusal.reason)
 
     def _on_command_long(self, msg, session: LinkSession, now_s: float) -> list:
         params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
@@ -260,30 +305,42 @@ class KinematicAutopilot:
         self.counters["commands"] += 1
         extra: list = []
         result = mavlink2.MAV_RESULT_ACCEPTED
-        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-            self._set_armed(p[0] > 0.5)
-        elif command == mavlink2.MAV_CMD_DO_SET_MODE:
-            result = self._set_mode(int(p[0]), int(p[1]), int(p[2]), now_s)
-        elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(session, int(p[0]), p[1], now_s)
-        elif command == mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL:
-            msg_id = int(p[0])
-            interval = session.interval_s.get(msg_id)
-            extra.append(mavlink2.MAVLink_message_interval_message(msg_id, -1 if interval is None else int(interval * 1e6)))
-        elif command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            reply = self.message(int(p[0]), now_s)
-            if reply is None:
-                result = mavlink2.MAV_RESULT_DENIED
+        try:
+            if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+                if p[0] not in (0.0, 1.0):
+                    raise _Refused("bad_params")
+                self._set_armed(p[0] == 1.0)
+            elif command == mavlink2.MAV_CMD_DO_SET_MODE:
+                modes = [_integer(value, 0, 255) for value in p[:3]]
+                result = self._set_mode(*modes, now_s)
+            elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                result = self._set_interval(session, _integer(p[0], 0, 0xFFFFFF), _interval_us(p[1]), now_s)
+            elif command == mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL:
+                msg_id = _integer(p[0], 0, 0xFFFFFF)
+                interval = session.interval_s.get(msg_id)
+                extra.append(mavlink2.MAVLink_message_interval_message(msg_id, -1 if interval is None else int(interval * 1e6)))
+            elif command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+                reply = self.message(_integer(p[0], 0, 0xFFFFFF), now_s)
+                if reply is None:
+                    result = mavlink2.MAV_RESULT_DENIED
+                else:
+                    extra.append(reply)
+            elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
+                extra.append(self.message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, now_s))
+            elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+                extra.append(self.message(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_s))
             else:
-                extra.append(reply)
-        elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
-            extra.append(self.message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, now_s))
-        elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            extra.append(self.message(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now_s))
-        else:
-            self.counters["commands_unsupported"] += 1
-            result = mavlink2.MAV_RESULT_UNSUPPORTED
+                self.counters["commands_unsupported"] += 1
+                raise _Refused("unsupported_command", mavlink2.MAV_RESULT_UNSUPPORTED)
+        except _Refused as refusal:
+            if refusal.result == mavlink2.MAV_RESULT_DENIED:
+                self.counters["commands_denied"] += 1
+            refusal.replies = [mavlink2.MAVLink_command_ack_message(command, refusal.result, 0, 0, 0, 0)]
+            raise
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
+        if result != mavlink2.MAV_RESULT_ACCEPTED:
+            self.counters["commands_denied"] += 1
+            raise _Refused("command_refused", result, [ack] + extra)
         return [ack] + extra
 
     def _set_armed(self, armed: bool) -> None:
@@ -298,7 +355,7 @@ class KinematicAutopilot:
             return mavlink2.MAV_RESULT_DENIED
         if main_mode == PX4_MAIN_OFFBOARD:
             if now_s - self.last_setpoint_s > self.params["COM_OF_LOSS_T"].value:
-                self._say(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
+                self._warn_input("offboard", "Offboard refused: no setpoint stream", now_s)
                 return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
             new = (PX4_MAIN_OFFBOARD, 0)
         elif main_mode == PX4_MAIN_AUTO and sub_mode in (0, PX4_SUB_AUTO_LOITER):
@@ -326,7 +383,9 @@ class KinematicAutopilot:
     def _on_set_mode(self, msg, session: LinkSession, now_s: float) -> list:
         main_mode = (msg.custom_mode >> 16) & 0xFF
         sub_mode = (msg.custom_mode >> 24) & 0xFF
-        self._set_mode(msg.base_mode | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode, now_s)
+        if self._set_mode(msg.base_mode | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode,
+                          now_s) != mavlink2.MAV_RESULT_ACCEPTED:
+            raise _Refused("mode_refused")
         return []
 
     def _on_param_request_list(self, msg, session: LinkSession, now_s: float) -> list:
@@ -337,24 +396,32 @@ class KinematicAutopilot:
         names = list(self.params)
         if msg.param_index >= 0:
             if msg.param_index >= len(names):
-                return []
+                raise _Refused("unknown_param")
             name = names[msg.param_index]
-        return [self._param_value(name)] if name in self.params else []
+        if name not in self.params:
+            raise _Refused("unknown_param")
+        return [self._param_value(name)]
 
     def _on_param_set(self, msg, session: LinkSession, now_s: float) -> list:
         name = _param_name(msg.param_id)
         param = self.params.get(name)
         if param is None:
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
-            return []
+            self.counters["params_refused"] += 1
+            self._warn_input("unknown_param", f"Unknown parameter {name}", now_s)
+            raise _Refused("unknown_param")
         value = float(msg.param_value)
+        reason = None
         if not param.writable:
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{name} is read-only")
+            reason = "read_only"
+            self._warn_input(f"read_only {name}", f"{name} is read-only", now_s)
         elif not (math.isfinite(value) and param.minimum <= value <= param.maximum):
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{name} must be in [{param.minimum:g}, {param.maximum:g}]")
+            reason = "param_out_of_range"
+            self._warn_input(f"range {name}", f"{name} must be in [{param.minimum:g}, {param.maximum:g}]", now_s)
         else:
             param.value = value
-        return [self._param_value(name)]  # the (possibly unchanged) value, as PX4 does
+            return [self._param_value(name)]
+        self.counters["params_refused"] += 1
+        raise _Refused(reason, replies=[self._param_value(name)])  # the unchanged value, as PX4 does
 
     def _param_value(self, name: str):
         names = list(self.params)
@@ -369,38 +436,33 @@ class KinematicAutopilot:
     def _on_set_position_target_local_ned(self, msg, session: LinkSession, now_s: float) -> list:
         mask = msg.type_mask
         if not mask & YAW_RATE_IGNORE:
-            if not math.isfinite(msg.yaw_rate):
-                return self._bad_setpoint()
-            self._accept_setpoint(now_s, turn_rate=float(frames.yaw_rate_to_turn_rate(msg.yaw_rate)))
+            self._accept_setpoint(now_s, turn_rate=float(frames.yaw_rate_to_turn_rate(_sane(msg.yaw_rate))))
         elif not mask & VELOCITY_IGNORE and (msg.vx or msg.vy):
-            if not (math.isfinite(msg.vx) and math.isfinite(msg.vy)):
-                return self._bad_setpoint()
-            course_yaw = math.atan2(msg.vy, msg.vx)
+            course_yaw = math.atan2(_sane(msg.vy), _sane(msg.vx))
             if msg.coordinate_frame in BODY_FRAMES:
                 course_yaw += float(frames.heading_to_yaw(self.heading_rad))
             elif msg.coordinate_frame not in LOCAL_FRAMES:
-                return self._bad_setpoint()
+                self._bad_setpoint()
             self._accept_setpoint(now_s, course=float(frames.yaw_to_heading(course_yaw)))
         else:
-            return self._bad_setpoint()
+            self._bad_setpoint()
         return []
 
     def _on_set_attitude_target(self, msg, session: LinkSession, now_s: float) -> list:
         mask = msg.type_mask
         speed = self.speed_m_s
         if not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
-            w, x, y, z = msg.q
-            if not all(math.isfinite(v) for v in msg.q) or (w * w + x * x + y * y + z * z) < 1e-6:
-                return self._bad_setpoint()
+            norm = math.hypot(*msg.q)  # (no overflow for huge components)
+            if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:  # (NaN fails too)
+                self._bad_setpoint()
+            w, x, y, z = (v / norm for v in msg.q)
             roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
             roll = max(min(roll, math.radians(89.0)), math.radians(-89.0))
             yaw_rate = GRAVITY_M_S2 * math.tan(roll) / speed  # coordinated turn
         elif not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE:
-            if not math.isfinite(msg.body_yaw_rate):
-                return self._bad_setpoint()
-            yaw_rate = msg.body_yaw_rate
+            yaw_rate = _sane(msg.body_yaw_rate)
         else:
-            return self._bad_setpoint()
+            self._bad_setpoint()
         self._accept_setpoint(now_s, turn_rate=float(frames.yaw_rate_to_turn_rate(yaw_rate)))
         return []
 
@@ -414,9 +476,9 @@ class KinematicAutopilot:
             self.resume_offboard = False
             self._say(mavlink2.MAV_SEVERITY_INFO, "Setpoints resumed: OFFBOARD")
 
-    def _bad_setpoint(self) -> list:
-        self.counters["setpoints_unsupported"] += 1
-        return []
+    @staticmethod
+    def _bad_setpoint() -> None:
+        raise _Refused("bad_setpoint")
 
     # ---------------------------------------------------------------- messages out
 
@@ -518,6 +580,39 @@ class KinematicAutopilot:
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
         version = (0 << 24) | (1 << 16) | (0 << 8) | 255  # swarmtrack SITL 0.1.0, release
         return mavlink2.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)
+
+
+class _Refused(Exception):
+    """A message the autopilot refuses: ``reason`` (its counter), the COMMAND_ACK ``result`` it
+    earns if it is a command, and the ``replies`` still sent."""
+
+    def __init__(self, reason: str, result: int = mavlink2.MAV_RESULT_DENIED, replies: list | None = None) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.result = result
+        self.replies = replies or []
+
+
+def _integer(value: float, low: int, high: int) -> int:
+    """A command parameter that must be an integer in [low, high]; else the command is DENIED."""
+    if not (math.isfinite(value) and low <= value <= high and value == int(value)):
+        raise _Refused("bad_params")
+    return int(value)
+
+
+def _interval_us(value: float) -> float:
+    """SET_MESSAGE_INTERVAL's param2: -1 (off), 0 (default) or 1 us ... ``MAX_INTERVAL_US``."""
+    if not (value in (-1.0, 0.0) or 1.0 <= value <= MAX_INTERVAL_US):
+        raise _Refused("bad_params")
+    return value
+
+
+def _sane(value) -> float:
+    """A setpoint value: finite and within ``ABSURD_SETPOINT``, else the setpoint is refused."""
+    value = float(value)
+    if not abs(value) <= ABSURD_SETPOINT:
+        raise _Refused("bad_setpoint")
+    return value
 
 
 def _param_name(raw) -> str:

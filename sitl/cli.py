@@ -19,6 +19,7 @@ from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-expor
     _positive,
     _sysid,
     add_clock_flags,
+    add_stats_file_flag,
     run_command,
 )
 from vehicle_agent.clock import MissionClock
@@ -56,6 +57,7 @@ def add_sitl_commands(sub) -> None:
                          help="setpoint silence before falling back to loiter (default: 3.0)")
     vehicle.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
     add_clock_flags(vehicle)
+    add_stats_file_flag(vehicle)
     vehicle.set_defaults(run=_cmd_vehicle)
 
     target = sub.add_parser(
@@ -68,6 +70,7 @@ def add_sitl_commands(sub) -> None:
                         help="an agent's sensor connection; repeatable")
     target.add_argument("--sysid", type=_sysid, default=200, help="the target's system id (default: %(default)s)")
     add_clock_flags(target)
+    add_stats_file_flag(target)
     target.set_defaults(run=_cmd_target)
 
 
@@ -119,7 +122,7 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
     stop = StopFlag()
     stop.install()
     run_vehicle(config, args.out or default_outs(config.sysid), MissionClock(args.epoch, args.speedup),
-                duration_s=args.duration_s, stop=stop)
+                duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0
 
 
@@ -132,7 +135,7 @@ def _cmd_target(args: argparse.Namespace) -> int:
     stop = StopFlag()
     stop.install()
     run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,
-               duration_s=args.duration_s, stop=stop)
+               duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0
 
 

@@ -4,16 +4,23 @@ On the wire.  The relay listens on one UDP socket (``--listen udpin:HOST:PORT``,
 ``udpin:127.0.0.1:14600``); each agent sends its MAVLink 2 traffic there (``--swarm
 udpout:127.0.0.1:14600``) and receives the other agents' traffic back on the same socket pair.
 Every datagram is framed with pymavlink's ``v20.common`` parser (robust parsing; one datagram
-may carry several frames; MAVLink 1 frames are accepted too).  Bytes that are not a valid frame
-(bad prefix, bad CRC, truncated, unknown message id) are counted as bad frames and dropped.  A
-valid frame is forwarded as its **original bytes**, one frame per datagram, never re-encoded:
-sequence numbers, truncated payloads and MAVLink 2 signatures pass through byte-identical.
+may carry several frames; MAVLink 1 frames are accepted too, and counted).  Bytes that are not a
+valid frame (bad prefix, bad CRC, truncated, unknown message id) are counted as bad frames, by
+reason, and dropped; a datagram too long to be MAVLink (``vehicle_agent.links``:
+``MAX_PARSED_DATAGRAM_BYTES``) is counted ``oversized`` and dropped unparsed.  A valid frame is
+forwarded as its **original bytes**, one frame per datagram, never re-encoded: sequence numbers,
+truncated payloads and MAVLink 2 signatures pass through byte-identical.  The relay does not
+judge values (an ODOMETRY full of NaN is a valid frame): that is each receiver's job.
 
 Peers.  Any address (ip, port) that sends a datagram becomes a peer from that instant; the
 sysids of the frames it sends label it (a peer that has sent no valid frame yet is an
 address-only peer and still receives traffic).  When a sysid shows up from a new address (an
 agent restarted on another port) the old address loses that sysid, and is forgotten if it has
-none left.  A peer receives only frames the relay received after it joined.
+none left, but only once the old address has been silent for ``SYSID_MOVE_SILENCE_S`` (wall
+seconds; agents speak at least once a second): until then a live agent keeps its place and the
+frames from the other address are still forwarded but counted as ``sysid_conflicts``, so a
+stranger sending under a live agent's sysid cannot cut that agent off.  A peer receives only
+frames the relay received after it joined.
 
 The network model is the mission's ``comms`` section (``vehicle_agent.mission``), as in the
 in-process simulator (``sitl.broadcast_model``): each frame from sender S is delivered to every
@@ -29,14 +36,20 @@ Timing.  A copy is due ``wall_delay`` after the datagram's arrival, taken from t
 receive stamp (SO_TIMESTAMPNS, Linux) so that a late wake-up does not add to the delay.
 Deliveries wait on a heap keyed by their due time on a monotonic wall timer; the loop sleeps in
 ``select`` until the next packet or until ``spin_s`` (1 ms) before the next due time, then polls
-(spins) to send on time; it asks Linux for 1 ns timer slack.  On a busy machine the scheduler,
+(spins) to send on time; it asks Linux for 1 ns timer slack.  Reading stops for a delivery that
+falls due, and after ``MAX_READS_PER_ROUND`` datagrams, so a flood delays a delivery by at most
+one datagram's parsing; what overflows the socket's receive queue is counted by the kernel
+(SO_RXQ_OVFL) and reported as ``kernel_drops``.  On a busy machine the scheduler,
 not the loop, dominates the error: ``rt_priority`` (``--rt-priority``) runs the relay under
 SCHED_FIFO when permitted.  Sends never block (a full buffer or an absent receiver is a counted
 send error).  For each delivered copy the achieved error, send time minus due time, goes into
 a 1 us histogram; the stats report its median, p99 and max in milliseconds.
 
 Counters per sender sysid and per message type (received, delivered copies, copies dropped by
-loss, bad frames) with peers, taps and the delay error are one JSON object
+loss, bad frames), the ``input`` counters every process reports (``vehicle_agent.links.
+input_summary``: datagrams, unusable and oversized ones, kernel drops, bad frames by reason,
+MAVLink 1 frames; every valid frame is ``used``, i.e. forwarded) with peers, taps and the delay
+error are one JSON object
 (:meth:`RelayCore.stats`), rewritten atomically to ``--stats-file`` about once a second and at
 exit, and printed as one line to stderr at exit (SIGINT/SIGTERM stop the relay cleanly).
 """
@@ -44,13 +57,11 @@ exit, and printed as one line to stderr at exit (SIGINT/SIGTERM stop the relay c
 from __future__ import annotations
 
 import heapq
-import json
 import logging
 import math
 import os
 import select
 import socket
-import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -60,31 +71,35 @@ import numpy as np
 
 from vehicle_agent.clock import Clock
 from vehicle_agent.links import (
+    ANCILLARY_BYTES,
     MAX_DATAGRAM,
+    USED,
     ConnectionStringError,
     Endpoint,
     FrameDecoder,
     LinkStats,
     UdpLink,
+    enable_receive_metadata,
+    input_summary,
     open_link,
     parse_connection,
+    receive_metadata,
 )
-from vehicle_agent.mission import Comms, Mission, MissionError
-from vehicle_agent.process import StopFlag
+from vehicle_agent.mission import Comms, Mission
+from vehicle_agent.process import StatsFile, StopFlag, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
 SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery
 MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
-STATS_PERIOD_S = 1.0             # --stats-file rewrite period (wall seconds)
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
 STATS_MAX_DEFER_S = 2.0          # ... unless it has been deferred this long
 HISTOGRAM_BIN_S = 1e-6           # delay-error histogram resolution
 HISTOGRAM_RANGE_S = 0.1          # errors beyond 100 ms go to the overflow bin (max stays exact)
 SOCKET_BUFFER_BYTES = 1 << 20
 MAX_STAMP_AGE_S = 1.0            # a kernel receive stamp older than this (or in the future) is ignored
-# SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+MAX_READS_PER_ROUND = 256        # datagrams read before the loop looks at its clock, stop flag and stats again
+SYSID_MOVE_SILENCE_S = 2.0       # a sysid moves to a new address only once its old one is this silent (wall s)
 PR_SET_TIMERSLACK = 29
 
 Address = tuple[str, int]
@@ -134,6 +149,7 @@ class Peer:
     delivered_to: int = 0
     send_errors: int = 0
     last_heard_mission_s: float = 0.0
+    last_heard_wall_s: float = -math.inf
 
 
 @dataclass
@@ -215,11 +231,12 @@ class RelayCore:
         self.by_type: dict[str, Counters] = {}
         self.datagrams = 0
         self.send_errors = 0
+        self.sysid_conflicts = 0
         self.delay_error = DelayErrorHistogram()
         self._heap: list[tuple[float, int, Delivery]] = []
         self._seq = 0
         self._decoder = FrameDecoder()
-        self._scratch = LinkStats()
+        self.input = LinkStats()  # datagrams, frames, bad frames by reason; each valid frame "used"
 
     # -- receiving --------------------------------------------------------------------------
 
@@ -235,14 +252,15 @@ class RelayCore:
             log.info("relay: peer %s:%d joined", *sender)
         peer.datagrams += 1
         peer.last_heard_mission_s = now_s
-        bad_before = self._scratch.bad_frames
-        messages = self._decoder.decode_datagram(data, self._scratch)
-        bad = self._scratch.bad_frames - bad_before
+        bad_before = self.input.bad_frames
+        messages = self._decoder.decode_datagram(data, self.input)
+        bad = self.input.bad_frames - bad_before
         frames: list[bytes] = []
         for message in messages:
             sysid = message.get_srcSystem()
             if sysid not in peer.sysids:
-                self._learn(peer, sysid)
+                self._learn(peer, sysid, wall_s)
+            self.input.count(USED)
             frame = bytes(message.get_msgbuf())
             msg_type = message.get_type()
             frames.append(frame)
@@ -251,12 +269,16 @@ class RelayCore:
             peer.bad_frames += bad
             label = str(next(iter(peer.sysids))) if len(peer.sysids) == 1 else "unknown"
             self._counters(self.by_sysid, label).bad_frames += bad
+        peer.last_heard_wall_s = wall_s
         return frames
 
-    def _learn(self, peer: Peer, sysid: int) -> None:
+    def _learn(self, peer: Peer, sysid: int, wall_s: float) -> None:
         previous = self.address_of.get(sysid)
         if previous is not None and previous != peer.address and previous in self.peers:
             old = self.peers[previous]
+            if wall_s - old.last_heard_wall_s < SYSID_MOVE_SILENCE_S:
+                self.sysid_conflicts += 1  # a live agent keeps its sysid (its frames still go through)
+                return
             old.sysids.discard(sysid)
             if not old.sysids:
                 del self.peers[previous]
@@ -337,7 +359,8 @@ class RelayCore:
             "comms": {"delay_s": self.comms.delay_s, "jitter_s": self.comms.jitter_s, "loss": self.comms.loss,
                       "seed": self.comms.seed, "speedup": self.clock.speedup},
             "totals": {"datagrams": self.datagrams, **vars(totals), "send_errors": self.send_errors,
-                       "pending": self.pending},
+                       "pending": self.pending, "sysid_conflicts": self.sysid_conflicts},
+            "input": input_summary([self.input]),
             "by_sysid": {key: vars(c).copy() for key, c in sorted(self.by_sysid.items(), key=_sysid_order)},
             "by_type": {key: {k: v for k, v in vars(c).items() if k != "bad_frames"}
                         for key, c in sorted(self.by_type.items())},
@@ -387,7 +410,8 @@ class StampedReceiver:
     With kernel stamps (SO_TIMESTAMPNS, Linux) the arrival time is the kernel's, carried over
     to the monotonic ``timer`` by its age on the real-time clock (``realtime() - stamp``), so a
     relay that wakes up late, or is busy sending, still schedules from the true arrival.
-    Elsewhere (or with ``kernel_stamps=False``) it is the time the datagram was read.
+    Elsewhere (or with ``kernel_stamps=False``) it is the time the datagram was read.  The
+    kernel's count of datagrams dropped on a full receive queue is kept in ``kernel_drops``.
     """
 
     def __init__(self, sock: socket.socket, timer: Callable[[], float], realtime: Callable[[], float] = time.time,
@@ -395,35 +419,28 @@ class StampedReceiver:
         self.sock = sock
         self.timer = timer
         self.realtime = realtime
-        self.kernel_stamps = False
-        if kernel_stamps and SO_TIMESTAMPNS is not None:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-                self.kernel_stamps = True
-            except OSError:
-                pass
+        self.kernel_stamps, _ = enable_receive_metadata(sock, kernel_stamps)
         self.stamped = 0  # datagrams whose arrival came from a kernel stamp
+        self.kernel_drops = 0
 
     def read(self) -> tuple[bytes, Address, float] | None:
         """The next waiting datagram as (data, sender, arrival on ``timer``), or None."""
         while True:
             try:
-                if not self.kernel_stamps:
-                    data, sender = self.sock.recvfrom(MAX_DATAGRAM)
-                    return data, sender, self.timer()
-                data, ancillary, _, sender = self.sock.recvmsg(MAX_DATAGRAM, 64)
+                data, ancillary, _, sender = self.sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
             except BlockingIOError:
                 return None
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable for an earlier send
             arrival = self.timer()
-            for level, kind, payload in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
-                    age_s = self.realtime() - (seconds + nanoseconds * 1e-9)
-                    if 0.0 <= age_s < MAX_STAMP_AGE_S:
-                        arrival -= age_s
-                        self.stamped += 1
+            stamp_s, drops = receive_metadata(ancillary)
+            if drops is not None:
+                self.kernel_drops = drops
+            if stamp_s is not None and self.kernel_stamps:
+                age_s = self.realtime() - stamp_s
+                if 0.0 <= age_s < MAX_STAMP_AGE_S:
+                    arrival -= age_s
+                    self.stamped += 1
             return data, sender, arrival
 
 
@@ -451,14 +468,6 @@ def set_realtime_priority(priority: int) -> bool:
         reason = os.strerror(error.errno) if isinstance(error, OSError) and error.errno else str(error)
         log.warning("relay: cannot run at real-time priority %d (%s); normal scheduling", priority, reason)
         return False
-
-
-def write_stats_file(path: str, stats: dict) -> None:
-    """Replace ``path`` atomically with ``stats`` as one line of JSON (tmp file, then os.replace)."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(json.dumps(stats) + "\n")
-    os.replace(tmp, path)
 
 
 def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
@@ -497,21 +506,22 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                            "mission_time_s": round(clock.now_s(), 3), "uptime_s": round(timer() - start_wall_s, 3),
                            "kernel_stamps": receiver.kernel_stamps, "rt_priority": realtime_priority},
                  **core.stats()}
+        core.input.kernel_drops = receiver.kernel_drops
+        stats["input"]["kernel_drops"] = receiver.kernel_drops
         stats["taps"] = {str(link.endpoint): {"messages_out": link.stats.messages_out,
                                               "send_errors": link.stats.send_errors} for link in tap_links}
         stats["totals"]["tapped"] = sum(link.stats.messages_out for link in tap_links)
         stats["totals"]["tap_send_errors"] = sum(link.stats.send_errors for link in tap_links)
         return stats
 
-    if stats_file:
-        try:
-            write_stats_file(stats_file, snapshot(True))
-        except OSError as error:
-            sock.close()
-            for link in tap_links:
-                link.close()
-            reason = os.strerror(error.errno) if error.errno else str(error)
-            raise MissionError("--stats-file", "", f"cannot write {stats_file!r} ({reason})") from None
+    stats_out = StatsFile(stats_file, timer=timer, log=log)
+    try:
+        stats_out.first_write(snapshot(True))
+    except ValueError:
+        sock.close()
+        for link in tap_links:
+            link.close()
+        raise
     log.info("relay on %s: delay %g s + U(0, %g s), loss %g, seed %d, speedup %g (wall delay %.6f s), taps: %s, "
              "kernel receive stamps %s, %s", endpoint, comms.delay_s, comms.jitter_s, comms.loss, comms.seed,
              clock.speedup, clock.wall_delay_s(comms.delay_s),
@@ -522,7 +532,6 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     listen_fd = sock.fileno()
     fds = [listen_fd] + [link.fileno() for link in tap_links]
     tap_fds = {link.fileno(): link for link in tap_links}
-    next_stats_s = start_wall_s + STATS_PERIOD_S
     sendto = sock.sendto
 
     try:
@@ -539,23 +548,21 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                 now = timer()
             if stop.stopped or (duration_s is not None and clock.now_s() >= duration_s):
                 break
-            if stats_file and now >= next_stats_s and (
-                    core.next_due_wall_s() - now > STATS_QUIET_S or now >= next_stats_s + STATS_MAX_DEFER_S):
-                try:
-                    write_stats_file(stats_file, snapshot(True))
-                except OSError as error:
-                    log.warning("relay: cannot write %s (%s)", stats_file, error)
-                next_stats_s = now + STATS_PERIOD_S
+            if stats_out.due() and (core.next_due_wall_s() - now > STATS_QUIET_S
+                                    or now >= stats_out.next_s + STATS_MAX_DEFER_S):
+                stats_out.write(snapshot(True))
                 now = timer()
             wait_s = min(core.next_due_wall_s() - now - spin_s, MAX_WAIT_S)
-            if stats_file and next_stats_s > now:  # (an overdue, deferred rewrite waits for a gap)
-                wait_s = min(wait_s, next_stats_s - now)
+            if stats_file and stats_out.next_s > now:  # (an overdue, deferred rewrite waits for a gap)
+                wait_s = min(wait_s, stats_out.next_s - now)
             readable, _, _ = select.select(fds, [], [], wait_s if wait_s > 0.0 else 0.0)
             for fd in readable:
                 if fd != listen_fd:
                     tap_fds[fd].receive()  # a udpin tap learns where to send; content dropped
                     continue
-                while (datagram := receiver.read()) is not None:
+                for _ in range(MAX_READS_PER_ROUND):
+                    if (datagram := receiver.read()) is None:
+                        break
                     data, sender, arrival = datagram
                     frames = core.receive(data, sender, arrival)
                     for link in tap_links:
@@ -571,9 +578,5 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
         sock.close()
         for link in tap_links:
             link.close()
-        if stats_file:
-            try:
-                write_stats_file(stats_file, stats)
-            except OSError as error:
-                log.warning("relay: cannot write %s (%s)", stats_file, error)
+        stats_out.write(stats)
     return stats

@@ -15,7 +15,8 @@ import sys
 from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
-from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, run_command
+from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, add_stats_file_flag, \
+    run_command
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import load_mission
@@ -87,8 +88,7 @@ def add_relay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tap", action="append", type=_connection, default=[], metavar="CONNECTION",
                         help="send an undelayed copy of every valid frame here (e.g. the logger's "
                         "udpout:127.0.0.1:14700); repeatable")
-    parser.add_argument("--stats-file", metavar="PATH", default=None,
-                        help="rewrite this JSON file (atomically) about once a second and at exit with the counters")
+    add_stats_file_flag(parser)
     parser.add_argument("--rt-priority", type=_rt_priority, default=0, metavar="PRIO",
                         help="run under SCHED_FIFO at this priority (1-99) so a busy machine does not delay "
                         "deliveries by milliseconds; needs root or CAP_SYS_NICE, falls back with a warning "

@@ -13,7 +13,10 @@ On the wire (MAVLink 2, sysid ``--sysid``, default 200, compid 1):
   stamp GLOBAL_POSITION_INT with the instant it describes).
 
 Nothing is sent for mission time before 0 except the heartbeat and position (the target waits
-at its start).  Whatever arrives on its links is read, counted and dropped.
+at its start).  Whatever arrives on its links is read (a bounded batch per loop, so a flood
+never delays a sample), counted (``ignored``: the target uses no input) and dropped.  On exit it
+logs one line of counters, ``input`` (what its links received and dropped) included, also
+written to ``--stats-file`` (rewritten about once a second too).
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import MavlinkEncoder, open_link
+from vehicle_agent.links import MavlinkEncoder, ignored, input_summary, open_link
 from vehicle_agent.mission import Mission
-from vehicle_agent.process import StopFlag
+from vehicle_agent.process import StatsFile, StopFlag
 
 TARGET_SYSID = 200
 CONTINUOUS_SENSOR_PERIOD_S = 0.02
@@ -60,14 +63,30 @@ def _global_position(trajectory: TargetTrajectory, mission: Mission, time_s: flo
         0, 0, int(round(float(north) * 100)), int(round(float(east) * 100)), 0, hdg)
 
 
+UNUSED = ignored("target_uses_no_input")
+
+
 def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: int = TARGET_SYSID,
-               duration_s: float | None = None, stop: StopFlag | None = None) -> dict:
+               duration_s: float | None = None, stop: StopFlag | None = None, stats_file: str | None = None) -> dict:
     stop = stop or StopFlag()
     trajectory = TargetTrajectory(mission.target)
     links = [open_link(text) for text in outs]
     encoder = MavlinkEncoder(sysid, 1)
     period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
     samples_sent = skipped = next_index = 0
+    stats_out = StatsFile(stats_file, log=log)
+
+    def counters() -> dict:
+        return {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
+                "input": input_summary(link.stats for link in links),
+                "links": {str(link.endpoint): link.stats.totals() for link in links}}
+
+    try:
+        stats_out.first_write(counters())
+    except ValueError:
+        for link in links:
+            link.close()
+        raise
     next_heartbeat = next_position = -math.inf
     log.info("sitl target %d: sensor every %g s to %s", sysid, period, ", ".join(str(link.endpoint) for link in links))
 
@@ -82,7 +101,8 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
             if duration_s is not None and now >= duration_s:
                 break
             for link in links:
-                link.receive()  # counted in link.stats, otherwise ignored
+                for _ in link.receive():
+                    link.stats.count(UNUSED)
             if now >= next_heartbeat:
                 broadcast(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GROUND_ROVER,
                                                              mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3))
@@ -101,6 +121,8 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
                     broadcast(follow_target_message(trajectory, mission, latest * period))
                     samples_sent += 1
                     next_index = latest + 1
+            if stats_out.due():
+                stats_out.write(counters())
             next_sample = next_index * period if now >= 0.0 else 0.0
             next_event = min(next_heartbeat, next_position, next_sample)
             wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
@@ -108,8 +130,7 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
     finally:
         for link in links:
             link.close()
-    counters = {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
-                "links": {str(link.endpoint): link.stats.totals()
-                          for link in links}}
-    log.info("sitl target stopped: %s", json.dumps(counters))
-    return counters
+    final = counters()
+    stats_out.write(final)
+    log.info("sitl target stopped: %s", json.dumps(final))
+    return final

@@ -1,10 +1,14 @@
 """``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets.
 
 The process runs :class:`sitl.autopilot.KinematicAutopilot` against the mission clock: every
-loop it integrates the physics up to the clock's mission time, reads every waiting datagram on
-every link, answers, and sends the telemetry each link is due.  It sleeps in ``select`` until
-the next packet or the next due message.  SIGINT or SIGTERM stops it cleanly; on exit it logs
-one line of counters (datagrams, bad frames, setpoints, commands) to stderr.
+loop it integrates the physics up to the clock's mission time, reads a bounded batch of the
+datagrams waiting on each link (``vehicle_agent.links``: a flood on one link never holds up the
+physics, the telemetry or the other links), answers, and sends the telemetry each link is due.
+It sleeps in ``select`` until the next packet or the next due message.  SIGINT or SIGTERM stops
+it cleanly; on exit it logs one line of counters to stderr (and to ``--stats-file``, also
+rewritten about once a second): the autopilot's (setpoints, commands, refusals), ``input`` (what
+its links received and dropped, by category: bad frames by reason, then each message used,
+ignored or rejected by reason), per-link counters, and its state (armed, mode, position).
 
 Port layout (as PX4 SITL's multi-instance one): vehicle with sysid k sends, by default, to
 ``udpout:127.0.0.1:{14540 + k - 1}`` (its agent or an offboard API such as MAVSDK) and to
@@ -21,8 +25,8 @@ from dataclasses import dataclass
 
 from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import MavlinkEncoder, UdpLink, open_link
-from vehicle_agent.process import StopFlag, configure_logging  # noqa: F401 (re-exported for the CLIs)
+from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link
+from vehicle_agent.process import StatsFile, StopFlag, configure_logging  # noqa: F401 (re-exported for the CLIs)
 
 OFFBOARD_BASE_PORT = 14540
 GCS_PORT = 14550
@@ -45,13 +49,36 @@ class _Channel:
             self.link.send_bytes(self.encoder.pack(message))
 
 
+def vehicle_counters(autopilot: KinematicAutopilot, channels: list[_Channel], now_s: float) -> dict:
+    """What the vehicle reports (its exit line and ``--stats-file``)."""
+    return {
+        "sysid": autopilot.sysid,
+        "mission_time_s": round(now_s, 3),
+        "armed": autopilot.armed,
+        "mode": autopilot.mode_name,
+        "position_m": [autopilot.position_m.real, autopilot.position_m.imag],
+        "heading_rad": autopilot.heading_rad,
+        "params": {name: param.value for name, param in autopilot.params.items()},
+        "autopilot": dict(autopilot.counters),
+        "input": input_summary(c.link.stats for c in channels),
+        "links": {str(c.link.endpoint): c.link.stats.totals() for c in channels},
+    }
+
+
 def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, duration_s: float | None = None,
-                stop: StopFlag | None = None) -> dict:
+                stop: StopFlag | None = None, stats_file: str | None = None) -> dict:
     """Fly until ``stop`` is set (or mission time passes ``duration_s``); returns the counters."""
     stop = stop or StopFlag()
     links = [open_link(text) for text in outs]
     channels = [_Channel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
     autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
+    stats_out = StatsFile(stats_file, log=log)
+    try:
+        stats_out.first_write(vehicle_counters(autopilot, channels, clock.now_s()))
+    except ValueError:
+        for link in links:
+            link.close()
+        raise
     log.info("sitl vehicle %d: %s, speed %.2f m/s, tau %.2f s, start (%.1f, %.1f) m heading %.2f rad, speedup %g",
              config.sysid, ", ".join(str(link.endpoint) for link in links), config.speed_m_s, config.tau_s,
              config.start_position_m.real, config.start_position_m.imag, config.start_heading_rad, clock.speedup)
@@ -65,7 +92,9 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
             autopilot.advance_to(now)
             for channel in channels:
                 for message in channel.link.receive():
-                    channel.send(autopilot.handle(message, channel.session, now))
+                    replies, verdict = autopilot.handle_counted(message, channel.session, now)
+                    channel.link.stats.count(verdict)
+                    channel.send(replies)
             texts = autopilot.take_statustexts()
             for channel in channels:
                 channel.send(texts)
@@ -74,6 +103,8 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
                 log.info("sitl vehicle %d: %s", config.sysid, text.text)
             if autopilot.mode_name != last_mode:
                 last_mode = autopilot.mode_name
+            if stats_out.due():
+                stats_out.write(vehicle_counters(autopilot, channels, now))
             next_event = min([channel.session.next_event_s() for channel in channels]
                              + [autopilot.time_s + autopilot.dt_s])
             wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
@@ -83,12 +114,7 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
     finally:
         for link in links:
             link.close()
-    counters = {
-        "sysid": config.sysid,
-        "mission_time_s": round(clock.now_s(), 3),
-        "autopilot": dict(autopilot.counters),
-        "links": {str(c.link.endpoint): c.link.stats.totals()
-                  for c in channels},
-    }
+    counters = vehicle_counters(autopilot, channels, clock.now_s())
+    stats_out.write(counters)
     log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))
     return counters

@@ -415,7 +415,7 @@ def test_a_sysid_seen_from_a_new_address_replaces_the_old_one():
     old, new, other = ("127.0.0.1", 5001), ("127.0.0.1", 5002), ("127.0.0.1", 5003)
     core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
     core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), old, 0.0)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), new, 1.0)   # agent 1 restarted
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), new, 3.0)   # agent 1 restarted (old one silent 3 s)
     assert set(core.peers) == {new, other}
     assert core.address_of[1] == new
     destinations = [d.address for d in core.pop_due(math.inf)]
