@@ -422,6 +422,22 @@ def test_a_sysid_seen_from_a_new_address_replaces_the_old_one():
     assert destinations == [other, other]        # never to the sender, nor to the forgotten address
 
 
+def test_a_stranger_under_a_live_agents_sysid_does_not_take_its_place():
+    """Agent 1 spoke 1 s ago (within SYSID_MOVE_SILENCE_S): a frame under sysid 1 from another
+    address is forwarded but does not move sysid 1 there; agent 1 keeps getting its copies."""
+    core = RelayCore(RelayComms(), ManualClock())
+    agent, stranger, other = ("127.0.0.1", 5001), ("127.0.0.1", 5009), ("127.0.0.1", 5002)
+    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), agent, 0.0)
+    core.pop_due(math.inf)
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), stranger, 1.0)
+    assert core.address_of[1] == agent and core.peers[agent].sysids == {1} and core.peers[stranger].sysids == set()
+    assert core.stats()["totals"]["sysid_conflicts"] == 1
+    assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, other]  # forwarded all the same
+    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 1.5)
+    assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, stranger]
+
+
 def test_the_delay_error_histogram_quantiles():
     histogram = DelayErrorHistogram()
     for error_us in range(1, 1001):                # 1 ... 1000 us

@@ -559,3 +559,35 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
     params, was_armed, was_mode = takeoffs[0]
     assert was_armed and was_mode == 4  # ArduCopter takes off in GUIDED, armed
     assert params[6] == pytest.approx(30.0)  # to the flight altitude (--alt-m)
+
+
+def test_a_non_finite_command_is_never_sent(tmp_path, monkeypatch):
+    """agent.py: should the law ever return a non-finite turn rate, the agent sends the last good
+    command again instead (and counts it in ``bad_commands``)."""
+    from vehicle_agent.agent import Agent, AgentConfig, OwnFix
+    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.profiles import get_profile
+
+    mission_path = tmp_path / "m.yaml"
+    mission_path.write_text(MISSION_YAML)
+    autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    autopilot.bind(("127.0.0.1", 0))
+    autopilot.settimeout(2.0)
+    config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
+                         autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}",
+                         swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{free_udp_port()}")
+    agent = Agent(config, ManualClock(start_s=1.0))
+    try:
+        agent.status.phase, agent.status.armed = "flying", True
+        agent.fix = OwnFix(position_m=0j, heading_rad=0.0, turn_rate_rad_s=0.0, stamp_s=1.0, boot_to_mission_s=0.0)
+        agent.command_rad_s = 0.25
+        monkeypatch.setattr(agent, "compute_command", lambda now_s, own: math.nan)
+        agent.step()
+        data, _ = autopilot.recvfrom(65535)
+    finally:
+        agent.close()
+        autopilot.close()
+    (setpoint,) = mavlink2.MAVLink(None).parse_buffer(data)
+    assert setpoint.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert setpoint.yaw_rate == pytest.approx(-0.25)  # the held command, NED
+    assert agent.status.counters["bad_commands"] == 1 and agent.command_rad_s == 0.25

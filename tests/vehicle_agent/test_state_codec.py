@@ -16,10 +16,17 @@ from vehicle_agent.links import MavlinkEncoder
 from vehicle_agent.state_codec import (
     AGENT_COMPONENT_ID,
     PeerState,
+    Rejected,
+    StateLimits,
     TargetSample,
+    check_position,
+    check_stamp,
+    check_turn_rate,
     decode_follow_target,
     decode_odometry,
     encode_odometry,
+    read_follow_target,
+    read_odometry,
 )
 
 HOME_LAT, HOME_LON = 47.397742, 8.545594
@@ -224,3 +231,71 @@ def test_follow_target_with_absurd_coordinates_is_rejected(lat_e7, lon_e7):
     msg = _follow_target(5 + 5j, 0.3, 0)
     msg.lat, msg.lon = lat_e7, lon_e7
     assert decode_follow_target(_wire(msg, 200, 1), HOME_LAT, HOME_LON) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# What an agent may use: read_odometry / read_follow_target and their reasons
+
+
+LIMITS = StateLimits(sysids=frozenset({1, 2, 3}))
+NOW_S = 100.0
+GOOD = PeerState(2, 30.0 + 40.0j, 0.5, 0.1, 1.0, 99.5)
+
+
+def _odometry_with(**changes):
+    message = encode_odometry(GOOD, EPOCH)
+    for name, value in changes.items():
+        setattr(message, name, value)
+    return message
+
+
+@pytest.mark.parametrize("changes, sysid, reason", [
+    ({}, 9, "unknown_sysid"),
+    ({"x": 1e30}, 2, "out_of_range"),
+    ({"x": 80_000.0, "y": 80_000.0}, 2, "out_of_range"),     # 113 km from home
+    ({"vx": 1e30}, 2, "too_fast"),
+    ({"vx": -1.0}, 2, "too_fast"),
+    ({"yawspeed": 25.0}, 2, "turn_rate"),
+    ({"time_usec": int((EPOCH + NOW_S + 1.5) * 1e6)}, 2, "from_the_future"),
+    ({"time_usec": int((EPOCH + NOW_S - 3700.0) * 1e6)}, 2, "too_old"),
+    ({"x": math.nan}, 2, "non_finite"),
+    ({"frame_id": mavlink2.MAV_FRAME_GLOBAL}, 2, "wrong_frame"),
+])
+def test_an_implausible_peer_state_is_rejected_with_its_reason(changes, sysid, reason):
+    with pytest.raises(Rejected) as refusal:
+        read_odometry(_wire(_odometry_with(**changes), sysid=sysid), EPOCH, NOW_S, LIMITS)
+    assert refusal.value.reason == reason
+
+
+def test_a_plausible_peer_state_is_read_as_decoded():
+    msg = _wire(_odometry_with(time_usec=int((EPOCH + NOW_S + 0.9) * 1e6)))  # 0.9 s ahead: within max_future_s
+    assert read_odometry(msg, EPOCH, NOW_S, LIMITS) == decode_odometry(msg, EPOCH)
+
+
+@pytest.mark.parametrize("position, velocity, stamp_ms, reason", [
+    (5e6 + 0j, 0.3 + 0j, 99_000, "out_of_range"),
+    (5 + 5j, 1e30 + 0j, 99_000, "too_fast"),
+    (5 + 5j, 0.3 + 0j, 10 ** 15, "from_the_future"),
+    (5 + 5j, 0.3 + 0j, 101_500, "from_the_future"),
+])
+def test_an_implausible_target_sample_is_rejected_with_its_reason(position, velocity, stamp_ms, reason):
+    msg = _wire(_follow_target(position, velocity, stamp_ms), 200, 1)
+    with pytest.raises(Rejected) as refusal:
+        read_follow_target(msg, HOME_LAT, HOME_LON, NOW_S, LIMITS)
+    assert refusal.value.reason == reason
+
+
+def test_a_plausible_target_sample_is_read_as_decoded():
+    msg = _wire(_follow_target(5 + 5j, 0.3 + 0j, 99_000), 200, 1)
+    assert read_follow_target(msg, HOME_LAT, HOME_LON, NOW_S, LIMITS) == decode_follow_target(msg, HOME_LAT, HOME_LON)
+
+
+def test_the_pieces_of_a_fix_are_checked_the_same_way():
+    check_position(99_999.0 + 0j, LIMITS)
+    check_stamp(NOW_S + 1.0, NOW_S, LIMITS)
+    check_turn_rate(-20.0, LIMITS)
+    for check, args, reason in ((check_position, (complex(math.nan, 0.0), LIMITS), "out_of_range"),
+                                (check_stamp, (math.nan, NOW_S, LIMITS), "from_the_future"),
+                                (check_turn_rate, (math.inf, LIMITS), "turn_rate")):
+        with pytest.raises(Rejected, match=reason):
+            check(*args)
