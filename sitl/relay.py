@@ -487,13 +487,17 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     endpoint = listen_endpoint(listen)
     sock = _bind(endpoint)
     tap_links: list[UdpLink] = []
+
+    def close_all() -> None:
+        sock.close()
+        for link in tap_links:
+            link.close()
+
     try:
         for text in taps or ():
             tap_links.append(open_link(text))
     except ConnectionStringError:
-        sock.close()
-        for link in tap_links:
-            link.close()
+        close_all()
         raise
     core = RelayCore(comms, clock)
     receiver = StampedReceiver(sock, timer, realtime, kernel_stamps)
@@ -518,9 +522,7 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     try:
         stats_out.first_write(snapshot(True))
     except ValueError:
-        sock.close()
-        for link in tap_links:
-            link.close()
+        close_all()
         raise
     log.info("relay on %s: delay %g s + U(0, %g s), loss %g, seed %d, speedup %g (wall delay %.6f s), taps: %s, "
              "kernel receive stamps %s, %s", endpoint, comms.delay_s, comms.jitter_s, comms.loss, comms.seed,
@@ -575,8 +577,6 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                         break  # deliveries first; the rest keep their kernel arrival stamps
     finally:
         stats = snapshot(False)
-        sock.close()
-        for link in tap_links:
-            link.close()
+        close_all()
         stats_out.write(stats)
     return stats

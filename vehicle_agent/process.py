@@ -48,7 +48,8 @@ def write_stats_file(path: str, stats: dict) -> None:
 class StatsFile:
     """A process's ``--stats-file``: its counters as one JSON line, rewritten atomically about
     every ``period_s`` wall seconds while it runs (when the loop asks, :meth:`due`) and at exit.
-    With no path it does nothing.  A failed rewrite is logged once per failure, never fatal."""
+    With no path it does nothing.  A failed first write is a usage error; a failed rewrite is
+    logged, never fatal."""
 
     def __init__(self, path: str | None, period_s: float = STATS_PERIOD_S,
                  timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None) -> None:
@@ -67,25 +68,27 @@ class StatsFile:
         """The write at start: an unwritable path is a usage error (``MissionError``, exit 2)."""
         from vehicle_agent.mission import MissionError
 
-        self._next_s = self.timer() + self.period_s
-        if self.path is None:
-            return
-        try:
-            write_stats_file(self.path, stats)
-        except OSError as error:
-            reason = os.strerror(error.errno) if error.errno else str(error)
-            raise MissionError("--stats-file", "", f"cannot write {self.path!r} ({reason})") from None
+        reason = self._write(stats)
+        if reason is not None:
+            raise MissionError("--stats-file", "", f"cannot write {self.path!r} ({reason})")
 
     def due(self) -> bool:
         """True when a periodic rewrite is due."""
         return self.path is not None and self.timer() >= self._next_s
 
     def write(self, stats: dict) -> None:
-        """Rewrite the file now (and restart the period)."""
+        """Rewrite the file now (and restart the period); a failure is logged."""
+        reason = self._write(stats)
+        if reason is not None:
+            self.log.warning("cannot write %s (%s)", self.path, reason)
+
+    def _write(self, stats: dict) -> str | None:
+        """Write, restart the period; why it failed, or None."""
         self._next_s = self.timer() + self.period_s
         if self.path is None:
-            return
+            return None
         try:
             write_stats_file(self.path, stats)
         except OSError as error:
-            self.log.warning("cannot write %s (%s)", self.path, os.strerror(error.errno) if error.errno else error)
+            return os.strerror(error.errno) if error.errno else str(error)
+        return None

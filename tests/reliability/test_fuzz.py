@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs.mission_runner import free_udp_ports
@@ -27,6 +28,7 @@ from tests.fuzz import (DECODABLE, DEFAULT_WEIGHTS, autopilot_templates, build_c
                         marker, odometry_templates, vehicle_templates)
 from tests.reliability.flood import (Endpoint, FloodTarget, check_accounting, flood, read_stats, settle,
                                      summary_line, wait_for_stats)
+from tests.vehicle_agent.test_agent_process import MISSION_YAML as AGENT_TEST_MISSION_YAML
 from vehicle_agent.links import FrameDecoder, LinkStats
 from vehicle_agent.mission import load_mission
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, encode_odometry
@@ -37,27 +39,18 @@ EPOCH_LEAD_S = 3.0  # wall seconds from a process's start to mission time 0
 OFFBOARD = (6 << 16)
 SPEED_M_S = 2.0
 YAW_RATE_RAD_S = 0.2
-MISSION_YAML = """\
-name: fuzz
-duration_s: 600.0
-home: {lat_deg: 47.397742, lon_deg: 8.545594}
-target: {start_m: [5.0, 5.0], speed_m_s: 0.3, heading_rad: 0.0, sensor_period_s: 0.1}
-vehicles:
-  speed_m_s: 1.0
-  steering_tau_s: 0.0
-  initial:
-    - {position_m: [0.0, 0.0], heading_rad: 0.0}
-    - {position_m: [3.0, 0.0], heading_rad: 1.5708}
-    - {position_m: [0.0, 3.0], heading_rad: 3.1416}
-control: {law: beacon, K: 0.5, alpha: 0.3, omega0: 0.2, Ks: 0.1, rate_hz: 50, estimator: hold}
-comms: {period_s: 0.2, delay_s: 0.0, jitter_s: 0.0, loss: 0.0}
-"""
 MARKER = marker()
 
 
 def _mission(tmp_path: Path) -> Path:
+    """The agent process test's mission (three vehicles, beacon law, 50 Hz control), with a target
+    sensor at 10 Hz and broadcasts at 5 Hz so that a flood of a few seconds sees many of both."""
+    mission = yaml.safe_load(AGENT_TEST_MISSION_YAML)
+    mission.update(name="fuzz", duration_s=600.0)
+    mission["target"]["sensor_period_s"] = 0.1
+    mission["comms"]["period_s"] = 0.2
     path = tmp_path / "fuzz.yaml"
-    path.write_text(MISSION_YAML)
+    path.write_text(yaml.safe_dump(mission))
     return path
 
 

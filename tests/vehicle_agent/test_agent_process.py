@@ -443,6 +443,30 @@ def test_bad_flags_exit_2_with_one_stderr_line(case, processes, tmp_path):  # no
 # Source bugs found while writing the above (each test fails until the source is fixed).
 
 
+def _receiver() -> socket.socket:
+    """A loopback socket that waits up to 2 s for a datagram."""
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(2.0)
+    return receiver
+
+
+def _in_process_agent(tmp_path: Path, start_s: float, **links: str):
+    """Agent 1 of MISSION_YAML on a manual clock at ``start_s``, its links on free loopback ports
+    unless given (``autopilot``, ``swarm``, ``target``)."""
+    from vehicle_agent.agent import Agent, AgentConfig
+    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.profiles import get_profile
+
+    mission_path = tmp_path / "m.yaml"
+    mission_path.write_text(MISSION_YAML)
+    defaults = {"autopilot": f"udpin:127.0.0.1:{free_udp_port()}", "swarm": f"udpout:127.0.0.1:{free_udp_port()}",
+                "target": f"udpin:127.0.0.1:{free_udp_port()}"}
+    config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
+                         **{**defaults, **links})
+    return Agent(config, ManualClock(start_s=start_s))
+
+
 def test_broadcast_state_is_the_state_at_its_stamp_even_when_the_fix_is_newer(tmp_path):
     """Agent docstring, item 4: ODOMETRY is "stamped with the mission time the state describes".
     A broadcast due at k P that runs a little late (here 50 ms of mission time: 5 ms of wall time
@@ -450,21 +474,11 @@ def test_broadcast_state_is_the_state_at_its_stamp_even_when_the_fix_is_newer(tm
     ``Agent.own_state`` clamps the propagation age at 0, so the ODOMETRY stamped k P carries the
     newer fix unchanged: 4 cm and 8 mrad off here (V = 1 m/s, u = 0.2 rad/s), growing with the
     lateness.  Expected: the fix carried back along its arc to k P."""
-    from vehicle_agent.agent import Agent, AgentConfig, OwnFix
-    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.agent import OwnFix
     from vehicle_agent.kinematics import propagate_arc
-    from vehicle_agent.profiles import get_profile
 
-    mission_path = tmp_path / "m.yaml"
-    mission_path.write_text(MISSION_YAML)
-    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.bind(("127.0.0.1", 0))
-    receiver.settimeout(2.0)
-    config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
-                         autopilot=f"udpin:127.0.0.1:{free_udp_port()}",
-                         swarm=f"udpout:127.0.0.1:{receiver.getsockname()[1]}",
-                         target=f"udpin:127.0.0.1:{free_udp_port()}")
-    agent = Agent(config, ManualClock(start_s=5.05))
+    receiver = _receiver()
+    agent = _in_process_agent(tmp_path, 5.05, swarm=f"udpout:127.0.0.1:{receiver.getsockname()[1]}")
     try:
         agent.status.armed = True
         agent.fix = OwnFix(position_m=10.0 + 20.0j, heading_rad=0.5, turn_rate_rad_s=0.2, stamp_s=5.04,
@@ -564,19 +578,10 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
 def test_a_non_finite_command_is_never_sent(tmp_path, monkeypatch):
     """agent.py: should the law ever return a non-finite turn rate, the agent sends the last good
     command again instead (and counts it in ``bad_commands``)."""
-    from vehicle_agent.agent import Agent, AgentConfig, OwnFix
-    from vehicle_agent.clock import ManualClock
-    from vehicle_agent.profiles import get_profile
+    from vehicle_agent.agent import OwnFix
 
-    mission_path = tmp_path / "m.yaml"
-    mission_path.write_text(MISSION_YAML)
-    autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    autopilot.bind(("127.0.0.1", 0))
-    autopilot.settimeout(2.0)
-    config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
-                         autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}",
-                         swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{free_udp_port()}")
-    agent = Agent(config, ManualClock(start_s=1.0))
+    autopilot = _receiver()
+    agent = _in_process_agent(tmp_path, 1.0, autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}")
     try:
         agent.status.phase, agent.status.armed = "flying", True
         agent.fix = OwnFix(position_m=0j, heading_rad=0.0, turn_rate_rad_s=0.0, stamp_s=1.0, boot_to_mission_s=0.0)
