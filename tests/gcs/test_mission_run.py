@@ -107,6 +107,15 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     broadcasts = 3 * 41  # t = 0..40 s
     assert relay["received"] >= broadcasts - 3
     assert relay["delivered"] >= 2 * (broadcasts - 3) - 6  # the last ones are still in flight at the end
+    # Every child but the logger reports what it received and dropped; a clean run drops nothing.
+    for name, entry in summary["processes"].items():
+        if name == "logger":
+            continue
+        received = entry["input"]
+        assert received is not None and (received["datagrams_in"] > 0) == (name != "target"), name  # nobody talks to the target
+        assert received["bad_frames"] == received["rejected"] == received["kernel_drops"] == 0, (name, received)
+        if name != "relay":
+            assert received["messages_in"] == received["used"] + received["ignored"], name
 
     frames = list(read_tlog(out / "mission.tlog"))
     kinds = {(f.message.get_srcSystem(), f.message.get_type()) for f in frames}
