@@ -74,15 +74,20 @@ def test_a_bad_parameter_value_is_refused_and_the_old_value_reported(name, value
     assert [(m.param_id, m.param_value) for m in replies] == [(name, pytest.approx(old))]
 
 
-@pytest.mark.parametrize("message", [
-    *[_yaw_rate(v) for v in BAD + [2e4]],
-    *[mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, SYSID, 1, mavlink2.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, v, 0.0, 0, 0, 0, 0, 0, 0) for v in BAD],
-    *[mavlink2.MAVLink_set_attitude_target_message(0, SYSID, 1, 0, q, 0, 0, 0, 0.5)
-      for q in ([math.nan, 0, 0, 0], [math.inf, 0, 0, 0], [0, 0, 0, 0], [1e30, -1e30, 1e30, -1e30], [2.0, 0, 0, 0])],
-    *[mavlink2.MAVLink_set_attitude_target_message(
-        0, SYSID, 1, mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0, 0, 0], 0, 0, v, 0.5) for v in BAD],
-], ids=lambda m: m.get_type())
+ABSURD_SETPOINTS = [
+    *[pytest.param(_yaw_rate(v), id=f"yaw_rate={v:g}") for v in BAD + [2e4]],
+    *[pytest.param(mavlink2.MAVLink_set_position_target_local_ned_message(
+        0, SYSID, 1, mavlink2.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, v, 0.0, 0, 0, 0, 0, 0, 0), id=f"vx={v:g}") for v in BAD],
+    *[pytest.param(mavlink2.MAVLink_set_attitude_target_message(0, SYSID, 1, 0, q, 0, 0, 0, 0.5), id=f"q={name}")
+      for name, q in (("nan", [math.nan, 0, 0, 0]), ("inf", [math.inf, 0, 0, 0]), ("zero", [0, 0, 0, 0]),
+                      ("huge", [1e30, -1e30, 1e30, -1e30]), ("norm2", [2.0, 0, 0, 0]))],
+    *[pytest.param(mavlink2.MAVLink_set_attitude_target_message(
+        0, SYSID, 1, mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0, 0, 0], 0, 0, v, 0.5),
+        id=f"body_yaw_rate={v:g}") for v in BAD],
+]
+
+
+@pytest.mark.parametrize("message", ABSURD_SETPOINTS)
 def test_an_absurd_setpoint_is_refused_and_the_last_one_kept(message):
     autopilot, session = _flying()
     replies, verdict = autopilot.handle_counted(message, session, 0.5)
