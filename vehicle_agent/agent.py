@@ -65,8 +65,9 @@ log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
 PRE_SWITCH_STREAM_S = 1.0
 REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
-#: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (mission s).
-CLOCK_LAG_TOLERANCE_S = 2.0
+#: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (wall s: the
+#: link's latency), or ``StateLimits.max_future_s`` ahead; else it is refused.
+CLOCK_LAG_TOLERANCE_WALL_S = 1.0
 
 
 @dataclass
@@ -122,7 +123,7 @@ class Agent:
         self.fix = OwnFix()
         self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
         self.limits = StateLimits(sysids=frozenset(range(1, self.mission.vehicle_count + 1)))
-        self.clock_limits = StateLimits(max_age_s=CLOCK_LAG_TOLERANCE_S)
+        self.clock_limits = StateLimits(max_age_s=CLOCK_LAG_TOLERANCE_WALL_S * clock.speedup)
         positions, headings = self.mission.initial_states()
         self.table.seed([PeerState(k + 1, complex(p), float(h), 0.0, self.speed_m_s, 0.0)
                          for k, (p, h) in enumerate(zip(positions, headings))])
