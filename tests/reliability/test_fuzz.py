@@ -33,6 +33,8 @@ from vehicle_agent.links import FrameDecoder, LinkStats
 from vehicle_agent.mission import load_mission
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, encode_odometry
 
+pytestmark = pytest.mark.fuzz  # in the default run (select with -m fuzz, skip with -m "not fuzz")
+
 FUZZ_DATAGRAMS = 100_000
 START_TIMEOUT_S = 20.0
 EPOCH_LEAD_S = 3.0  # wall seconds from a process's start to mission time 0
