@@ -415,11 +415,27 @@ def test_a_sysid_seen_from_a_new_address_replaces_the_old_one():
     old, new, other = ("127.0.0.1", 5001), ("127.0.0.1", 5002), ("127.0.0.1", 5003)
     core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
     core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), old, 0.0)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), new, 1.0)   # agent 1 restarted
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), new, 3.0)   # agent 1 restarted (old one silent 3 s)
     assert set(core.peers) == {new, other}
     assert core.address_of[1] == new
     destinations = [d.address for d in core.pop_due(math.inf)]
     assert destinations == [other, other]        # never to the sender, nor to the forgotten address
+
+
+def test_a_stranger_under_a_live_agents_sysid_does_not_take_its_place():
+    """Agent 1 spoke 1 s ago (within SYSID_MOVE_SILENCE_S): a frame under sysid 1 from another
+    address is forwarded but does not move sysid 1 there; agent 1 keeps getting its copies."""
+    core = RelayCore(RelayComms(), ManualClock())
+    agent, stranger, other = ("127.0.0.1", 5001), ("127.0.0.1", 5009), ("127.0.0.1", 5002)
+    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), agent, 0.0)
+    core.pop_due(math.inf)
+    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), stranger, 1.0)
+    assert core.address_of[1] == agent and core.peers[agent].sysids == {1} and core.peers[stranger].sysids == set()
+    assert core.stats()["totals"]["sysid_conflicts"] == 1
+    assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, other]  # forwarded all the same
+    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 1.5)
+    assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, stranger]
 
 
 def test_the_delay_error_histogram_quantiles():
