@@ -1,8 +1,11 @@
-"""vehicle_agent/links.py: what the frame decoder counts, by category; verdict counters; bounded
-reads; the kernel's drop count; a live udpin remote keeping its place (real sockets on 127.0.0.1)."""
+"""vehicle_agent/links.py: connection strings; what the frame decoder counts, by category; verdict
+counters; bounded reads; the kernel's drop count; a live udpin remote keeping its place; and the
+TCP and serial drivers (real sockets on 127.0.0.1, and a pseudo-terminal standing in for a USB
+serial autopilot: the same tty layer a /dev/ttyACM0 goes through)."""
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 
@@ -10,8 +13,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import links
-from vehicle_agent.links import (MAX_PARSED_DATAGRAM_BYTES, USED, FrameDecoder, LinkStats, MavlinkEncoder, UdpLink,
-                                 ignored, input_summary, parse_connection, rejected)
+from vehicle_agent.links import (MAX_PARSED_DATAGRAM_BYTES, USED, ConnectionStringError, Endpoint, FrameDecoder,
+                                 LinkStats, MavlinkEncoder, SerialLink, TcpLink, UdpLink, ignored, input_summary,
+                                 open_link, parse_connection, rejected)
 
 
 def _heartbeat(sysid: int = 1, mavlink1: bool = False) -> bytes:
@@ -168,3 +172,170 @@ def test_the_encoder_packs_for_its_system():
     (message,) = FrameDecoder().decode_datagram(MavlinkEncoder(9, 191).pack(
         mavlink2.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3)), LinkStats())
     assert (message.get_srcSystem(), message.get_srcComponent()) == (9, 191)
+
+
+def heartbeat_bytes(sysid: int = 1, seq_from: int = 0) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    mav.seq = seq_from
+    return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 3, 3).pack(mav)
+
+
+def receive_until(link, count: int, timeout_s: float = 3.0) -> list:
+    """Call ``receive`` until ``count`` messages came (or, with count 0, for ``timeout_s``)."""
+    messages, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline and (count == 0 or len(messages) < count):
+        messages += link.receive()
+        time.sleep(0.005)
+    return messages
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("udpin:127.0.0.1:14540", Endpoint("udpin", "127.0.0.1", 14540)),
+    ("udp::14550", Endpoint("udpin", "0.0.0.0", 14550)),
+    ("udpout:localhost:14550", Endpoint("udpout", "localhost", 14550)),
+    ("tcp:127.0.0.1:5760", Endpoint("tcp", "127.0.0.1", 5760)),
+    ("/dev/ttyACM0", Endpoint("serial", device="/dev/ttyACM0", baud=57600)),
+    ("/dev/ttyUSB1,921600", Endpoint("serial", device="/dev/ttyUSB1", baud=921600)),
+    ("serial:/dev/ttyS0:115200", Endpoint("serial", device="/dev/ttyS0", baud=115200)),
+])
+def test_connection_strings(text, expected):
+    assert parse_connection(text) == expected
+
+
+@pytest.mark.parametrize("text, says", [
+    ("14540", "no transport"),
+    ("127.0.0.1:14540", "unknown transport"),
+    ("udpx:127.0.0.1:1", "unknown transport"),
+    ("udpout:127.0.0.1", "expected udpout:HOST:PORT"),
+    ("udpin:127.0.0.1:70000", "out of range"),
+    ("udpout:0.0.0.0:14550", "needs a destination host"),
+    ("/dev/ttyACM0,fast", "not a number"),
+])
+def test_bad_connection_strings_are_one_line_errors(text, says):
+    with pytest.raises(ConnectionStringError, match=says) as error:
+        parse_connection(text)
+    assert "\n" not in str(error.value)
+
+
+def test_udpin_on_a_port_in_use_is_a_one_line_error():
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    try:
+        with pytest.raises(ConnectionStringError, match="cannot open") as error:
+            open_link(f"udpin:127.0.0.1:{taken.getsockname()[1]}")
+    finally:
+        taken.close()
+    assert "\n" not in str(error.value)
+
+
+def test_tcp_link_talks_both_ways_survives_the_server_going_away_and_reconnects():
+    """As against ArduPilot SITL's TCP port: frames split across reads are reassembled; when the
+    server closes, the link counts a disconnect, keeps its descriptor number, drops what is sent
+    meanwhile, and connects again when the server is back."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    clock = [0.0]
+    link = open_link(f"tcp:127.0.0.1:{port}")
+    assert isinstance(link, TcpLink)
+    link._clock = lambda: clock[0]
+    fd = link.fileno()
+    try:
+        peer, _ = server.accept()
+        receive_until(link, 0, 0.1)  # completes the connect
+        assert link.connected and link.stats.connects == 1
+        frames = heartbeat_bytes(seq_from=0) + heartbeat_bytes(seq_from=1)
+        peer.sendall(frames[:5])
+        time.sleep(0.05)
+        assert link.receive() == []  # half a frame waits for the rest
+        peer.sendall(frames[5:])
+        assert len(receive_until(link, 2)) == 2
+        link.send_bytes(heartbeat_bytes(sysid=7))
+        peer.settimeout(2.0)
+        echoed = mavlink2.MAVLink(None).parse_buffer(peer.recv(4096))
+        assert echoed[0].get_srcSystem() == 7
+        peer.close()  # the autopilot reboots
+        receive_until(link, 1, 0.3)
+        assert not link.connected and link.stats.disconnects == 1 and link.fileno() == fd
+        link.send_bytes(heartbeat_bytes())
+        assert link.stats.send_errors == 1
+        clock[0] += 1.5  # past the retry interval
+        receive_until(link, 0, 0.1)
+        peer, _ = server.accept()
+        receive_until(link, 0, 0.1)
+        assert link.connected and link.stats.connects == 2 and link.fileno() == fd
+        peer.sendall(heartbeat_bytes(seq_from=9))
+        assert len(receive_until(link, 1)) == 1
+        peer.close()
+    finally:
+        link.close()
+        server.close()
+
+
+def test_tcp_link_to_nobody_waits_and_retries_without_raising():
+    closed = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    closed.bind(("127.0.0.1", 0))
+    port = closed.getsockname()[1]
+    closed.close()
+    link = open_link(f"tcp:127.0.0.1:{port}")
+    try:
+        assert receive_until(link, 1, 0.2) == [] and not link.connected
+        link.send_bytes(b"x")
+        assert link.stats.send_errors == 1
+    finally:
+        link.close()
+
+
+def test_serial_link_on_a_pseudo_terminal_is_raw_both_ways():
+    """Raw mode matters: a cooked tty would translate 0x0d/0x0a bytes and eat 0x03, 0x1a."""
+    master, slave = os.openpty()
+    device = os.ttyname(slave)
+    link = open_link(f"{device},115200")
+    assert isinstance(link, SerialLink) and link.connected
+    try:
+        frames = b"".join(heartbeat_bytes(seq_from=k) for k in range(3))
+        os.write(master, b"\x0d\x0a\x03 garbage " + frames)
+        messages = receive_until(link, 3)
+        assert [m.get_seq() for m in messages] == [0, 1, 2]
+        payload = heartbeat_bytes(sysid=13)
+        link.send_bytes(payload)
+        time.sleep(0.05)
+        assert os.read(master, 4096) == payload  # byte for byte: no output translation
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_serial_errors_are_one_line():
+    with pytest.raises(ConnectionStringError, match="no such device"):
+        open_link("/dev/ttyDOES_NOT_EXIST0,57600")
+    with pytest.raises(ConnectionStringError, match="baud rate 12345"):
+        open_link("/dev/null,12345")
+    with pytest.raises(ConnectionStringError, match="not a terminal"):
+        open_link("/dev/null,57600")
+
+
+def test_serial_device_that_vanishes_is_counted_and_retried_without_raising():
+    """A USB autopilot unplugged: the tty's reads fail with EIO; the link says so once, keeps its
+    descriptor number for the caller's select, drops (and counts) what is sent meanwhile, and
+    retries every RETRY_S."""
+    master, slave = os.openpty()
+    link = open_link(f"{os.ttyname(slave)},57600")
+    fd = link.fileno()
+    os.close(slave)
+    try:
+        os.write(master, heartbeat_bytes())
+        assert len(receive_until(link, 1)) == 1
+        os.close(master)
+        master = None
+        receive_until(link, 0, 0.1)
+        assert not link.connected and link.stats.disconnects == 1 and link.fileno() == fd
+        link.send_bytes(heartbeat_bytes())
+        assert link.stats.send_errors == 1
+    finally:
+        link.close()
+        if master is not None:
+            os.close(master)
