@@ -126,7 +126,9 @@ def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epo
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tlog", metavar="MISSION.tlog", help="a telemetry log (e.g. from swarmtrack logger)")
     parser.add_argument("-o", "--output", default=None, metavar="FILE.rrd",
-                        help="the recording to write (default: the tlog's name with .rrd)")
+                        help="the recording to write (default: the tlog's name with .rrd); an existing file is "
+                             "kept unless --force (next to a mission's tlog is that mission's own recording)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
     parser.add_argument("--mission", required=True, metavar="FILE", help="the mission file the tlog was flown with")
     parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
                         help="UNIX time of mission time 0 (default: inferred from the target's SYSTEM_TIME or "
@@ -152,6 +154,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             raise ReplayError(f"{tlog}: no such file")
         if output.resolve() == tlog.resolve():
             raise ReplayError(f"{output}: would overwrite the tlog")
+        if output.exists() and not args.force:
+            raise ReplayError(f"{output}: exists (the mission's own recording?); give -o NEW.rrd, or --force")
         data = replay(tlog, output, mission, epoch_unix_s=args.epoch, target_sysid=args.target_sysid,
                       cost_rate_hz=args.cost_rate_hz)
     except (ReplayError, TlogError) as error:

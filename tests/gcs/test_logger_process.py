@@ -142,7 +142,12 @@ def test_logger_records_a_sitl_vehicle_and_the_target(processes, mission_file, t
     assert rebuilt["J"] == stats["J"] and rebuilt["samples"] == stats["samples"]
     assert rebuilt["frames"] == stats["frames"] and rebuilt["by_sysid"] == stats["by_sysid"]
     assert read_recording(tmp_path / "replay.rrd")["/cost/J"].scalars()[-1] == stats["J"]
-    inferred = replay(str(out / "mission.tlog"), "--mission", str(mission_file), "--json")
+    # next to the tlog is the mission's own recording: kept unless --force
+    original = (out / "mission.rrd").read_bytes()
+    refused = replay(str(out / "mission.tlog"), "--mission", str(mission_file), "--json")
+    assert refused.returncode == 2 and "exists" in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+    assert (out / "mission.rrd").read_bytes() == original
+    inferred = replay(str(out / "mission.tlog"), "--mission", str(mission_file), "--json", "--force")
     assert inferred.returncode == 0, inferred.stderr
     guessed = json.loads(inferred.stdout)
     # the target's SYSTEM_TIME gives the epoch to its millisecond truncation (of mission time)
