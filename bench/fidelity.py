@@ -6,7 +6,9 @@ J, their ratio, and the stack's delivery figures.  Klein's law with steering lag
 chaotic (a 1 um change moves J by 10-13 %, see logs/paper/results.md), so agreement is only
 expected for the other configurations.
 
-    python bench/fidelity.py [--speedup 10] [--duration-s 300] [MISSION.yaml ...]
+    python bench/fidelity.py [--speedup 10] [--duration-s 300] [--set KEY=VALUE ...] [MISSION.yaml ...]
+
+``--set control.estimator=predict`` (any dotted mission key, repeatable) flies every file so.
 """
 
 from __future__ import annotations
@@ -23,13 +25,15 @@ from vehicle_agent.mission import load_mission, with_overrides
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper"
 
 
-def run(files: list[Path], speedup: float, duration_s: float | None) -> list[dict]:
+def run(files: list[Path], speedup: float, duration_s: float | None, overrides: dict | None = None) -> list[dict]:
     rows = []
     print(f"{'mission':28s} {'J sim':>8s} {'J stack':>8s} {'ratio':>7s}  wall s  delivered  p99 delay err ms")
     for path in files:
         mission = load_mission(path)
         if duration_s is not None:
             mission = with_overrides(mission, {"duration_s": duration_s})
+        if overrides:
+            mission = with_overrides(mission, overrides)
         (sim,) = simulate([mission], record=False)
         with tempfile.TemporaryDirectory() as tmp:
             mission_file = Path(tmp) / "mission.yaml"
@@ -55,9 +59,14 @@ if __name__ == "__main__":
     parser.add_argument("missions", nargs="*", type=Path)
     parser.add_argument("--speedup", type=float, default=10.0)
     parser.add_argument("--duration-s", type=float, default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a mission key in every file (YAML value), e.g. control.estimator=predict")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = parser.parse_args()
     files = args.missions or sorted(PAPER.glob("*.yaml"))
-    rows = run(files, args.speedup, args.duration_s)
+    import yaml
+
+    overrides = {key: yaml.safe_load(value) for key, _, value in (item.partition("=") for item in args.set)}
+    rows = run(files, args.speedup, args.duration_s, overrides)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

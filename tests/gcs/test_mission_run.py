@@ -82,7 +82,9 @@ def mission_file(tmp_path):
 
 def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_file, tmp_path):
     """Beacon law, 0.5 s delay and tau = 1 s (a configuration insensitive to perturbations):
-    the multi-process J agrees with the in-process simulator's.  Measured: 0.4 % on 40 s."""
+    the multi-process J agrees with the in-process simulator's.  Over 40 s the simulator's own J
+    moves by under 0.3 % for centimetre perturbations of the starts, so 2 % is the stack's error
+    (ties, actuation, quantisation: README, Fidelity), not the loop's sensitivity."""
     path = mission_file(40.0)
     out = tmp_path / "run"
     runner = _runner(path, out, "--speedup", "2", "--json")
@@ -101,7 +103,8 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     assert not any(_alive(p["pid"]) for p in summary["processes"].values())  # no orphan
 
     (expected,) = simulate([load_mission(path)], record=False)
-    assert summary["J"] == pytest.approx(expected.J, rel=0.05)
+    print(f"J stack {summary['J']:.4f}, simulator {expected.J:.4f}: ratio {summary['J'] / expected.J:.4f}")
+    assert summary["J"] == pytest.approx(expected.J, rel=0.02)
 
     relay = summary["relay"]["totals"]
     broadcasts = 3 * 41  # t = 0..40 s
