@@ -21,7 +21,7 @@ What it does, on the mission clock (``vehicle_agent.clock``):
    (``vehicle_agent.neighbours``: hold or predict) and its target estimate, and sends the
    setpoint.  Ties: a message due at the tick's instant t itself (a peer state at k P + delay,
    a target sample at k times the sensor period, exact in SITL) reaches us a fraction of a
-   millisecond after t; if it arrives within ``--input-guard-ms`` of wall time after t (0.5 ms by
+   millisecond after t; if it arrives within ``--input-guard-ms`` of wall time after t (1 ms by
    default, at most a quarter of the control period) the tick's command is recomputed with it
    at once (``tick_revisions``), as the in-process simulator uses every delivery due by t.
    Without this a tie goes to the next tick, an extra delay of one control period that moves J
@@ -89,7 +89,7 @@ class AgentConfig:
     log_link: str | None = None
     silence_timeout_s: float = 5.0
     altitude_m: float = 50.0
-    input_guard_wall_s: float = 5e-4  # a fresh input this long (wall time) after a tick revises it
+    input_guard_wall_s: float = 1e-3  # a fresh input this long (wall time) after a tick revises it
 
 
 @dataclass

@@ -124,10 +124,10 @@ def add_agent_command(sub) -> None:
     agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
-    agent.add_argument("--input-guard-ms", type=_non_negative, default=0.5,
+    agent.add_argument("--input-guard-ms", type=_non_negative, default=1.0,
                        help="a message arriving this many ms of wall time after a control tick at t revises that "
                             "tick's command, so a message due at t is used at t (capped at a quarter of the control "
-                            "period; default 0.5)")
+                            "period; default 1)")
     add_clock_flags(agent)
     add_stats_file_flag(agent)
     agent.set_defaults(run=_cmd_agent)

@@ -502,7 +502,7 @@ def test_a_sample_due_at_the_tick_but_handed_over_just_after_it_revises_that_tic
     """Agent docstring, item 3 (ties): the simulator uses a target sample taken at t = 5 s in the
     control tick at 5 s (``sitl/simulator.py``: deliveries and samples due by t, then control).
     The sample reaches the agent a fraction of a millisecond after its tick; within the input
-    guard (0.5 ms of wall time) the tick's command is recomputed with it and sent again, later
+    guard (1 ms of wall time) the tick's command is recomputed with it and sent again, later
     than that it waits for the next tick, 20 ms on.  Speedup 5: 0.2 ms of wall time is 1 ms of
     mission time, 3 ms is 15 ms."""
     from vehicle_agent.agent import Agent, AgentConfig, OwnFix
