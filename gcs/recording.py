@@ -155,8 +155,17 @@ def map_bounds(mission: Mission) -> rrb.VisualBounds2D:
 
 
 def mission_blueprint(mission: Mission) -> rrb.Blueprint:
-    """The viewer layout: map and events on the left, time series on the right."""
-    turn_rates = [rrb.TimeSeriesView(name=f"Turn rate UAV {k} (rad/s)", origin=f"/turn_rate/vehicle_{k}")
+    """The viewer layout: map and events on the left; on the right the distances and the running
+    cost over the whole mission, and tabs with each vehicle's turn rates and the radio's delays
+    and neighbour ages (tabs, so that each plot and its legend get the room).  The viewer opens
+    following the newest data: on a finished recording, the end, with the whole trails drawn."""
+    whole_mission = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+                                                          end=rrb.TimeRangeBoundary.absolute(seconds=mission.duration_s)))
+
+    def series(name: str, origin: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, origin=origin, axis_x=whole_mission)
+
+    turn_rates = [series(f"Turn rate UAV {k} (rad/s)", f"/turn_rate/vehicle_{k}")
                   for k in range(1, mission.vehicle_count + 1)]
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -167,14 +176,13 @@ def mission_blueprint(mission: Mission) -> rrb.Blueprint:
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="Distance to target (m)", origin="/distance"),
-                rrb.TimeSeriesView(name="Running cost J(t), eq. (29)", origin="/cost"),
-                rrb.Tabs(*turn_rates, name="Turn rates"),
-                rrb.TimeSeriesView(name="Delays and neighbour ages (s)", origin="/comms"),
+                series("Distance to target (m)", "/distance"),
+                series("Running cost J(t), eq. (29)", "/cost"),
+                rrb.Tabs(*turn_rates, series("Delays and neighbour ages (s)", "/comms"), name="Turn rates, radio"),
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline=TIMELINE),
+        rrb.TimePanel(timeline=TIMELINE, play_state="following"),
         collapse_panels=True,
     )
 
