@@ -660,17 +660,18 @@ class MissionRecording:
         if not name or not math.isfinite(value):
             return
         who = self.who(sysid)
+        at_s = self._source_time(sysid, compid, msg.time_boot_ms, t)  # agents send SYSTEM_TIME too
         if self._is_vehicle(sysid):
             color = vehicle_color(sysid)
             if name == "cmd_rate":
-                return self._scalar(f"turn_rate/{who}/commanded", value, (255, 127, 14), "agent command")
+                return self._scalar(f"turn_rate/{who}/commanded", value, (255, 127, 14), "agent command", at_s)
             if name == "msg_delay":
-                return self._scalar(f"comms/msg_delay/{who}", value, color, f"delay at UAV {sysid}")
+                return self._scalar(f"comms/msg_delay/{who}", value, color, f"delay at UAV {sysid}", at_s)
             peer = name[len("nbr_age_"):] if name.startswith("nbr_age_") else ""
             if peer.isdigit():
                 return self._scalar(f"comms/nbr_age/{who}/peer_{int(peer)}", value, vehicle_color(int(peer)),
-                                    f"UAV {sysid}: age of {int(peer)}")
-        self._scalar(f"named_values/{who}/{_ENTITY_UNSAFE.sub('_', name)}", value, (200, 200, 200), name)
+                                    f"UAV {sysid}: age of {int(peer)}", at_s)
+        self._scalar(f"named_values/{who}/{_ENTITY_UNSAFE.sub('_', name)}", value, (200, 200, 200), name, at_s)
 
     def _on_odometry(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid):

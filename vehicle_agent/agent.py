@@ -6,7 +6,7 @@ Links (pymavlink connection strings, ``vehicle_agent.links``):
 * ``--swarm``: the radio network (in SITL, the relay), carrying every agent's ODOMETRY;
 * ``--target``: the onboard target sensor feed (FOLLOW_TARGET);
 * ``--log`` (optional): the mission logger, which gets NAMED_VALUE_FLOAT ``cmd_rate``,
-  ``nbr_age_<k>`` and ``msg_delay``.
+  ``nbr_age_<k>`` and ``msg_delay`` (stamped in mission ms) and SYSTEM_TIME once a second.
 
 What it does, on the mission clock (``vehicle_agent.clock``):
 
@@ -158,6 +158,7 @@ class Agent:
         self.relative_altitude_m = 0.0
         self._next_heartbeat_s = -math.inf
         self._next_report_s = -math.inf
+        self._next_log_clock_s = -math.inf
 
     # ------------------------------------------------------------ links
 
@@ -456,6 +457,13 @@ class Agent:
         self.status.counters["broadcasts"] += 1
 
     def _report(self, now_s: float) -> None:
+        """NAMED_VALUE_FLOAT to the logger, stamped with mission milliseconds (our "boot" is
+        mission time 0), and once a second SYSTEM_TIME, so the logger places each value at the
+        instant it describes rather than at its arrival."""
+        if now_s >= 0.0 and self.clock.wall_delay_s(now_s - self._next_log_clock_s) >= 0.0:
+            self._send(self.log_link, mavlink2.MAVLink_system_time_message(
+                int(self.clock.unix_time_s(now_s) * 1e6), int(now_s * 1000) & 0xFFFFFFFF))
+            self._next_log_clock_s = now_s + self.clock.speedup * 1.0
         values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
         values += [(f"nbr_age_{s}", now_s - e.state.stamp_s) for s, e in self.table.entries.items()]
         for name, value in values:

@@ -232,6 +232,25 @@ def test_turn_rates_delays_ages_odometry_and_text(tmp_path):
     assert data["/turn_rate/vehicle_1/actual"].static["SeriesLines:names"] == ["actual"]
 
 
+def test_agent_values_are_placed_at_the_instant_they_describe_once_its_clock_is_known(tmp_path):
+    """An agent (compid 191) stamps NAMED_VALUE_FLOAT with mission milliseconds and sends SYSTEM_TIME
+    (vehicle_agent/agent.py, ``_report``): each value goes at its stamp, not at its (late) arrival;
+    before the agent's clock is known, at its arrival."""
+    mission = make_mission(count=2, duration_s=10.0)
+    path = tmp_path / "mission.rrd"
+    recording = MissionRecording(mission, path, epoch_unix_s=EPOCH_S)
+    late_s = 0.030  # a busy logger reads each value 30 ms after it was sent
+    recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(100, b"cmd_rate", 0.1), 1, 191), 0.1 + late_s)
+    recording.handle(decoded(mavlink2.MAVLink_system_time_message(int((EPOCH_S + 0.5) * 1e6), 500), 1, 191),
+                     0.5 + late_s)
+    for stamp_ms in (1000, 1100, 1200):
+        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(stamp_ms, b"cmd_rate", 0.2), 1, 191),
+                         stamp_ms / 1e3 + late_s)
+    recording.close()
+    commanded = read_recording(path)["/turn_rate/vehicle_1/commanded"]
+    np.testing.assert_allclose(commanded.times_s, [0.1 + late_s, 1.0, 1.1, 1.2], atol=1e-9)
+
+
 def test_target_falls_back_to_follow_target_and_odd_input_is_harmless(tmp_path):
     mission = make_mission(count=1, duration_s=10.0)
     path = tmp_path / "mission.rrd"
