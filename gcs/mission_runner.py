@@ -43,6 +43,9 @@ GCS_PORT = 14550
 STARTUP_WALL_S = 4.0
 STOP_GRACE_S = 5.0
 ORPHAN_SLACK_S = 30.0
+#: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
+RELAY_RT_PRIORITY = 10
+PROCESS_RT_PRIORITY = 5  # agents, SITL vehicles, the target emulator
 
 
 def free_udp_ports(count: int) -> list[int]:
@@ -98,9 +101,11 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
                         "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(stats_path(out_dir, "relay")),
                         # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
-                        "--rt-priority", "10", *clock, "-v"]))
+                        "--rt-priority", str(RELAY_RT_PRIORITY), *clock, "-v"]))
     def stats_file(name: str) -> list[str]:
-        return ["--stats-file", str(stats_path(out_dir, name))]
+        # and SCHED_FIFO below the relay's for the light, timing-critical processes (not the logger):
+        # on a loaded machine their wake-ups are otherwise late by milliseconds, which moves J.
+        return ["--stats-file", str(stats_path(out_dir, name)), "--rt-priority", str(PROCESS_RT_PRIORITY)]
 
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m,

@@ -19,6 +19,7 @@ from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-expor
     _positive,
     _sysid,
     add_clock_flags,
+    add_rt_priority_flag,
     add_stats_file_flag,
     run_command,
 )
@@ -58,6 +59,7 @@ def add_sitl_commands(sub) -> None:
     vehicle.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
     add_clock_flags(vehicle)
     add_stats_file_flag(vehicle)
+    add_rt_priority_flag(vehicle, "its physics steps and telemetry")
     vehicle.set_defaults(run=_cmd_vehicle)
 
     target = sub.add_parser(
@@ -71,6 +73,7 @@ def add_sitl_commands(sub) -> None:
     target.add_argument("--sysid", type=_sysid, default=200, help="the target's system id (default: %(default)s)")
     add_clock_flags(target)
     add_stats_file_flag(target)
+    add_rt_priority_flag(target, "its sensor samples")
     target.set_defaults(run=_cmd_target)
 
 
@@ -115,10 +118,12 @@ def vehicle_config_from_args(args: argparse.Namespace) -> VehicleConfig:
 
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     from sitl.vehicle_process import default_outs, run_vehicle
-    from vehicle_agent.process import StopFlag, configure_logging
+    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
 
     configure_logging(args.verbose)
     config = vehicle_config_from_args(args)
+    if args.rt_priority:
+        set_realtime_priority(args.rt_priority, f"sitl vehicle {config.sysid}")
     stop = StopFlag()
     stop.install()
     run_vehicle(config, args.out or default_outs(config.sysid), MissionClock(args.epoch, args.speedup),
@@ -128,10 +133,12 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
 
 def _cmd_target(args: argparse.Namespace) -> int:
     from sitl.target_emulator import run_target
-    from vehicle_agent.process import StopFlag, configure_logging
+    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
 
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
+    if args.rt_priority:
+        set_realtime_priority(args.rt_priority, "sitl target")
     stop = StopFlag()
     stop.install()
     run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,

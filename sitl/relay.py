@@ -86,7 +86,7 @@ from vehicle_agent.links import (
     receive_metadata,
 )
 from vehicle_agent.mission import Comms, Mission
-from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
+from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, set_realtime_priority, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
@@ -443,19 +443,6 @@ class StampedReceiver:
             return data, sender, arrival
 
 
-def set_realtime_priority(priority: int) -> bool:
-    """Run this thread under SCHED_FIFO at ``priority`` (1-99), so that a busy machine does not
-    delay its wake-ups by milliseconds.  Needs root or CAP_SYS_NICE; False (and a warning) if
-    refused or unavailable.  The loop sleeps between deliveries, so it never hogs a core."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (AttributeError, OSError) as error:
-        reason = os.strerror(error.errno) if isinstance(error, OSError) and error.errno else str(error)
-        log.warning("relay: cannot run at real-time priority %d (%s); normal scheduling", priority, reason)
-        return False
-
-
 def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
               stats_file: str | None = None, duration_s: float | None = None, stop: StopFlag | None = None,
               timer: Callable[[], float] = time.monotonic, realtime: Callable[[], float] = time.time,
@@ -487,7 +474,7 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
         raise
     core = RelayCore(comms, clock)
     receiver = StampedReceiver(sock, timer, realtime, kernel_stamps)
-    realtime_priority = rt_priority if rt_priority > 0 and set_realtime_priority(rt_priority) else 0
+    realtime_priority = rt_priority if rt_priority > 0 and set_realtime_priority(rt_priority, "relay") else 0
     start_wall_s = timer()
 
     def snapshot(running: bool) -> dict:

@@ -15,8 +15,8 @@ import sys
 from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
-from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, add_stats_file_flag, \
-    run_command
+from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, add_rt_priority_flag, \
+    add_stats_file_flag, run_command
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import load_mission
@@ -46,12 +46,6 @@ def _probability(text: str) -> float:
 def _seed(text: str) -> int:
     if not text.isdigit():
         raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return int(text)
-
-
-def _rt_priority(text: str) -> int:
-    if not text.isdigit() or not 0 <= int(text) <= 99:
-        raise argparse.ArgumentTypeError(f"expected a priority 1-99 (0 = normal scheduling), got {text!r}")
     return int(text)
 
 
@@ -89,10 +83,7 @@ def add_relay_arguments(parser: argparse.ArgumentParser) -> None:
                         help="send an undelayed copy of every valid frame here (e.g. the logger's "
                         "udpout:127.0.0.1:14700); repeatable")
     add_stats_file_flag(parser)
-    parser.add_argument("--rt-priority", type=_rt_priority, default=0, metavar="PRIO",
-                        help="run under SCHED_FIFO at this priority (1-99) so a busy machine does not delay "
-                        "deliveries by milliseconds; needs root or CAP_SYS_NICE, falls back with a warning "
-                        "(default: 0, normal scheduling)")
+    add_rt_priority_flag(parser, "deliveries")
     add_clock_flags(parser)
     parser.set_defaults(run=_cmd_relay)
 

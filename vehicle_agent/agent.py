@@ -520,7 +520,8 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             if stats_out.due():
                 stats_out.write(agent.counters())
             # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
-            on_time = config.mission.comms.period_s > 0 and next_s == agent.next_broadcast_s()
+            # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
+            on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
             wait_for_input_or(clock, next_s, fds, on_time=on_time)
     finally:
         counters = agent.close()

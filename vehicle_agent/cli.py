@@ -83,6 +83,20 @@ def add_clock_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
 
 
+def _rt_priority(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 99:
+        raise argparse.ArgumentTypeError(f"expected a priority 1-99 (0 = normal scheduling), got {text!r}")
+    return int(text)
+
+
+def add_rt_priority_flag(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--rt-priority PRIO``, the same in every process (``vehicle_agent.process.set_realtime_priority``)."""
+    parser.add_argument("--rt-priority", type=_rt_priority, default=0, metavar="PRIO",
+                        help=f"run under SCHED_FIFO at this priority (1-99) so a busy machine does not delay {what} "
+                        "by milliseconds; needs root or CAP_SYS_NICE, falls back with a warning "
+                        "(default: 0, normal scheduling)")
+
+
 def add_stats_file_flag(parser: argparse.ArgumentParser) -> None:
     """``--stats-file PATH``, the same in every process (``vehicle_agent.process.StatsFile``)."""
     parser.add_argument("--stats-file", metavar="PATH", default=None,
@@ -130,6 +144,7 @@ def add_agent_command(sub) -> None:
                             "period; default 1)")
     add_clock_flags(agent)
     add_stats_file_flag(agent)
+    add_rt_priority_flag(agent, "its control ticks and broadcasts")
     agent.set_defaults(run=_cmd_agent)
 
 
@@ -137,7 +152,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     from vehicle_agent.agent import AgentConfig, run_agent
     from vehicle_agent.clock import MissionClock
     from vehicle_agent.mission import load_mission
-    from vehicle_agent.process import StopFlag, configure_logging
+    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
     from vehicle_agent.profiles import get_profile
 
     configure_logging(args.verbose)
@@ -148,6 +163,8 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          swarm=args.swarm, target=args.target, log_link=args.log,
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
                          input_guard_wall_s=args.input_guard_ms / 1e3)
+    if args.rt_priority:
+        set_realtime_priority(args.rt_priority, f"agent {args.sysid}")
     stop = StopFlag()
     stop.install()
     run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s,

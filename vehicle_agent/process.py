@@ -51,6 +51,21 @@ def reduce_timer_slack() -> bool:
         return False
 
 
+def set_realtime_priority(priority: int, who: str = "process") -> bool:
+    """Run this thread under SCHED_FIFO at ``priority`` (1-99), so that a busy machine does not
+    delay its wake-ups by milliseconds.  Needs root or CAP_SYS_NICE; False (and a warning) if
+    refused or unavailable.  Our loops sleep between events (a spin lasts at most 1 ms before a
+    scheduled transmission), so none hogs a core."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError) as error:
+        reason = os.strerror(error.errno) if isinstance(error, OSError) and error.errno else str(error)
+        logging.getLogger("swarmtrack").warning("%s: cannot run at real-time priority %d (%s); normal scheduling",
+                                                who, priority, reason)
+        return False
+
+
 def write_stats_file(path: str, stats: dict) -> None:
     """Replace ``path`` atomically with ``stats`` as one line of JSON (tmp file, then os.replace):
     a reader sees the old file or the new one, never half of one."""

@@ -366,7 +366,7 @@ def test_speedup_divides_the_wall_delay(processes, tmp_path, endpoints):
     (["--listen", "bogus:1"], "unknown transport 'bogus'"),
     (["--listen", "udpout:127.0.0.1:14600"], "the relay listens on udpin"),
     (["--jitter-s", "-1"], "--jitter-s: expected a number >= 0"),
-    (["--tap", "/dev/ttyUSB0"], "serial links are not supported"),
+    (["--tap", "/dev/ttyNOPE0"], "no such device '/dev/ttyNOPE0'"),
     (["--stats-file", "/nonexistent-dir/relay.json"], "--stats-file: cannot write"),
     (["--mission", "no-such-mission.yaml"], "no-such-mission.yaml: no such file"),
     (["--listen", "udpin:127.0.0.1:{busy}"], "cannot open"),
@@ -455,7 +455,7 @@ def test_a_refused_real_time_priority_falls_back_with_a_warning(monkeypatch, cap
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(relay_module.os, "sched_setscheduler", refuse)
-    assert relay_module.set_realtime_priority(10) is False
+    assert relay_module.set_realtime_priority(10, "relay") is False
     assert "cannot run at real-time priority 10 (Operation not permitted)" in caplog.text
 
 
