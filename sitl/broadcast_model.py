@@ -10,7 +10,10 @@ Semantics (section V of the paper, with the mission's ``comms`` keys):
 * ``period_s = 0`` means continuous, undelayed knowledge of the others (the ideal case).
 
 The neighbour tables start with every vehicle's initial state, stamped t = 0: the content of
-the t = 0 broadcast, known to all from the mission file before take-off.
+the t = 0 broadcast, known to all from the mission file before take-off.  A vehicle's own entry
+(the table's diagonal) is never delivered to; :meth:`DelayedBroadcast.know_own_states` writes
+the vehicle's true state there, which makes each table exactly the believer's view that
+:func:`vehicle_agent.laws.turn_rate_command` takes.
 
 Shapes: M missions, N vehicles; tables are (M, N_receivers, N_senders).  Random draws for
 mission m come from its own stream ``default_rng([seed_m, 1])``, so a mission's outcome does
@@ -36,6 +39,9 @@ class NeighbourTables:
     heading_rad: NDArray[np.float64]
     turn_rate_rad_s: NDArray[np.float64]
     stamp_s: NDArray[np.float64]
+    #: ``exp(1j * heading_rad)``, the unit velocity (3) of each entry, kept with the heading:
+    #: evaluated once per broadcast (M, N) instead of once per control tick (M, N, N).
+    direction: NDArray[np.complex128]
 
 
 class DelayedBroadcast:
@@ -70,10 +76,14 @@ class DelayedBroadcast:
         self._arrival_s = np.full((m, s, n, n), np.inf)
         self._sent_position = np.zeros((m, s, n), dtype=complex)
         self._sent_heading = np.zeros((m, s, n))
+        self._sent_direction = np.zeros((m, s, n), dtype=complex)
         self._sent_turn_rate = np.zeros((m, s, n))
         self._sent_stamp = np.full((m, s, n), -np.inf)
         self._broadcasts = np.zeros(m, dtype=np.int64)
         self._next_arrival_s = np.inf
+        #: The earliest next broadcast over the batch (s): :meth:`broadcast` is a scalar test
+        #: on the steps between broadcasts.
+        self._next_broadcast_s = self._earliest_broadcast_s()
         self._not_self = ~np.eye(n, dtype=bool)
 
         self.tables = NeighbourTables(
@@ -81,12 +91,18 @@ class DelayedBroadcast:
             heading_rad=np.repeat(heading_rad[:, None, :], n, axis=1),
             turn_rate_rad_s=np.zeros((m, n, n)),
             stamp_s=np.zeros((m, n, n)),
+            direction=np.repeat(np.exp(1j * heading_rad)[:, None, :], n, axis=1),
         )
         #: Per mission: copies sent (one per receiver), delivered, lost, and stale.
         self.sent = np.zeros(m, dtype=np.int64)
         self.delivered = np.zeros(m, dtype=np.int64)
         self.lost = np.zeros(m, dtype=np.int64)
         self.stale = np.zeros(m, dtype=np.int64)
+        self._own = np.arange(n)
+
+    def _earliest_broadcast_s(self) -> float:
+        """The earliest next broadcast over the batch (s); inf if every mission is continuous."""
+        return float(np.min(np.where(self.continuous, np.inf, self._broadcasts * self.period_s)))
 
     def broadcast(
         self,
@@ -96,9 +112,9 @@ class DelayedBroadcast:
         turn_rate_rad_s: NDArray[np.float64],
     ) -> None:
         """Send every vehicle's true state (M, N) if its mission broadcasts at ``time_s``."""
-        due = ~self.continuous & (time_s + EPS_S >= self._broadcasts * self.period_s)
-        if not due.any():
+        if time_s + EPS_S < self._next_broadcast_s:
             return
+        due = ~self.continuous & (time_s + EPS_S >= self._broadcasts * self.period_s)
         missions = np.nonzero(due)[0]
         slot = self._broadcasts[missions] % self.slots
         n = self.vehicle_count
@@ -106,6 +122,7 @@ class DelayedBroadcast:
             raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
         self._sent_position[missions, slot] = position_m[missions]
         self._sent_heading[missions, slot] = heading_rad[missions]
+        self._sent_direction[missions, slot] = np.exp(1j * heading_rad[missions])
         self._sent_turn_rate[missions, slot] = turn_rate_rad_s[missions]
         self._sent_stamp[missions, slot] = time_s
         arrival = np.broadcast_to(
@@ -123,6 +140,7 @@ class DelayedBroadcast:
         self._arrival_s[missions, slot] = arrival
         self.sent[missions] += n * (n - 1)
         self._broadcasts[missions] += 1
+        self._next_broadcast_s = self._earliest_broadcast_s()
         self._next_arrival_s = min(self._next_arrival_s, float(arrival.min()))
 
     def deliver(self, time_s: float) -> None:
@@ -141,6 +159,7 @@ class DelayedBroadcast:
             self.stale += (arrived & ~fresh).sum(axis=(1, 2))
             tables.position_m = np.where(fresh, self._sent_position[:, s, None, :], tables.position_m)
             tables.heading_rad = np.where(fresh, self._sent_heading[:, s, None, :], tables.heading_rad)
+            tables.direction = np.where(fresh, self._sent_direction[:, s, None, :], tables.direction)
             tables.turn_rate_rad_s = np.where(
                 fresh, self._sent_turn_rate[:, s, None, :], tables.turn_rate_rad_s
             )
@@ -162,5 +181,22 @@ class DelayedBroadcast:
         tables = self.tables
         tables.position_m = np.where(c, position_m[:, None, :], tables.position_m)
         tables.heading_rad = np.where(c, heading_rad[:, None, :], tables.heading_rad)
+        tables.direction = np.where(c, np.exp(1j * heading_rad)[:, None, :], tables.direction)
         tables.turn_rate_rad_s = np.where(c, turn_rate_rad_s[:, None, :], tables.turn_rate_rad_s)
         tables.stamp_s = np.where(c, time_s, tables.stamp_s)
+
+    def know_own_states(
+        self,
+        time_s: float,
+        position_m: NDArray[np.complex128],
+        heading_rad: NDArray[np.float64],
+        turn_rate_rad_s: NDArray[np.float64],
+    ) -> None:
+        """Each vehicle knows its own true state (M, N) at ``time_s``: write it, stamped
+        ``time_s``, into its own entry of its table (the diagonal), in place.  O(M N)."""
+        own, tables = self._own, self.tables
+        tables.position_m[:, own, own] = position_m
+        tables.heading_rad[:, own, own] = heading_rad
+        tables.turn_rate_rad_s[:, own, own] = turn_rate_rad_s
+        tables.stamp_s[:, own, own] = time_s
+        tables.direction[:, own, own] = np.exp(1j * heading_rad)

@@ -168,13 +168,13 @@ def _simulate_group(
     sensed_stamp = np.zeros(m_count)
     sensor_samples = np.zeros(m_count, dtype=np.int64)
     control_ticks = np.zeros(m_count, dtype=np.int64)
+    next_sensor_s = next_tick_s = 0.0  # the earliest due time over the batch (s)
 
     cost = RunningCost(_per_mission(missions, lambda m: m.cost.rho_t0_m), n)
     record_every = max(1, int(round(record_period_s / dt)))
     recorded: dict[str, list] = defaultdict(list)
     progress_every = max(1, steps // 100)
     reported = 0
-    eye = np.eye(n, dtype=bool)
 
     for k in range(steps + 1):
         t = k * dt
@@ -183,27 +183,31 @@ def _simulate_group(
         network.broadcast(t, position, heading, turn_rate)
         network.deliver(t)
 
-        sensing = t + EPS_S >= sensor_samples * sensor_period
-        if sensing.any():
+        if t + EPS_S >= next_sensor_s:  # some mission's sensor is due (a scalar test per step)
+            sensing = t + EPS_S >= sensor_samples * sensor_period
             sensed_position = np.where(sensing, true_target_position, sensed_position)
             sensed_velocity = np.where(sensing, target_velocity_all[target_index, k], sensed_velocity)
             sensed_stamp = np.where(sensing, t, sensed_stamp)
             sensor_samples += sensing
+            next_sensor_s = float(np.min(sensor_samples * sensor_period))
 
-        ticking = t + EPS_S >= control_ticks * control_period
-        if ticking.any():
+        if t + EPS_S >= next_tick_s:  # some mission's control loop is due
+            ticking = t + EPS_S >= control_ticks * control_period
             network.know_continuously(t, position, heading, turn_rate)
+            network.know_own_states(t, position, heading, turn_rate)
             tables = network.tables
-            believed_position = np.where(eye, position[:, None, :], tables.position_m)
-            believed_heading = np.where(eye, heading[:, None, :], tables.heading_rad)
+            believed_position = tables.position_m
+            believed_heading = tables.heading_rad
+            believed_direction = tables.direction
             target_position = sensed_position
             if predict.any():
-                age = np.where(eye, 0.0, t - tables.stamp_s)
+                age = t - tables.stamp_s
                 p_pos, p_head = propagate_arc(
                     believed_position, believed_heading, tables.turn_rate_rad_s, speed[:, :, None], age
                 )
                 believed_position = np.where(predict[:, None, None], p_pos, believed_position)
                 believed_heading = np.where(predict[:, None, None], p_head, believed_heading)
+                believed_direction = np.where(predict[:, None, None], np.exp(1j * p_head), believed_direction)
                 target_position = np.where(
                     predict, sensed_position + sensed_velocity * (t - sensed_stamp), sensed_position
                 )
@@ -221,9 +225,11 @@ def _simulate_group(
                 gains["alpha"],
                 gains["omega0"],
                 gains["Ks"],
+                believed_direction=believed_direction,
             )
             command = np.where(ticking[:, None], new_command, command)
             control_ticks += ticking
+            next_tick_s = float(np.min(control_ticks * control_period))
 
         centroid = position.mean(axis=1)
         centroid_distance = np.abs(centroid - true_target_position)

@@ -162,9 +162,10 @@ def klein_spacing(believed_heading_rad: ArrayLike, own_index: ArrayLike) -> NDAr
     k = np.asarray(own_index)
     if np.any((k < 0) | (k > 2)):
         raise ValueError("own_index must be 0, 1 or 2 for Klein's spacing law")
-    k = np.broadcast_to(k, headings.shape[:-1])
-    others = np.take_along_axis(headings, np.stack([(k + 1) % 3, (k + 2) % 3], axis=-1), axis=-1)
-    return np.sin(others[..., 1] - others[..., 0])
+    # Believer k's term is sin(theta_{k+2} - theta_{k+1}), indices mod 3: select among the
+    # three with two comparisons (no index arrays: this runs every control tick of a batch).
+    h0, h1, h2 = headings[..., 0], headings[..., 1], headings[..., 2]
+    return np.where(k == 0, np.sin(h2 - h1), np.where(k == 1, np.sin(h0 - h2), np.sin(h1 - h0)))
 
 
 def beacon_spacing(
@@ -200,6 +201,7 @@ def turn_rate_command(
     alpha: ArrayLike,
     omega0: ArrayLike,
     Ks: ArrayLike,
+    believed_direction: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
     """Eq. (2): ``u = u_match + u_track + u_space`` in rad/s, for each believer.
 
@@ -214,34 +216,42 @@ def turn_rate_command(
     own entry of the table holds.  ``believed_position_m`` (..., N) complex metres and
     ``believed_heading_rad`` (..., N): the neighbour table.  Target estimate (...,) complex.
     ``speed_m_s`` (...,) is the vehicle speed used for normalisation; gains broadcast to (...,).
+    ``believed_direction`` (..., N) complex, optional: ``exp(1j * believed_heading_rad)``, the
+    unit velocities of (3), if the caller keeps them (the simulator's neighbour tables do, so a
+    tick costs no N² exponentials); it must be exactly that, the result is then bit-identical.
     """
     speed = np.asarray(speed_m_s, dtype=float)
     headings = np.asarray(believed_heading_rad, dtype=float)
     n = headings.shape[-1]
-    own_direction = np.exp(1j * np.asarray(own_heading_rad, dtype=float))
+    directions = np.exp(1j * headings) if believed_direction is None else np.asarray(believed_direction)
+    own_conj_direction = np.conj(np.exp(1j * np.asarray(own_heading_rad, dtype=float)))
     target_position = np.asarray(target_position_m) / speed
     target_velocity = np.asarray(target_velocity_m_s) / speed
 
-    centroid = np.sum(np.asarray(believed_position_m), axis=-1) / (n * speed)
+    # np.add.reduce is np.sum without its Python wrapper (same reduction, same result).
+    centroid = np.add.reduce(np.asarray(believed_position_m), axis=-1) / (n * speed)
     offset = target_position - centroid
     distance = np.abs(offset)
     w = -np.expm1(-np.asarray(alpha) * distance)
-    toward = np.where(distance > ZERO_DISTANCE, offset / np.where(distance > ZERO_DISTANCE, distance, 1.0), 0.0)
+    apart = distance > ZERO_DISTANCE
+    toward = np.where(apart, offset / np.where(apart, distance, 1.0), 0.0)
     # (13): the centroid velocity error against the reference velocity (10).
-    error = np.sum(np.exp(1j * headings), axis=-1) / n - (1.0 - w) * target_velocity - w * toward
-    u = -np.asarray(K) * np.imag(error * np.conj(own_direction))
+    error = np.add.reduce(directions, axis=-1) / n - (1.0 - w) * target_velocity - w * toward
+    u = -np.asarray(K) * np.imag(error * own_conj_direction)
 
     if isinstance(law, str):
         if law not in LAWS:
             raise ValueError(f"unknown control law {law!r}; expected one of {', '.join(LAWS)}")
         use_klein = np.full(u.shape, law == "klein")
     else:
-        use_klein = np.broadcast_to(np.asarray(law, dtype=bool), u.shape)
+        use_klein = np.asarray(law, dtype=bool)
+        if use_klein.shape != u.shape:
+            use_klein = np.broadcast_to(use_klein, u.shape)
     if use_klein.all():
         return u + klein_spacing(headings, own_index)
     own_offset = np.asarray(own_position_m) / speed - target_position
     omega0 = np.asarray(omega0)
-    beacon = -omega0 - omega0 * np.asarray(Ks) * np.real(own_offset * np.conj(own_direction))
+    beacon = -omega0 - omega0 * np.asarray(Ks) * np.real(own_offset * own_conj_direction)
     if use_klein.any():
         return u + np.where(use_klein, klein_spacing(headings, own_index), beacon)
     return u + beacon

@@ -286,3 +286,37 @@ def test_different_seed_different_losses():
     stamps_a, counts_a = _history_of(_batch(A), 0)
     stamps_b, counts_b = _history_of(_batch({**A, "seed": 8}), 0)
     assert not np.array_equal(stamps_a, stamps_b)
+
+
+# ---------------------------------------------------------------------------------------------
+# What the simulator adds before each control tick
+
+
+def test_directions_always_equal_exp_of_headings():
+    """The kept unit velocities (3) are exactly exp(i heading) of every entry, through
+    jittered, lossy and continuous deliveries."""
+    net = make([1.0, 0.5, 0.0], [0.3, 0.1, 0.0], jitter=[0.7, 0.2, 0.0], loss=[0.3, 0.0, 0.0], seeds=[1, 2, 3])
+    for k in range(60):
+        t = 0.1 * k
+        p, h, w = truth(t, 3)
+        net.broadcast(t, p, h, w)
+        net.deliver(t)
+        net.know_continuously(t, p, h, w)
+        np.testing.assert_array_equal(net.tables.direction, np.exp(1j * net.tables.heading_rad))
+    assert net.delivered[0] > 0 and net.lost[0] > 0
+
+
+def test_know_own_states_writes_only_the_diagonal():
+    net = make(1.0, 0.5)
+    run(net, 0.1, 12)  # one delivery at 0.5 s
+    before = {name: getattr(net.tables, name).copy() for name in ("position_m", "heading_rad", "turn_rate_rad_s", "stamp_s")}
+    p, h, w = truth(1.3, 1)
+    net.know_own_states(1.3, p, h, w)
+    for name, value in before.items():
+        after = getattr(net.tables, name)
+        np.testing.assert_array_equal(after[0][OFF], value[0][OFF])
+    np.testing.assert_array_equal(np.diagonal(net.tables.position_m[0]), p[0])
+    np.testing.assert_array_equal(np.diagonal(net.tables.heading_rad[0]), h[0])
+    np.testing.assert_array_equal(np.diagonal(net.tables.turn_rate_rad_s[0]), w[0])
+    np.testing.assert_array_equal(np.diagonal(net.tables.stamp_s[0]), 1.3)
+    np.testing.assert_array_equal(net.tables.direction, np.exp(1j * net.tables.heading_rad))

@@ -424,6 +424,36 @@ def test_turn_rate_command_is_sum_of_terms_eq2(law):
     np.testing.assert_allclose(got, _expected_command(use_klein, a), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("law", ["klein", "beacon", "mixed"])
+def test_turn_rate_command_with_kept_directions_is_bit_identical(law):
+    # The simulator passes the unit velocities exp(i theta_j) of eq. (3) that its tables keep
+    # (computed once per broadcast); the command must be exactly the one computed from headings.
+    rng = _rng({"klein": 40, "beacon": 41, "mixed": 42}[law])
+    m, n = 30, 3
+    a = _team_inputs(rng, m, n)
+    law_arg = rng.uniform(size=(m, n)) < 0.5 if law == "mixed" else law
+    plain = laws.turn_rate_command(law_arg, **a)
+    kept = laws.turn_rate_command(law_arg, **a, believed_direction=np.exp(1j * a["believed_heading_rad"]))
+    np.testing.assert_array_equal(kept, plain)
+
+
+def test_turn_rate_command_with_kept_directions_large_team():
+    # N = 100 (the scale benchmark's team): kept directions, bit-identical, and eq. (2) term by term.
+    a = _team_inputs(_rng(43), 2, 100)
+    kept = laws.turn_rate_command("beacon", **a, believed_direction=np.exp(1j * a["believed_heading_rad"]))
+    np.testing.assert_array_equal(kept, laws.turn_rate_command("beacon", **a))
+    np.testing.assert_allclose(kept, _expected_command(np.zeros((2, 100), bool), a), rtol=1e-12, atol=1e-12)
+
+
+def test_klein_spacing_batched_own_index_eq28():
+    # Eq. (28) with a batch of believers, each with its own index into its own table.
+    rng = _rng(44)
+    headings = _random_headings(rng, 50, 3)
+    own = rng.integers(0, 3, size=50)
+    expected = [math.sin(h[(k + 2) % 3] - h[(k + 1) % 3]) for h, k in zip(headings, own)]
+    np.testing.assert_array_equal(laws.klein_spacing(headings, own), expected)
+
+
 @pytest.mark.parametrize("n", [1, 2, 5, 8])
 def test_turn_rate_command_beacon_any_team_size(n):
     rng = _rng(16 + n)
