@@ -14,13 +14,12 @@ import argparse
 import statistics
 import time
 
-from gcs.paper import FIG8_DELAYS_S, FIG8_TAUS_S, LAWS, fig8_missions, paper_missions
+from gcs.paper import FIG8_DELAYS_S, FIG8_TAUS_S, LAWS, fig8_grid
 from sitl.simulator import simulate
 
 
 def run(repeats: int = 3) -> dict:
-    base = paper_missions()
-    grid = fig8_missions({law: base[(law, "periodic")] for law in LAWS})
+    grid = fig8_grid()
     assert len(grid) == len(FIG8_DELAYS_S) * len(FIG8_TAUS_S) * len(LAWS) == 128
     grid_times, single_times = [], []
     for _ in range(repeats):

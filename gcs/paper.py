@@ -103,6 +103,13 @@ def fig8_missions(
     ]
 
 
+def fig8_grid(base: dict[tuple[str, str], Mission] | None = None) -> list[Mission]:
+    """The study's Fig. 8 grid (128 missions): :func:`fig8_missions` about each law's
+    configuration 1 (periodic, every 1 s); ``base`` as :func:`paper_missions` returns it."""
+    base = paper_missions() if base is None else base
+    return fig8_missions({law: base[(law, "periodic")] for law in LAWS})
+
+
 def splay_missions(base: Mission, counts: Sequence[int] = SPLAY_COUNTS, seeds: Sequence[int] = range(5),
                    duration_s: float = 600.0) -> list[Mission]:
     """Beacon law, stationary target, ideal communication, N vehicles from random starts."""
@@ -233,7 +240,7 @@ def run_study(
         for i, k in enumerate(keys):
             half_by_key[k] = (half_runs[i], half_runs[len(keys) + i * seeds:len(keys) + (i + 1) * seeds])
 
-    grid_missions = fig8_missions({law: base[(law, "periodic")] for law in LAWS})
+    grid_missions = fig8_grid(base)
     grid_runs = run(grid_missions, "Fig. 8 grid", record=False)
     shape = (len(FIG8_DELAYS_S), len(FIG8_TAUS_S))
     per_law = len(FIG8_DELAYS_S) * len(FIG8_TAUS_S)
