@@ -38,23 +38,27 @@ from pymavlink.dialects.v20 import common as mavlink2
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "paper" / "beacon-both.yaml"
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
 
 
-def _free_udp_port() -> int:
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _odometry(mav, stamp_us: int) -> bytes:
+def odometry_frame(mav, stamp_us: int) -> bytes:
+    """One ODOMETRY frame as an agent sends it; ``stamp_us`` (and the sender's sysid and
+    sequence number) make it unique, so a receiver can find its send time by its bytes."""
     return mavlink2.MAVLink_odometry_message(
         stamp_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, 12.5, -3.25, -50.0,
         [0.92, 0.0, 0.0, 0.39], 1.0, 0.0, 0.0, 0.0, 0.0, -0.2, NAN_COVARIANCE, NAN_COVARIANCE, 0,
         mavlink2.MAV_ESTIMATOR_TYPE_GPS, 100).pack(mav)
 
 
-def _cpu_s(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process (Linux /proc), NaN elsewhere."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -63,42 +67,125 @@ def _cpu_s(pid: int) -> float:
         return math.nan
 
 
-def _ms(values: np.ndarray) -> dict:
-    if len(values) == 0:
+def error_summary_ms(values_s: np.ndarray) -> dict:
+    """Count, median, p99 and max (ms) of errors in seconds; NaNs when there are none."""
+    if len(values_s) == 0:
         return {"count": 0, "median": math.nan, "p99": math.nan, "max": math.nan}
-    return {"count": int(len(values)), "median": float(np.median(values) * 1e3),
-            "p99": float(np.percentile(values, 99) * 1e3), "max": float(values.max() * 1e3)}
+    return {"count": int(len(values_s)), "median": float(np.median(values_s) * 1e3),
+            "p99": float(np.percentile(values_s, 99) * 1e3), "max": float(values_s.max() * 1e3)}
+
+
+class AgentSocket:
+    """A fake agent: a non-blocking UDP socket on 127.0.0.1 (1 MiB receive buffer) whose
+    datagrams carry the kernel's receive stamp (SO_TIMESTAMPNS) and, on Linux, the kernel's
+    count of datagrams it dropped on a full receive buffer (SO_RXQ_OVFL)."""
+
+    def __init__(self, sysid: int) -> None:
+        self.sysid = sysid
+        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=191)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        if SO_TIMESTAMPNS is not None:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        self.counts_drops = False
+        if SO_RXQ_OVFL is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self.counts_drops = True
+            except OSError:
+                pass
+        #: Datagrams the kernel dropped because this socket's buffer was full (cumulative).
+        self.dropped = 0
+        self.address = self.sock.getsockname()
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def join(self, address: tuple[str, int]) -> None:
+        """Send one HEARTBEAT to ``address``: a relay learns this agent from it."""
+        self.sock.sendto(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(self.mav), address)
+
+    def read_all(self) -> list[tuple[bytes, float, float]]:
+        """Every waiting datagram as ``(data, kernel receive stamp, user-space read time)``,
+        both on ``time.time()``'s clock (the kernel stamp is the read time without SO_TIMESTAMPNS)."""
+        out = []
+        while True:
+            try:
+                data, ancillary, _, _ = self.sock.recvmsg(2048, 64)
+            except BlockingIOError:
+                return out
+            user_stamp = time.time()
+            kernel_stamp = user_stamp
+            for level, kind, payload in ancillary:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if kind == SO_TIMESTAMPNS and len(payload) >= 16:
+                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                    kernel_stamp = seconds + nanoseconds * 1e-9
+                elif kind == SO_RXQ_OVFL and len(payload) >= 4:
+                    self.dropped = struct.unpack("I", payload[:4])[0]
+            out.append((data, kernel_stamp, user_stamp))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class RelayProcess:
+    """``python -m sitl.relay_cli`` on a free port of 127.0.0.1 with a stats file; started (and
+    waited for: the stats file appears once it listens) on construction."""
+
+    def __init__(self, delay_s: float, rt_priority: int = 0, startup_timeout_s: float = 15.0) -> None:
+        port = free_udp_port()
+        self.address = ("127.0.0.1", port)
+        self._workdir = tempfile.TemporaryDirectory(prefix="relay-bench-")
+        self.stats_path = Path(self._workdir.name) / "relay.json"
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{port}", "--mission", str(MISSION),
+             "--delay-s", repr(delay_s), "--stats-file", str(self.stats_path), "--rt-priority", str(rt_priority)],
+            cwd=REPO, stderr=subprocess.PIPE, text=True)
+        self.pid = self.process.pid
+        deadline = time.monotonic() + startup_timeout_s
+        while not self.stats_path.exists():
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                stderr = self.stop()
+                raise SystemExit(f"relay did not start: {stderr}")
+            time.sleep(0.02)
+
+    def stop(self) -> str:
+        """SIGTERM (SIGKILL after 10 s); the relay's stderr."""
+        return stop_process(self.process)
+
+    def stats(self) -> dict:
+        """The stats file's last content (after :meth:`stop`: the final counters)."""
+        return json.loads(self.stats_path.read_text())
+
+    def cleanup(self) -> None:
+        self._workdir.cleanup()
+
+
+def stop_process(process: subprocess.Popen) -> str:
+    """Stop a child with SIGTERM, SIGKILL if it has not exited 10 s later; its stderr."""
+    if process.poll() is None:
+        os.kill(process.pid, signal.SIGTERM)
+    try:
+        _, stderr = process.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.kill(process.pid, signal.SIGKILL)
+        _, stderr = process.communicate()
+    return stderr or ""
 
 
 def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s: float = 20.0,
         rt_priority: int = 0, quiet: bool = False) -> dict:
-    port = _free_udp_port()
-    workdir = tempfile.TemporaryDirectory(prefix="relay-bench-")
-    stats_path = Path(workdir.name) / "relay.json"
-    relay = subprocess.Popen([sys.executable, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{port}",
-                              "--mission", str(MISSION), "--delay-s", repr(delay_s), "--stats-file", str(stats_path),
-                              "--rt-priority", str(rt_priority)],
-                             cwd=REPO, stderr=subprocess.PIPE, text=True)
-    socks: list[socket.socket] = []
+    relay = RelayProcess(delay_s, rt_priority)
+    socks: list[AgentSocket] = []
     try:
-        deadline = time.monotonic() + 15.0
-        while not stats_path.exists():
-            if relay.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"relay did not start: {relay.communicate()[1] if relay.poll() is not None else ''}")
-            time.sleep(0.02)
-        mavs = []
-        for k in range(agents):
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind(("127.0.0.1", 0))
-            sock.setblocking(False)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            if SO_TIMESTAMPNS is not None:
-                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-            socks.append(sock)
-            mavs.append(mavlink2.MAVLink(None, srcSystem=k + 1, srcComponent=191))
-        relay_address = ("127.0.0.1", port)
-        for sock, mav in zip(socks, mavs):  # join: the relay learns every address
-            sock.sendto(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(mav), relay_address)
+        socks = [AgentSocket(k + 1) for k in range(agents)]
+        relay_address = relay.address
+        for sock in socks:  # join: the relay learns every address
+            sock.join(relay_address)
         time.sleep(0.2)
 
         sent_s: dict[bytes, float] = {}
@@ -111,22 +198,12 @@ def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s
         next_send = [start + k * period_s / agents for k in range(agents)]
         stop_sending = start + duration_s
         stop_receiving = stop_sending + delay_s + 0.5
-        cpu_before = _cpu_s(relay.pid)
+        cpu_before = cpu_seconds(relay.pid)
         wall_before = time.monotonic()
 
-        def receive(sock: socket.socket) -> None:
+        def receive(sock: AgentSocket) -> None:
             nonlocal unknown
-            while True:
-                try:
-                    data, ancillary, _, _ = sock.recvmsg(2048, 64)
-                except BlockingIOError:
-                    return
-                user_stamp = time.time()
-                kernel_stamp = user_stamp
-                for level, kind, payload in ancillary:
-                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
-                        seconds, nanoseconds = struct.unpack("qq", payload[:16])
-                        kernel_stamp = seconds + nanoseconds * 1e-9
+            for data, kernel_stamp, user_stamp in sock.read_all():
                 sent = sent_s.get(data)
                 if sent is None:
                     unknown += 1  # the join heartbeats
@@ -138,9 +215,9 @@ def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s
         while (now := time.monotonic()) < stop_receiving:
             for k in range(agents):
                 if next_send[k] <= now and next_send[k] < stop_sending:
-                    data = _odometry(mavs[k], int(time.time() * 1e6))  # unique: sysid, seq, stamp
+                    data = odometry_frame(socks[k].mav, int(time.time() * 1e6))  # unique: sysid, seq, stamp
                     sent_s[data] = time.time()
-                    socks[k].sendto(data, relay_address)
+                    socks[k].sock.sendto(data, relay_address)
                     expected += agents - 1
                     next_send[k] += period_s
             upcoming = min((t for t in next_send if t < stop_sending), default=stop_receiving)
@@ -148,28 +225,22 @@ def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s
             readable, _, _ = select.select(list(by_fd), [], [], wait_s)
             for fd in readable:
                 receive(by_fd[fd])
-        relay_cpu_s = _cpu_s(relay.pid) - cpu_before
+        relay_cpu_s = cpu_seconds(relay.pid) - cpu_before
         relay_wall_s = time.monotonic() - wall_before
     finally:
-        if relay.poll() is None:
-            os.kill(relay.pid, signal.SIGTERM)
-        try:
-            _, stderr = relay.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.kill(relay.pid, signal.SIGKILL)
-            _, stderr = relay.communicate()
+        relay.stop()
         for sock in socks:
             sock.close()
-    stats = json.loads(stats_path.read_text())
-    workdir.cleanup()
-    kernel = _ms(np.array(kernel_errors))
-    user = _ms(np.array(user_errors))
+    stats = relay.stats()
+    relay.cleanup()
+    kernel = error_summary_ms(np.array(kernel_errors))
+    user = error_summary_ms(np.array(user_errors))
     own = stats["delay_error_ms"]
     result = {"agents": agents, "rate_hz": rate_hz, "delay_s": delay_s, "duration_s": duration_s,
               "expected_copies": expected, "error_ms": kernel, "user_space_error_ms": user,
               "p99_below_1ms": bool(kernel["p99"] < 1.0), "relay_delay_error_ms": own,
               "relay_totals": stats["totals"], "relay_cpu_percent": 100.0 * relay_cpu_s / relay_wall_s,
-              "relay_exit_status": relay.returncode, "relay_rt_priority": stats["relay"]["rt_priority"]}
+              "relay_exit_status": relay.process.returncode, "relay_rt_priority": stats["relay"]["rt_priority"]}
     if not quiet:
         stamp = "kernel SO_TIMESTAMPNS" if SO_TIMESTAMPNS is not None else "user-space (no SO_TIMESTAMPNS)"
         print(f"relay delay benchmark: {agents} agents x {rate_hz:g} Hz ODOMETRY ({len(next(iter(sent_s)))} B), "
@@ -189,7 +260,7 @@ def run(agents: int = 3, rate_hz: float = 50.0, delay_s: float = 0.5, duration_s
         totals = stats["totals"]
         print(f"  relay totals: received {totals['received']}, delivered {totals['delivered']}, "
               f"send errors {totals['send_errors']}, bad frames {totals['bad_frames']}; "
-              f"relay CPU {result['relay_cpu_percent']:.1f} % of one core; exit status {relay.returncode}")
+              f"relay CPU {result['relay_cpu_percent']:.1f} % of one core; exit status {relay.process.returncode}")
     return result
 
 

@@ -28,7 +28,7 @@ copy of every valid frame the relay receives, immediately.
 Timing.  A copy is due ``wall_delay`` after the datagram's arrival, taken from the kernel's
 receive stamp (SO_TIMESTAMPNS, Linux) so that a late wake-up does not add to the delay.
 Deliveries wait on a heap keyed by their due time on a monotonic wall timer; the loop sleeps in
-``select`` until the next packet or until ``spin_s`` (1 ms) before the next due time, then polls
+``select`` until the next packet or until ``spin_s`` (0.2 ms) before the next due time, then polls
 (spins) to send on time; it asks Linux for 1 ns timer slack.  On a busy machine the scheduler,
 not the loop, dominates the error: ``rt_priority`` (``--rt-priority``) runs the relay under
 SCHED_FIFO when permitted.  Sends never block (a full buffer or an absent receiver is a counted
@@ -74,7 +74,11 @@ from vehicle_agent.process import StopFlag
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
-SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery
+# Poll instead of sleeping for the last 0.2 ms before a delivery.  Longer spins buy no precision
+# and, once deliveries are due every spin or so (a few thousand copies per second), keep the loop
+# from ever sleeping: under SCHED_FIFO the kernel's real-time throttling (950 ms per 1 s) then
+# stalls it for up to 50 ms, and under normal scheduling it loses its core (bench/relay_throughput.py).
+SPIN_S = 0.0002
 MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
 STATS_PERIOD_S = 1.0             # --stats-file rewrite period (wall seconds)
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
@@ -144,15 +148,19 @@ class Counters:
     bad_frames: int = 0
 
 
-@dataclass
+@dataclass(slots=True)
 class Delivery:
-    """One scheduled copy: ``data`` (original frame bytes) to ``address`` at ``due_wall_s``."""
+    """One scheduled copy: ``data`` (original frame bytes) to ``address`` at ``due_wall_s``.
+    ``by_sysid`` and ``by_type`` are the sender's and the type's counters (the relay's own
+    objects, so that accounting a sent copy looks nothing up)."""
 
     due_wall_s: float
     address: Address
     data: bytes
     sysid: int
     msg_type: str
+    by_sysid: Counters | None = field(default=None, repr=False, compare=False)
+    by_type: Counters | None = field(default=None, repr=False, compare=False)
 
 
 class DelayErrorHistogram:
@@ -272,17 +280,20 @@ class RelayCore:
         by_type = self._counters(self.by_type, msg_type)
         by_sysid.received += 1
         by_type.received += 1
+        lossy, jittered = comms.loss > 0.0, comms.jitter_s > 0.0
+        fixed_due = wall_s + self.clock.wall_delay_s(comms.delay_s)  # every copy's, without jitter
+        heap, push, sender_address = self._heap, heapq.heappush, sender.address
         for address in self.peers:
-            if address == sender.address:
+            if address == sender_address:
                 continue
-            if comms.loss > 0.0 and self.rng.random() < comms.loss:
+            if lossy and self.rng.random() < comms.loss:
                 by_sysid.dropped_loss += 1
                 by_type.dropped_loss += 1
                 continue
-            delay_s = comms.delay_s + (self.rng.uniform(0.0, comms.jitter_s) if comms.jitter_s > 0.0 else 0.0)
-            due = wall_s + self.clock.wall_delay_s(delay_s)
+            due = (wall_s + self.clock.wall_delay_s(comms.delay_s + self.rng.uniform(0.0, comms.jitter_s))
+                   if jittered else fixed_due)
             self._seq += 1
-            heapq.heappush(self._heap, (due, self._seq, Delivery(due, address, frame, sysid, msg_type)))
+            push(heap, (due, self._seq, Delivery(due, address, frame, sysid, msg_type, by_sysid, by_type)))
 
     @staticmethod
     def _counters(table: dict[str, Counters], key: str) -> Counters:
@@ -317,8 +328,8 @@ class RelayCore:
             if peer is not None:
                 peer.send_errors += 1
             return
-        self.by_sysid[str(delivery.sysid)].delivered += 1
-        self.by_type[delivery.msg_type].delivered += 1
+        (delivery.by_sysid or self.by_sysid[str(delivery.sysid)]).delivered += 1
+        (delivery.by_type or self.by_type[delivery.msg_type]).delivered += 1
         if peer is not None:
             peer.delivered_to += 1
         self.delay_error.add(sent_wall_s - delivery.due_wall_s)
