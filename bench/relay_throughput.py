@@ -11,8 +11,9 @@ other 19 agents.  For every delivered copy the error is
 and each step reports its median and p99, the delivered fraction (copies received / copies
 due), the datagrams the kernel dropped on full receive buffers of the agents' sockets
 (SO_RXQ_OVFL: the bench fell behind, not the relay), and the CPU use of the relay and of this
-bench.  The result is the highest offered rate whose p99 stays under 1 ms with every copy
-delivered.
+bench (copies missing without receive-buffer drops were lost on the relay's own receive
+buffer, or had not come out when the step ended).  The result is the highest offered rate
+before the first step whose p99 reaches 1 ms or that loses copies.
 
 In the same run, interleaved with the relay at every rate (so that both see the same machine
 load), two references carry the same traffic:
@@ -55,7 +56,7 @@ from relay_delay import (
     stop_process,
 )
 
-DEFAULT_RATES_MSG_S = (200, 500, 1000, 1500, 2000, 3000, 5000)
+DEFAULT_RATES_MSG_S = (200, 500, 1000, 1500, 2000, 3000, 4000, 5000)
 P99_LIMIT_MS = 1.0
 DELIVERED_LIMIT = 0.999          # a rate counts as sustained only if (almost) every copy arrived
 QUIET_S = 0.3                    # a step ends this long after the last copy once all are due ...
@@ -201,6 +202,18 @@ def sustained(step: dict) -> bool:
     return step["error_ms"]["p99"] < P99_LIMIT_MS and step["delivered_fraction"] >= DELIVERED_LIMIT
 
 
+def highest_before_failure(steps: list[dict]) -> dict:
+    """The highest rate sustained before the first step (in rate order) that is not, and that
+    step's rate (None if every step was sustained)."""
+    last, first_failure = None, None
+    for step in sorted(steps, key=lambda s: s["rate_msg_s"]):
+        if not sustained(step):
+            first_failure = step["rate_msg_s"]
+            break
+        last = step["rate_msg_s"]
+    return {"sustained_msg_s": last, "first_failure_msg_s": first_failure}
+
+
 # -- the run ------------------------------------------------------------------------------------
 
 
@@ -246,10 +259,7 @@ def run(agents: int = 20, delay_s: float = 0.5, rates: tuple[float, ...] = DEFAU
     relay_stats = relay.stats()
     relay.cleanup()
     load_after = os.getloadavg()
-    best = {
-        name: max((s["rate_msg_s"] for s in steps if s["route"] == name and sustained(s)), default=None)
-        for name in ("udp", "forwarder", "relay")
-    }
+    best = {name: highest_before_failure([s for s in steps if s["route"] == name]) for name in ("udp", "forwarder", "relay")}
     result = {"agents": agents, "delay_s": delay_s, "step_s": step_s, "rt_priority": rt_priority, "steps": steps,
               "highest_sustained_msg_s": best, "relay_delay_error_ms": relay_stats["delay_error_ms"],
               "relay_totals": relay_stats["totals"], "relay_exit_status": relay.process.returncode,
@@ -272,10 +282,13 @@ def _print_summary(result: dict, relay_stderr: str) -> None:
     best = result["highest_sustained_msg_s"]
     own = result["relay_delay_error_ms"]
     totals = result["relay_totals"]
-    print(f"highest offered rate with p99 < {P99_LIMIT_MS:g} ms and >= {100 * DELIVERED_LIMIT:g} % delivered:")
-    for name, rate in best.items():
+    print(f"highest offered rate before the first step with p99 >= {P99_LIMIT_MS:g} ms or "
+          f"< {100 * DELIVERED_LIMIT:g} % delivered:")
+    for name, figure in best.items():
+        rate, failure = figure["sustained_msg_s"], figure["first_failure_msg_s"]
         copies = "" if rate is None or name == "udp" else f" ({rate * fan_out:.0f} copies/s out)"
-        print(f"  {name:>9}: {'none of the rates' if rate is None else f'{rate:g} msg/s'}{copies}")
+        print(f"  {name:>9}: {'none of the rates' if rate is None else f'{rate:g} msg/s'}{copies}; first failure: "
+              f"{'none up to the top rate' if failure is None else f'{failure:g} msg/s'}")
     print(f"relay's own figures over the run (send - due): count {own['count']}, median {own['median']} ms, "
           f"p99 {own['p99']} ms, max {own['max']} ms; received {totals['received']}, delivered {totals['delivered']}, "
           f"send errors {totals['send_errors']}; exit status {result['relay_exit_status']}")
