@@ -28,8 +28,10 @@ copy of every valid frame the relay receives, immediately.
 Timing.  A copy is due ``wall_delay`` after the datagram's arrival, taken from the kernel's
 receive stamp (SO_TIMESTAMPNS, Linux) so that a late wake-up does not add to the delay.
 Deliveries wait on a heap keyed by their due time on a monotonic wall timer; the loop sleeps in
-``select`` until the next packet or until ``spin_s`` (0.2 ms) before the next due time, then polls
-(spins) to send on time; it asks Linux for 1 ns timer slack.  On a busy machine the scheduler,
+``select`` until the next packet or until ``spin_s`` (1 ms) before the next due time, then polls
+(spins) to send on time; while it is busy (awake more than half of the last 100 ms, as with
+thousands of copies per second) it spins only the last ``spin_busy_s`` (0.2 ms), so that it
+still sleeps between deliveries.  It asks Linux for 1 ns timer slack.  On a busy machine the scheduler,
 not the loop, dominates the error: ``rt_priority`` (``--rt-priority``) runs the relay under
 SCHED_FIFO when permitted.  Sends never block (a full buffer or an absent receiver is a counted
 send error).  For each delivered copy the achieved error, send time minus due time, goes into
@@ -74,11 +76,13 @@ from vehicle_agent.process import StopFlag
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
-# Poll instead of sleeping for the last 0.2 ms before a delivery.  Longer spins buy no precision
-# and, once deliveries are due every spin or so (a few thousand copies per second), keep the loop
-# from ever sleeping: under SCHED_FIFO the kernel's real-time throttling (950 ms per 1 s) then
-# stalls it for up to 50 ms, and under normal scheduling it loses its core (bench/relay_throughput.py).
-SPIN_S = 0.0002
+SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery ...
+SPIN_BUSY_S = 0.0002             # ... or only the last 0.2 ms while the loop is busy:
+BUSY_WINDOW_S = 0.1              # it slept less than half of the last 100 ms (and again the full
+BUSY_ASLEEP_SHARE = 0.5          # spin once it sleeps over 3/4 of a window).  A 1 ms spin keeps a
+IDLE_ASLEEP_SHARE = 0.75         # loop with deliveries due every ms or so from ever sleeping;
+# under SCHED_FIFO the kernel's real-time throttling (950 ms per 1 s) then stalls it for up to
+# 50 ms, and under normal scheduling it loses its core (bench/relay_throughput.py).
 MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
 STATS_PERIOD_S = 1.0             # --stats-file rewrite period (wall seconds)
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
@@ -475,7 +479,8 @@ def write_stats_file(path: str, stats: dict) -> None:
 def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
               stats_file: str | None = None, duration_s: float | None = None, stop: StopFlag | None = None,
               timer: Callable[[], float] = time.monotonic, realtime: Callable[[], float] = time.time,
-              spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0) -> dict:
+              spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0,
+              spin_busy_s: float = SPIN_BUSY_S) -> dict:
     """Relay until ``stop.stopped`` (or mission time passes ``duration_s``); return the stats.
 
     ``timer`` is the monotonic wall timer (seconds) that deliveries are scheduled on, and
@@ -535,6 +540,8 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     tap_fds = {link.fileno(): link for link in tap_links}
     next_stats_s = start_wall_s + STATS_PERIOD_S
     sendto = sock.sendto
+    spin = spin_s
+    window_start_s, asleep_s = timer(), 0.0  # the current busy-or-idle window; time slept in it
 
     try:
         while True:
@@ -558,10 +565,21 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                     log.warning("relay: cannot write %s (%s)", stats_file, error)
                 next_stats_s = now + STATS_PERIOD_S
                 now = timer()
-            wait_s = min(core.next_due_wall_s() - now - spin_s, MAX_WAIT_S)
+            if now - window_start_s >= BUSY_WINDOW_S:  # busy or idle: the spin for the next window
+                asleep_share = asleep_s / (now - window_start_s)
+                if asleep_share < BUSY_ASLEEP_SHARE:
+                    spin = spin_busy_s
+                elif asleep_share > IDLE_ASLEEP_SHARE:
+                    spin = spin_s
+                window_start_s, asleep_s = now, 0.0
+            wait_s = min(core.next_due_wall_s() - now - spin, MAX_WAIT_S)
             if stats_file and next_stats_s > now:  # (an overdue, deferred rewrite waits for a gap)
                 wait_s = min(wait_s, next_stats_s - now)
-            readable, _, _ = select.select(fds, [], [], wait_s if wait_s > 0.0 else 0.0)
+            if wait_s > 0.0:
+                readable, _, _ = select.select(fds, [], [], wait_s)
+                asleep_s += timer() - now
+            else:
+                readable, _, _ = select.select(fds, [], [], 0.0)
             for fd in readable:
                 if fd != listen_fd:
                     tap_fds[fd].receive()  # a udpin tap learns where to send; content dropped
