@@ -157,13 +157,8 @@ class DelayedBroadcast:
             fresh = arrived & (stamp >= tables.stamp_s)
             self.delivered += fresh.sum(axis=(1, 2))
             self.stale += (arrived & ~fresh).sum(axis=(1, 2))
-            tables.position_m = np.where(fresh, self._sent_position[:, s, None, :], tables.position_m)
-            tables.heading_rad = np.where(fresh, self._sent_heading[:, s, None, :], tables.heading_rad)
-            tables.direction = np.where(fresh, self._sent_direction[:, s, None, :], tables.direction)
-            tables.turn_rate_rad_s = np.where(
-                fresh, self._sent_turn_rate[:, s, None, :], tables.turn_rate_rad_s
-            )
-            tables.stamp_s = np.where(fresh, stamp, tables.stamp_s)
+            self._overwrite(fresh, self._sent_position[:, s, None, :], self._sent_heading[:, s, None, :],
+                            self._sent_direction[:, s, None, :], self._sent_turn_rate[:, s, None, :], stamp)
         self._arrival_s[due] = np.inf
         self._next_arrival_s = float(self._arrival_s.min())
 
@@ -177,13 +172,19 @@ class DelayedBroadcast:
         """Continuous missions (``period_s = 0``) know everyone's true state at ``time_s``."""
         if not self.continuous.any():
             return
-        c = self.continuous[:, None, None]
+        self._overwrite(self.continuous[:, None, None], position_m[:, None, :], heading_rad[:, None, :],
+                        np.exp(1j * heading_rad)[:, None, :], turn_rate_rad_s[:, None, :], time_s)
+
+    def _overwrite(self, where: NDArray[np.bool_], position_m: NDArray, heading_rad: NDArray,
+                   direction: NDArray, turn_rate_rad_s: NDArray, stamp_s: NDArray | float) -> None:
+        """Replace the table entries where ``where`` holds with the given values; every argument
+        broadcasts to the tables' (M, N, N)."""
         tables = self.tables
-        tables.position_m = np.where(c, position_m[:, None, :], tables.position_m)
-        tables.heading_rad = np.where(c, heading_rad[:, None, :], tables.heading_rad)
-        tables.direction = np.where(c, np.exp(1j * heading_rad)[:, None, :], tables.direction)
-        tables.turn_rate_rad_s = np.where(c, turn_rate_rad_s[:, None, :], tables.turn_rate_rad_s)
-        tables.stamp_s = np.where(c, time_s, tables.stamp_s)
+        tables.position_m = np.where(where, position_m, tables.position_m)
+        tables.heading_rad = np.where(where, heading_rad, tables.heading_rad)
+        tables.direction = np.where(where, direction, tables.direction)
+        tables.turn_rate_rad_s = np.where(where, turn_rate_rad_s, tables.turn_rate_rad_s)
+        tables.stamp_s = np.where(where, stamp_s, tables.stamp_s)
 
     def know_own_states(
         self,
