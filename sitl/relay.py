@@ -36,10 +36,12 @@ Timing.  A copy is due ``wall_delay`` after the datagram's arrival, taken from t
 receive stamp (SO_TIMESTAMPNS, Linux) so that a late wake-up does not add to the delay.
 Deliveries wait on a heap keyed by their due time on a monotonic wall timer; the loop sleeps in
 ``select`` until the next packet or until ``spin_s`` (1 ms) before the next due time, then polls
-(spins) to send on time; it asks Linux for 1 ns timer slack.  Reading stops for a delivery that
-falls due, and after ``MAX_READS_PER_ROUND`` datagrams, so a flood delays a delivery by at most
-one datagram's parsing; what overflows the socket's receive queue is counted by the kernel
-(SO_RXQ_OVFL) and reported as ``kernel_drops``.  On a busy machine the scheduler,
+(spins) to send on time; while it is busy (awake more than half of the last 100 ms, as with
+thousands of copies per second) it spins only the last ``spin_busy_s`` (0.2 ms), so that it
+still sleeps between deliveries.  It asks Linux for 1 ns timer slack.  Reading stops for a
+delivery that falls due, and after ``MAX_READS_PER_ROUND`` datagrams, so a flood delays a
+delivery by at most one datagram's parsing; what overflows the socket's receive queue is counted
+by the kernel (SO_RXQ_OVFL) and reported as ``kernel_drops``.  On a busy machine the scheduler,
 not the loop, dominates the error: ``rt_priority`` (``--rt-priority``) runs the relay under
 SCHED_FIFO when permitted.  Sends never block (a full buffer or an absent receiver is a counted
 send error).  For each delivered copy the achieved error, send time minus due time, goes into
@@ -90,7 +92,13 @@ from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, set_r
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
-SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery
+SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery ...
+SPIN_BUSY_S = 0.0002             # ... or only the last 0.2 ms while the loop is busy:
+BUSY_WINDOW_S = 0.1              # it slept less than half of the last 100 ms (and again the full
+BUSY_ASLEEP_SHARE = 0.5          # spin once it sleeps over 3/4 of a window).  A 1 ms spin keeps a
+IDLE_ASLEEP_SHARE = 0.75         # loop with deliveries due every ms or so from ever sleeping;
+# under SCHED_FIFO the kernel's real-time throttling (950 ms per 1 s) then stalls it for up to
+# 50 ms, and under normal scheduling it loses its core (bench/relay_throughput.py).
 MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
 STATS_MAX_DEFER_S = 2.0          # ... unless it has been deferred this long
@@ -159,15 +167,19 @@ class Counters:
     bad_frames: int = 0
 
 
-@dataclass
+@dataclass(slots=True)
 class Delivery:
-    """One scheduled copy: ``data`` (original frame bytes) to ``address`` at ``due_wall_s``."""
+    """One scheduled copy: ``data`` (original frame bytes) to ``address`` at ``due_wall_s``.
+    ``by_sysid`` and ``by_type`` are the sender's and the type's counters (the relay's own
+    objects, so that accounting a sent copy looks nothing up)."""
 
     due_wall_s: float
     address: Address
     data: bytes
     sysid: int
     msg_type: str
+    by_sysid: Counters | None = field(default=None, repr=False, compare=False)
+    by_type: Counters | None = field(default=None, repr=False, compare=False)
 
 
 class DelayErrorHistogram:
@@ -293,17 +305,20 @@ class RelayCore:
         by_type = self._counters(self.by_type, msg_type)
         by_sysid.received += 1
         by_type.received += 1
+        lossy, jittered = comms.loss > 0.0, comms.jitter_s > 0.0
+        fixed_due = wall_s + self.clock.wall_delay_s(comms.delay_s)  # every copy's, without jitter
+        heap, push, sender_address = self._heap, heapq.heappush, sender.address
         for address in self.peers:
-            if address == sender.address:
+            if address == sender_address:
                 continue
-            if comms.loss > 0.0 and self.rng.random() < comms.loss:
+            if lossy and self.rng.random() < comms.loss:
                 by_sysid.dropped_loss += 1
                 by_type.dropped_loss += 1
                 continue
-            delay_s = comms.delay_s + (self.rng.uniform(0.0, comms.jitter_s) if comms.jitter_s > 0.0 else 0.0)
-            due = wall_s + self.clock.wall_delay_s(delay_s)
+            due = (wall_s + self.clock.wall_delay_s(comms.delay_s + self.rng.uniform(0.0, comms.jitter_s))
+                   if jittered else fixed_due)
             self._seq += 1
-            heapq.heappush(self._heap, (due, self._seq, Delivery(due, address, frame, sysid, msg_type)))
+            push(heap, (due, self._seq, Delivery(due, address, frame, sysid, msg_type, by_sysid, by_type)))
 
     @staticmethod
     def _counters(table: dict[str, Counters], key: str) -> Counters:
@@ -338,8 +353,8 @@ class RelayCore:
             if peer is not None:
                 peer.send_errors += 1
             return
-        self.by_sysid[str(delivery.sysid)].delivered += 1
-        self.by_type[delivery.msg_type].delivered += 1
+        (delivery.by_sysid or self.by_sysid[str(delivery.sysid)]).delivered += 1
+        (delivery.by_type or self.by_type[delivery.msg_type]).delivered += 1
         if peer is not None:
             peer.delivered_to += 1
         self.delay_error.add(sent_wall_s - delivery.due_wall_s)
@@ -446,7 +461,8 @@ class StampedReceiver:
 def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
               stats_file: str | None = None, duration_s: float | None = None, stop: StopFlag | None = None,
               timer: Callable[[], float] = time.monotonic, realtime: Callable[[], float] = time.time,
-              spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0) -> dict:
+              spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0,
+              spin_busy_s: float = SPIN_BUSY_S) -> dict:
     """Relay until ``stop.stopped`` (or mission time passes ``duration_s``); return the stats.
 
     ``timer`` is the monotonic wall timer (seconds) that deliveries are scheduled on, and
@@ -508,6 +524,8 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     fds = [listen_fd] + [link.fileno() for link in tap_links]
     tap_fds = {link.fileno(): link for link in tap_links}
     sendto = sock.sendto
+    spin = spin_s
+    window_start_s, asleep_s = timer(), 0.0  # the current busy-or-idle window; time slept in it
 
     try:
         while True:
@@ -527,10 +545,21 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                                     or now >= stats_out.next_s + STATS_MAX_DEFER_S):
                 stats_out.write(snapshot(True))
                 now = timer()
-            wait_s = min(core.next_due_wall_s() - now - spin_s, MAX_WAIT_S)
+            if now - window_start_s >= BUSY_WINDOW_S:  # busy or idle: the spin for the next window
+                asleep_share = asleep_s / (now - window_start_s)
+                if asleep_share < BUSY_ASLEEP_SHARE:
+                    spin = spin_busy_s
+                elif asleep_share > IDLE_ASLEEP_SHARE:
+                    spin = spin_s
+                window_start_s, asleep_s = now, 0.0
+            wait_s = min(core.next_due_wall_s() - now - spin, MAX_WAIT_S)
             if stats_file and stats_out.next_s > now:  # (an overdue, deferred rewrite waits for a gap)
                 wait_s = min(wait_s, stats_out.next_s - now)
-            readable, _, _ = select.select(fds, [], [], wait_s if wait_s > 0.0 else 0.0)
+            if wait_s > 0.0:
+                readable, _, _ = select.select(fds, [], [], wait_s)
+                asleep_s += timer() - now
+            else:
+                readable, _, _ = select.select(fds, [], [], 0.0)
             for fd in readable:
                 if fd != listen_fd:
                     tap_fds[fd].receive()  # a udpin tap learns where to send; content dropped
