@@ -19,7 +19,7 @@ from typing import Sequence
 
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
-from vehicle_agent.cli import _positive, add_agent_command
+from vehicle_agent.cli import _positive, add_agent_command, add_keygen_command, add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -106,9 +106,9 @@ def _at_least_one(text: str) -> int:
 
 
 def _cmd_mission_run(args: argparse.Namespace) -> int:
-    from gcs.mission_runner import run_mission
+    from gcs.mission_runner import run_mission, with_signing_key
 
-    mission = load_mission(args.mission)
+    mission = with_signing_key(load_mission(args.mission), args.signing_key)  # a bad key stops here, exit 2
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet)
     if args.json:
@@ -135,9 +135,25 @@ def format_summary(summary: dict) -> str:
         f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
         f"dropped {totals.get('dropped', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
         f"p99 {number(delay.get('p99'))} ms",
+        *_signing_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
     return "\n".join(lines)
+
+
+def _signing_lines(summary: dict) -> list[str]:
+    """The summary's signing line: the key id and what the agents refused for its signature."""
+    signing = summary.get("signing")
+    if not signing:
+        return []
+    refused = {reason: 0 for reason in ("unsigned", "bad_signature", "replay")}
+    for name, entry in summary["processes"].items():
+        rejected = ((entry or {}).get("input") or {}).get("rejected_by_reason", {})
+        if name.startswith("agent"):
+            for reason in refused:
+                refused[reason] += rejected.get(reason, 0)
+    counts = ", ".join(f"{reason} {n}" for reason, n in refused.items())
+    return [f"  signing: key id {signing['key_id']} ({signing['key_file']}); agents refused {counts}"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -191,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_agent_command(sub)
     add_relay_command(sub)
+    add_keygen_command(sub)
     # The logger and the replay bring in rerun: they parse their own flags (see main), so that
     # no other command pays for importing it.  These entries are for the command list.
     for name, text in DELEGATED_HELP.items():
@@ -211,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    add_signing_key_flag(run)
     run.set_defaults(run=_cmd_mission_run)
 
     sitl = sub.add_parser("sitl", help="SITL processes: a simulated aircraft, the ground target",

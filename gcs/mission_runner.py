@@ -9,6 +9,12 @@ first so that nothing is sent into the void:
     vehicle k   sitl vehicle         udpout AP_k, udpout LOG, udpout 127.0.0.1:14550 (a GCS)
     target      sitl target          udpout SENSOR_1..N, udpout LOG
 
+Signing (``comms.signing_key_file`` or ``--signing-key``, ``vehicle_agent.signing``): the key
+file is checked before anything starts (a one-line error, exit 2) and each agent gets its path
+(``--signing-key FILE``), never the key; the resolved ``mission.yaml`` holds the absolute path,
+``summary.json`` the path and the key id.  The relay and the logger do not need the key: the
+relay forwards signed frames byte for byte, the logger stores them as they are in the tlog.
+
 Ports are free loopback ports picked at start (so missions can run side by side); vehicles
 also send to 14550 so that a ground station (QGroundControl, MAVProxy) started there sees the
 whole team.  Every process gets the same ``--epoch`` (a few seconds ahead, for the pre-flight:
@@ -31,11 +37,12 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
 
+from vehicle_agent.cli import signing_key_of
 from vehicle_agent.mission import Mission
 
 TARGET_SYSID = 200
@@ -79,6 +86,23 @@ class MissionPlan:
     epoch_unix_s: float
     children: list[Child] = field(default_factory=list)
     ports: dict[str, int] = field(default_factory=dict)
+    signing: dict | None = None  # {"key_file", "key_id"}: never the key
+
+
+def with_signing_key(mission: Mission, key_file: str | None) -> Mission:
+    """``mission`` with ``--signing-key`` (if given) as its ``comms.signing_key_file`` (made
+    absolute), after checking the key file that will be used (a one-line
+    ``SigningKeyError`` if it cannot be)."""
+    if key_file is not None:
+        mission = replace(mission, comms=replace(mission.comms, signing_key_file=os.path.abspath(key_file)))
+    signing_key_of(None, mission)
+    return mission
+
+
+def signing_summary(mission: Mission) -> dict | None:
+    """The key file and its id (never the key), or None for an unsigned mission."""
+    key = signing_key_of(None, mission)
+    return None if key is None else {"key_file": key.path, "key_id": key.key_id}
 
 
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
@@ -91,7 +115,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
     clock = ["--epoch", repr(epoch), "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
-    plan = MissionPlan(mission_path, out_dir, speedup, epoch, ports={"logger": log_port, "relay": relay_port})
+    plan = MissionPlan(mission_path, out_dir, speedup, epoch, ports={"logger": log_port, "relay": relay_port},
+                       signing=signing_summary(mission))
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
@@ -102,8 +127,10 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     def stats_file(name: str) -> list[str]:
         return ["--stats-file", str(stats_path(out_dir, name))]
 
+    key_file = mission.comms.signing_key_file
+    signing = ["--signing-key", key_file] if key_file is not None else []  # the path, never the key
     for k in range(1, n + 1):
-        add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m,
+        add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
                                 "--autopilot", f"udpin:127.0.0.1:{autopilot_ports[k - 1]}",
                                 "--swarm", f"udpout:127.0.0.1:{relay_port}",
                                 "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
@@ -243,6 +270,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,
         "relay": relay,
+        "signing": plan.signing,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
                                "input": _read_json(stats_path(out_dir, c.name)).get("input")}
                       for c in plan.children},

@@ -40,6 +40,15 @@ sysid outside the mission ever gets into a command; a command that still comes o
 is not sent (the previous one is held, ``bad_commands`` counts it).  Each link reads a bounded
 batch per step (``vehicle_agent.links``), so a flood on one port cannot stall the control loop.
 
+Signing (``--signing-key FILE`` or the mission's ``comms.signing_key_file``;
+``vehicle_agent.signing``): every frame the agent sends on the swarm link is MAVLink 2 signed
+with the team key as link id = its sysid, and the swarm link takes only frames signed with that
+key and newer than the last of their (link id, sysid, compid) stream; unsigned, wrongly signed
+and replayed frames are rejected (``unsigned``, ``bad_signature``, ``replay``) before anything
+reads them, and peer states must still come from the mission's sysids.  The autopilot, target
+and log links stay unsigned: signing the autopilot link is the autopilot's own MAVLink signing
+setup (its key, its parameters), outside this program.
+
 The neighbour table starts with the mission's initial states and the target estimate with the
 target's t = 0 state (both known from the mission file before take-off), as the in-process
 simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit (also
@@ -66,6 +75,7 @@ from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
 from vehicle_agent.profiles import Profile
+from vehicle_agent.signing import SigningKey
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
 
@@ -90,6 +100,7 @@ class AgentConfig:
     silence_timeout_s: float = 5.0
     altitude_m: float = 50.0
     input_guard_wall_s: float = 5e-4  # a fresh input this long (wall time) after a tick revises it
+    signing_key: SigningKey | None = None  # sign the swarm link (None: unsigned)
 
 
 @dataclass
@@ -128,10 +139,12 @@ class Agent:
         self.control = config.mission.control
         self.speed_m_s = config.mission.vehicles.speed_m_s
         self.autopilot = open_link(config.autopilot)
-        self.swarm = open_link(config.swarm)
+        self.swarm = open_link(config.swarm, signing=config.signing_key)
         self.target_link = open_link(config.target)
         self.log_link = open_link(config.log_link) if config.log_link else None
         self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)
+        self.swarm_encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID, signing=config.signing_key,
+                                            link_id=config.sysid)
         self.status = AgentStatus()
         self.fix = OwnFix()
         self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
@@ -162,7 +175,8 @@ class Agent:
     # ------------------------------------------------------------ links
 
     def _send(self, link, message) -> None:
-        link.send_bytes(self.encoder.pack(message))
+        encoder = self.swarm_encoder if link is self.swarm else self.encoder
+        link.send_bytes(encoder.pack(message))
 
     def _command(self, command: int, params: list[float], now_s: float) -> None:
         """Send one command to the autopilot; the same command again only after a second of
@@ -469,7 +483,9 @@ class Agent:
     def counters(self) -> dict:
         """Everything the agent reports (its exit line and ``--stats-file``)."""
         target = self.target_sample
+        key = self.config.signing_key
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
                 "neighbours": {str(sysid): {"position_m": [entry.state.position_m.real, entry.state.position_m.imag],
                                             "heading_rad": entry.state.heading_rad,
@@ -499,9 +515,10 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
     except ValueError:
         agent.close()
         raise
-    log.info("agent %d: autopilot %s, swarm %s, target %s, law %s, estimator %s, profile %s", config.sysid,
-             config.autopilot, config.swarm, config.target, agent.control.law, agent.control.estimator,
-             config.profile.name)
+    key = config.signing_key
+    log.info("agent %d: autopilot %s, swarm %s (%s), target %s, law %s, estimator %s, profile %s", config.sysid,
+             config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
+             config.target, agent.control.law, agent.control.estimator, config.profile.name)
     fds = [link.fileno() for link in agent.links()]
     reduce_timer_slack()
     try:

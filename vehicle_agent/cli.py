@@ -14,6 +14,7 @@ from typing import Sequence
 
 from vehicle_agent.links import ConnectionStringError, parse_connection
 from vehicle_agent.mission import MissionError
+from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
 
 EXIT_USAGE = 2
 
@@ -128,9 +129,44 @@ def add_agent_command(sub) -> None:
                        help="a message arriving this many ms of wall time after a control tick at t revises that "
                             "tick's command, so a message due at t is used at t (capped at a quarter of the control "
                             "period; default 0.5)")
+    add_signing_key_flag(agent)
     add_clock_flags(agent)
     add_stats_file_flag(agent)
     agent.set_defaults(run=_cmd_agent)
+
+
+def add_signing_key_flag(parser: argparse.ArgumentParser) -> None:
+    """``--signing-key FILE``, the same for the agent and the mission runner."""
+    parser.add_argument("--signing-key", metavar="FILE", default=None,
+                        help="MAVLink 2 signing on the swarm link with this key file (32 raw bytes or 64 hex digits, "
+                        "mode 0600; make one with 'swarmtrack keygen FILE'); overrides the mission's "
+                        "comms.signing_key_file (default: that, or unsigned)")
+
+
+def signing_key_of(flag: str | None, mission) -> SigningKey | None:
+    """The key to sign with: the ``--signing-key`` file, else the mission's
+    ``comms.signing_key_file``, else None; loaded and checked (a one-line error if unusable)."""
+    path = flag if flag is not None else mission.comms.signing_key_file
+    return None if path is None else load_signing_key(path)
+
+
+def add_keygen_command(sub) -> None:
+    """``swarmtrack keygen FILE``: a fresh signing key."""
+    keygen = sub.add_parser("keygen", help="write a fresh MAVLink 2 signing key file (mode 0600)",
+                            description="Write a new random 32-byte MAVLink 2 signing key to FILE as 64 hex digits, "
+                            "readable by its owner only (mode 0600), for comms.signing_key_file or --signing-key. "
+                            "One key per mission or team; copy it to each companion computer with "
+                            "'install -m 600', never over the radio. Prints the file and the key id (8 hex digits "
+                            "of the key's SHA-256, to compare vehicles), never the key.")
+    keygen.add_argument("file", metavar="FILE", help="the key file to create")
+    keygen.add_argument("--force", action="store_true", help="replace FILE if it exists")
+    keygen.set_defaults(run=_cmd_keygen)
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    key = write_new_key(args.file, force=args.force)
+    print(f"wrote a new signing key to {key.path} (mode 0600), key id {key.key_id}")
+    return 0
 
 
 def _cmd_agent(args: argparse.Namespace) -> int:
@@ -147,7 +183,8 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     config = AgentConfig(sysid=args.sysid, mission=mission, profile=get_profile(args.profile), autopilot=args.autopilot,
                          swarm=args.swarm, target=args.target, log_link=args.log,
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
-                         input_guard_wall_s=args.input_guard_ms / 1e3)
+                         input_guard_wall_s=args.input_guard_ms / 1e3,
+                         signing_key=signing_key_of(args.signing_key, mission))
     stop = StopFlag()
     stop.install()
     run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s,

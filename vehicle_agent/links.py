@@ -34,6 +34,12 @@ use) or ``rejected`` (a kind it uses, with values it refuses: NaN, out of range,
 future, from an unknown system), each by reason; so ``used + ignored + rejected ==
 messages_in`` on every link whose messages a process classifies.  Each link keeps its own
 counters (``LinkStats``).  No module-level state, no environment variables.
+
+Signing (``vehicle_agent.signing``): a link opened with a ``SigningKey`` decodes only frames
+signed with it and newer than the last of their stream; every other frame is a decoded message
+that the decoder itself counts as ``rejected`` (``unsigned``, ``bad_signature``, ``replay``) and
+never hands over, so nothing downstream can forget to check.  A :class:`MavlinkEncoder` with a
+key signs every frame it packs.
 """
 
 from __future__ import annotations
@@ -51,6 +57,8 @@ from dataclasses import dataclass, field
 from typing import Iterable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+from vehicle_agent.signing import SigningKey, SigningMAVLink, signature_reason
 
 DEFAULT_BAUD = 57600
 MAX_DATAGRAM = 65535
@@ -77,8 +85,7 @@ SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if _LINUX else None)
 ANCILLARY_BYTES = 256
 #: pymavlink's bad-data reasons (by prefix) -> our bad-frame reasons.
 _BAD_REASONS = (("Bad prefix", "prefix"), ("invalid MAVLink prefix", "prefix"), ("invalid MAVLink CRC", "crc"),
-                ("invalid incompat_flags", "incompat_flags"), ("invalid MAVLink message length", "length"),
-                ("Invalid signature", "signature"))
+                ("invalid incompat_flags", "incompat_flags"), ("invalid MAVLink message length", "length"))
 
 
 class ConnectionStringError(ValueError):
@@ -173,9 +180,10 @@ class LinkStats:
 
     Datagrams: ``datagrams_in`` = those yielding at least one message + ``datagrams_unusable``
     (only bad bytes, or ``oversized``: too long to parse); ``kernel_drops`` never reached us (the
-    receive queue was full).  Frames: ``messages_in`` decoded (``mavlink1_in`` of them MAVLink 1)
-    and ``bad_frames`` undecodable byte runs (``bad_by_reason``: prefix, crc, length, truncated,
-    unknown_id, incompat_flags, signature, payload), dropped.  Messages: ``used + ignored +
+    receive queue was full).  Frames: ``messages_in`` decoded (``mavlink1_in`` of them MAVLink 1;
+    on a signing link those refused for their signature too, counted ``rejected``) and
+    ``bad_frames`` undecodable byte runs (``bad_by_reason``: prefix, crc, length, truncated,
+    unknown_id, incompat_flags, payload), dropped.  Messages: ``used + ignored +
     rejected`` as the process counted them (``LinkStats.count``), with reasons.  ``other_senders``
     (udpin): datagrams from a sender other than the live remote, which kept its place."""
 
@@ -276,10 +284,12 @@ def receive_metadata(ancillary) -> tuple[float | None, int | None]:
 
 class FrameDecoder:
     """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on.
-    Unknown message ids are bad frames unless ``keep_unknown_ids`` (then ``UNKNOWN_<id>``)."""
+    Unknown message ids are bad frames unless ``keep_unknown_ids`` (then ``UNKNOWN_<id>``).
+    With a ``signing`` key only correctly signed, fresh frames come out; the others are counted
+    as rejected messages (``unsigned``, ``bad_signature``, ``replay``)."""
 
-    def __init__(self, keep_unknown_ids: bool = False) -> None:
-        self._mav = mavlink2.MAVLink(None)
+    def __init__(self, keep_unknown_ids: bool = False, signing: SigningKey | None = None) -> None:
+        self._mav = mavlink2.MAVLink(None) if signing is None else SigningMAVLink(signing)
         self._mav.robust_parsing = True
         self.keep_unknown_ids = keep_unknown_ids
 
@@ -288,7 +298,12 @@ class FrameDecoder:
         messages = []
         for msg in self._mav.parse_buffer(data) or ():
             if isinstance(msg, mavlink2.MAVLink_bad_data):
-                stats.bad(_bad_reason(msg.reason))
+                refusal = signature_reason(msg.reason)
+                if refusal is None:
+                    stats.bad(_bad_reason(msg.reason))
+                else:  # a valid frame, refused for its signature
+                    stats.messages_in += 1
+                    stats.count(rejected(refusal))
                 continue
             if isinstance(msg, mavlink2.MAVLink_unknown) and not self.keep_unknown_ids:
                 stats.bad("unknown_id")
@@ -347,12 +362,12 @@ class UdpLink:
     ``REMOTE_HOLD_S``, keeps its place, so a stranger cannot take the link over) or ``udpout``
     (fixed destination)."""
 
-    def __init__(self, endpoint: Endpoint) -> None:
+    def __init__(self, endpoint: Endpoint, signing: SigningKey | None = None) -> None:
         if endpoint.kind not in ("udpin", "udpout"):
             raise ConnectionStringError(f"{endpoint} is not a UDP connection string")
         self.endpoint = endpoint
         self.stats = LinkStats()
-        self._decoder = FrameDecoder()
+        self._decoder = FrameDecoder(signing=signing)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         try:  # a deep receive queue rides out a busy receiver; FORCE needs CAP_NET_ADMIN
@@ -435,11 +450,11 @@ class StreamLink:
 
     empty_read_is_eof = True
 
-    def __init__(self, endpoint: Endpoint, clock=time.monotonic) -> None:
+    def __init__(self, endpoint: Endpoint, clock=time.monotonic, signing: SigningKey | None = None) -> None:
         self.endpoint = endpoint
         self.stats = LinkStats()
         self._clock = clock
-        self._decoder = FrameDecoder()
+        self._decoder = FrameDecoder(signing=signing)
         self._idle_r, self._idle_w = os.pipe()  # never written: select never wakes on it
         self._fd = os.dup(self._idle_r)
         self.connected = False
@@ -547,7 +562,7 @@ class StreamLink:
 class TcpLink(StreamLink):
     """``tcp:HOST:PORT``: a TCP client, as ground stations connect to ArduPilot SITL's 5760."""
 
-    def __init__(self, endpoint: Endpoint, clock=time.monotonic) -> None:
+    def __init__(self, endpoint: Endpoint, clock=time.monotonic, signing: SigningKey | None = None) -> None:
         if endpoint.kind != "tcp":
             raise ConnectionStringError(f"{endpoint} is not a TCP connection string")
         try:
@@ -555,7 +570,7 @@ class TcpLink(StreamLink):
         except OSError as error:
             raise ConnectionStringError(f"{endpoint}: cannot resolve {endpoint.host!r} ({error})") from None
         self._pending: socket.socket | None = None
-        super().__init__(endpoint, clock)
+        super().__init__(endpoint, clock, signing)
 
     def _open(self) -> int | None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -594,7 +609,7 @@ class SerialLink(StreamLink):
 
     empty_read_is_eof = False
 
-    def __init__(self, endpoint: Endpoint, clock=time.monotonic) -> None:
+    def __init__(self, endpoint: Endpoint, clock=time.monotonic, signing: SigningKey | None = None) -> None:
         if endpoint.kind != "serial":
             raise ConnectionStringError(f"{endpoint} is not a serial connection string")
         self._speed = getattr(termios, f"B{endpoint.baud}", None)
@@ -603,7 +618,7 @@ class SerialLink(StreamLink):
         if not os.path.exists(endpoint.device):
             raise ConnectionStringError(f"{endpoint}: no such device {endpoint.device!r}")
         self._last_error = ""
-        super().__init__(endpoint, clock)
+        super().__init__(endpoint, clock, signing)
         if not self.connected:
             self.close()
             raise ConnectionStringError(f"{endpoint}: cannot open {endpoint.device!r} ({self._last_error})")
@@ -630,24 +645,33 @@ class SerialLink(StreamLink):
         return fd
 
 
-def open_link(text_or_endpoint: str | Endpoint) -> UdpLink | TcpLink | SerialLink:
+def open_link(text_or_endpoint: str | Endpoint, signing: SigningKey | None = None) -> UdpLink | TcpLink | SerialLink:
     """Open a link from a connection string (:func:`parse_connection`); a one-line
-    :class:`ConnectionStringError` if it cannot be opened."""
+    :class:`ConnectionStringError` if it cannot be opened.  With ``signing``, the link decodes
+    only frames signed with that key (:class:`FrameDecoder`)."""
     endpoint = text_or_endpoint if isinstance(text_or_endpoint, Endpoint) else parse_connection(text_or_endpoint)
     if endpoint.kind in ("udpin", "udpout"):
-        return UdpLink(endpoint)
+        return UdpLink(endpoint, signing)
     if endpoint.kind == "tcp":
-        return TcpLink(endpoint)
-    return SerialLink(endpoint)
+        return TcpLink(endpoint, signing=signing)
+    return SerialLink(endpoint, signing=signing)
 
 
 class MavlinkEncoder:
-    """Packs messages as one MAVLink 2 system/component (sequence numbers per encoder)."""
+    """Packs messages as one MAVLink 2 system/component (sequence numbers per encoder); with a
+    ``signing`` key, signs every frame as link ``link_id`` (timestamps from the wall clock,
+    ``vehicle_agent.signing``)."""
 
-    def __init__(self, system_id: int, component_id: int) -> None:
+    def __init__(self, system_id: int, component_id: int, signing: SigningKey | None = None, link_id: int = 0) -> None:
         self.system_id = system_id
         self.component_id = component_id
-        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.signed = signing is not None
+        if signing is None:
+            self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        else:
+            self._mav = SigningMAVLink(signing, link_id, srcSystem=system_id, srcComponent=component_id)
 
     def pack(self, message) -> bytes:
+        if self.signed:
+            self._mav.stamp_now()
         return message.pack(self._mav)

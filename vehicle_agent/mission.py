@@ -41,6 +41,9 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
       delay_s: 0.0              # every message arrives this much later ...
       jitter_s: 0.0             # ... plus a uniform random extra in [0, jitter_s]
       loss: 0.0                 # probability that one message to one receiver is lost
+      signing_key_file: null    # MAVLink 2 signing on the swarm links with this key file
+                                # (relative to the mission file; see vehicle_agent.signing:
+                                # 32 raw bytes or 64 hex digits, mode 0600); null = unsigned
     cost:
       rho_t0_m: 10.0            # reference tracking distance of (30)
 """
@@ -50,6 +53,7 @@ from __future__ import annotations
 import difflib
 import math
 import numbers
+import os
 import re
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -143,6 +147,11 @@ def xy(value: Any, source: str, key: str) -> tuple[float, float]:
         raise MissionError(source, key, f"must be a pair [x, y] in metres, got {describe(value)}")
     parse = number()
     return (parse(value[0], source, f"{key}[0]"), parse(value[1], source, f"{key}[1]"))
+
+
+def optional_path(value: Any, source: str, key: str) -> str | None:
+    """A file path (a non-empty string), or None (YAML ``null``)."""
+    return None if value is None else text(value, source, key)
 
 
 def section(cls: type) -> Parser:
@@ -274,6 +283,8 @@ class Comms:
     delay_s: float = spec(number(0.0), 0.0, "delivery delay of every message")
     jitter_s: float = spec(number(0.0), 0.0, "extra uniform delay in [0, jitter_s]")
     loss: float = spec(number(0.0, 1.0, exclusive_maximum=True), 0.0, "loss probability per receiver")
+    signing_key_file: str | None = spec(optional_path, None, "sign the swarm links with this key file (a path, "
+                                        "relative to the mission file; never the key itself)")
 
 
 @dataclass(frozen=True)
@@ -390,12 +401,18 @@ def mission_from_dict(data: Any, source: str = "<mission>") -> Mission:
 
 
 def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> Mission:
-    """Read and validate a mission file; ``overrides`` maps dotted keys to values."""
+    """Read and validate a mission file; ``overrides`` maps dotted keys to values.  A relative
+    ``comms.signing_key_file`` is made absolute, relative to the mission file's folder."""
     source = str(path)
     data = read_yaml(path)
     if overrides:
         data = apply_overrides(data, overrides, source)
-    return mission_from_dict(data, source)
+    mission = mission_from_dict(data, source)
+    key_file = mission.comms.signing_key_file
+    if key_file is not None:  # relative to the mission file, so that a resolved copy elsewhere still finds it
+        key_file = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(source)), os.path.expanduser(key_file)))
+        mission = replace(mission, comms=replace(mission.comms, signing_key_file=key_file))
+    return mission
 
 
 def read_yaml(path: str | Path) -> Any:
