@@ -138,12 +138,12 @@ def paced_send(agent: Agent, frames: list[bytes], period_s: float, receivers) ->
 class Relay:
     """A ``python -m sitl.relay_cli`` child with a stats file; :meth:`stop` sends a signal."""
 
-    def __init__(self, processes, tmp_path: Path, *flags: str) -> None:
+    def __init__(self, processes, tmp_path: Path, *flags: str, mission: str | Path = MISSION) -> None:
         self.processes = processes
         self.port = _free_udp_port()
         self.stats_path = tmp_path / f"relay-{self.port}.json"
         self.child = processes.start("sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{self.port}",
-                                     "--mission", MISSION, "--stats-file", str(self.stats_path), *flags)
+                                     "--mission", str(mission), "--stats-file", str(self.stats_path), *flags)
         deadline = time.monotonic() + 15.0
         while not self.stats_path.exists():  # written right after the socket is bound
             if self.child.poll() is not None:

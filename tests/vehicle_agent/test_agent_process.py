@@ -85,7 +85,8 @@ class Flight:
     epoch: float
     watch: list = field(default_factory=list)  # (wall_s, msg) from the vehicle's WATCH link
     swarm: list = field(default_factory=list)  # (wall_s, msg, sender) on SWARM
-    fake_sent_mission_s: list = field(default_factory=list)
+    peer2_sent_mission_s: list = field(default_factory=list)  # when the test spoke as peer 2
+    peer2: PeerState = FAKE_PEER  # ... and what it said (stamps aside)
     agent_returncode: int | None = None
     agent_stderr: str = ""
     _track: tuple = ()
@@ -151,6 +152,26 @@ def _agent_swarm_address(flight: Flight):
     return None
 
 
+def start_vehicle_and_target(children: ChildProcesses, mission_path: Path, ap_port: int, sensor_port: int,
+                             watch_port: int, clock: list[str]) -> None:
+    """SITL vehicle 1 (to the agent's autopilot port and to WATCH) and the target emulator (to the
+    agent's sensor port)."""
+    children.start("sitl", "vehicle", "--mission", str(mission_path), "--vehicle", "1",
+                   "--out", f"udpout:127.0.0.1:{ap_port}", "--out", f"udpout:127.0.0.1:{watch_port}", *clock)
+    children.start("sitl", "target", "--mission", str(mission_path), "--out", f"udpout:127.0.0.1:{sensor_port}", *clock)
+
+
+def ask_watch_rates(watch: Client) -> None:
+    """Once the vehicle knows the WATCH client (it answers whoever speaks): HEARTBEAT at 10 Hz and
+    the state and setpoint at the agent's 50 Hz, on this link only."""
+    for msg_id, interval_us in ((mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000),
+                                (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20_000),
+                                (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000),
+                                (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 20_000)):
+        watch.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval_us,
+                                         0, 0, 0, 0, 0)
+
+
 def _fly(children: ChildProcesses, tmp: Path) -> Flight:
     mission_path = tmp / "beacon-3.yaml"
     mission_path.write_text(MISSION_YAML)
@@ -168,10 +189,7 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
     flight = Flight(mission=mission, mission_path=mission_path, epoch=epoch)
     clock = ["--epoch", f"{epoch:.6f}", "--speedup", f"{SPEEDUP:g}"]
     try:
-        children.start("sitl", "vehicle", "--mission", str(mission_path), "--vehicle", "1",
-                       "--out", f"udpout:127.0.0.1:{ap_port}", "--out", f"udpout:127.0.0.1:{watch.port}", *clock)
-        children.start("sitl", "target", "--mission", str(mission_path), "--out", f"udpout:127.0.0.1:{sensor_port}",
-                       *clock)
+        start_vehicle_and_target(children, mission_path, ap_port, sensor_port, watch.port, clock)
         agent = children.start("vehicle_agent", "--sysid", "1", "--mission", str(mission_path),
                                "--autopilot", f"udpin:127.0.0.1:{ap_port}", "--swarm", f"udpout:127.0.0.1:{swarm_port}",
                                "--target", f"udpin:127.0.0.1:{sensor_port}", *clock, "-v")
@@ -187,14 +205,7 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
             if swarm in readable:
                 _drain_swarm(swarm, parser, flight)
             if not rates_set and flight.watch:
-                # The vehicle now knows the WATCH client (it answers whoever speaks): ask for
-                # HEARTBEAT at 10 Hz and the state and setpoint at the agent's 50 Hz, on this link only.
-                for msg_id, interval_us in ((mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000),
-                                            (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20_000),
-                                            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000),
-                                            (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 20_000)):
-                    watch.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
-                                                     interval_us, 0, 0, 0, 0, 0)
+                ask_watch_rates(watch)
                 rates_set = True
             now_s = flight.mission_time(time.time())
             address = _agent_swarm_address(flight)
@@ -203,7 +214,7 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
                 state = PeerState(FAKE_PEER.sysid, FAKE_PEER.position_m, FAKE_PEER.heading_rad,
                                   FAKE_PEER.turn_rate_rad_s, FAKE_PEER.speed_m_s, stamp)
                 swarm.sendto(fake_encoder.pack(encode_odometry(state, epoch, 50.0)), address)
-                flight.fake_sent_mission_s.append(now_s)
+                flight.peer2_sent_mission_s.append(now_s)
                 next_fake_s += INJECT_EVERY_S
         _drain_watch(watch, flight)
         _drain_swarm(swarm, parser, flight)
@@ -231,7 +242,7 @@ def _believed(flight: Flight, t_s: float):
     """What agent 1 should believe at mission time ``t_s``: (positions, headings) in sysid order,
     or None when ``t_s`` is too close to a change of belief to say."""
     positions, headings = flight.mission.initial_states()
-    first_fake = flight.fake_sent_mission_s[0] if flight.fake_sent_mission_s else math.inf
+    first_fake = flight.peer2_sent_mission_s[0] if flight.peer2_sent_mission_s else math.inf
     own_position, own_heading = flight.own_state_at(t_s)
     if abs(t_s - first_fake) < 0.2 or abs(t_s - SILENCE_TIMEOUT_S) < 0.2:
         return None
@@ -239,7 +250,7 @@ def _believed(flight: Flight, t_s: float):
     if t_s < first_fake:
         table.append((2, complex(positions[1]), float(headings[1])))
     else:
-        table.append((2, FAKE_PEER.position_m, FAKE_PEER.heading_rad))
+        table.append((2, flight.peer2.position_m, flight.peer2.heading_rad))
     if t_s < SILENCE_TIMEOUT_S:  # vehicle 3 never speaks: dropped once silent for the timeout
         table.append((3, complex(positions[2]), float(headings[2])))
     return np.array([p for _, p, _ in table]), np.array([h for _, _, h in table])
@@ -358,7 +369,7 @@ def test_odometry_position_agrees_with_the_vehicle_telemetry(flight):
 
 def test_vehicle_flies_the_beacon_tracking_law_on_what_the_agent_believes(flight):
     commands = _commands(flight)
-    phase_a = [(t, u) for t, u in commands if t < (flight.fake_sent_mission_s or [math.inf])[0]]
+    phase_a = [(t, u) for t, u in commands if t < (flight.peer2_sent_mission_s or [math.inf])[0]]
     assert len(phase_a) >= 50, "too few setpoints before the fake peer spoke"
     errors = [e for e in (_agreement(flight, t, u) for t, u in phase_a) if e is not None]
     assert len(errors) >= 40
@@ -372,8 +383,8 @@ def test_vehicle_flies_the_beacon_tracking_law_on_what_the_agent_believes(flight
 def test_fake_peer_changes_the_command(flight):
     """Peer 2's ODOMETRY, sent to the agent's own swarm port: the agent now flies with peer 2 at
     the fake position (and, past the silence timeout, without the never-heard vehicle 3)."""
-    assert flight.fake_sent_mission_s, "the agent never broadcast, so the fake peer had nowhere to speak"
-    first_fake = flight.fake_sent_mission_s[0]
+    assert flight.peer2_sent_mission_s, "the agent never broadcast, so the fake peer had nowhere to speak"
+    first_fake = flight.peer2_sent_mission_s[0]
     positions, headings = flight.mission.initial_states()
     seed2 = (complex(positions[1]), float(headings[1]))
     errors, errors_if_unheard = [], []
@@ -405,7 +416,7 @@ def test_agent_stops_cleanly_on_sigterm_with_counters(flight):
     assert counters["broadcasts"] >= int(FLIGHT_END_S) - 1
     assert counters["peer_states"] >= 1
     # every fake state was taken (the last may still be in flight when SIGTERM arrives)
-    assert len(flight.fake_sent_mission_s) - 1 <= counters["peer_states"] <= len(flight.fake_sent_mission_s)
+    assert len(flight.peer2_sent_mission_s) - 1 <= counters["peer_states"] <= len(flight.peer2_sent_mission_s)
     assert counters["peer_rejected"] == 0 and counters["stale_peer_states"] == 0
     assert counters["target_samples"] >= int(FLIGHT_END_S) - 1 and counters["target_rejected"] == 0
     assert counters["peers_dropped"] == 1  # vehicle 3, never heard, after the silence timeout
@@ -415,17 +426,24 @@ def test_agent_stops_cleanly_on_sigterm_with_counters(flight):
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("case", ["bad-autopilot", "sysid-out-of-mission", "missing-mission"])
+@pytest.mark.parametrize("case", ["bad-autopilot", "sysid-out-of-mission", "missing-mission", "key-readable-by-others",
+                                  "key-wrong-length"])
 def test_bad_flags_exit_2_with_one_stderr_line(case, processes, tmp_path):  # noqa: F811
     mission = tmp_path / "m.yaml"
     mission.write_text(MISSION_YAML)
     flags = {"--sysid": "1", "--mission": str(mission), "--autopilot": f"udpin:127.0.0.1:{free_udp_port()}",
              "--swarm": "udpout:127.0.0.1:9", "--target": f"udpin:127.0.0.1:{free_udp_port()}"}
-    expected = {"bad-autopilot": "bogus", "sysid-out-of-mission": "sysid 9", "missing-mission": "no such file"}[case]
+    expected = {"bad-autopilot": "bogus", "sysid-out-of-mission": "sysid 9", "missing-mission": "no such file",
+                "key-readable-by-others": "(mode 0644); run: chmod 600", "key-wrong-length": "got 31 bytes"}[case]
     if case == "bad-autopilot":
         flags["--autopilot"] = "bogus"
     elif case == "sysid-out-of-mission":
         flags["--sysid"] = "9"
+    elif case.startswith("key-"):
+        key = tmp_path / "team.key"
+        key.write_bytes(bytes(range(1, 33 if case == "key-readable-by-others" else 32)))
+        key.chmod(0o644 if case == "key-readable-by-others" else 0o600)
+        flags["--signing-key"] = str(key)
     else:
         flags["--mission"] = str(tmp_path / "absent.yaml")
     child = processes.start("vehicle_agent", *[item for pair in flags.items() for item in pair])
