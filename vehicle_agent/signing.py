@@ -60,7 +60,7 @@ KEY_BYTES = 32
 MAX_KEY_FILE_BYTES = 256
 #: MAVLink signing timestamps count 10 us units from 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
-SIGNING_TICK_S = 1e-5
+SIGNING_TICKS_PER_S = 100_000
 #: The bad-data reason pymavlink gives a frame whose signature it refuses (we add ": REASON").
 INVALID_SIGNATURE = "Invalid signature"
 SIGNATURE_REASONS = ("unsigned", "bad_signature", "replay")
@@ -160,7 +160,7 @@ def write_new_key(path: str | os.PathLike, force: bool = False) -> SigningKey:
 
 def signing_timestamp(unix_s: float) -> int:
     """A MAVLink signing timestamp (10 us units since 2015-01-01 UTC) for UNIX time ``unix_s``."""
-    return int((unix_s - SIGNING_EPOCH_UNIX_S) / SIGNING_TICK_S)
+    return int((unix_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S)
 
 
 def signature_reason(bad_data_reason: str) -> str | None:

@@ -188,3 +188,35 @@ def test_a_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
     assert runner.returncode == 2
     assert len(stderr.strip().splitlines()) == 1 and "klein" in stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_a_signed_mission_flies_verifies_every_peer_frame_and_never_writes_the_key(mission_file, tmp_path, processes):
+    """``--signing-key``: the agents sign the swarm link, take every peer frame (none refused),
+    the tlog holds the frames as signed on the wire, and no file of the run holds the key."""
+    from vehicle_agent.links import FrameDecoder, LinkStats
+    from vehicle_agent.signing import load_signing_key, write_new_key
+
+    key = write_new_key(tmp_path / "team.key")
+    out = tmp_path / "run"
+    runner = processes.start("gcs", "mission", "run", str(mission_file(10.0)), "--out", str(out), "-q",
+                             "--speedup", "4", "--signing-key", str(tmp_path / "team.key"))
+    stdout, stderr = runner.communicate(timeout=120)
+    assert runner.returncode == 0, stderr
+    assert f"signing: key id {key.key_id}" in stdout and "agents refused unsigned 0, bad_signature 0, replay 0" in stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] and summary["signing"] == {"key_file": key.path, "key_id": key.key_id}
+    assert load_mission(out / "mission.yaml").comms.signing_key_file == key.path
+    for k in (1, 2, 3):
+        received = summary["processes"][f"agent{k}"]["input"]
+        assert received["rejected"] == 0 and received["used"] > 0, received
+    frames = [f.frame for f in read_tlog(out / "mission.tlog")
+              if f.message.get_type() == "ODOMETRY" and f.message.get_srcComponent() == 191]
+    assert len(frames) >= 3 * 10
+    stats = LinkStats()
+    decoder = FrameDecoder(signing=load_signing_key(key.path))
+    assert sum(len(decoder.decode_datagram(frame, stats)) for frame in frames) == len(frames), stats.rejected_by_reason
+    files = [path for path in out.rglob("*") if path.is_file()]
+    assert len(files) >= 10
+    for path in files:
+        data = path.read_bytes()
+        assert key.secret not in data and key.secret.hex().encode() not in data.lower(), path
