@@ -4,6 +4,7 @@
     swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
     swarmtrack sweep SPEC.yaml [--scheduler ADDRESS]       a parameter sweep on Dask
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
+    swarmtrack keygen FILE                                 a fresh MAVLink 2 signing key (mode 0600)
 
 Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
 """

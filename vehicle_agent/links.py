@@ -179,7 +179,7 @@ class LinkStats:
     """Counters of one link.
 
     Datagrams: ``datagrams_in`` = those yielding at least one message + ``datagrams_unusable``
-    (only bad bytes, or ``oversized``: too long to parse); ``kernel_drops`` never reached us (the
+    (only bad bytes or frames refused for their signature, or ``oversized``: too long to parse); ``kernel_drops`` never reached us (the
     receive queue was full).  Frames: ``messages_in`` decoded (``mavlink1_in`` of them MAVLink 1;
     on a signing link those refused for their signature too, counted ``rejected``) and
     ``bad_frames`` undecodable byte runs (``bad_by_reason``: prefix, crc, length, truncated,
