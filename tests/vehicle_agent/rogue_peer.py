@@ -1,9 +1,10 @@
 """A rogue on the radio network, as a process: ``python -m tests.vehicle_agent.rogue_peer``.
 
 It joins the relay (any datagram makes it a peer, so it hears every frame the relay forwards),
-keeps the first signed ODOMETRY it hears from the victim sysid, and from ``--from-s`` until
-``--until-s`` of mission time, every ``--every-s``, sends the relay three lies claiming to be the
-victim (sysid, compid 191 and link id of the victim), each a state stamped now at ``--position``:
+keeps the first signed ODOMETRY it hears from the victim sysid, and from ``--from-s`` (or once it
+has that frame, if later) until ``--until-s`` of mission time, every ``--every-s``, sends the
+relay three lies claiming to be the victim (sysid, compid 191 and link id of the victim), each a
+state stamped now at ``--position``:
 
 * ``unsigned``: a plain MAVLink 2 ODOMETRY;
 * ``bad_signature``: the same, signed with a key of its own, its timestamp a day ahead (with
@@ -89,14 +90,15 @@ def main(argv=None) -> int:
                         and msg.get_msgbuf()[2] & mavlink2.MAVLINK_IFLAG_SIGNED):
                     captured = bytes(msg.get_msgbuf())
         now_s = mission_s()
-        if now_s >= next_lie_s:
+        if now_s >= next_lie_s and captured is not None:  # all three kinds each round
             lie = encode_odometry(PeerState(args.victim, args.position, args.heading_rad, 0.0, 1.0, round(now_s, 3)),
                                   args.epoch, 50.0)
             send("unsigned", lie.pack(plain))
             send("bad_signature", lie.pack(forger))
-            if captured is not None:
-                send("replay", captured)
+            send("replay", captured)
             next_lie_s += args.every_s
+            if next_lie_s <= now_s:  # a late start does not burst
+                next_lie_s = now_s + args.every_s
     sock.close()
     print(json.dumps({"sent": sent, "captured": captured is not None}), flush=True)
     return 0

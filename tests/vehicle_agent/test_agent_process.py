@@ -310,6 +310,29 @@ def _agreement(flight: Flight, t_s: float, u: float, peer2=None) -> float | None
     return min(errors)
 
 
+def agreement_after(flight: Flight, from_s: float, other_peer2: tuple[complex, float]):
+    """For each setpoint the vehicle flew from ``from_s`` on (but near a change of belief or a
+    target sample): ``(times, |u - law on what the agent should believe|, |u - law with peer 2 at
+    other_peer2 = (position, heading)|)``, as arrays."""
+    rows = []
+    for t, u in _commands(flight):
+        if t >= from_s and (error := _agreement(flight, t, u)) is not None:
+            rows.append((t, error, _agreement(flight, t, u, peer2=other_peer2)))
+    return tuple(np.array(column) for column in zip(*rows)) if rows else (np.array([]),) * 3
+
+
+def check_flies_the_law(errors, errors_if_other, label: str, min_setpoints: int) -> None:
+    """The vehicle flew the law on what the agent should believe (within 0.01 rad/s), and the
+    other peer 2 would have made a difference the test can see (the two laws cross now and then
+    as the vehicle turns away, hence the median)."""
+    assert len(errors) >= min_setpoints
+    print(f"{label}: {len(errors)} setpoints, |u - law| max {max(errors):.2e} rad/s; vs the law with the other "
+          f"peer 2: min {min(errors_if_other):.3f} median {np.median(errors_if_other):.3f} "
+          f"max {max(errors_if_other):.3f} rad/s")
+    assert max(errors) < 0.01
+    assert np.median(errors_if_other) > 0.2
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -387,23 +410,8 @@ def test_fake_peer_changes_the_command(flight):
     first_fake = flight.peer2_sent_mission_s[0]
     positions, headings = flight.mission.initial_states()
     seed2 = (complex(positions[1]), float(headings[1]))
-    errors, errors_if_unheard = [], []
-    for t, u in _commands(flight):
-        if t < first_fake:
-            continue
-        error = _agreement(flight, t, u)
-        if error is None:
-            continue
-        errors.append(error)
-        errors_if_unheard.append(_agreement(flight, t, u, peer2=seed2))
-    assert len(errors) >= 60
-    print(f"after the peer: {len(errors)} setpoints, |u - law| max {max(errors):.2e} rad/s; "
-          f"vs the law with peer 2 unheard: min {min(errors_if_unheard):.3f} median {np.median(errors_if_unheard):.3f}"
-          f" max {max(errors_if_unheard):.3f} rad/s")
-    assert max(errors) < 0.01
-    # The fake peer made a difference the test can see (the two laws cross now and then as the
-    # vehicle turns away, hence the median).
-    assert np.median(errors_if_unheard) > 0.2
+    _, errors, errors_if_unheard = agreement_after(flight, first_fake, seed2)
+    check_flies_the_law(errors, errors_if_unheard, "after the fake peer (the other: peer 2 unheard)", 60)
 
 
 def test_agent_stops_cleanly_on_sigterm_with_counters(flight):

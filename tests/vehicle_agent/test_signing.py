@@ -19,7 +19,7 @@ from tests.vehicle_agent.test_agent_process import MISSION_YAML
 from vehicle_agent.links import FrameDecoder, LinkStats, MavlinkEncoder, ignored
 from vehicle_agent.mission import load_mission
 from vehicle_agent.signing import (SIGNING_EPOCH_UNIX_S, SigningKey, SigningKeyError, SigningMAVLink,
-                                   load_signing_key, signing_timestamp, write_new_key)
+                                   load_signing_key, signing_timestamp)
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, encode_odometry
 
 SECRET = bytes(range(100, 132))

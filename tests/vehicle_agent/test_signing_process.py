@@ -25,7 +25,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 from pymavlink.dialects.v20 import common as mavlink2
@@ -35,9 +34,9 @@ from tests.processes import ChildProcesses
 from tests.sitl.conftest import Client
 from tests.sitl.test_relay import Relay, _heartbeat
 from tests.vehicle_agent.test_agent_process import (EPOCH_LEAD_S, FAKE_PEER, FLIGHT_END_S, INJECT_EVERY_S,
-                                                    INJECT_FROM_S, MISSION_YAML, SPEEDUP, Flight, _agreement,
-                                                    _commands, _drain_watch, ask_watch_rates, free_udp_port,
-                                                    start_vehicle_and_target)
+                                                    INJECT_FROM_S, MISSION_YAML, SPEEDUP, Flight, _drain_watch,
+                                                    agreement_after, ask_watch_rates, check_flies_the_law,
+                                                    free_udp_port, start_vehicle_and_target)
 from vehicle_agent.links import FrameDecoder, LinkStats, MavlinkEncoder
 from vehicle_agent.mission import load_mission
 from vehicle_agent.signing import SigningKey, write_new_key
@@ -47,6 +46,7 @@ TRUE_PEER = PeerState(2, -4.0 + 2.0j, 0.0, 0.0, 1.0, 0.0)  # neither its mission
 PEER2_EVERY_S = 0.5  # mission s
 ROGUE_UNTIL_S = FLIGHT_END_S - 0.5  # the rogue stops early, so that none of its lies is still in flight
 OBSERVER_SYSID = 240
+SIGNED_EPOCH_LEAD_S = EPOCH_LEAD_S + 1.0  # wall s to mission time 0: one process more to start (the rogue)
 
 
 @dataclass
@@ -90,7 +90,7 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
     relay_address = ("127.0.0.1", relay.port)
     watch, peer2, observer = Client(), _udp_socket(), _udp_socket()
     peer2_encoder = MavlinkEncoder(2, AGENT_COMPONENT_ID, signing=key, link_id=2)
-    epoch = round(time.time() + EPOCH_LEAD_S, 6)
+    epoch = round(time.time() + SIGNED_EPOCH_LEAD_S, 6)
     record = SignedFlight(Flight(mission=mission, mission_path=mission_path, epoch=epoch, peer2=TRUE_PEER), key)
     flight = record.flight
     clock = ["--epoch", f"{epoch:.6f}", "--speedup", f"{SPEEDUP:g}"]
@@ -100,14 +100,14 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
         peer2.sendto(peer2_encoder.pack(_heartbeat()), relay_address)
         observer.sendto(MavlinkEncoder(OBSERVER_SYSID, AGENT_COMPONENT_ID, signing=key, link_id=OBSERVER_SYSID)
                         .pack(_heartbeat()), relay_address)
-        start_vehicle_and_target(children, mission_path, ap_port, sensor_port, watch.port, clock)
-        agent = children.start("vehicle_agent", "--sysid", "1", "--mission", str(mission_path),
-                               "--autopilot", f"udpin:127.0.0.1:{ap_port}", "--swarm", f"udpout:127.0.0.1:{relay.port}",
-                               "--target", f"udpin:127.0.0.1:{sensor_port}", *clock, "-v")
         rogue = children.start("tests.vehicle_agent.rogue_peer", "--relay-port", str(relay.port), *clock,
                                "--position", f"{FAKE_PEER.position_m.real},{FAKE_PEER.position_m.imag}",
                                "--heading-rad", repr(FAKE_PEER.heading_rad), "--from-s", repr(INJECT_FROM_S),
                                "--every-s", repr(INJECT_EVERY_S), "--until-s", repr(ROGUE_UNTIL_S))
+        start_vehicle_and_target(children, mission_path, ap_port, sensor_port, watch.port, clock)
+        agent = children.start("vehicle_agent", "--sysid", "1", "--mission", str(mission_path),
+                               "--autopilot", f"udpin:127.0.0.1:{ap_port}", "--swarm", f"udpout:127.0.0.1:{relay.port}",
+                               "--target", f"udpin:127.0.0.1:{sensor_port}", *clock, "-v")
         rates_set = False
         next_peer2_s = 0.0
         end_wall = epoch + FLIGHT_END_S / SPEEDUP
@@ -128,13 +128,14 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
                 record.sent_as_peer2.append(data)
                 flight.peer2_sent_mission_s.append(now_s)
                 next_peer2_s += PEER2_EVERY_S
+        # The rogue ends by itself at ROGUE_UNTIL_S (on a loaded machine it may lag behind).
+        rogue_out, rogue_err = rogue.communicate(timeout=30)
+        assert rogue.returncode == 0, rogue_err
         _drain_watch(watch, flight)
         time.sleep(0.05)
         record.observed += _drain(observer)
         _, agent_stderr = children.stop(agent)
         flight.agent_returncode, flight.agent_stderr = agent.returncode, agent_stderr
-        rogue_out, rogue_err = children.stop(rogue)
-        assert rogue.returncode == 0, rogue_err
         record.rogue = json.loads(rogue_out)
         _, record.relay_stats, relay_stderr = relay.stop()
         record.logs = agent_stderr + "\n".join(relay_stderr)
@@ -174,21 +175,11 @@ def test_the_rogue_changes_nothing_in_the_command(signed):
     give a command the test can tell apart."""
     flight = signed.flight
     assert flight.agent_returncode == 0, flight.agent_stderr
-    first_true = flight.peer2_sent_mission_s[0]
-    errors, errors_if_fooled, errors_during_lies = [], [], []
-    for t, u in _commands(flight):
-        if t < first_true or (error := _agreement(flight, t, u)) is None:
-            continue
-        errors.append(error)
-        errors_if_fooled.append(_agreement(flight, t, u, peer2=(FAKE_PEER.position_m, FAKE_PEER.heading_rad)))
-        if t > INJECT_FROM_S + 0.2:
-            errors_during_lies.append(error)
-    assert len(errors) >= 100 and len(errors_during_lies) >= 60
-    print(f"signed, rogue on the relay: {len(errors)} setpoints ({len(errors_during_lies)} while it lied), "
-          f"|u - law(true peer 2)| max {max(errors):.2e} rad/s; vs the law with the fake peer 2: median "
-          f"{np.median(errors_if_fooled):.3f} rad/s")
-    assert max(errors) < 0.01
-    assert np.median(errors_if_fooled) > 0.2
+    times, errors, errors_if_fooled = agreement_after(flight, flight.peer2_sent_mission_s[0],
+                                                      (FAKE_PEER.position_m, FAKE_PEER.heading_rad))
+    during_lies = times > INJECT_FROM_S + 0.2
+    check_flies_the_law(errors, errors_if_fooled, "signed, the rogue on the relay (the other: the fake peer 2)", 100)
+    check_flies_the_law(errors[during_lies], errors_if_fooled[during_lies], "... while it lied", 60)
 
 
 def test_every_lie_is_rejected_and_counted_by_reason(signed):
@@ -198,7 +189,7 @@ def test_every_lie_is_rejected_and_counted_by_reason(signed):
     print(f"rogue sent {sent}; agent 1's swarm link rejected {swarm['rejected_by_reason']}, used {swarm['used']}, "
           f"ignored {swarm['ignored_by_reason']}; peer states taken {counters['peer_states']} of "
           f"{len(signed.sent_as_peer2)} genuine")
-    assert rogue["captured"] and min(sent.values()) >= 7  # 2.5 s .. 6.5 s every 0.5 s
+    assert rogue["captured"] and sent["unsigned"] == sent["bad_signature"] == sent["replay"] >= 3  # 9 when on time
     assert swarm["rejected_by_reason"] == sent  # every lie, each by its kind, and nothing genuine
     assert swarm["messages_in"] == swarm["used"] + swarm["ignored"] + swarm["rejected"]
     assert counters["input"]["rejected_by_reason"] == sent  # what reaches the stats file and summary.json
