@@ -136,14 +136,17 @@ def paced_send(agent: Agent, frames: list[bytes], period_s: float, receivers) ->
 
 
 class Relay:
-    """A ``python -m sitl.relay_cli`` child with a stats file; :meth:`stop` sends a signal."""
+    """A ``python -m sitl.relay_cli`` child with a stats file; :meth:`stop` sends a signal.  It runs
+    at SCHED_FIFO 10, as in a mission (``gcs/mission_runner.py``), where allowed: the delay checks
+    are about the relay, not about how busy the shared test machine is."""
 
     def __init__(self, processes, tmp_path: Path, *flags: str, mission: str | Path = MISSION) -> None:
         self.processes = processes
         self.port = _free_udp_port()
         self.stats_path = tmp_path / f"relay-{self.port}.json"
         self.child = processes.start("sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{self.port}",
-                                     "--mission", str(mission), "--stats-file", str(self.stats_path), *flags)
+                                     "--mission", str(mission), "--stats-file", str(self.stats_path),
+                                     "--rt-priority", "10", *flags)
         deadline = time.monotonic() + 15.0
         while not self.stats_path.exists():  # written right after the socket is bound
             if self.child.poll() is not None:
