@@ -366,7 +366,7 @@ def test_speedup_divides_the_wall_delay(processes, tmp_path, endpoints):
     (["--listen", "bogus:1"], "unknown transport 'bogus'"),
     (["--listen", "udpout:127.0.0.1:14600"], "the relay listens on udpin"),
     (["--jitter-s", "-1"], "--jitter-s: expected a number >= 0"),
-    (["--tap", "/dev/ttyUSB0"], "serial links are not supported"),
+    (["--tap", "/dev/nonexistent-tty"], "no such device"),
     (["--stats-file", "/nonexistent-dir/relay.json"], "--stats-file: cannot write"),
     (["--mission", "no-such-mission.yaml"], "no-such-mission.yaml: no such file"),
     (["--listen", "udpin:127.0.0.1:{busy}"], "cannot open"),
