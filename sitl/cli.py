@@ -84,6 +84,11 @@ def vehicle_config_from_args(args: argparse.Namespace) -> VehicleConfig:
         index = args.vehicle if args.vehicle is not None else (args.sysid or 1)
         if not 1 <= index <= mission.vehicle_count:
             raise MissionError("--vehicle", "", f"must be 1-{mission.vehicle_count} for {args.mission}, got {index}")
+        if args.vehicle is not None and args.sysid is not None and args.sysid != args.vehicle:
+            # Agents and the logger know vehicle k of a mission as sysid k: another sysid would
+            # be another vehicle's (a clash) or nobody's.
+            raise MissionError("--sysid", "", f"vehicle {args.vehicle} of {args.mission} is sysid {args.vehicle}, "
+                               f"got --sysid {args.sysid}")
         positions, headings = mission.initial_states()
         config.sysid = index
         config.speed_m_s = mission.vehicles.speed_m_s
@@ -132,6 +137,9 @@ def _cmd_target(args: argparse.Namespace) -> int:
 
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
+    if args.sysid <= mission.vehicle_count:
+        raise MissionError("--sysid", "", f"{args.sysid} is a vehicle's sysid in {args.mission} (vehicles are 1-"
+                           f"{mission.vehicle_count}); the target needs its own")
     stop = StopFlag()
     stop.install()
     run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,

@@ -363,12 +363,16 @@ class UdpLink:
         self._remote_heard_s = -float("inf")
         try:
             if endpoint.kind == "udpin":
-                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # No SO_REUSEADDR: on Linux it lets a second UDP socket bind a port in use and
+                # silently take its traffic; a port in use is an error ("Address already in use").
                 self._sock.bind((endpoint.host, endpoint.port))
                 self.remote: tuple[str, int] | None = None
             else:
                 self._sock.bind(("0.0.0.0" if endpoint.host != "127.0.0.1" else "127.0.0.1", 0))
                 self.remote = (socket.gethostbyname(endpoint.host), endpoint.port)
+        except socket.gaierror as error:
+            self._sock.close()
+            raise ConnectionStringError(f"{endpoint}: cannot resolve host {endpoint.host!r} ({error.strerror})") from None
         except OSError as error:
             self._sock.close()
             raise ConnectionStringError(f"{endpoint}: cannot open ({os.strerror(error.errno) if error.errno else error})") from None
