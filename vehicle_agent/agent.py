@@ -30,7 +30,14 @@ What it does, on the mission clock (``vehicle_agent.clock``):
 4. broadcasts its own state as ODOMETRY at t = 0, P, 2P, ... (``comms.period_s``; 0 = every
    tick), stamped with the mission time the state describes;
 5. drops peers silent for ``--silence-timeout-s`` from its centroid, and logs it; a peer that
-   speaks again rejoins.
+   speaks again rejoins (each drop and rejoin, with its mission time, is in ``peer_events``);
+6. watches its autopilot link: no HEARTBEAT for ``--autopilot-timeout-s`` (wall seconds) and it
+   says so ("autopilot link lost": its log, and STATUSTEXT to the logger), stops sending
+   setpoints (``setpoints_withheld``) and broadcasts (its own state is no longer known; peers
+   drop it after their silence timeout); when a HEARTBEAT comes back it says so ("autopilot link
+   back") and redoes its start-up from step 1 (rates, clock, origin, arming, mode: a rebooted
+   autopilot has lost them all).  ``autopilot_link_losses`` and ``autopilot_link_recoveries``
+   count these.
 
 What it cannot use it counts and drops, on the link it came on (``LinkStats``: bad frames by
 reason, then each message ``used``, ``ignored`` or ``rejected`` by reason): states are checked by
@@ -73,6 +80,9 @@ log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
 PRE_SWITCH_STREAM_S = 1.0
 REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
+#: The latest peer drops and rejoins kept in ``peer_events``.
+PEER_EVENTS_KEPT = 100
+LINK_LOST = "autopilot link lost"
 #: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (wall s: the
 #: link's latency), or ``StateLimits.max_future_s`` ahead; else it is refused.
 CLOCK_LAG_TOLERANCE_WALL_S = 1.0
@@ -88,6 +98,7 @@ class AgentConfig:
     target: str
     log_link: str | None = None
     silence_timeout_s: float = 5.0
+    autopilot_timeout_wall_s: float = 3.0  # no HEARTBEAT this long (wall time): the link is lost
     altitude_m: float = 50.0
     input_guard_wall_s: float = 5e-4  # a fresh input this long (wall time) after a tick revises it
 
@@ -115,7 +126,8 @@ class AgentStatus:
     counters: dict = field(default_factory=lambda: {
         "ticks": 0, "tick_revisions": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0,
         "target_samples": 0, "target_rejected": 0, "fix_rejected": 0, "bad_commands": 0, "peers_dropped": 0,
-        "peers_rejoined": 0, "commands_sent": 0, "acks": 0})
+        "peers_rejoined": 0, "commands_sent": 0, "acks": 0, "autopilot_link_losses": 0,
+        "autopilot_link_recoveries": 0, "setpoints_withheld": 0, "own_sysid_heard": 0})
 
 
 class Agent:
@@ -150,7 +162,7 @@ class Agent:
         self._origin_requested_s = -math.inf
         self.input_guard_s = min(config.input_guard_wall_s * clock.speedup, 0.25 * self.control_period_s)
         self.broadcasts = 0
-        self.active_peers: set[int] = set(self.table.entries)
+        self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
         self._pending_command: tuple[int, list[float]] | None = None
         self._command_sent_s = -math.inf
         self._streaming_since_s: float | None = None
@@ -158,6 +170,8 @@ class Agent:
         self.relative_altitude_m = 0.0
         self._next_heartbeat_s = -math.inf
         self._next_report_s = -math.inf
+        self._autopilot_heard_s = -math.inf  # mission time of the last HEARTBEAT from our autopilot
+        self.peer_events: list[dict] = []
 
     # ------------------------------------------------------------ links
 
@@ -192,6 +206,9 @@ class Agent:
             if kind == "HEARTBEAT":
                 self.status.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.status.in_mode = msg.custom_mode == self.config.profile.custom_mode
+                if self.status.phase == LINK_LOST:
+                    self._autopilot_back(now_s)
+                self._autopilot_heard_s = now_s
                 if self.status.phase == "waiting for autopilot":
                     self.status.phase = "configuring"
                     log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
@@ -274,6 +291,11 @@ class Agent:
             self.status.counters["peer_rejected"] += 1
             return rejected(refusal.reason)
         if state.sysid == self.config.sysid:
+            # The relay never echoes our own frames back: someone else flies under our sysid.
+            if self.status.counters["own_sysid_heard"] == 0:
+                log.warning("agent %d: another system broadcasts ODOMETRY under this agent's sysid %d "
+                            "(a duplicate sysid?)", self.config.sysid, state.sysid)
+            self.status.counters["own_sysid_heard"] += 1
             return ignored("own_sysid")
         if not self.table.update(state, now_s):
             return ignored("not_newer")
@@ -320,12 +342,14 @@ class Agent:
     def compute_command(self, now_s: float, own: PeerState) -> float:
         positions, headings, own_index, sysids = self.table.believed(now_s, own, self.control.estimator)
         peers = set(sysids) - {self.config.sysid}
-        for gone in self.active_peers - peers:
+        for gone in sorted(self.active_peers - peers):
             self.status.counters["peers_dropped"] += 1
+            self._peer_event(gone, "dropped", now_s)
             log.warning("agent %d: peer %d silent for over %.1f s, dropped from the centroid",
                         self.config.sysid, gone, self.config.silence_timeout_s)
-        for back in peers - self.active_peers:
+        for back in sorted(peers - self.active_peers):
             self.status.counters["peers_rejoined"] += 1
+            self._peer_event(back, "rejoined", now_s)
             log.warning("agent %d: peer %d heard again, back in the centroid", self.config.sysid, back)
         self.active_peers = peers
         law = self.control.law
@@ -335,6 +359,40 @@ class Agent:
         return float(turn_rate_command(law, own_index, own.position_m, own.heading_rad, positions, headings, target,
                                        self.target_sample.velocity_m_s, self.speed_m_s, self.control.K,
                                        self.control.alpha, self.control.omega0, self.control.Ks))
+
+    def _peer_event(self, sysid: int, event: str, now_s: float) -> None:
+        self.peer_events.append({"peer": sysid, "event": event, "mission_s": round(now_s, 3)})
+        del self.peer_events[:-PEER_EVENTS_KEPT]
+
+    def _say(self, severity: int, text: str) -> None:
+        """An event worth a line in the log and (as STATUSTEXT) in the mission's record."""
+        log.warning("agent %d: %s", self.config.sysid, text)
+        if self.log_link is not None:
+            self._send(self.log_link, mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    def _check_autopilot_link(self, now_s: float) -> None:
+        """No HEARTBEAT from our autopilot for the timeout (wall time): the link is lost."""
+        if self.status.phase in ("waiting for autopilot", LINK_LOST) or self._autopilot_heard_s == -math.inf:
+            return
+        silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
+        if silent_wall_s < self.config.autopilot_timeout_wall_s:
+            return
+        self.status.phase = LINK_LOST
+        self.status.counters["autopilot_link_losses"] += 1
+        # A rebooted autopilot has another boot time and may have another EKF origin.
+        self.fix.boot_to_mission_s = None
+        self.fix.origin_m = None
+        self._say(mavlink2.MAV_SEVERITY_WARNING, f"{LINK_LOST}, no HEARTBEAT for {silent_wall_s:.1f} s: setpoints stop")
+
+    def _autopilot_back(self, now_s: float) -> None:
+        """A HEARTBEAT after the link was lost: start up again (rates, clock, origin, arm, mode)."""
+        self.status.counters["autopilot_link_recoveries"] += 1
+        self.status.phase = "configuring"
+        self._pending_command = None
+        self._streaming_since_s = None
+        self._origin_requested_s = -math.inf
+        silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
+        self._say(mavlink2.MAV_SEVERITY_NOTICE, f"autopilot link back after {silent_wall_s:.1f} s: restarting")
 
     def _request_origin(self, now_s: float) -> None:
         """Ask for GPS_GLOBAL_ORIGIN (again each second of wall time until it comes: an
@@ -390,10 +448,11 @@ class Agent:
         """Do everything due now; return the mission time of the next thing to do."""
         now = self.clock.now_s()
         self._read_autopilot(now)
+        self._check_autopilot_link(now)
         fresh_inputs = self._read_swarm(now) + self._read_target(now)
-        if self.status.phase not in ("waiting for autopilot", "flying"):
+        if self.status.phase not in ("waiting for autopilot", "flying", LINK_LOST):
             self._advance_startup(now)
-        if self.fix.origin_m is None and self.status.phase != "waiting for autopilot":
+        if self.fix.origin_m is None and self.status.phase not in ("waiting for autopilot", LINK_LOST):
             self._request_origin(now)
         self._broadcast_due(now)
         if now >= self.next_tick_s:
@@ -417,6 +476,8 @@ class Agent:
         return min(self.next_tick_s, self.next_broadcast_s(), self._next_heartbeat_s)
 
     def next_broadcast_s(self) -> float:
+        if self.status.phase == LINK_LOST:
+            return math.inf  # (no broadcasts until the autopilot is back)
         period = self.mission.comms.period_s
         return self.broadcasts * period if period > 0 else self.next_tick_s
 
@@ -430,14 +491,16 @@ class Agent:
                 self.command_rad_s = command
             else:  # never send it: hold the last good command
                 self.status.counters["bad_commands"] += 1
-        if self.status.phase != "waiting for autopilot":
+        if self.status.phase == LINK_LOST:
+            self.status.counters["setpoints_withheld"] += 1
+        elif self.status.phase != "waiting for autopilot":
             self._send(self.autopilot, self.config.profile.setpoint(
                 self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
             self.status.counters["setpoints"] += 1
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
-        if now_s < 0.0:
+        if now_s < 0.0 or self.status.phase == LINK_LOST:
             return
         if period > 0:
             if now_s < self.broadcasts * period:
@@ -470,6 +533,7 @@ class Agent:
         """Everything the agent reports (its exit line and ``--stats-file``)."""
         target = self.target_sample
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                "peer_events": list(self.peer_events),
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
                 "neighbours": {str(sysid): {"position_m": [entry.state.position_m.real, entry.state.position_m.imag],
                                             "heading_rad": entry.state.heading_rad,

@@ -123,6 +123,9 @@ def add_agent_command(sub) -> None:
                        help="how to command the autopilot (default: %(default)s, our SITL)")
     agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
+    agent.add_argument("--autopilot-timeout-s", type=_positive, default=3.0,
+                       help="no HEARTBEAT from the autopilot for this long (wall s) and the link is lost: setpoints "
+                       "and broadcasts stop until it is back, then the start-up is redone (default: %(default)s)")
     agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
     agent.add_argument("--input-guard-ms", type=_non_negative, default=0.5,
                        help="a message arriving this many ms of wall time after a control tick at t revises that "
@@ -147,6 +150,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     config = AgentConfig(sysid=args.sysid, mission=mission, profile=get_profile(args.profile), autopilot=args.autopilot,
                          swarm=args.swarm, target=args.target, log_link=args.log,
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
+                         autopilot_timeout_wall_s=args.autopilot_timeout_s,
                          input_guard_wall_s=args.input_guard_ms / 1e3)
     stop = StopFlag()
     stop.install()
