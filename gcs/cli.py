@@ -19,7 +19,7 @@ from typing import Sequence
 
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
-from vehicle_agent.cli import _positive, add_agent_command
+from vehicle_agent.cli import _non_negative, _positive, add_agent_command
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -110,13 +110,20 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet)
+    summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
+                                  keep_going=args.keep_going, restart_after_s=args.restart_after_s)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(format_summary(summary))
     for dead in summary["died"]:
-        print(f"swarmtrack: error: {dead['process']} died (exit {dead['exit_code']}); see {dead['log']}", file=sys.stderr)
+        if dead["restarted_mission_s"] is not None:
+            print(f"swarmtrack: warning: {dead['process']} died (exit {dead['exit_code']}) at mission time "
+                  f"{dead['died_mission_s']:.1f} s and was restarted at {dead['restarted_mission_s']:.1f} s; "
+                  f"see {dead['log']}", file=sys.stderr)
+        else:
+            print(f"swarmtrack: error: {dead['process']} died (exit {dead['exit_code']}) at mission time "
+                  f"{dead['died_mission_s']:.1f} s; see {dead['log']}", file=sys.stderr)
     return status
 
 
@@ -204,11 +211,19 @@ def build_parser() -> argparse.ArgumentParser:
     run = mission_sub.add_parser("run", help="run a mission file as a multi-process SITL mission",
                                  description="Start the target emulator, the relay, N SITL vehicles, N agents and "
                                  "the logger; show progress in mission time; stop everything at the end, on Ctrl-C or "
-                                 "when a child dies; write mission.rrd, mission.tlog, summary.json and the resolved "
-                                 "mission to the run folder and print a summary.")
+                                 "when a child dies (unless --keep-going); write mission.rrd, mission.tlog, summary.json and the resolved "
+                                 "mission to the run folder and print a summary. OUT/processes.json lists every child "
+                                 "(pid, command line, log); children die with the runner.")
     run.add_argument("mission", metavar="MISSION.yaml")
     run.add_argument("--speedup", type=_positive, default=1.0, help="mission time / wall time (default: %(default)s)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
+    run.add_argument("--keep-going", action="store_true",
+                     help="a child that dies is recorded (summary.json: died, with its mission time) and the others "
+                     "fly on; the exit status is 1 if one is still down at the end (the logger's death always stops "
+                     "the mission)")
+    run.add_argument("--restart-after-s", type=_non_negative, default=None, metavar="S",
+                     help="implies --keep-going: start a dead child again S mission seconds after its death, with "
+                     "its command line (at most 3 times; a SITL vehicle where it last was); never the logger")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     run.set_defaults(run=_cmd_mission_run)

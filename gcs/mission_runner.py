@@ -14,16 +14,37 @@ also send to 14550 so that a ground station (QGroundControl, MAVProxy) started t
 whole team.  Every process gets the same ``--epoch`` (a few seconds ahead, for the pre-flight:
 connect, set rates, arm, stream, switch mode) and ``--speedup``.
 
+Before anything starts, the mission is checked for what only a multi-process run needs (vehicle
+k is sysid k and the target 200: at most 199 vehicles; ``--out`` must be a folder it can make):
+a problem is one line and exit status 2, and no child is started.  ``OUT/processes.json`` then
+lists every child with its pid, command line, log and stats file (rewritten on every death and
+restart), so that a user or a test can find, signal or restart any of them.
+
+Children die with the runner: each asks Linux for SIGTERM when its parent dies
+(``PR_SET_PDEATHSIG``), so a ``kill -9`` of the runner stops them all cleanly (the logger closes
+its files); elsewhere each still stops by itself ``ORPHAN_SLACK_S`` after the mission's end.
+
 The runner shows a progress bar in mission time, and stops everything (SIGTERM, then SIGKILL
-after a grace period, by pid) at the end, on Ctrl-C, or when a child dies; a dead child is
-reported and makes the exit status 1.  It then writes ``summary.json`` (J and its terms, message
-counts, achieved delay, each process's exit and ``input``: what it received and dropped, from the
-``--stats-file`` each child writes, ``OUT/processes/NAME.json``, the relay's ``OUT/relay.json``)
-and the resolved mission, and prints a summary.
+after a grace period, by pid) at the end, on Ctrl-C, or when a child dies.  With ``keep_going``
+(``--keep-going``) a dead child is recorded (mission time, exit status) and the others fly on;
+with ``restart_after_s`` (``--restart-after-s S``) it is also started again S mission seconds
+after its death, with its own command line (at most ``MAX_RESTARTS`` times; its log goes on in
+the same file, its old stats file is kept as ``NAME.LIFE.json``; a SITL vehicle restarts where it
+last reported itself, ``--start`` from its stats file, as an autopilot rebooting in the air
+would).  The logger is never restarted (it would start its files again): its death always
+stops the mission.  The exit status is 130 after Ctrl-C, 1 if the mission was stopped by a death
+or a child was down at the end, else 0.
+
+It then writes ``summary.json`` (J and its terms, message counts, achieved delay, each process's
+exit, restarts and ``input``: what it received and dropped, from the ``--stats-file`` each child
+writes, ``OUT/processes/NAME.json``, the relay's ``OUT/relay.json``; each death with its times;
+each agent's peer drops and rejoins and autopilot link losses, and for a dead agent when the
+others dropped it and took it back: the gap) and the resolved mission, and prints a summary.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import signal
@@ -36,13 +57,51 @@ from pathlib import Path
 
 import yaml
 
-from vehicle_agent.mission import Mission
+from vehicle_agent.mission import Mission, MissionError
+from vehicle_agent.process import write_stats_file
 
 TARGET_SYSID = 200
 GCS_PORT = 14550
 STARTUP_WALL_S = 4.0
 STOP_GRACE_S = 5.0
 ORPHAN_SLACK_S = 30.0
+#: How often the runner looks at its children (wall seconds).
+POLL_S = 0.1
+#: A child is restarted at most this many times.
+MAX_RESTARTS = 3
+PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
+AGENT_COUNTERS = ("phase", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
+                  "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard")
+
+
+def check_runnable(mission: Mission, out_dir: Path) -> None:
+    """What a multi-process run needs beyond a valid mission file, checked before any child
+    starts; then ``out_dir`` is created.  Raises a one-line :class:`MissionError`."""
+    n = mission.vehicle_count
+    if n >= TARGET_SYSID:
+        raise MissionError(mission.source, "vehicles.initial",
+                           f"{n} vehicles, but vehicle k flies as sysid k and the target as {TARGET_SYSID}: "
+                           f"at most {TARGET_SYSID - 1} vehicles in a multi-process mission")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise MissionError("--out", "", f"{out_dir} exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise MissionError("--out", "", f"cannot create {out_dir} ({error.strerror or error})") from None
+
+
+def _die_with_parent(parent_pid: int):
+    """A ``preexec_fn``: SIGTERM this child when its parent dies (Linux; elsewhere nothing)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up in the parent, not after fork
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before the call: nobody would tell us
+            os._exit(1)
+
+    return preexec
 
 
 def free_udp_ports(count: int) -> list[int]:
@@ -61,12 +120,38 @@ def free_udp_ports(count: int) -> list[int]:
 
 @dataclass
 class Child:
+    """One process of the mission; ``argv`` is its first command line, ``process`` its current
+    life (``restarts`` lives after the first)."""
+
     name: str
     argv: list[str]
     process: subprocess.Popen | None = None
     log_path: Path | None = None
     exit_code: int | None = None
-    died: bool = False
+    died: bool = False  # dead now (and not restarted yet)
+    restarts: int = 0
+    current_argv: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Death:
+    """A child that died during the mission, and its restart (mission seconds)."""
+
+    process: str
+    pid: int
+    exit_code: int | None
+    died_mission_s: float
+    log: str
+    restart_due_mission_s: float | None = None
+    restarted_mission_s: float | None = None
+    new_pid: int | None = None
+    stats: str | None = None  # the dead life's --stats-file, kept as NAME.LIFE.json
+
+    def to_dict(self) -> dict:
+        return {"process": self.process, "pid": self.pid, "exit_code": self.exit_code,
+                "died_mission_s": round(self.died_mission_s, 3), "log": self.log,
+                "restarted_mission_s": None if self.restarted_mission_s is None else round(self.restarted_mission_s, 3),
+                "new_pid": self.new_pid, "stats": self.stats}
 
 
 @dataclass
@@ -79,6 +164,10 @@ class MissionPlan:
     epoch_unix_s: float
     children: list[Child] = field(default_factory=list)
     ports: dict[str, int] = field(default_factory=dict)
+
+    def mission_time_s(self) -> float:
+        """The mission clock now (as every child reads it)."""
+        return (time.time() - self.epoch_unix_s) * self.speedup
 
 
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
@@ -124,19 +213,47 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
 
 
 class MissionRun:
-    """Starts, watches and stops the children of a plan."""
+    """Starts, watches, restarts and stops the children of a plan.
 
-    def __init__(self, plan: MissionPlan) -> None:
+    ``keep_going``: a dead child does not stop the mission (the logger's always does).
+    ``restart_after_s``: restart a dead child this many mission seconds after its death.
+    """
+
+    def __init__(self, plan: MissionPlan, keep_going: bool = False, restart_after_s: float | None = None) -> None:
         self.plan = plan
+        self.keep_going = keep_going or restart_after_s is not None
+        self.restart_after_s = restart_after_s
+        self.deaths: list[Death] = []
+        self.fatal: Death | None = None
         (plan.out_dir / "processes").mkdir(parents=True, exist_ok=True)
+        self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self._preexec = _die_with_parent(os.getpid())
 
     def start(self) -> None:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for child in self.plan.children:
             child.log_path = self.plan.out_dir / "processes" / f"{child.name}.log"
-            with open(child.log_path, "w", encoding="utf-8") as log_file:
-                child.process = subprocess.Popen(child.argv, stdout=log_file, stderr=subprocess.STDOUT,
-                                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+            self._spawn(child, child.argv, "w")
+        self.write_processes()
+
+    def _spawn(self, child: Child, argv: list[str], log_mode: str, header: str = "") -> None:
+        with open(child.log_path, log_mode, encoding="utf-8") as log_file:
+            log_file.write(header)
+            log_file.flush()
+            child.process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                             stdin=subprocess.DEVNULL, env=self._env, start_new_session=True,
+                                             preexec_fn=self._preexec)
+        child.current_argv = list(argv)
+        child.exit_code, child.died = None, False
+
+    def write_processes(self) -> None:
+        """``OUT/processes.json``: every child's pid, command line, log and stats file."""
+        plan = self.plan
+        write_stats_file(str(plan.out_dir / "processes.json"), {
+            "runner_pid": os.getpid(), "epoch_unix_s": plan.epoch_unix_s, "speedup": plan.speedup,
+            "children": {c.name: {"pid": c.process.pid if c.process else None, "running": not c.died,
+                                  "exit_code": c.exit_code, "restarts": c.restarts, "argv": c.current_argv,
+                                  "log": str(c.log_path), "stats": str(stats_path(plan.out_dir, c.name))}
+                         for c in plan.children}})
 
     def dead_children(self) -> list[Child]:
         dead = []
@@ -146,6 +263,49 @@ class MissionRun:
                 child.died = True
                 dead.append(child)
         return dead
+
+    def watch(self, now_s: float) -> bool:
+        """Record the children that died, restart those due; True if the mission must stop."""
+        changed = False
+        for child in self.dead_children():
+            changed = True
+            death = Death(child.name, child.process.pid, child.exit_code, now_s, str(child.log_path))
+            self.deaths.append(death)
+            if not self.keep_going or child.name == "logger":
+                self.fatal = death
+            elif self.restart_after_s is not None and child.restarts < MAX_RESTARTS:
+                death.restart_due_mission_s = now_s + self.restart_after_s
+        for death in self.deaths:
+            if death.restart_due_mission_s is not None and death.restarted_mission_s is None \
+                    and now_s >= death.restart_due_mission_s and self.fatal is None:
+                self.restart(death, now_s)
+                changed = True
+        if changed:
+            self.write_processes()
+        return self.fatal is not None
+
+    def restart(self, death: Death, now_s: float) -> None:
+        """Start a dead child again with its command line (a vehicle from where it last was)."""
+        child = next(c for c in self.plan.children if c.name == death.process)
+        stats = stats_path(self.plan.out_dir, child.name)
+        if stats.exists():
+            kept = stats.with_name(f"{stats.stem}.{child.restarts + 1}.json")
+            os.replace(stats, kept)
+            death.stats = str(kept)
+        argv = list(child.argv)
+        if child.name.startswith("vehicle"):
+            last = _read_json(Path(death.stats)) if death.stats else {}
+            if "position_m" in last and "heading_rad" in last:
+                x, y = last["position_m"]
+                argv.append(f"--start={x!r},{y!r},{last['heading_rad']!r}")
+        child.restarts += 1
+        self._spawn(child, argv, "a", f"--- swarmtrack mission run: restarted at mission time {now_s:.3f} s "
+                                      f"(restart {child.restarts}) ---\n")
+        death.restarted_mission_s, death.new_pid = now_s, child.process.pid
+
+    def down(self) -> list[str]:
+        """Children dead now (not restarted)."""
+        return [c.name for c in self.plan.children if c.died]
 
     def stop(self) -> None:
         """SIGTERM everyone (agents first, then the world, the logger last), then SIGKILL stragglers."""
@@ -170,6 +330,7 @@ class MissionRun:
                     child.process.wait()
                 if child.exit_code is None:
                     child.exit_code = child.process.returncode
+        self.write_processes()
 
 
 def stats_path(out_dir: Path, name: str) -> Path:
@@ -185,48 +346,76 @@ def _read_json(path: Path) -> dict:
 
 
 def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float = 1.0,
-                progress: bool = True, startup_wall_s: float = STARTUP_WALL_S) -> tuple[dict, int]:
-    """Fly the mission; returns ``(summary, exit_status)``."""
+                progress: bool = True, startup_wall_s: float = STARTUP_WALL_S, keep_going: bool = False,
+                restart_after_s: float | None = None) -> tuple[dict, int]:
+    """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
+    ``restart_after_s``: see :class:`MissionRun`.  A mission it cannot run raises
+    :class:`MissionError` before any child starts."""
     from tqdm import tqdm
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_runnable(mission, out_dir)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
     plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s)
-    run = MissionRun(plan)
+    run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
     interrupted = False
-    dead: list[Child] = []
     previous_handler = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    bar = tqdm(total=mission.duration_s, unit="s", desc=f"{mission.name} (mission time)", disable=not progress,
-               file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
+    tqdm.monitor_interval = 0  # no monitor thread: children are forked (restarts) while the bar runs
+    bar = None
     started = time.time()
     try:
         run.start()
+        bar = tqdm(total=mission.duration_s, unit="s", desc=f"{mission.name} (mission time)", disable=not progress,
+                   file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
         while True:
-            now = (time.time() - plan.epoch_unix_s) * speedup
+            now = plan.mission_time_s()
             bar.n = min(max(now, 0.0), mission.duration_s)
             bar.refresh()
-            dead = run.dead_children()
-            if dead or now >= mission.duration_s:
+            if run.watch(now) or now >= mission.duration_s:
                 break
-            time.sleep(0.2)
+            time.sleep(POLL_S)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         run.stop()
         signal.signal(signal.SIGTERM, previous_handler)
-    summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, dead)
+    summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, run)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    status = 130 if interrupted else (1 if dead else 0)
+    status = 130 if interrupted else (1 if run.fatal is not None or summary["down_at_end"] else 0)
     return summary, status
 
 
+def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:
+    """When the other agents dropped peer ``sysid`` from their centroid after mission time
+    ``after_s`` and when they took it back (first events; mission seconds, per observer)."""
+    dropped, rejoined = {}, {}
+    for name, counters in agents.items():
+        for event in counters.get("peer_events") or ():
+            if event["peer"] != sysid or event["mission_s"] < after_s:
+                continue
+            if event["event"] == "dropped" and name not in dropped:
+                dropped[name] = event["mission_s"]
+            elif event["event"] == "rejoined" and name in dropped and name not in rejoined:
+                rejoined[name] = event["mission_s"]
+    return {"dropped_by_peers_mission_s": dropped, "rejoined_peers_mission_s": rejoined}
+
+
 def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
-                  dead: list[Child]) -> dict:
+                  run: MissionRun) -> dict:
     cost = _read_json(out_dir / "cost.json")
     relay = _read_json(out_dir / "relay.json")
+    stats = {c.name: _read_json(stats_path(out_dir, c.name)) for c in plan.children}
+    agents = {name: {key: s.get(key) for key in AGENT_COUNTERS} for name, s in stats.items()
+              if name.startswith("agent")}
+    deaths = []
+    for death in run.deaths:
+        entry = death.to_dict()
+        if death.process.startswith("agent"):
+            entry.update(peer_gap(agents, int(death.process[len("agent"):]), death.died_mission_s))
+        deaths.append(entry)
     return {
         "name": mission.name,
         "mission": str(plan.mission_path),
@@ -235,17 +424,20 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "estimator": mission.control.estimator,
         "speedup": plan.speedup,
         "wall_time_s": round(wall_s, 2),
-        "completed": not interrupted and not dead,
+        "completed": not interrupted and run.fatal is None,
         "interrupted": interrupted,
-        "died": [{"process": c.name, "exit_code": c.exit_code, "log": str(c.log_path)} for c in dead],
+        "died": deaths,
+        "down_at_end": run.down(),
         "J": cost.get("J"),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,
         "relay": relay,
+        "agents": agents,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
-                               "input": _read_json(stats_path(out_dir, c.name)).get("input")}
+                               "restarts": c.restarts, "input": stats[c.name].get("input")}
                       for c in plan.children},
         "ports": plan.ports,
-        "files": {name: str(out_dir / name) for name in ("mission.rrd", "mission.tlog", "summary.json", "mission.yaml")},
+        "files": {name: str(out_dir / name)
+                  for name in ("mission.rrd", "mission.tlog", "summary.json", "mission.yaml", "processes.json")},
     }
