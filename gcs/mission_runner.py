@@ -9,7 +9,9 @@ first so that nothing is sent into the void:
     vehicle k   sitl vehicle         udpout AP_k, udpout LOG, udpout 127.0.0.1:14550 (a GCS)
     target      sitl target          udpout SENSOR_1..N, udpout LOG
 
-Ports are free loopback ports picked at start (so missions can run side by side); vehicles
+Ports are free loopback ports picked at start (so missions can run side by side), below the
+kernel's ephemeral range (so that no child's ``udpout`` link takes one before its listener binds
+it: a port in use is an error, ``vehicle_agent.links``); vehicles
 also send to 14550 so that a ground station (QGroundControl, MAVProxy) started there sees the
 whole team.  Every process gets the same ``--epoch`` (a few seconds ahead, for the pre-flight:
 connect, set rates, arm, stream, switch mode) and ``--speedup``.
@@ -47,6 +49,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -104,14 +107,43 @@ def _die_with_parent(parent_pid: int):
     return preexec
 
 
-def free_udp_ports(count: int) -> list[int]:
-    """``count`` distinct free UDP ports on 127.0.0.1 (held open together, then released)."""
-    sockets = []
+#: Planned ports are drawn from below the kernel's ephemeral range, from here up.
+PLANNED_PORT_MIN = 20000
+EPHEMERAL_RANGE_FILE = "/proc/sys/net/ipv4/ip_local_port_range"
+
+
+def _ephemeral_port_min() -> int | None:
+    """The lowest port the kernel hands out for ``bind(port 0)`` (Linux), or None."""
     try:
-        for _ in range(count):
+        with open(EPHEMERAL_RANGE_FILE, encoding="ascii") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def free_udp_ports(count: int, rng: random.Random | None = None) -> list[int]:
+    """``count`` distinct free UDP ports on 127.0.0.1 (held open together, then released).
+
+    They are picked below the kernel's ephemeral range where there is room (Linux): every
+    ``udpout`` link of the mission binds an ephemeral port as its children start, and one that
+    took a port planned for a listener not yet started would make that listener fail (Address
+    already in use).  Elsewhere the kernel picks them."""
+    rng = rng or random.Random()
+    top = _ephemeral_port_min()
+    sockets: list[socket.socket] = []
+    try:
+        tries = 0
+        while len(sockets) < count:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
             sockets.append(s)
+            if top is None or top - PLANNED_PORT_MIN < 100 * count or tries > 1000:
+                s.bind(("127.0.0.1", 0))
+                continue
+            tries += 1
+            try:
+                s.bind(("127.0.0.1", rng.randrange(PLANNED_PORT_MIN, top)))
+            except OSError:  # in use (or already ours): draw again
+                sockets.pop().close()
         return [s.getsockname()[1] for s in sockets]
     finally:
         for s in sockets:
