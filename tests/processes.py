@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,3 +42,121 @@ class ChildProcesses:
         for child in self.children:
             self.stop(child)
         self.children.clear()
+
+
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+#: A three-vehicle beacon mission (a configuration insensitive to perturbations), for the
+#: multi-process tests: ``TEAM_MISSION.format(duration=..., comms=...)``.
+TEAM_MISSION = """
+name: ci-beacon-both
+duration_s: {duration}
+target:
+  start_m: [5.0, 5.0]
+  speed_m_s: 0.3
+  turns: [{{start_s: 10.0, end_s: 20.0, rate_rad_s: 0.05}}]
+  sensor_period_s: 1.0
+vehicles:
+  steering_tau_s: 1.0
+  initial:
+    - {{position_m: [0.0, 0.0], heading_rad: 0.0}}
+    - {{position_m: [3.0, 0.0], heading_rad: 1.5708}}
+    - {{position_m: [0.0, 3.0], heading_rad: 3.1416}}
+control: {{law: beacon}}
+comms: {comms}
+"""
+TEAM_COMMS = "{period_s: 1.0, delay_s: 0.5}"
+
+
+def write_team_mission(path: Path, duration_s: float, comms: str = TEAM_COMMS) -> Path:
+    """``TEAM_MISSION`` of ``duration_s`` mission seconds with ``comms`` (a YAML mapping) at ``path``."""
+    path.write_text(TEAM_MISSION.format(duration=duration_s, comms=comms))
+    return path
+
+
+class MissionRunner:
+    """``python -m gcs mission run MISSION --out OUT -q FLAGS`` as a child of the test, with what
+    the tests need to watch it: its children from ``OUT/processes.json``, their logs, the mission
+    clock.  :meth:`kill_all` kills the runner and every child it lists, by pid (every life)."""
+
+    def __init__(self, mission: Path, out: Path, *flags: str) -> None:
+        self.out = out
+        self.pids: set[int] = set()
+        self.process = subprocess.Popen([sys.executable, "-m", "gcs", "mission", "run", str(mission), "--out", str(out),
+                                         "-q", *flags], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                        text=True)
+
+    def children(self, timeout_s: float = 30.0) -> dict:
+        """``processes.json`` (waiting for it): ``{"epoch_unix_s", "speedup", "children": {...}}``."""
+        path = self.out / "processes.json"
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                data = json.loads(path.read_text())
+                self.pids.update(c["pid"] for c in data["children"].values() if c["pid"])
+                return data
+            except (OSError, ValueError):
+                if time.monotonic() > deadline or self.process.poll() is not None:
+                    raise AssertionError(f"no {path} (runner exit {self.process.poll()})") from None
+                time.sleep(0.1)
+
+    def pid_of(self, name: str) -> int:
+        return self.children()["children"][name]["pid"]
+
+    def mission_time_s(self) -> float:
+        data = self.children()
+        return (time.time() - data["epoch_unix_s"]) * data["speedup"]
+
+    def wait_until(self, mission_s: float, timeout_s: float = 60.0) -> float:
+        """Sleep until the mission clock reads ``mission_s``; the mission time then."""
+        deadline = time.monotonic() + timeout_s
+        while (now := self.mission_time_s()) < mission_s:
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                raise AssertionError(f"mission time {mission_s} s never came (runner exit {self.process.poll()})")
+            time.sleep(0.02)
+        return now
+
+    def wait_for_log(self, name: str, text: str, timeout_s: float = 60.0) -> None:
+        """Wait until child ``name``'s log says ``text``."""
+        path = self.out / "processes" / f"{name}.log"
+        deadline = time.monotonic() + timeout_s
+        while not (path.exists() and text in path.read_text(errors="replace")):
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                raise AssertionError(f"{name} never logged {text!r} (runner exit {self.process.poll()})")
+            time.sleep(0.1)
+
+    def reap(self, timeout_s: float = 120.0) -> tuple[str, str]:
+        """Wait for the runner to end; its stdout and stderr."""
+        try:
+            return self.process.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.communicate()
+
+    @property
+    def returncode(self) -> int | None:
+        return self.process.returncode
+
+    def kill_all(self) -> None:
+        """SIGKILL the runner and every child it listed (safe to call twice)."""
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.communicate()
+        try:
+            self.children(timeout_s=0.0)
+        except AssertionError:
+            pass
+        for pid in self.pids:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,83 +14,26 @@ import pytest
 from gcs.recording import read_recording
 from gcs.tlog import read_tlog
 from sitl.simulator import simulate
-from tests.processes import REPO
+from tests.processes import alive, write_team_mission
 from vehicle_agent.mission import load_mission
-
-MISSION = """
-name: ci-beacon-both
-duration_s: {duration}
-target:
-  start_m: [5.0, 5.0]
-  speed_m_s: 0.3
-  turns: [{{start_s: 10.0, end_s: 20.0, rate_rad_s: 0.05}}]
-  sensor_period_s: 1.0
-vehicles:
-  steering_tau_s: 1.0
-  initial:
-    - {{position_m: [0.0, 0.0], heading_rad: 0.0}}
-    - {{position_m: [3.0, 0.0], heading_rad: 1.5708}}
-    - {{position_m: [0.0, 3.0], heading_rad: 3.1416}}
-control: {{law: beacon}}
-comms: {{period_s: 1.0, delay_s: 0.5}}
-"""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is not alive
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def _runner(mission: Path, out: Path, *flags: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "gcs", "mission", "run", str(mission), "--out", str(out), "-q",
-                             *flags], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _reap(runner: subprocess.Popen, timeout_s: float = 120.0) -> tuple[str, str]:
-    try:
-        return runner.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        runner.kill()
-        return runner.communicate()
-
-
-def _kill_children(summary_path: Path) -> None:
-    if summary_path.exists():
-        for entry in json.loads(summary_path.read_text())["processes"].values():
-            if entry["pid"] and _alive(entry["pid"]):
-                os.kill(entry["pid"], signal.SIGKILL)
-
 
 @pytest.fixture
 def mission_file(tmp_path):
     def write(duration_s: float) -> Path:
-        path = tmp_path / "mission.yaml"
-        path.write_text(MISSION.format(duration=duration_s))
-        return path
+        return write_team_mission(tmp_path / "mission.yaml", duration_s)
 
     return write
 
 
-def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_file, tmp_path):
+def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_file, mission_runs, tmp_path):
     """Beacon law, 0.5 s delay and tau = 1 s (a configuration insensitive to perturbations):
     the multi-process J agrees with the in-process simulator's.  Over 40 s the simulator's own J
     moves by under 0.3 % for centimetre perturbations of the starts, so 2 % is the stack's error
     (ties, actuation, quantisation: README, Fidelity), not the loop's sensitivity."""
     path = mission_file(40.0)
     out = tmp_path / "run"
-    runner = _runner(path, out, "--speedup", "2", "--json")
-    try:
-        stdout, stderr = _reap(runner)
-    finally:
-        runner.kill()
-        _kill_children(out / "summary.json")
+    runner = mission_runs(path, out, "--speedup", "2", "--json")
+    stdout, stderr = runner.reap()
     assert runner.returncode == 0, stderr
     summary = json.loads(stdout)
     assert summary == json.loads((out / "summary.json").read_text())
@@ -100,7 +41,7 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     for name in ("mission.rrd", "mission.tlog", "summary.json", "mission.yaml"):
         assert (out / name).stat().st_size > 0, name
     assert load_mission(out / "mission.yaml") == load_mission(path)
-    assert not any(_alive(p["pid"]) for p in summary["processes"].values())  # no orphan
+    assert not any(alive(p["pid"]) for p in summary["processes"].values())  # no orphan
 
     (expected,) = simulate([load_mission(path)], record=False)
     print(f"J stack {summary['J']:.4f}, simulator {expected.J:.4f}: ratio {summary['J'] / expected.J:.4f}")
@@ -131,60 +72,43 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     assert final_J.times_s[-1] > 35.0  # the running cost reaches the end of the mission
 
 
-def test_ctrl_c_stops_every_process_and_keeps_a_readable_log(mission_file, tmp_path):
+def test_ctrl_c_stops_every_process_and_keeps_a_readable_log(mission_file, mission_runs, tmp_path):
     path = mission_file(300.0)
     out = tmp_path / "run"
-    runner = _runner(path, out, "--speedup", "2")
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not ((out / "mission.tlog").exists()
-                                                   and (out / "mission.tlog").stat().st_size > 20_000):
-            time.sleep(0.5)
-        runner.send_signal(signal.SIGINT)
-        _, stderr = _reap(runner)
-    finally:
-        runner.kill()
-        _kill_children(out / "summary.json")
+    runner = mission_runs(path, out, "--speedup", "2")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not ((out / "mission.tlog").exists()
+                                               and (out / "mission.tlog").stat().st_size > 20_000):
+        time.sleep(0.5)
+    runner.process.send_signal(signal.SIGINT)
+    _, stderr = runner.reap()
     assert runner.returncode == 130, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and not summary["completed"]
-    assert not any(_alive(p["pid"]) for p in summary["processes"].values())
+    assert not any(alive(p["pid"]) for p in summary["processes"].values())
     assert len(list(read_tlog(out / "mission.tlog"))) > 100
     read_recording(out / "mission.rrd")  # readable after the interrupted mission
 
 
-def test_a_dead_child_is_reported_and_everything_stops(mission_file, tmp_path):
+def test_a_dead_child_is_reported_and_everything_stops(mission_file, mission_runs, tmp_path):
     path = mission_file(300.0)
     out = tmp_path / "run"
-    runner = _runner(path, out, "--speedup", "2")
-    try:
-        agent_log = out / "processes" / "agent2.log"
-        deadline = time.monotonic() + 60
-        pid = None
-        while time.monotonic() < deadline and pid is None:
-            time.sleep(0.5)
-            if agent_log.exists() and "flying" in agent_log.read_text():
-                out_ps = subprocess.run(["pgrep", "-f", "vehicle_agent --sysid 2 "], capture_output=True, text=True)
-                pids = [int(p) for p in out_ps.stdout.split() if str(out) in Path(f"/proc/{p}/cmdline").read_text()]
-                pid = pids[0] if pids else None
-        assert pid is not None, "agent 2 never started flying"
-        os.kill(pid, signal.SIGKILL)
-        _, stderr = _reap(runner)
-    finally:
-        runner.kill()
-        _kill_children(out / "summary.json")
+    runner = mission_runs(path, out, "--speedup", "2")
+    runner.wait_for_log("agent2", "flying")
+    os.kill(runner.pid_of("agent2"), signal.SIGKILL)
+    _, stderr = runner.reap()
     assert runner.returncode == 1
     assert "agent2 died" in stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert [d["process"] for d in summary["died"]] == ["agent2"]
-    assert not any(_alive(p["pid"]) for p in summary["processes"].values())
+    assert [d["process"] for d in summary["died"]] == ["agent2"] and summary["down_at_end"] == ["agent2"]
+    assert not any(alive(p["pid"]) for p in summary["processes"].values())
 
 
-def test_a_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
+def test_a_bad_mission_file_is_one_line_and_nothing_starts(mission_runs, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("control: {law: klein}\nvehicles: {initial: {random: {count: 5}}}\n")
-    runner = _runner(bad, tmp_path / "run")
-    _, stderr = _reap(runner, 30)
+    runner = mission_runs(bad, tmp_path / "run")
+    _, stderr = runner.reap(30)
     assert runner.returncode == 2
     assert len(stderr.strip().splitlines()) == 1 and "klein" in stderr
     assert not (tmp_path / "run").exists()
