@@ -242,12 +242,14 @@ class Agent:
                 check_stamp(stamp, now_s, self.limits)
                 fix.position_m, fix.stamp_s = position, stamp
             elif kind == "GLOBAL_POSITION_INT":
-                if fix.origin_m is None:  # until the origin is known; then LOCAL_POSITION_NED's float metres
-                    position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
-                                                              self.mission.home.lat_deg, self.mission.home.lon_deg))
-                    check_position(position, self.limits)
-                    stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
-                    check_stamp(stamp, now_s, self.limits)
+                # Checked always (an absurd fix gives no altitude either), used as the position only
+                # until the origin is known; then LOCAL_POSITION_NED's float metres.
+                position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
+                                                          self.mission.home.lat_deg, self.mission.home.lon_deg))
+                check_position(position, self.limits)
+                stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
+                check_stamp(stamp, now_s, self.limits)
+                if fix.origin_m is None:
                     fix.position_m, fix.stamp_s = position, stamp
                 self.relative_altitude_m = msg.relative_alt / 1000.0
             elif kind == "COMMAND_ACK":
