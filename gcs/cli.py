@@ -141,7 +141,7 @@ def format_summary(summary: dict) -> str:
         f"{summary['estimator']} estimator",
         f"  J = {number(summary['J'])}  (centroid {number(summary['J_centroid'])} + vehicles {number(summary['J_vehicles'])})",
         f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
-        f"dropped {totals.get('dropped', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
+        f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
         f"p99 {number(delay.get('p99'))} ms",
         *_signing_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
