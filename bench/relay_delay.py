@@ -25,7 +25,6 @@ import os
 import select
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -35,10 +34,10 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from vehicle_agent.links import SO_TIMESTAMPNS, enable_receive_metadata, receive_metadata
+
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "paper" / "beacon-both.yaml"
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
-SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
 
 
@@ -87,15 +86,7 @@ class AgentSocket:
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        if SO_TIMESTAMPNS is not None:
-            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-        self.counts_drops = False
-        if SO_RXQ_OVFL is not None:
-            try:
-                self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
-                self.counts_drops = True
-            except OSError:
-                pass
+        _, self.counts_drops = enable_receive_metadata(self.sock)
         #: Datagrams the kernel dropped because this socket's buffer was full (cumulative).
         self.dropped = 0
         self.address = self.sock.getsockname()
@@ -117,15 +108,10 @@ class AgentSocket:
             except BlockingIOError:
                 return out
             user_stamp = time.time()
-            kernel_stamp = user_stamp
-            for level, kind, payload in ancillary:
-                if level != socket.SOL_SOCKET:
-                    continue
-                if kind == SO_TIMESTAMPNS and len(payload) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
-                    kernel_stamp = seconds + nanoseconds * 1e-9
-                elif kind == SO_RXQ_OVFL and len(payload) >= 4:
-                    self.dropped = struct.unpack("I", payload[:4])[0]
+            stamp_s, drops = receive_metadata(ancillary)
+            kernel_stamp = user_stamp if stamp_s is None else stamp_s
+            if drops is not None:
+                self.dropped = drops
             out.append((data, kernel_stamp, user_stamp))
 
     def close(self) -> None:

@@ -288,14 +288,20 @@ class Agent:
             return rejected(refusal.reason)
         return USED
 
-    def _read_swarm(self, now_s: float) -> int:
-        """Take peer states from the swarm link; returns how many updated the table."""
-        stats, fresh = self.swarm.stats, 0
-        for msg in self.swarm.receive():
-            verdict = self._swarm_message(msg, now_s)
-            stats.count(verdict)
+    @staticmethod
+    def _take(link, classify, now_s: float) -> int:
+        """Hand each message waiting on ``link`` to ``classify``, count its verdict on the link;
+        returns how many were used (fresh inputs)."""
+        fresh = 0
+        for msg in link.receive():
+            verdict = classify(msg, now_s)
+            link.stats.count(verdict)
             fresh += verdict is USED
         return fresh
+
+    def _read_swarm(self, now_s: float) -> int:
+        """Take peer states from the swarm link; returns how many updated the table."""
+        return self._take(self.swarm, self._swarm_message, now_s)
 
     def _swarm_message(self, msg, now_s: float) -> Verdict:
         if msg.get_type() != "ODOMETRY":
@@ -322,12 +328,7 @@ class Agent:
 
     def _read_target(self, now_s: float) -> int:
         """Take target samples from the sensor link; returns how many were newer."""
-        stats, fresh = self.target_link.stats, 0
-        for msg in self.target_link.receive():
-            verdict = self._target_message(msg, now_s)
-            stats.count(verdict)
-            fresh += verdict is USED
-        return fresh
+        return self._take(self.target_link, self._target_message, now_s)
 
     def _target_message(self, msg, now_s: float) -> Verdict:
         if msg.get_type() != "FOLLOW_TARGET":
