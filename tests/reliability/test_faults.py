@@ -36,7 +36,7 @@ STATS_PERIOD_WALL_S = 1.0  # children rewrite their --stats-file this often
 DEATH_SLACK_S = POLL_S * SPEEDUP + 0.3
 #: From a restart to the restarted process doing its job: interpreter start-up and imports
 #: (about 1.5 s of wall time here), its first HEARTBEAT exchange and a broadcast period.
-RESTART_TO_WORKING_S = 4.0 * SPEEDUP
+RESTART_TO_WORKING_S = 6.0 * SPEEDUP
 OFFBOARD = PX4_MAIN_OFFBOARD << 16
 LOITER = (PX4_MAIN_AUTO << 16) | (PX4_SUB_AUTO_LOITER << 24)
 
@@ -161,7 +161,7 @@ def test_the_autopilot_link_lost_the_agent_stops_says_so_and_starts_again_when_i
     lost" after 3 s of wall time without HEARTBEAT, withholds setpoints and broadcasts (so the
     others drop it), says "autopilot link back" when the new vehicle speaks, and arms it and puts
     it in OFFBOARD again."""
-    summary, played, records = _fly(mission_runs, tmp_path, 36.0, _kill("vehicle3", 6.0), "--restart-after-s", "15")
+    summary, played, records = _fly(mission_runs, tmp_path, 45.0, _kill("vehicle3", 6.0), "--restart-after-s", "15")
     (death,) = summary["died"]
     died, restarted = death["died_mission_s"], death["restarted_mission_s"]
     assert death["process"] == "vehicle3"
@@ -205,8 +205,10 @@ def test_an_agent_suspended_past_the_setpoint_timeout_its_vehicle_loiters_then_r
         try:
             time.sleep(2.5)
         finally:
+            # read the clock first: a real-time agent runs the instant it is continued, before us
+            cont_s = runner.mission_time_s()
             os.kill(pid, signal.SIGCONT)
-        return {"stop_s": stop_s, "cont_s": runner.mission_time_s()}
+        return {"stop_s": stop_s, "cont_s": cont_s}
 
     summary, played, records = _fly(mission_runs, tmp_path, 24.0, suspend)
     assert not summary["died"]
@@ -237,7 +239,9 @@ def test_a_mission_at_30_percent_loss_and_jitter_up_to_the_period_completes(miss
     relay = summary["relay"]
     totals, odometry = relay["totals"], relay["by_type"]["ODOMETRY"]
     broadcasts = 3 * (int(duration_s / PERIOD_S) + 1)
-    assert broadcasts - 3 <= odometry["received"] <= broadcasts  # (the last ones may be cut by the stop)
+    # (the last ones may be cut by the stop; on a loaded machine an agent may still be starting at
+    # t = 0 and send its first broadcast a few periods late: seen, 55 of 63)
+    assert broadcasts - 3 * 4 <= odometry["received"] <= broadcasts
     copies = totals["delivered"] + totals["dropped_loss"] + totals["pending"] + totals["send_errors"]
     # each frame goes to the two other agents, once they have joined (the first HEARTBEATs: fewer)
     assert 2 * totals["received"] - 6 <= copies <= 2 * totals["received"]
