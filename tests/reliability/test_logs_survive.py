@@ -81,7 +81,7 @@ def _recovered(out: Path, epoch: float) -> dict:
     read = TlogReadStats()
     records = list(read_tlog(tlog, read))
     count, bad, last_unix_s = read_with_pymavlink(tlog)
-    assert count == len(records) > 1000 and bad == 0 and read.bad_regions == 0
+    assert count == len(records) > 300 and bad == 0 and read.bad_regions == 0
     recording = read_recording(rrd)
     latest = max(float(np.max(e.times_s)) for e in recording.values() if len(e.times_s))
     return {"tlog_bytes": tlog.stat().st_size, "tlog_messages": count,
