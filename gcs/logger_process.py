@@ -19,7 +19,8 @@ Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
   no footer but rerun still reads it.  ``--spawn`` also opens a viewer on it live (the one that
   comes with rerun-sdk), ``--connect [URL]`` streams to a running one.
 * ``cost.json`` (or ``--stats-file``): ``{"J", "J_centroid", "J_vehicles", "J_by_vehicle",
-  "samples", "frames", "bad_frames", "by_type", "by_sysid", ...}``, rewritten atomically (temporary
+  "samples", "frames", "bad_frames", "kernel_drops", "by_type", "by_sysid", ...}`` (``kernel_drops``:
+  datagrams the kernel dropped on the logger's full receive queue, SO_RXQ_OVFL), rewritten atomically (temporary
   file + ``os.replace``) about once a second and at exit (``"running": false`` then).
 
 Undecodable bytes (bad CRC, bad prefix, truncated frames) are counted in ``bad_frames`` and
@@ -36,7 +37,6 @@ import logging
 import os
 import select
 import socket
-import struct
 import sys
 import time
 from pathlib import Path
@@ -47,7 +47,8 @@ from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
 from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ConnectionStringError, FrameDecoder, UdpLink, open_link, parse_connection
+from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, FrameDecoder, UdpLink, enable_receive_metadata, \
+    open_link, parse_connection, receive_metadata
 from vehicle_agent.mission import Mission, load_mission
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
@@ -60,8 +61,6 @@ IDLE_WAIT_S = 0.05
 #: Datagrams read (and stamped) at most per batch before they are handled.
 MAX_BATCH = 2000
 MAX_DATAGRAM = 65535
-#: SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 #: A kernel stamp older than this (wall s) or in the future is ignored (the read time is used).
 MAX_STAMP_AGE_S = 30.0
 log = logging.getLogger("swarmtrack.gcs.logger")
@@ -97,13 +96,8 @@ class StampedReader:
         self.sock = socket.socket(fileno=os.dup(link.fileno()))
         self.sock.setblocking(False)
         self.decoder = FrameDecoder(keep_unknown_ids=True)  # unknown ids go to the tlog too
-        self.kernel_stamps = False
-        if kernel_stamps and SO_TIMESTAMPNS is not None:
-            try:
-                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-                self.kernel_stamps = True
-            except OSError:
-                pass
+        # (the drop count, SO_RXQ_OVFL, is the link socket's own: set on it already, counted here)
+        self.kernel_stamps, _ = enable_receive_metadata(self.sock, kernel_stamps)
         self.stamped = 0  # datagrams whose arrival came from a kernel stamp
 
     def read(self, limit: int = MAX_BATCH) -> list[tuple[float, list]]:
@@ -112,22 +106,20 @@ class StampedReader:
         stats = self.link.stats
         while len(batch) < limit:
             try:
-                if self.kernel_stamps:
-                    data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, 64)
-                else:
-                    data, ancillary = self.sock.recv(MAX_DATAGRAM), ()
+                data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except ConnectionRefusedError:
                 continue
             arrival_s = self.clock.now_s()
-            for level, kind, payload in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
-                    age_s = self.realtime() - (seconds + nanoseconds * 1e-9)
-                    if 0.0 <= age_s < MAX_STAMP_AGE_S:
-                        arrival_s -= age_s * self.clock.speedup
-                        self.stamped += 1
+            stamp_s, drops = receive_metadata(ancillary)
+            if drops is not None:
+                stats.kernel_drops = drops  # datagrams the kernel dropped on our full queue so far
+            if stamp_s is not None and self.kernel_stamps:
+                age_s = self.realtime() - stamp_s
+                if 0.0 <= age_s < MAX_STAMP_AGE_S:
+                    arrival_s -= age_s * self.clock.speedup
+                    self.stamped += 1
             messages = self.decoder.decode_datagram(data, stats)  # (counts the datagram too)
             if messages:
                 batch.append((arrival_s, messages))
@@ -199,6 +191,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             started_mission_time_s=round(started_s, 6), mission_time_s=round(clock.now_s(), 6),
             last_frame_mission_time_s=recording.last_time_s,
             frames=counters.frames, bad_frames=link.stats.bad_frames, datagrams=link.stats.datagrams_in,
+            kernel_drops=link.stats.kernel_drops,
             recording_errors=counters.recording_errors,
             bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=reader.stamped,
             by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),

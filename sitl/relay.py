@@ -89,6 +89,7 @@ from vehicle_agent.links import (
 )
 from vehicle_agent.mission import Comms, Mission
 from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, set_realtime_priority, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
+from vehicle_agent.timing import LatenessHistogram
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
@@ -102,8 +103,6 @@ IDLE_ASLEEP_SHARE = 0.75         # loop with deliveries due every ms or so from 
 MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a stop request
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
 STATS_MAX_DEFER_S = 2.0          # ... unless it has been deferred this long
-HISTOGRAM_BIN_S = 1e-6           # delay-error histogram resolution
-HISTOGRAM_RANGE_S = 0.1          # errors beyond 100 ms go to the overflow bin (max stays exact)
 SOCKET_BUFFER_BYTES = 1 << 20
 MAX_STAMP_AGE_S = 1.0            # a kernel receive stamp older than this (or in the future) is ignored
 MAX_READS_PER_ROUND = 256        # datagrams read before the loop looks at its clock, stop flag and stats again
@@ -182,46 +181,8 @@ class Delivery:
     by_type: Counters | None = field(default=None, repr=False, compare=False)
 
 
-class DelayErrorHistogram:
-    """Achieved delay errors (send time - due time, seconds) in 1 us bins up to 100 ms."""
-
-    def __init__(self, bin_s: float = HISTOGRAM_BIN_S, range_s: float = HISTOGRAM_RANGE_S) -> None:
-        self.bin_s = bin_s
-        self.bins = int(round(range_s / bin_s))
-        self.counts = np.zeros(self.bins + 1, dtype=np.int64)  # last bin: overflow
-        self.count = 0
-        self.sum_s = 0.0
-        self.max_s = 0.0
-        self.early = 0  # sent before due (never, by construction; counted to prove it)
-
-    def add(self, error_s: float) -> None:
-        if error_s < 0.0:
-            self.early += 1
-            error_s = 0.0
-        index = int(error_s / self.bin_s)
-        self.counts[index if index < self.bins else self.bins] += 1
-        self.count += 1
-        self.sum_s += error_s
-        if error_s > self.max_s:
-            self.max_s = error_s
-
-    def quantile_s(self, q: float) -> float:
-        """The q-quantile (0..1), to the bin's centre (never above the exact max)."""
-        if self.count == 0:
-            return math.nan
-        rank = max(1, math.ceil(q * self.count))
-        index = int(np.searchsorted(np.cumsum(self.counts), rank))
-        return self.max_s if index >= self.bins else min((index + 0.5) * self.bin_s, self.max_s)
-
-    def summary_ms(self) -> dict:
-        if self.count == 0:
-            return {"count": 0, "median": None, "p99": None, "max": None, "mean": None, "early": 0}
-        return {"count": self.count,
-                "median": round(self.quantile_s(0.5) * 1e3, 4),
-                "p99": round(self.quantile_s(0.99) * 1e3, 4),
-                "max": round(self.max_s * 1e3, 4),
-                "mean": round(self.sum_s / self.count * 1e3, 4),
-                "early": self.early}
+#: The relay's delay errors (send time - due time): 1 us bins up to 100 ms.
+DelayErrorHistogram = LatenessHistogram
 
 
 class RelayCore:

@@ -53,7 +53,11 @@ The neighbour table starts with the mission's initial states and the target esti
 target's t = 0 state (both known from the mission file before take-off), as the in-process
 simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit (also
 written to ``--stats-file``, about once a second and at exit): the counters above, ``input``
-(what its links received and dropped), its neighbour table, target estimate and command.
+(what its links received and dropped), its neighbour table, target estimate and command, whether
+the mission's ticks met the control period (``ticks_due``, ``ticks_missed``: served more than one
+period late or skipped, ``tick_late_ms``: lateness percentiles in wall ms;
+``vehicle_agent.timing.TickAccounting``), and the mission times of the first setpoint and of
+reaching "flying" (``first_setpoint_s``, ``flying_since_s``).
 """
 
 from __future__ import annotations
@@ -78,6 +82,7 @@ from vehicle_agent.profiles import Profile
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
+from vehicle_agent.timing import TickAccounting
 
 log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
@@ -158,6 +163,11 @@ class Agent:
         self.command_rad_s = 0.0
         self.control_period_s = 1.0 / self.control.rate_hz if self.control.rate_hz > 0 else 0.02
         self.next_tick_s = math.ceil(clock.now_s() / self.control_period_s) * self.control_period_s
+        #: Whether the ticks of the mission (t >= 0) met the control period (``vehicle_agent.timing``).
+        self.tick_timing = TickAccounting(self.control_period_s, clock.speedup)
+        #: Mission times of the first setpoint sent and of reaching the "flying" phase (start-up).
+        self.first_setpoint_s: float | None = None
+        self.flying_since_s: float | None = None
         #: Mission seconds after a tick's instant in which a fresh input revises its command.
         self._revise_until_s = -math.inf
         self._origin_requested_s = -math.inf
@@ -408,12 +418,15 @@ class Agent:
         fresh_inputs = self._read_swarm(now) + self._read_target(now)
         if self.status.phase not in ("waiting for autopilot", "flying"):
             self._advance_startup(now)
+            if self.status.phase == "flying":
+                self.flying_since_s = now
         if self.fix.origin_m is None and self.status.phase != "waiting for autopilot":
             self._request_origin(now)
         self._broadcast_due(now)
         if now >= self.next_tick_s:
             tick = self.next_tick_s
             self.next_tick_s = max(tick + self.control_period_s, math.floor(now / self.control_period_s) * self.control_period_s + self.control_period_s)
+            self.tick_timing.record(tick, self.clock.now_s(), self.next_tick_s)
             self._revise_until_s = tick + self.input_guard_s
             self._control(now, revision=False)
             if self.log_link is not None and now >= self._next_report_s:
@@ -449,6 +462,8 @@ class Agent:
             self._send(self.autopilot, self.config.profile.setpoint(
                 self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
             self.status.counters["setpoints"] += 1
+            if self.first_setpoint_s is None:
+                self.first_setpoint_s = now_s
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
@@ -493,6 +508,8 @@ class Agent:
         target = self.target_sample
         key = self.config.signing_key
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
+                "flying_since_s": self.flying_since_s,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
                 "neighbours": {str(sysid): {"position_m": [entry.state.position_m.real, entry.state.position_m.imag],
