@@ -18,11 +18,36 @@ import json
 import tempfile
 from pathlib import Path
 
+import yaml
+
 from gcs.mission_runner import run_mission
 from sitl.simulator import simulate
-from vehicle_agent.mission import load_mission, with_overrides
+from vehicle_agent.mission import Mission, load_mission, with_overrides
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper"
+
+
+def fly(mission: Mission, speedup: float, out_dir: Path, **run_options) -> tuple[dict, int]:
+    """Fly ``mission`` on the multi-process stack (``gcs.mission_runner.run_mission``, no progress
+    bar) into ``out_dir``: ``(summary, exit status)``.  ``run_options``: more of its keywords."""
+    return run_mission(mission, out_dir / "mission.yaml", out_dir, speedup=speedup, progress=False, **run_options)
+
+
+def stack_vs_simulator(mission: Mission, speedup: float, out_dir: Path, j_sim: float | None = None) -> tuple[dict, dict]:
+    """J of ``mission`` from ``simulate()`` (or ``j_sim``, if already known) and from the stack at
+    ``speedup`` (flown into ``out_dir``): ``(row, summary)``, the row with both J, their ratio,
+    wall time, relay deliveries and the relay's p99 delay error (ms)."""
+    if j_sim is None:
+        (sim,) = simulate([mission], record=False)
+        j_sim = sim.J
+    summary, status = fly(mission, speedup, out_dir)
+    relay = summary.get("relay") or {}
+    j_stack = summary.get("J")
+    row = {"mission": mission.name, "J_sim": j_sim, "J_stack": j_stack, "status": status,
+           "ratio": (j_stack / j_sim) if j_stack else None, "wall_s": summary["wall_time_s"],
+           "delivered": relay.get("totals", {}).get("delivered"),
+           "delay_p99_ms": relay.get("delay_error_ms", {}).get("p99")}
+    return row, summary
 
 
 def run(files: list[Path], speedup: float, duration_s: float | None, overrides: dict | None = None) -> list[dict]:
@@ -34,22 +59,12 @@ def run(files: list[Path], speedup: float, duration_s: float | None, overrides: 
             mission = with_overrides(mission, {"duration_s": duration_s})
         if overrides:
             mission = with_overrides(mission, overrides)
-        (sim,) = simulate([mission], record=False)
         with tempfile.TemporaryDirectory() as tmp:
-            mission_file = Path(tmp) / "mission.yaml"
-            import yaml
-
-            mission_file.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False))
-            summary, status = run_mission(mission, mission_file, Path(tmp) / "run", speedup=speedup, progress=False)
-        relay = summary.get("relay") or {}
-        j_stack = summary.get("J")
-        row = {"mission": mission.name, "J_sim": sim.J, "J_stack": j_stack, "status": status,
-               "ratio": (j_stack / sim.J) if j_stack else None, "wall_s": summary["wall_time_s"],
-               "delivered": relay.get("totals", {}).get("delivered"),
-               "delay_p99_ms": relay.get("delay_error_ms", {}).get("p99")}
+            row, _ = stack_vs_simulator(mission, speedup, Path(tmp) / "run")
         rows.append(row)
         ratio = f"{row['ratio']:.3f}" if row["ratio"] else "n/a"
-        print(f"{mission.name:28s} {sim.J:8.3f} {j_stack if j_stack is not None else float('nan'):8.3f} {ratio:>7s}  "
+        j_stack = row["J_stack"]
+        print(f"{mission.name:28s} {row['J_sim']:8.3f} {j_stack if j_stack is not None else float('nan'):8.3f} {ratio:>7s}  "
               f"{row['wall_s']:6.1f}  {row['delivered']}  {row['delay_p99_ms']}")
     return rows
 
@@ -64,8 +79,6 @@ if __name__ == "__main__":
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = parser.parse_args()
     files = args.missions or sorted(PAPER.glob("*.yaml"))
-    import yaml
-
     overrides = {key: yaml.safe_load(value) for key, _, value in (item.partition("=") for item in args.set)}
     rows = run(files, args.speedup, args.duration_s, overrides)
     if args.json:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link
+from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link, pack_datagrams
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging, reduce_timer_slack  # noqa: F401 (re-exported for the CLIs)
 
 OFFBOARD_BASE_PORT = 14540
@@ -45,8 +45,9 @@ class _Channel:
     encoder: MavlinkEncoder
 
     def send(self, messages: list) -> None:
-        for message in messages:
-            self.link.send_bytes(self.encoder.pack(message))
+        """Send ``messages`` together: in one datagram where they fit (``pack_datagrams``)."""
+        for datagram in pack_datagrams(self.encoder.pack(message) for message in messages):
+            self.link.send_bytes(datagram)
 
 
 def vehicle_counters(autopilot: KinematicAutopilot, channels: list[_Channel], now_s: float) -> dict:
@@ -98,16 +99,16 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
                     channel.send(replies)
             texts = autopilot.take_statustexts()
             for channel in channels:
-                channel.send(texts)
-                channel.send(autopilot.telemetry(channel.session, now))
+                channel.send(texts + autopilot.telemetry(channel.session, now))
             for text in texts:
                 log.info("sitl vehicle %d: %s", config.sysid, text.text)
             if autopilot.mode_name != last_mode:
                 last_mode = autopilot.mode_name
             if stats_out.due():
                 stats_out.write(vehicle_counters(autopilot, channels, now))
-            next_event = min([channel.session.next_event_s() for channel in channels]
-                             + [autopilot.time_s + autopilot.dt_s])
+            # Only messages wake it: the physics is integrated exactly up to each wake-up
+            # (``advance_to``), so stepping it on its own would only cost CPU.
+            next_event = min(channel.session.next_event_s() for channel in channels)
             wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
             if not math.isfinite(wait_s):
                 wait_s = 0.05

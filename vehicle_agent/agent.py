@@ -74,7 +74,7 @@ from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.kinematics import propagate_arc
 from vehicle_agent.laws import turn_rate_command
-from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected
+from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, pack_datagrams, rejected
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
@@ -495,10 +495,17 @@ class Agent:
             self._next_log_clock_s = now_s + self.clock.speedup * 1.0
         values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
         values += [(f"nbr_age_{s}", now_s - e.state.stamp_s) for s, e in self.table.entries.items()]
-        for name, value in values:
-            if math.isfinite(value):
-                self._send(self.log_link, mavlink2.MAVLink_named_value_float_message(
-                    int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF, name.encode()[:10], float(value)))
+        stamp_ms = int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF
+        frames = (self.encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
+                  for name, value in values if math.isfinite(value))
+        for datagram in pack_datagrams(frames):  # 2 + N values: one datagram, not 2 + N
+            self.log_link.send_bytes(datagram)
+
+    def wake_fds(self) -> list[int]:
+        """The links whose input wakes the loop: every link until flying; then all but the
+        autopilot's, whose telemetry (stamped with the instant it describes) is read at the next
+        control tick, when it is used: that halves the wake-ups of a flying agent."""
+        return [link.fileno() for link in self.links() if link is not self.autopilot or self.status.phase != "flying"]
 
     def links(self) -> list:
         return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]
@@ -544,7 +551,6 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
     log.info("agent %d: autopilot %s, swarm %s (%s), target %s, law %s, estimator %s, profile %s", config.sysid,
              config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
              config.target, agent.control.law, agent.control.estimator, config.profile.name)
-    fds = [link.fileno() for link in agent.links()]
     reduce_timer_slack()
     try:
         while not stop.stopped:
@@ -556,7 +562,7 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
             # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
             on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
-            wait_for_input_or(clock, next_s, fds, on_time=on_time)
+            wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
     finally:
         counters = agent.close()
         stats_out.write(counters)

@@ -199,7 +199,7 @@ class LinkStats:
     used: int = 0
     ignored: int = 0
     rejected: int = 0
-    messages_out: int = 0
+    messages_out: int = 0  # sends: datagrams (or stream writes), each one or more frames (``pack_datagrams``)
     send_errors: int = 0
     connects: int = 0  # stream links: times (re)connected
     disconnects: int = 0  # stream links: times the connection or device went away
@@ -336,6 +336,25 @@ class FrameDecoder:
         self._mav.buf_index = 0
         self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         return messages
+
+
+def pack_datagrams(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_BYTES) -> list[bytes]:
+    """``frames`` joined, in order, into as few datagrams as possible of at most ``limit_bytes``
+    each (what every receiver here parses; a frame is never split).  MAVLink over UDP may carry
+    several frames in a datagram (PX4 does so; pymavlink, MAVSDK and QGroundControl read them),
+    and each datagram costs a system call and a wake-up at both ends."""
+    datagrams: list[bytes] = []
+    pending: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if pending and size + len(frame) > limit_bytes:
+            datagrams.append(b"".join(pending))
+            pending, size = [], 0
+        pending.append(frame)
+        size += len(frame)
+    if pending:
+        datagrams.append(b"".join(pending))
+    return datagrams
 
 
 def _bad_reason(text: str) -> str:
