@@ -52,7 +52,11 @@ STOP_GRACE_S = 5.0
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
 RELAY_RT_PRIORITY = 10
-PROCESS_RT_PRIORITY = 5  # agents, SITL vehicles, the target emulator
+PROCESS_RT_PRIORITY = 5  # SITL vehicles
+#: Agents and the target emulator preempt the vehicles: a control tick (or a target sample) then
+#: waits for no vehicle's loop, and a vehicle's lateness costs nothing (it takes each setpoint at
+#: its kernel receive stamp, and stamps its telemetry with the state's time).
+TICK_RT_PRIORITY = 6
 
 
 def free_udp_ports(count: int) -> list[int]:
@@ -130,7 +134,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     def stats_file(name: str) -> list[str]:
         # and SCHED_FIFO below the relay's for the light, timing-critical processes (not the logger):
         # on a loaded machine their wake-ups are otherwise late by milliseconds, which moves J.
-        return ["--stats-file", str(stats_path(out_dir, name)), "--rt-priority", str(PROCESS_RT_PRIORITY)]
+        priority = PROCESS_RT_PRIORITY if name.startswith("vehicle") else TICK_RT_PRIORITY
+        return ["--stats-file", str(stats_path(out_dir, name)), "--rt-priority", str(priority)]
 
     key_file = mission.comms.signing_key_file
     signing = ["--signing-key", key_file] if key_file is not None else []  # the path, never the key

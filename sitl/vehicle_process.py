@@ -1,10 +1,13 @@
 """``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets.
 
 The process runs :class:`sitl.autopilot.KinematicAutopilot` against the mission clock: every
-loop it integrates the physics up to the clock's mission time, reads a bounded batch of the
-datagrams waiting on each link (``vehicle_agent.links``: a flood on one link never holds up the
-physics, the telemetry or the other links), answers, and sends the telemetry each link is due.
-It sleeps in ``select`` until the next packet or the next due message.  SIGINT or SIGTERM stops
+loop it reads a bounded batch of the datagrams waiting on each link (``vehicle_agent.links``: a
+flood on one link never holds up the physics, the telemetry or the other links), integrates the
+physics up to each message's arrival (the kernel's receive stamp of its datagram, so a setpoint
+steers from the instant it came however late the loop woke) and handles it there, then
+integrates up to the clock's mission time, answers, and sends the telemetry each link is due
+(the frames due on a link together in one datagram).  It sleeps in ``select`` until the next
+packet or the next due message (not for physics steps: nothing needs them in between).  SIGINT or SIGTERM stops
 it cleanly; on exit it logs one line of counters to stderr (and to ``--stats-file``, also
 rewritten about once a second): the autopilot's (setpoints, commands, refusals), ``input`` (what
 its links received and dropped, by category: bad frames by reason, then each message used,
@@ -44,6 +47,17 @@ class _Channel:
     session: LinkSession
     encoder: MavlinkEncoder
 
+    def receive(self, clock: MissionClock) -> list[tuple[float, _Channel, object]]:
+        """The messages waiting on the link, each as ``(arrival in mission time, self, message)``:
+        its datagram's kernel receive stamp on a UDP link (``UdpLink.enable_kernel_stamps``),
+        else the time it was read."""
+        if not isinstance(self.link, UdpLink):
+            messages = self.link.receive()
+            return [(clock.now_s(), self, message) for message in messages]
+        arrivals: list[float] = []
+        messages = self.link.receive(arrivals=arrivals)
+        return [((unix_s - clock.epoch_unix_s) * clock.speedup, self, message) for unix_s, message in zip(arrivals, messages)]
+
     def send(self, messages: list) -> None:
         """Send ``messages`` together: in one datagram where they fit (``pack_datagrams``)."""
         for datagram in pack_datagrams(self.encoder.pack(message) for message in messages):
@@ -71,6 +85,9 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
     """Fly until ``stop`` is set (or mission time passes ``duration_s``); returns the counters."""
     stop = stop or StopFlag()
     links = [open_link(text) for text in outs]
+    for link in links:
+        if isinstance(link, UdpLink):
+            link.enable_kernel_stamps()
     channels = [_Channel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
     autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
     stats_out = StatsFile(stats_file, log=log)
@@ -88,15 +105,19 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
     last_mode = autopilot.mode_name
     try:
         while not stop.stopped:
+            received = sorted((arrival for channel in channels for arrival in channel.receive(clock)), key=lambda a: a[0])
             now = clock.now_s()
             if duration_s is not None and now >= duration_s:
                 break
+            for arrival_s, channel, message in received:
+                # Each message at its arrival (never before the physics' present, nor after now):
+                # a setpoint steers from the instant it came, however late this loop woke.
+                at_s = min(max(arrival_s, autopilot.time_s), now)
+                autopilot.advance_to(at_s)
+                replies, verdict = autopilot.handle_counted(message, channel.session, at_s)
+                channel.link.stats.count(verdict)
+                channel.send(replies)
             autopilot.advance_to(now)
-            for channel in channels:
-                for message in channel.link.receive():
-                    replies, verdict = autopilot.handle_counted(message, channel.session, now)
-                    channel.link.stats.count(verdict)
-                    channel.send(replies)
             texts = autopilot.take_statustexts()
             for channel in channels:
                 channel.send(texts + autopilot.telemetry(channel.session, now))

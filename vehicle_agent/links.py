@@ -394,6 +394,7 @@ class UdpLink:
         except OSError:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         enable_receive_metadata(self._sock, kernel_stamps=False)
+        self.kernel_stamps = False
         self._remote_heard_s = -float("inf")
         try:
             if endpoint.kind == "udpin":
@@ -411,6 +412,12 @@ class UdpLink:
     def local_address(self) -> tuple[str, int]:
         return self._sock.getsockname()
 
+    def enable_kernel_stamps(self) -> bool:
+        """Have the kernel stamp each datagram's arrival (SO_TIMESTAMPNS, Linux), for
+        :meth:`receive`'s ``arrivals``; whether it was granted."""
+        self.kernel_stamps, _ = enable_receive_metadata(self._sock, kernel_stamps=True)
+        return self.kernel_stamps
+
     def fileno(self) -> int:
         return self._sock.fileno()
 
@@ -426,10 +433,13 @@ class UdpLink:
                 raise
             self.stats.send_errors += 1
 
-    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ) -> list:
+    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ,
+                arrivals: list[float] | None = None) -> list:
         """The messages of the datagrams waiting on the socket (non-blocking): at most
         ``max_datagrams`` datagrams, and no more once ``budget_s`` wall seconds have passed; the
-        rest stay queued for the next call."""
+        rest stay queued for the next call.  With ``arrivals``, each message's arrival (UNIX s:
+        its datagram's kernel stamp after :meth:`enable_kernel_stamps`, else the read time) is
+        appended to it."""
         messages = []
         deadline_s = time.monotonic() + budget_s
         for _ in range(max_datagrams):
@@ -439,13 +449,15 @@ class UdpLink:
                 break
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable from an earlier send
-            _, drops = receive_metadata(ancillary)
+            stamp_s, drops = receive_metadata(ancillary)
             if drops is not None:
                 self.stats.kernel_drops = drops
             decoded = self._decoder.decode_datagram(data, self.stats)
             if decoded and self.endpoint.kind == "udpin":
                 self._follow(sender)
             messages.extend(decoded)
+            if arrivals is not None:
+                arrivals.extend([stamp_s if stamp_s is not None else time.time()] * len(decoded))
             if time.monotonic() >= deadline_s:
                 break
         return messages
