@@ -1,14 +1,25 @@
-"""Several MAVLink frames per datagram (``vehicle_agent.links.pack_datagrams``) and what uses it:
-fewer system calls and wake-ups per process, so that more vehicles fly in real time."""
+"""Input and output for real time at scale: several MAVLink frames per datagram
+(``vehicle_agent.links.pack_datagrams``: fewer system calls and wake-ups per process), agents that
+do not wake for their autopilot's telemetry once flying, and arrivals from the kernel's receive
+stamps (a SITL vehicle takes a setpoint at the instant it came, however late it wakes)."""
 
 from __future__ import annotations
 
 import socket
+import sys
+import time
+
+import pytest
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tests.vehicle_agent.test_agent_process import _in_process_agent
-from vehicle_agent.links import MAX_PARSED_DATAGRAM_BYTES, FrameDecoder, LinkStats, pack_datagrams
+from gcs.mission_runner import free_udp_ports
+from sitl.autopilot import LinkSession
+from sitl.vehicle_process import _Channel
+from vehicle_agent.clock import MissionClock
+from vehicle_agent.links import MAX_PARSED_DATAGRAM_BYTES, FrameDecoder, LinkStats, MavlinkEncoder, open_link, \
+    pack_datagrams
 
 
 def _frames(count: int) -> list[bytes]:
@@ -49,3 +60,26 @@ def test_an_agent_report_is_one_datagram_and_a_flying_agent_does_not_wake_for_te
     finally:
         agent.close()
         logger.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_TIMESTAMPNS is Linux's")
+def test_a_vehicle_channel_dates_each_message_by_its_kernel_receive_stamp():
+    """A setpoint read 100 ms after it came is dated when it came (mission time, speedup 10)."""
+    link = open_link(f"udpin:127.0.0.1:{free_udp_ports(1)[0]}")
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert link.enable_kernel_stamps()
+        channel = _Channel(link, LinkSession(), MavlinkEncoder(1, 1))
+        clock = MissionClock(epoch_unix_s=time.time() - 5.0, speedup=10.0)
+        sent_s = clock.now_s()
+        sender.sendto(b"".join(_frames(2)), link.local_address)
+        time.sleep(0.1)
+        received = channel.receive(clock)
+        read_s = clock.now_s()
+    finally:
+        link.close()
+        sender.close()
+    assert [message.get_type() for _, _, message in received] == ["NAMED_VALUE_FLOAT"] * 2
+    for arrival_s, owner, _ in received:
+        assert owner is channel
+        assert sent_s <= arrival_s < sent_s + 0.2 < read_s - 0.5  # within 20 ms of wall time of the send
