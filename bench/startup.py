@@ -4,16 +4,16 @@ For each team size N (``--vehicles``, default 3, 10, 20, 40) a short beacon miss
 (``bench/realtime_scale.scale_mission``, ``--duration-s`` 5 s) is flown with ``run_mission`` and
 timed from the call (before any process is spawned) to
 
+* every process loaded (the runner's ``startup.all_loaded_s``: each child's ready marker);
 * every agent streaming setpoints (its first setpoint: ``first_setpoint_s`` in its stats), the
   target: under 3 s for N = 3;
 * every agent "flying" (armed, in the profile's mode: ``flying_since_s``), which takes a
   further ``PRE_SWITCH_STREAM_S`` (1 s) of streaming before the mode switch, and a round trip.
 
-The runner starts mission time a fixed lead after launch (``--lead-s``, default the runner's own
-``STARTUP_WALL_S``): an agent not flying by then starts the mission late, so the last column
-says whether the lead covered the start-up.  With ``--lead-s 0`` the lead is long (30 s),
-so that what is measured is the start-up alone, not the start-up competing with a mission
-already flying.  Load averages are printed before and after each N.
+The runner sets mission time 0 once every process is loaded, ``PREFLIGHT_WALL_S`` ahead, and at
+least ``--lead-s`` (default the runner's ``STARTUP_WALL_S``) after launch: the "lead" column is
+what it chose, and the next says whether every agent was flying by then.  ``--lead-s 30`` shows
+the start-up alone, with nothing else running.  Load averages are printed before and after each N.
 
     python bench/startup.py [--vehicles 3,10,20,40] [--lead-s S] [--duration-s 5]
 """
@@ -32,7 +32,6 @@ from fidelity import fly
 from realtime_scale import TEAM_SIZES, QuietWaiter, _sizes, agent_stats, load_text, scale_mission
 
 TARGET_READY_S = 3.0
-UNCONTENDED_LEAD_S = 30.0
 
 
 def startup_figures(vehicles: int, lead_s: float, duration_s: float, out_dir: Path) -> dict:
@@ -42,6 +41,7 @@ def startup_figures(vehicles: int, lead_s: float, duration_s: float, out_dir: Pa
     started_unix_s = time.time()
     summary, status = fly(scale_mission(vehicles, duration_s), 1.0, out_dir, startup_wall_s=lead_s)
     epoch_unix_s = (summary.get("cost") or {}).get("epoch_unix_s", math.nan)
+    all_loaded_s = (summary.get("startup") or {}).get("all_loaded_s", math.nan)
 
     def after_start(stats: dict, key: str) -> float:
         mission_s = stats.get(key)
@@ -51,7 +51,7 @@ def startup_figures(vehicles: int, lead_s: float, duration_s: float, out_dir: Pa
     streaming = [after_start(stats, "first_setpoint_s") for stats in agents]
     flying = [after_start(stats, "flying_since_s") for stats in agents]
     # (an agent that never got there is NaN, and makes "all" NaN)
-    return {"vehicles": vehicles, "status": status, "lead_s": epoch_unix_s - started_unix_s,
+    return {"vehicles": vehicles, "status": status, "lead_s": epoch_unix_s - started_unix_s, "all_loaded_s": all_loaded_s,
             "all_streaming_s": _latest(streaming), "first_streaming_s": min(streaming),
             "all_flying_s": _latest(flying), "never_flying": sum(math.isnan(t) for t in flying),
             "load_before": load_before, "load_after": os.getloadavg()}
@@ -63,10 +63,11 @@ def _latest(times_s: list[float]) -> float:
 
 def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = mission_runner.STARTUP_WALL_S,
         duration_s: float = 5.0, quiet_load: float = 1.5, max_wait_s: float = 600.0) -> list[dict]:
-    lead_s = lead_s or UNCONTENDED_LEAD_S
     waiter = QuietWaiter(quiet_load, max_wait_s)
-    print(f"start-up: beacon missions of {duration_s:g} s, lead {lead_s:g} s; wall seconds after run_mission() is called")
-    print("    N   first agent streaming   all streaming   all flying   lead s   flying by t = 0   load before -> after")
+    print(f"start-up: beacon missions of {duration_s:g} s, least lead {lead_s:g} s; wall seconds after run_mission() "
+          "is called")
+    print("    N   all loaded   first agent streaming   all streaming   all flying   lead s   flying by t = 0   "
+          "load before -> after")
     rows = []
     for vehicles in team_sizes:
         waiter.wait()
@@ -81,7 +82,7 @@ def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = mission_runner
             notes.append(f"{row['never_flying']} agents never flying")
         if row["status"] != 0:
             notes.append(f"runner exit status {row['status']}")
-        print(f"  {vehicles:3d}   {row['first_streaming_s']:21.2f}   {row['all_streaming_s']:13.2f}   "
+        print(f"  {vehicles:3d}   {row['all_loaded_s']:10.2f}   {row['first_streaming_s']:21.2f}   {row['all_streaming_s']:13.2f}   "
               f"{row['all_flying_s']:10.2f}   {row['lead_s']:6.2f}   {in_time:>15s}   "
               f"{load_text(row['load_before'])} -> {load_text(row['load_after'])}"
               f"{'  (' + '; '.join(notes) + ')' if notes else ''}", flush=True)
@@ -92,8 +93,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vehicles", type=_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
     parser.add_argument("--lead-s", type=float, default=mission_runner.STARTUP_WALL_S,
-                        help="wall seconds from launch to mission time 0 (default: the runner's, %(default)s; "
-                        f"0: {UNCONTENDED_LEAD_S:g} s, start-up alone)")
+                        help="least wall seconds from launch to mission time 0 (default: the runner's, %(default)s)")
     parser.add_argument("--duration-s", type=float, default=5.0, help="mission time flown (default: %(default)s)")
     parser.add_argument("--quiet-load", type=float, default=1.5, help="wait for a load average below this first")
     parser.add_argument("--max-wait-s", type=float, default=600.0, help="total waiting for quiet (default: %(default)s)")

@@ -44,7 +44,7 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, run_command
+from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, mission_clock, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, FrameDecoder, UdpLink, enable_receive_metadata, \
@@ -296,6 +296,7 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_logger(args: argparse.Namespace) -> int:
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     out = Path(args.out) if args.out else Path("logs") / mission.name
@@ -306,7 +307,7 @@ def _cmd_logger(args: argparse.Namespace) -> int:
             raise LoggerError(f"{out}: cannot create the output folder ({error.strerror or error})") from None
         stop = StopFlag()
         stop.install()
-        run_logger(mission, args.listen, out, MissionClock(args.epoch, args.speedup), target_sysid=args.target_sysid,
+        run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
                    connect_url=args.connect, cost_rate_hz=args.cost_rate_hz)
     except (LoggerError, TlogError) as error:

@@ -17,8 +17,12 @@ relay forwards signed frames byte for byte, the logger stores them as they are i
 
 Ports are free loopback ports picked at start (so missions can run side by side); vehicles
 also send to 14550 so that a ground station (QGroundControl, MAVProxy) started there sees the
-whole team.  Every process gets the same ``--epoch`` (a few seconds ahead, for the pre-flight:
-connect, set rates, arm, stream, switch mode) and ``--speedup``.
+whole team.  Every process gets the same epoch and ``--speedup``.  The epoch comes through a file
+(``--epoch @OUT/epoch``, ``vehicle_agent.clock.wait_for_epoch``): each child says when its code is
+loaded, and once all have (start-up grows with the team: 2 N + 3 Python processes load numpy and
+pymavlink on the same cores), the runner sets mission time 0 ``PREFLIGHT_WALL_S`` (plus
+``PREFLIGHT_PER_VEHICLE_WALL_S`` per vehicle) ahead, for the pre-flight (connect, set rates, arm,
+stream, switch mode), and never sooner than ``STARTUP_WALL_S`` after launch.
 
 The runner shows a progress bar in mission time, and stops everything (SIGTERM, then SIGKILL
 after a grace period, by pid) at the end, on Ctrl-C, or when a child dies; a dead child is
@@ -43,11 +47,15 @@ from pathlib import Path
 import yaml
 
 from vehicle_agent.cli import signing_key_of
+from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission
 
 TARGET_SYSID = 200
 GCS_PORT = 14550
-STARTUP_WALL_S = 4.0
+STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
+PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost first HEARTBEAT, 1 s of setpoints, acks)
+PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
+READY_TIMEOUT_S = 90.0  # children not loaded by then: the mission starts without waiting for them
 STOP_GRACE_S = 5.0
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
@@ -90,10 +98,12 @@ class MissionPlan:
     mission_path: Path
     out_dir: Path
     speedup: float
-    epoch_unix_s: float
+    epoch_unix_s: float  # provisional (launch + the minimum lead) until MissionRun.release_epoch
     children: list[Child] = field(default_factory=list)
     ports: dict[str, int] = field(default_factory=dict)
     signing: dict | None = None  # {"key_file", "key_id"}: never the key
+    epoch_file: Path | None = None  # where the children wait for their epoch
+    startup: dict = field(default_factory=dict)  # launch, all loaded and the lead, wall s
 
 
 def with_signing_key(mission: Mission, key_file: str | None) -> Mission:
@@ -118,12 +128,13 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     ports = free_udp_ports(2 + 2 * n)
     log_port, relay_port = ports[0], ports[1]
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
-    epoch = time.time() + startup_wall_s
+    epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
-    clock = ["--epoch", repr(epoch), "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
+    clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
-    plan = MissionPlan(mission_path, out_dir, speedup, epoch, ports={"logger": log_port, "relay": relay_port},
-                       signing=signing_summary(mission))
+    plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
+                       ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
+                       epoch_file=epoch_file)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
@@ -168,12 +179,38 @@ class MissionRun:
         (plan.out_dir / "processes").mkdir(parents=True, exist_ok=True)
 
     def start(self) -> None:
+        for stale in self.plan.out_dir.glob(f"{self.plan.epoch_file.name}*"):
+            stale.unlink()  # an earlier run's epoch and ready markers in the same folder
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for child in self.plan.children:
             child.log_path = self.plan.out_dir / "processes" / f"{child.name}.log"
             with open(child.log_path, "w", encoding="utf-8") as log_file:
                 child.process = subprocess.Popen(child.argv, stdout=log_file, stderr=subprocess.STDOUT,
                                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+
+    def release_epoch(self, min_lead_s: float, poll_s: float = 0.02) -> list[Child]:
+        """Wait until every child is loaded (its ready marker) or one died, then write the epoch:
+        the pre-flight lead from now, and at least ``min_lead_s`` after launch (after
+        ``READY_TIMEOUT_S`` without them all, at once).  Returns the children that died."""
+        plan = self.plan
+        launched = plan.epoch_unix_s - min_lead_s
+        pending = {child.process.pid for child in plan.children if child.process is not None}
+        while pending and time.time() < launched + READY_TIMEOUT_S:
+            if dead := self.dead_children():
+                return dead
+            pending = {pid for pid in pending if not ready_marker(plan.epoch_file, pid).exists()}
+            if pending:
+                time.sleep(poll_s)
+        ready = time.time()
+        vehicles = sum(child.name.startswith("vehicle") for child in plan.children)
+        plan.epoch_unix_s = max(launched + min_lead_s, ready + PREFLIGHT_WALL_S + PREFLIGHT_PER_VEHICLE_WALL_S * vehicles)
+        release_epoch(plan.epoch_file, plan.epoch_unix_s)
+        for child in plan.children:
+            if child.process is not None:
+                ready_marker(plan.epoch_file, child.process.pid).unlink(missing_ok=True)
+        plan.startup = {"launch_unix_s": launched, "all_loaded_s": round(ready - launched, 3),
+                        "not_loaded": len(pending), "lead_s": round(plan.epoch_unix_s - launched, 3)}
+        return []
 
     def dead_children(self) -> list[Child]:
         dead = []
@@ -240,7 +277,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     started = time.time()
     try:
         run.start()
-        while True:
+        dead = run.release_epoch(startup_wall_s)
+        while not dead:
             now = (time.time() - plan.epoch_unix_s) * speedup
             bar.n = min(max(now, 0.0), mission.duration_s)
             bar.refresh()
@@ -281,6 +319,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "cost": cost,
         "relay": relay,
         "signing": plan.signing,
+        "startup": plan.startup,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
                                "input": _read_json(stats_path(out_dir, c.name)).get("input")}
                       for c in plan.children},

@@ -21,9 +21,9 @@ from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-expor
     add_clock_flags,
     add_rt_priority_flag,
     add_stats_file_flag,
+    mission_clock,
     run_command,
 )
-from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -120,13 +120,14 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
     from sitl.vehicle_process import default_outs, run_vehicle
     from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
 
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     config = vehicle_config_from_args(args)
     if args.rt_priority:
         set_realtime_priority(args.rt_priority, f"sitl vehicle {config.sysid}")
     stop = StopFlag()
     stop.install()
-    run_vehicle(config, args.out or default_outs(config.sysid), MissionClock(args.epoch, args.speedup),
+    run_vehicle(config, args.out or default_outs(config.sysid), clock,
                 duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0
 
@@ -135,13 +136,14 @@ def _cmd_target(args: argparse.Namespace) -> int:
     from sitl.target_emulator import run_target
     from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
 
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     if args.rt_priority:
         set_realtime_priority(args.rt_priority, "sitl target")
     stop = StopFlag()
     stop.install()
-    run_target(mission, args.out, MissionClock(args.epoch, args.speedup), sysid=args.sysid,
+    run_target(mission, args.out, clock, sysid=args.sysid,
                duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0
 

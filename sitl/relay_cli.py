@@ -16,8 +16,7 @@ from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
 from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, add_rt_priority_flag, \
-    add_stats_file_flag, run_command
-from vehicle_agent.clock import MissionClock
+    add_stats_file_flag, mission_clock, run_command
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import load_mission
 from vehicle_agent.process import StopFlag, configure_logging
@@ -89,13 +88,14 @@ def add_relay_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_relay(args: argparse.Namespace) -> int:
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     comms = RelayComms.from_mission(mission, delay_s=args.delay_s, jitter_s=args.jitter_s, loss=args.loss,
                                     seed=args.seed)
     stop = StopFlag()
     stop.install()
-    stats = run_relay(comms, MissionClock(args.epoch, args.speedup), listen=args.listen, taps=args.tap,
+    stats = run_relay(comms, clock, listen=args.listen, taps=args.tap,
                       stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, rt_priority=args.rt_priority)
     print(json.dumps(stats), file=sys.stderr, flush=True)
     return 0

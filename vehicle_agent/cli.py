@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from typing import Sequence
 
+from vehicle_agent.clock import MissionClock, wait_for_epoch
 from vehicle_agent.links import ConnectionStringError, parse_connection
 from vehicle_agent.mission import MissionError
 from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
@@ -74,11 +76,37 @@ def _sysid(text: str) -> int:
     return int(text)
 
 
+@dataclass(frozen=True)
+class EpochFile:
+    """``--epoch @FILE``: the epoch comes later, through FILE (``vehicle_agent.clock.wait_for_epoch``)."""
+
+    path: str
+
+
+def _epoch(text: str) -> float | EpochFile:
+    if text.startswith("@") and len(text) > 1:
+        return EpochFile(text[1:])
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected UNIX seconds or @FILE, got {text!r}") from None
+
+
+def mission_clock(args: argparse.Namespace) -> MissionClock:
+    """The mission clock of ``--epoch`` and ``--speedup``; with ``--epoch @FILE`` this waits for the
+    epoch (call it once the program's code is loaded, before it opens anything)."""
+    epoch = args.epoch
+    if isinstance(epoch, EpochFile):
+        epoch = wait_for_epoch(epoch.path)
+    return MissionClock(epoch, args.speedup)
+
+
 def add_clock_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speedup", type=_positive, default=1.0,
                         help="mission time runs this many times faster than real time (default: %(default)s)")
-    parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
-                        help="UNIX time of mission time 0, shared by every process of a mission (default: now)")
+    parser.add_argument("--epoch", type=_epoch, default=None, metavar="UNIX_S",
+                        help="UNIX time of mission time 0, shared by every process of a mission (default: now); "
+                        "@FILE: say ready (FILE.<pid>.ready) once loaded, then wait for FILE to hold it")
     parser.add_argument("--duration-s", type=_positive, default=None,
                         help="stop at this mission time (default: run until SIGINT/SIGTERM)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
@@ -186,11 +214,11 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 def _cmd_agent(args: argparse.Namespace) -> int:
     from vehicle_agent.agent import AgentConfig, run_agent
-    from vehicle_agent.clock import MissionClock
     from vehicle_agent.mission import load_mission
     from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
     from vehicle_agent.profiles import get_profile
 
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     if args.sysid > mission.vehicle_count:
@@ -204,7 +232,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
         set_realtime_priority(args.rt_priority, f"agent {args.sysid}")
     stop = StopFlag()
     stop.install()
-    run_agent(config, MissionClock(args.epoch, args.speedup), stop, duration_s=args.duration_s,
+    run_agent(config, clock, stop, duration_s=args.duration_s,
               stats_file=args.stats_file)
     return 0
 

@@ -5,12 +5,19 @@ given the same ``epoch`` (UNIX seconds, the instant mission time is 0) and ``spe
 agree on mission time without talking to each other.  Before the epoch mission time is
 negative: the pre-flight phase (connect, set rates, arm, stream setpoints).  Logic never reads
 the wall clock itself; it is handed a clock.  ``ManualClock`` is a clock a test advances.
+
+An epoch may also come later, through a file (``--epoch @FILE``, :func:`wait_for_epoch`): a
+process that has loaded its code says so (creates ``FILE.<pid>.ready``) and waits for ``FILE`` to
+hold the epoch.  The mission runner writes it once every process is ready, so the pre-flight
+starts when the slowest process can take part, whatever the team size or the machine's load.
 """
 
 from __future__ import annotations
 
+import os
 import select
 import time
+from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 #: Before an event that must happen on time, poll instead of sleeping for this long (wall s):
@@ -18,6 +25,40 @@ from typing import Callable, Protocol, Sequence
 SPIN_WALL_S = 0.001
 #: Longest single sleep (wall s), so that signals and stop flags are seen promptly.
 MAX_SLEEP_WALL_S = 0.05
+#: How long a process waits for its epoch file before giving up (wall s), and how often it looks.
+EPOCH_WAIT_TIMEOUT_S = 120.0
+EPOCH_POLL_S = 0.005
+
+
+class EpochTimeout(ValueError):
+    """No epoch came through the epoch file in time."""
+
+
+def ready_marker(epoch_file: str | Path, pid: int) -> Path:
+    """The file process ``pid`` creates once it is ready for its epoch."""
+    return Path(f"{epoch_file}.{pid}.ready")
+
+
+def wait_for_epoch(epoch_file: str | Path, timeout_s: float = EPOCH_WAIT_TIMEOUT_S, poll_s: float = EPOCH_POLL_S) -> float:
+    """Say this process is ready (:func:`ready_marker`), then wait for ``epoch_file`` to hold the
+    epoch (UNIX seconds, as text; written atomically by the runner) and return it."""
+    ready_marker(epoch_file, os.getpid()).touch()
+    deadline = time.monotonic() + timeout_s
+    path = Path(epoch_file)
+    while True:
+        try:
+            return float(path.read_text())
+        except (OSError, ValueError):
+            if time.monotonic() > deadline:
+                raise EpochTimeout(f"--epoch: no epoch in {epoch_file} after {timeout_s:g} s") from None
+            time.sleep(poll_s)
+
+
+def release_epoch(epoch_file: str | Path, epoch_unix_s: float) -> None:
+    """Write the epoch for every process waiting on ``epoch_file`` (atomically: tmp, then rename)."""
+    tmp = Path(f"{epoch_file}.tmp")
+    tmp.write_text(repr(epoch_unix_s))
+    os.replace(tmp, epoch_file)
 
 
 class Clock(Protocol):
