@@ -224,6 +224,13 @@ def tick_figures(agents: list[dict]) -> dict:
             "late_max_ms": max(late_max, default=math.nan), "agents_reporting": len(p50)}
 
 
+def logger_figures(cost: dict) -> dict:
+    """The logger's frames, kernel drops and recording errors, and the span of its cost samples
+    (``last_sample_s`` short of the duration: J covers only part of the mission)."""
+    return {key: cost.get(key) for key in ("frames", "datagrams", "kernel_drops", "recording_errors",
+                                           "first_sample_s", "last_sample_s")}
+
+
 def relay_p99_ms(summary: dict) -> float:
     """The relay's p99 delay error (send - due, ms) from a summary; NaN if absent."""
     value = ((summary.get("relay") or {}).get("delay_error_ms") or {}).get("p99")
@@ -294,8 +301,7 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
         "ticks": tick_figures(agents), "relay_p99_ms": relay_p99_ms(summary),
         "relay_totals": (summary.get("relay") or {}).get("totals", {}),
         "kernel_drops_other_processes": sum(i.get("kernel_drops", 0) for i in inputs),
-        "logger": {"frames": cost.get("frames"), "datagrams": cost.get("datagrams"),
-                   "kernel_drops": cost.get("kernel_drops"), "recording_errors": cost.get("recording_errors")},
+        "logger": logger_figures(cost),
         "processes": sampler.by_kind(epoch), "load_before": load_before, "load_after": os.getloadavg(),
     }
     figures["holds"] = holds(figures)
@@ -323,7 +329,8 @@ def print_figures(f: dict) -> None:
     print(f"  relay: p99 delay error {_f(f['relay_p99_ms'], '.3f')} ms; received {f['relay_totals'].get('received')}, "
           f"delivered {f['relay_totals'].get('delivered')}")
     print(f"  logger: {logger['frames']} frames, kernel drops {logger['kernel_drops']}, recording errors "
-          f"{logger['recording_errors']}; kernel drops at all other processes: {f['kernel_drops_other_processes']}")
+          f"{logger['recording_errors']}, cost samples t = {_f(logger['first_sample_s'], 'g')} .. "
+          f"{_f(logger['last_sample_s'], 'g')} s; kernel drops at all other processes: {f['kernel_drops_other_processes']}")
     print(f"  J stack {_f(f['J_stack'], '.4f')} vs simulator {_f(f['J_sim'], '.4f')} (ratio {_f(ratio, '.4f')})")
     print("  process   count   CPU s mean/max   flight CPU % of a core mean/max   peak RSS MiB mean/max")
     for kind, p in f["processes"].items():

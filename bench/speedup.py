@@ -25,7 +25,8 @@ import tempfile
 from pathlib import Path
 
 from fidelity import stack_vs_simulator
-from realtime_scale import MISSED_LIMIT_PERCENT, QuietWaiter, agent_stats, load_text, relay_p99_ms, tick_figures
+from realtime_scale import MISSED_LIMIT_PERCENT, QuietWaiter, agent_stats, load_text, logger_figures, relay_p99_ms, \
+    tick_figures
 from sitl.simulator import simulate
 from vehicle_agent.mission import load_mission
 
@@ -35,9 +36,11 @@ SPEEDUPS = (2.0, 3.0, 5.0, 10.0)
 J_TOLERANCE = 0.02
 
 
-def holds(row: dict) -> bool:
-    """J within 2 % of the simulator's and under 1 % of ticks missed (worst agent)."""
-    return (row["status"] == 0 and row["ratio"] is not None and abs(row["ratio"] - 1.0) <= J_TOLERANCE
+def holds(row: dict, duration_s: float) -> bool:
+    """J (over the whole mission) within 2 % of the simulator's and under 1 % of ticks missed
+    (worst agent)."""
+    covered = (row["logger"]["last_sample_s"] or 0.0) >= duration_s - 1.0
+    return (row["status"] == 0 and row["ratio"] is not None and abs(row["ratio"] - 1.0) <= J_TOLERANCE and covered
             and row["ticks"]["missed_percent_max"] < MISSED_LIMIT_PERCENT)
 
 
@@ -48,7 +51,8 @@ def run(speedups: tuple[float, ...] = SPEEDUPS, mission_path: Path = DEFAULT_MIS
     waiter = QuietWaiter(quiet_load, max_wait_s)
     print(f"speed-up: {mission.name} ({mission.vehicle_count} vehicles, {mission.duration_s:g} s), simulator J {sim.J:.4f}; "
           f"holds = |ratio - 1| <= {100 * J_TOLERANCE:g} % and missed ticks < {MISSED_LIMIT_PERCENT:g} %")
-    print("  speed-up   J stack    ratio   missed ticks %   tick late p99 ms   relay p99 ms   wall s   holds   load before -> after")
+    print("  speed-up   J stack    ratio   missed ticks %   tick late p99 ms   relay p99 ms   J over s   logger drops   "
+          "wall s   holds   load before -> after")
     rows = []
     for speedup in speedups:
         load_before = waiter.wait()
@@ -56,13 +60,15 @@ def run(speedups: tuple[float, ...] = SPEEDUPS, mission_path: Path = DEFAULT_MIS
             out_dir = Path(tmp) / "run"
             row, summary = stack_vs_simulator(mission, speedup, out_dir, j_sim=sim.J)
             row.update(speedup=speedup, ticks=tick_figures(agent_stats(out_dir, mission.vehicle_count)),
-                       relay_p99_ms=relay_p99_ms(summary), load_before=load_before, load_after=os.getloadavg())
-        row["holds"] = holds(row)
+                       relay_p99_ms=relay_p99_ms(summary), logger=logger_figures(summary.get("cost") or {}),
+                       load_before=load_before, load_after=os.getloadavg())
+        row["holds"] = holds(row, mission.duration_s)
         rows.append(row)
         ratio = math.nan if row["ratio"] is None else row["ratio"]
         j_stack = math.nan if row["J_stack"] is None else row["J_stack"]
         print(f"  {speedup:8g}   {j_stack:7.4f}   {ratio:6.4f}   {row['ticks']['missed_percent_max']:14.3f}   "
-              f"{row['ticks']['late_p99_ms_max']:16.3f}   {row['relay_p99_ms']:12.3f}   {row['wall_s']:6.1f}   "
+              f"{row['ticks']['late_p99_ms_max']:16.3f}   {row['relay_p99_ms']:12.3f}   "
+              f"{row['logger']['last_sample_s'] or math.nan:8.1f}   {row['logger']['kernel_drops']!s:>12s}   {row['wall_s']:6.1f}   "
               f"{'yes' if row['holds'] else 'NO':>5s}   {load_text(row['load_before'])} -> {load_text(row['load_after'])}",
               flush=True)
     holding = [r["speedup"] for r in rows if r["holds"]]

@@ -25,7 +25,9 @@ Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
 
 Undecodable bytes (bad CRC, bad prefix, truncated frames) are counted in ``bad_frames`` and
 dropped; unknown message ids are valid frames (logged to the tlog, ignored by the recording).
-SIGINT and SIGTERM stop it cleanly: the tlog, the recording and the stats are flushed and closed.
+SIGINT and SIGTERM stop it cleanly: what is already queued on its socket is still logged (for up
+to ``DRAIN_BUDGET_S``: a logger that fell behind during the flight catches up), then the tlog,
+the recording and the stats are flushed and closed.
 Give it the mission's ``--epoch`` and ``--speedup``, as every other process of the mission.
 """
 
@@ -58,6 +60,8 @@ STATS_NAME = "cost.json"
 TLOG_FLUSH_PERIOD_S = 0.5
 STATS_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
+#: On stop, datagrams already queued are still logged, for at most this long (wall s).
+DRAIN_BUDGET_S = 60.0
 #: Datagrams read (and stamped) at most per batch before they are handled.
 MAX_BATCH = 2000
 MAX_DATAGRAM = 65535
@@ -202,6 +206,21 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
     log.info("logger: %s -> %s (%s, %s, %s); mission %s, %d vehicles, target sysid %d, speedup %g",
              link.endpoint, out, TLOG_NAME, RRD_NAME, stats_path.name, mission.name, mission.vehicle_count,
              target_sysid, clock.speedup)
+    def take(batch: list[tuple[float, list]]) -> None:
+        for arrival_s, messages in batch:
+            stamp_us = int(round(clock.unix_time_s(arrival_s) * 1e6))
+            for message in messages:
+                frame = bytes(message.get_msgbuf())
+                written_us = tlog.write(stamp_us, frame)
+                counters.count(message.get_type(), frame_source(frame)[0])
+                try:
+                    recording.handle(message, mission_time_s(written_us, clock.epoch_unix_s))
+                except Exception:  # noqa: BLE001 (the tlog is the record: keep logging it)
+                    counters.recording_errors += 1
+                    if counters.recording_errors == 1:
+                        log.exception("logger: recording failed on %s (counted, logging goes on)",
+                                      message.get_type())
+
     next_stats = monotonic() + STATS_PERIOD_S
     try:
         write_json_atomic(stats_path, stats(True))
@@ -209,24 +228,17 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
             select.select([link.fileno()], [], [], IDLE_WAIT_S)
-            for arrival_s, messages in reader.read():
-                stamp_us = int(round(clock.unix_time_s(arrival_s) * 1e6))
-                for message in messages:
-                    frame = bytes(message.get_msgbuf())
-                    written_us = tlog.write(stamp_us, frame)
-                    counters.count(message.get_type(), frame_source(frame)[0])
-                    try:
-                        recording.handle(message, mission_time_s(written_us, clock.epoch_unix_s))
-                    except Exception:  # noqa: BLE001 (the tlog is the record: keep logging it)
-                        counters.recording_errors += 1
-                        if counters.recording_errors == 1:
-                            log.exception("logger: recording failed on %s (counted, logging goes on)",
-                                          message.get_type())
+            take(reader.read())
             tlog.maybe_flush()
             if monotonic() >= next_stats:
                 recording.flush()  # to the file itself: rerun's file sink buffers until told
                 write_json_atomic(stats_path, stats(True))
                 next_stats = monotonic() + STATS_PERIOD_S
+        # What arrived before the stop is part of the mission: a logger short of CPU during the
+        # flight (normal scheduling, under the others' SCHED_FIFO) is behind, not done.
+        drain_until = monotonic() + DRAIN_BUDGET_S
+        while monotonic() < drain_until and (batch := reader.read()):
+            take(batch)
     finally:
         try:
             tlog.close()

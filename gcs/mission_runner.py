@@ -57,6 +57,7 @@ PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost 
 PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
 READY_TIMEOUT_S = 90.0  # children not loaded by then: the mission starts without waiting for them
 STOP_GRACE_S = 5.0
+LOGGER_STOP_GRACE_S = 65.0  # the logger first logs what is queued for it (up to 60 s: gcs.logger_process)
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
 RELAY_RT_PRIORITY = 10
@@ -226,14 +227,14 @@ class MissionRun:
         order = ([c for c in self.plan.children if c.name.startswith("agent")]
                  + [c for c in self.plan.children if c.name.startswith(("vehicle", "target", "relay"))]
                  + [c for c in self.plan.children if c.name == "logger"])
-        for group in (order[:-1], order[-1:]):
+        for group, grace_s in ((order[:-1], STOP_GRACE_S), (order[-1:], LOGGER_STOP_GRACE_S)):
             for child in group:
                 if child.process is not None and child.process.poll() is None:
                     try:
                         os.kill(child.process.pid, signal.SIGTERM)
                     except ProcessLookupError:
                         pass
-            deadline = time.monotonic() + STOP_GRACE_S
+            deadline = time.monotonic() + grace_s
             for child in group:
                 if child.process is None:
                     continue
