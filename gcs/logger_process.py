@@ -19,12 +19,15 @@ Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
   no footer but rerun still reads it.  ``--spawn`` also opens a viewer on it live (the one that
   comes with rerun-sdk), ``--connect [URL]`` streams to a running one.
 * ``cost.json`` (or ``--stats-file``): ``{"J", "J_centroid", "J_vehicles", "J_by_vehicle",
-  "samples", "frames", "bad_frames", "by_type", "by_sysid", ...}``, rewritten atomically (temporary
+  "samples", "frames", "bad_frames", "kernel_drops", "by_type", "by_sysid", ...}`` (``kernel_drops``:
+  datagrams the kernel dropped on the logger's full receive queue, SO_RXQ_OVFL), rewritten atomically (temporary
   file + ``os.replace``) about once a second and at exit (``"running": false`` then).
 
 Undecodable bytes (bad CRC, bad prefix, truncated frames) are counted in ``bad_frames`` and
 dropped; unknown message ids are valid frames (logged to the tlog, ignored by the recording).
-SIGINT and SIGTERM stop it cleanly: the tlog, the recording and the stats are flushed and closed.
+SIGINT and SIGTERM stop it cleanly: what is already queued on its socket is still logged (for up
+to ``DRAIN_BUDGET_S``: a logger that fell behind during the flight catches up), then the tlog,
+the recording and the stats are flushed and closed.
 Give it the mission's ``--epoch`` and ``--speedup``, as every other process of the mission.
 """
 
@@ -36,7 +39,6 @@ import logging
 import os
 import select
 import socket
-import struct
 import sys
 import time
 from pathlib import Path
@@ -44,10 +46,11 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, run_command
+from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, mission_clock, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ConnectionStringError, FrameDecoder, UdpLink, open_link, parse_connection
+from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, FrameDecoder, UdpLink, enable_receive_metadata, \
+    open_link, parse_connection, receive_metadata
 from vehicle_agent.mission import Mission, load_mission
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
@@ -57,11 +60,11 @@ STATS_NAME = "cost.json"
 TLOG_FLUSH_PERIOD_S = 0.5
 STATS_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
+#: On stop, datagrams already queued are still logged, for at most this long (wall s).
+DRAIN_BUDGET_S = 60.0
 #: Datagrams read (and stamped) at most per batch before they are handled.
 MAX_BATCH = 2000
 MAX_DATAGRAM = 65535
-#: SO_TIMESTAMPNS (Linux): the kernel stamps each datagram's arrival (CLOCK_REALTIME, timespec).
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 #: A kernel stamp older than this (wall s) or in the future is ignored (the read time is used).
 MAX_STAMP_AGE_S = 30.0
 log = logging.getLogger("swarmtrack.gcs.logger")
@@ -97,13 +100,8 @@ class StampedReader:
         self.sock = socket.socket(fileno=os.dup(link.fileno()))
         self.sock.setblocking(False)
         self.decoder = FrameDecoder(keep_unknown_ids=True)  # unknown ids go to the tlog too
-        self.kernel_stamps = False
-        if kernel_stamps and SO_TIMESTAMPNS is not None:
-            try:
-                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-                self.kernel_stamps = True
-            except OSError:
-                pass
+        # (the drop count, SO_RXQ_OVFL, is the link socket's own: set on it already, counted here)
+        self.kernel_stamps, _ = enable_receive_metadata(self.sock, kernel_stamps)
         self.stamped = 0  # datagrams whose arrival came from a kernel stamp
 
     def read(self, limit: int = MAX_BATCH) -> list[tuple[float, list]]:
@@ -112,22 +110,20 @@ class StampedReader:
         stats = self.link.stats
         while len(batch) < limit:
             try:
-                if self.kernel_stamps:
-                    data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, 64)
-                else:
-                    data, ancillary = self.sock.recv(MAX_DATAGRAM), ()
+                data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except ConnectionRefusedError:
                 continue
             arrival_s = self.clock.now_s()
-            for level, kind, payload in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", payload[:16])
-                    age_s = self.realtime() - (seconds + nanoseconds * 1e-9)
-                    if 0.0 <= age_s < MAX_STAMP_AGE_S:
-                        arrival_s -= age_s * self.clock.speedup
-                        self.stamped += 1
+            stamp_s, drops = receive_metadata(ancillary)
+            if drops is not None:
+                stats.kernel_drops = drops  # datagrams the kernel dropped on our full queue so far
+            if stamp_s is not None and self.kernel_stamps:
+                age_s = self.realtime() - stamp_s
+                if 0.0 <= age_s < MAX_STAMP_AGE_S:
+                    arrival_s -= age_s * self.clock.speedup
+                    self.stamped += 1
             messages = self.decoder.decode_datagram(data, stats)  # (counts the datagram too)
             if messages:
                 batch.append((arrival_s, messages))
@@ -199,6 +195,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             started_mission_time_s=round(started_s, 6), mission_time_s=round(clock.now_s(), 6),
             last_frame_mission_time_s=recording.last_time_s,
             frames=counters.frames, bad_frames=link.stats.bad_frames, datagrams=link.stats.datagrams_in,
+            kernel_drops=link.stats.kernel_drops,
             recording_errors=counters.recording_errors,
             bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=reader.stamped,
             by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),
@@ -209,6 +206,21 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
     log.info("logger: %s -> %s (%s, %s, %s); mission %s, %d vehicles, target sysid %d, speedup %g",
              link.endpoint, out, TLOG_NAME, RRD_NAME, stats_path.name, mission.name, mission.vehicle_count,
              target_sysid, clock.speedup)
+    def take(batch: list[tuple[float, list]]) -> None:
+        for arrival_s, messages in batch:
+            stamp_us = int(round(clock.unix_time_s(arrival_s) * 1e6))
+            for message in messages:
+                frame = bytes(message.get_msgbuf())
+                written_us = tlog.write(stamp_us, frame)
+                counters.count(message.get_type(), frame_source(frame)[0])
+                try:
+                    recording.handle(message, mission_time_s(written_us, clock.epoch_unix_s))
+                except Exception:  # noqa: BLE001 (the tlog is the record: keep logging it)
+                    counters.recording_errors += 1
+                    if counters.recording_errors == 1:
+                        log.exception("logger: recording failed on %s (counted, logging goes on)",
+                                      message.get_type())
+
     next_stats = monotonic() + STATS_PERIOD_S
     try:
         write_json_atomic(stats_path, stats(True))
@@ -216,24 +228,17 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
             select.select([link.fileno()], [], [], IDLE_WAIT_S)
-            for arrival_s, messages in reader.read():
-                stamp_us = int(round(clock.unix_time_s(arrival_s) * 1e6))
-                for message in messages:
-                    frame = bytes(message.get_msgbuf())
-                    written_us = tlog.write(stamp_us, frame)
-                    counters.count(message.get_type(), frame_source(frame)[0])
-                    try:
-                        recording.handle(message, mission_time_s(written_us, clock.epoch_unix_s))
-                    except Exception:  # noqa: BLE001 (the tlog is the record: keep logging it)
-                        counters.recording_errors += 1
-                        if counters.recording_errors == 1:
-                            log.exception("logger: recording failed on %s (counted, logging goes on)",
-                                          message.get_type())
+            take(reader.read())
             tlog.maybe_flush()
             if monotonic() >= next_stats:
                 recording.flush()  # to the file itself: rerun's file sink buffers until told
                 write_json_atomic(stats_path, stats(True))
                 next_stats = monotonic() + STATS_PERIOD_S
+        # What arrived before the stop is part of the mission: a logger short of CPU during the
+        # flight (normal scheduling, under the others' SCHED_FIFO) is behind, not done.
+        drain_until = monotonic() + DRAIN_BUDGET_S
+        while monotonic() < drain_until and (batch := reader.read()):
+            take(batch)
     finally:
         try:
             tlog.close()
@@ -303,6 +308,7 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_logger(args: argparse.Namespace) -> int:
+    clock = mission_clock(args)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     out = Path(args.out) if args.out else Path("logs") / mission.name
@@ -313,7 +319,7 @@ def _cmd_logger(args: argparse.Namespace) -> int:
             raise LoggerError(f"{out}: cannot create the output folder ({error.strerror or error})") from None
         stop = StopFlag()
         stop.install()
-        run_logger(mission, args.listen, out, MissionClock(args.epoch, args.speedup), target_sysid=args.target_sysid,
+        run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
                    connect_url=args.connect, cost_rate_hz=args.cost_rate_hz)
     except (LoggerError, TlogError) as error:

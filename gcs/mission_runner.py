@@ -19,8 +19,12 @@ Ports are free loopback ports picked at start (so missions can run side by side)
 kernel's ephemeral range (so that no child's ``udpout`` link takes one before its listener binds
 it: a port in use is an error, ``vehicle_agent.links``); vehicles
 also send to 14550 so that a ground station (QGroundControl, MAVProxy) started there sees the
-whole team.  Every process gets the same ``--epoch`` (a few seconds ahead, for the pre-flight:
-connect, set rates, arm, stream, switch mode) and ``--speedup``.
+whole team.  Every process gets the same epoch and ``--speedup``.  The epoch comes through a file
+(``--epoch @OUT/epoch``, ``vehicle_agent.clock.wait_for_epoch``): each child says when its code is
+loaded, and once all have (start-up grows with the team: 2 N + 3 Python processes load numpy and
+pymavlink on the same cores), the runner sets mission time 0 ``PREFLIGHT_WALL_S`` (plus
+``PREFLIGHT_PER_VEHICLE_WALL_S`` per vehicle) ahead, for the pre-flight (connect, set rates, arm,
+stream, switch mode), and never sooner than ``STARTUP_WALL_S`` after launch.
 
 Before anything starts, the mission is checked for what only a multi-process run needs (vehicle
 k is sysid k and the target 200: at most 199 vehicles; ``--out`` must be a folder it can make):
@@ -67,17 +71,26 @@ from pathlib import Path
 import yaml
 
 from vehicle_agent.cli import signing_key_of
+from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
 from vehicle_agent.process import write_stats_file
 
 TARGET_SYSID = 200
 GCS_PORT = 14550
-STARTUP_WALL_S = 4.0
+STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
+PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost first HEARTBEAT, 1 s of setpoints, acks)
+PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
+READY_TIMEOUT_S = 90.0  # children not loaded by then: the mission starts without waiting for them
 STOP_GRACE_S = 5.0
+LOGGER_STOP_GRACE_S = 65.0  # the logger first logs what is queued for it (up to 60 s: gcs.logger_process)
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
 RELAY_RT_PRIORITY = 10
-PROCESS_RT_PRIORITY = 5  # agents, SITL vehicles, the target emulator
+PROCESS_RT_PRIORITY = 5  # SITL vehicles
+#: Agents and the target emulator preempt the vehicles: a control tick (or a target sample) then
+#: waits for no vehicle's loop, and a vehicle's lateness costs nothing (it takes each setpoint at
+#: its kernel receive stamp, and stamps its telemetry with the state's time).
+TICK_RT_PRIORITY = 6
 #: How often the runner looks at its children (wall seconds).
 POLL_S = 0.1
 #: A child is restarted at most this many times.
@@ -203,10 +216,12 @@ class MissionPlan:
     mission_path: Path
     out_dir: Path
     speedup: float
-    epoch_unix_s: float
+    epoch_unix_s: float  # provisional (launch + the minimum lead) until MissionRun.release_epoch
     children: list[Child] = field(default_factory=list)
     ports: dict[str, int] = field(default_factory=dict)
     signing: dict | None = None  # {"key_file", "key_id"}: never the key
+    epoch_file: Path | None = None  # where the children wait for their epoch
+    startup: dict = field(default_factory=dict)  # launch, all loaded and the lead, wall s
 
     def mission_time_s(self) -> float:
         """The mission clock now (as every child reads it)."""
@@ -239,12 +254,13 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     ports = free_udp_ports(2 + 2 * n)
     log_port, relay_port = ports[0], ports[1]
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
-    epoch = time.time() + startup_wall_s
+    epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
-    clock = ["--epoch", repr(epoch), "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
+    clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
-    plan = MissionPlan(mission_path, out_dir, speedup, epoch, ports={"logger": log_port, "relay": relay_port},
-                       signing=signing_summary(mission))
+    plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
+                       ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
+                       epoch_file=epoch_file)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
@@ -255,7 +271,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     def stats_file(name: str) -> list[str]:
         # and SCHED_FIFO below the relay's for the light, timing-critical processes (not the logger):
         # on a loaded machine their wake-ups are otherwise late by milliseconds, which moves J.
-        return ["--stats-file", str(stats_path(out_dir, name)), "--rt-priority", str(PROCESS_RT_PRIORITY)]
+        priority = PROCESS_RT_PRIORITY if name.startswith("vehicle") else TICK_RT_PRIORITY
+        return ["--stats-file", str(stats_path(out_dir, name)), "--rt-priority", str(priority)]
 
     key_file = mission.comms.signing_key_file
     signing = ["--signing-key", key_file] if key_file is not None else []  # the path, never the key
@@ -296,8 +313,11 @@ class MissionRun:
         (plan.out_dir / "processes").mkdir(parents=True, exist_ok=True)
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self._preexec = _die_with_parent(os.getpid())
+        self.epoch_released = False
 
     def start(self) -> None:
+        for stale in self.plan.out_dir.glob(f"{self.plan.epoch_file.name}*"):
+            stale.unlink()  # an earlier run's epoch and ready markers in the same folder
         for child in self.plan.children:
             child.log_path = self.plan.out_dir / "processes" / f"{child.name}.log"
             self._spawn(child, child.argv, "w")
@@ -314,14 +334,43 @@ class MissionRun:
         child.exit_code, child.died = None, False
 
     def write_processes(self) -> None:
-        """``OUT/processes.json``: every child's pid, command line, log and stats file."""
+        """``OUT/processes.json``: every child's pid, command line, log and stats file, and the
+        mission's epoch (None until :meth:`release_epoch` has set it)."""
         plan = self.plan
         write_stats_file(str(plan.out_dir / "processes.json"), {
-            "runner_pid": os.getpid(), "epoch_unix_s": plan.epoch_unix_s, "speedup": plan.speedup,
+            "runner_pid": os.getpid(), "epoch_unix_s": plan.epoch_unix_s if self.epoch_released else None,
+            "speedup": plan.speedup,
             "children": {c.name: {"pid": c.process.pid if c.process else None, "running": not c.died,
                                   "exit_code": c.exit_code, "restarts": c.restarts, "argv": c.current_argv,
                                   "log": str(c.log_path), "stats": str(stats_path(plan.out_dir, c.name))}
                          for c in plan.children}})
+
+    def release_epoch(self, min_lead_s: float, poll_s: float = 0.02) -> None:
+        """Wait until every live child is loaded (its ready marker), then write the epoch: the
+        pre-flight lead from now, and at least ``min_lead_s`` after launch (after
+        ``READY_TIMEOUT_S`` without them all, at once).  A child that dies meanwhile is not waited
+        for, and without ``keep_going`` ends the wait; :meth:`watch` then records it."""
+        plan = self.plan
+        launched = plan.epoch_unix_s - min_lead_s
+        processes = {child.process.pid: child.process for child in plan.children if child.process is not None}
+        pending = set(processes)
+        while pending and time.time() < launched + READY_TIMEOUT_S:
+            exited = {pid for pid in pending if processes[pid].poll() is not None}
+            if exited and not self.keep_going:
+                break
+            pending = {pid for pid in pending - exited if not ready_marker(plan.epoch_file, pid).exists()}
+            if pending:
+                time.sleep(poll_s)
+        ready = time.time()
+        vehicles = sum(child.name.startswith("vehicle") for child in plan.children)
+        plan.epoch_unix_s = max(launched + min_lead_s, ready + PREFLIGHT_WALL_S + PREFLIGHT_PER_VEHICLE_WALL_S * vehicles)
+        release_epoch(plan.epoch_file, plan.epoch_unix_s)
+        self.epoch_released = True
+        for child in plan.children:
+            if child.process is not None:
+                ready_marker(plan.epoch_file, child.process.pid).unlink(missing_ok=True)
+        plan.startup = {"launch_unix_s": launched, "all_loaded_s": round(ready - launched, 3),
+                        "not_loaded": len(pending), "lead_s": round(plan.epoch_unix_s - launched, 3)}
 
     def dead_children(self) -> list[Child]:
         dead = []
@@ -380,14 +429,14 @@ class MissionRun:
         order = ([c for c in self.plan.children if c.name.startswith("agent")]
                  + [c for c in self.plan.children if c.name.startswith(("vehicle", "target", "relay"))]
                  + [c for c in self.plan.children if c.name == "logger"])
-        for group in (order[:-1], order[-1:]):
+        for group, grace_s in ((order[:-1], STOP_GRACE_S), (order[-1:], LOGGER_STOP_GRACE_S)):
             for child in group:
                 if child.process is not None and child.process.poll() is None:
                     try:
                         os.kill(child.process.pid, signal.SIGTERM)
                     except ProcessLookupError:
                         pass
-            deadline = time.monotonic() + STOP_GRACE_S
+            deadline = time.monotonic() + grace_s
             for child in group:
                 if child.process is None:
                     continue
@@ -434,6 +483,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     started = time.time()
     try:
         run.start()
+        run.release_epoch(startup_wall_s)
+        run.write_processes()  # with the epoch now set
         bar = tqdm(total=mission.duration_s, unit="s", desc=f"{mission.name} (mission time)", disable=not progress,
                    file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
         while True:
@@ -503,6 +554,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "relay": relay,
         "signing": plan.signing,
         "agents": agents,
+        "startup": plan.startup,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
                                "restarts": c.restarts, "input": stats[c.name].get("input")}
                       for c in plan.children},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -115,7 +116,10 @@ class MissionRunner:
         return self.children()["children"][name]["pid"]
 
     def mission_time_s(self) -> float:
+        """The mission clock now (-inf until the runner has set the epoch)."""
         data = self.children()
+        if data["epoch_unix_s"] is None:
+            return -math.inf
         return (time.time() - data["epoch_unix_s"]) * data["speedup"]
 
     def wait_until(self, mission_s: float, timeout_s: float = 60.0) -> float:

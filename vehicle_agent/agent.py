@@ -60,7 +60,11 @@ The neighbour table starts with the mission's initial states and the target esti
 target's t = 0 state (both known from the mission file before take-off), as the in-process
 simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on exit (also
 written to ``--stats-file``, about once a second and at exit): the counters above, ``input``
-(what its links received and dropped), its neighbour table, target estimate and command.
+(what its links received and dropped), its neighbour table, target estimate and command, whether
+the mission's ticks met the control period (``ticks_due``, ``ticks_missed``: served more than one
+period late or skipped, ``tick_late_ms``: lateness percentiles in wall ms;
+``vehicle_agent.timing.TickAccounting``), and the mission times of the first setpoint and of
+reaching "flying" (``first_setpoint_s``, ``flying_since_s``).
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.kinematics import propagate_arc
 from vehicle_agent.laws import turn_rate_command
-from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected
+from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
@@ -85,6 +89,7 @@ from vehicle_agent.profiles import Profile
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
+from vehicle_agent.timing import TickAccounting
 
 log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
@@ -170,6 +175,11 @@ class Agent:
         self.command_rad_s = 0.0
         self.control_period_s = 1.0 / self.control.rate_hz if self.control.rate_hz > 0 else 0.02
         self.next_tick_s = math.ceil(clock.now_s() / self.control_period_s) * self.control_period_s
+        #: Whether the ticks of the mission (t >= 0) met the control period (``vehicle_agent.timing``).
+        self.tick_timing = TickAccounting(self.control_period_s, clock.speedup)
+        #: Mission times of the first setpoint sent and of reaching the "flying" phase (start-up).
+        self.first_setpoint_s: float | None = None
+        self.flying_since_s: float | None = None
         #: Mission seconds after a tick's instant in which a fresh input revises its command.
         self._revise_until_s = -math.inf
         self._origin_requested_s = -math.inf
@@ -470,12 +480,15 @@ class Agent:
         fresh_inputs = self._read_swarm(now) + self._read_target(now)
         if self.status.phase not in ("waiting for autopilot", "flying", LINK_LOST):
             self._advance_startup(now)
+            if self.status.phase == "flying" and self.flying_since_s is None:
+                self.flying_since_s = now  # the first time (not again after a lost autopilot link)
         if self.fix.origin_m is None and self.status.phase not in ("waiting for autopilot", LINK_LOST):
             self._request_origin(now)
         self._broadcast_due(now)
         if now >= self.next_tick_s:
             tick = self.next_tick_s
             self.next_tick_s = max(tick + self.control_period_s, math.floor(now / self.control_period_s) * self.control_period_s + self.control_period_s)
+            self.tick_timing.record(tick, self.clock.now_s(), self.next_tick_s)
             self._revise_until_s = tick + self.input_guard_s
             self._control(now, revision=False)
             if self.log_link is not None and now >= self._next_report_s:
@@ -515,6 +528,8 @@ class Agent:
             self._send(self.autopilot, self.config.profile.setpoint(
                 self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
             self.status.counters["setpoints"] += 1
+            if self.first_setpoint_s is None:
+                self.first_setpoint_s = now_s
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
@@ -546,10 +561,16 @@ class Agent:
             self._next_log_clock_s = now_s + self.clock.speedup * 1.0
         values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
         values += [(f"nbr_age_{s}", now_s - e.state.stamp_s) for s, e in self.table.entries.items()]
-        for name, value in values:
-            if math.isfinite(value):
-                self._send(self.log_link, mavlink2.MAVLink_named_value_float_message(
-                    int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF, name.encode()[:10], float(value)))
+        stamp_ms = int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF
+        frames = (self.encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
+                  for name, value in values if math.isfinite(value))
+        send_frames(self.log_link, frames)  # 2 + N values: one datagram, not 2 + N
+
+    def wake_fds(self) -> list[int]:
+        """The links whose input wakes the loop: every link until flying; then all but the
+        autopilot's, whose telemetry (stamped with the instant it describes) is read at the next
+        control tick, when it is used: that halves the wake-ups of a flying agent."""
+        return [link.fileno() for link in self.links() if link is not self.autopilot or self.status.phase != "flying"]
 
     def links(self) -> list:
         return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]
@@ -559,6 +580,8 @@ class Agent:
         target = self.target_sample
         key = self.config.signing_key
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+                **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
+                "flying_since_s": self.flying_since_s,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "peer_events": list(self.peer_events),
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
@@ -594,7 +617,6 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
     log.info("agent %d: autopilot %s, swarm %s (%s), target %s, law %s, estimator %s, profile %s", config.sysid,
              config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
              config.target, agent.control.law, agent.control.estimator, config.profile.name)
-    fds = [link.fileno() for link in agent.links()]
     reduce_timer_slack()
     try:
         while not stop.stopped:
@@ -606,7 +628,7 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
             # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
             on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
-            wait_for_input_or(clock, next_s, fds, on_time=on_time)
+            wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
     finally:
         counters = agent.close()
         stats_out.write(counters)

@@ -199,7 +199,8 @@ class LinkStats:
     used: int = 0
     ignored: int = 0
     rejected: int = 0
-    messages_out: int = 0
+    messages_out: int = 0  # frames sent
+    datagrams_out: int = 0  # sends (datagrams, or stream writes), each one or more frames (``send_frames``)
     send_errors: int = 0
     connects: int = 0  # stream links: times (re)connected
     disconnects: int = 0  # stream links: times the connection or device went away
@@ -338,6 +339,37 @@ class FrameDecoder:
         return messages
 
 
+def pack_frames(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_BYTES) -> list[list[bytes]]:
+    """``frames`` grouped, in order, into as few datagrams as possible of at most ``limit_bytes``
+    each (what every receiver here parses; a frame is never split): the frames of each datagram."""
+    groups: list[list[bytes]] = []
+    pending: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if pending and size + len(frame) > limit_bytes:
+            groups.append(pending)
+            pending, size = [], 0
+        pending.append(frame)
+        size += len(frame)
+    if pending:
+        groups.append(pending)
+    return groups
+
+
+def pack_datagrams(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_BYTES) -> list[bytes]:
+    """``frames`` joined, in order, into as few datagrams as possible (:func:`pack_frames`).
+    MAVLink over UDP may carry several frames in a datagram (PX4 does so; pymavlink, MAVSDK and
+    QGroundControl read them), and each datagram costs a system call and a wake-up at both ends."""
+    return [b"".join(group) for group in pack_frames(frames, limit_bytes)]
+
+
+def send_frames(link: "Link", frames: Iterable[bytes]) -> None:
+    """Send ``frames`` on ``link`` together, in as few datagrams as they fit (:func:`pack_frames`);
+    the link counts the frames (``messages_out``) and the datagrams (``datagrams_out``)."""
+    for group in pack_frames(frames):
+        link.send_bytes(b"".join(group), frames=len(group))
+
+
 def _bad_reason(text: str) -> str:
     for prefix, reason in _BAD_REASONS:
         if text.startswith(prefix):
@@ -352,7 +384,8 @@ class Link(Protocol):
     stats: LinkStats
 
     def fileno(self) -> int: ...
-    def send_bytes(self, data: bytes) -> None: ...
+    def send_bytes(self, data: bytes, frames: int = 1) -> None:
+        """Send ``data``, which holds ``frames`` MAVLink frames (counted as such)."""
     def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ) -> list: ...
     def close(self) -> None: ...
 
@@ -375,6 +408,7 @@ class UdpLink:
         except OSError:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         enable_receive_metadata(self._sock, kernel_stamps=False)
+        self.kernel_stamps = False
         self._remote_heard_s = -float("inf")
         try:
             if endpoint.kind == "udpin":
@@ -396,25 +430,35 @@ class UdpLink:
     def local_address(self) -> tuple[str, int]:
         return self._sock.getsockname()
 
+    def enable_kernel_stamps(self) -> bool:
+        """Have the kernel stamp each datagram's arrival (SO_TIMESTAMPNS, Linux), for
+        :meth:`receive`'s ``arrivals``; whether it was granted."""
+        self.kernel_stamps, _ = enable_receive_metadata(self._sock, kernel_stamps=True)
+        return self.kernel_stamps
+
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def send_bytes(self, data: bytes) -> None:
+    def send_bytes(self, data: bytes, frames: int = 1) -> None:
         if self.remote is None:
             return  # udpin: nobody has spoken to us yet
         try:
             self._sock.sendto(data, self.remote)
-            self.stats.messages_out += 1
+            self.stats.messages_out += frames
+            self.stats.datagrams_out += 1
         except OSError as error:
             # ECONNREFUSED (nobody listening yet), ENOBUFS, EAGAIN: count, keep going.
             if error.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN, errno.ENETUNREACH, errno.EPERM):
                 raise
             self.stats.send_errors += 1
 
-    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ) -> list:
+    def receive(self, budget_s: float = READ_BUDGET_S, max_datagrams: int = MAX_DATAGRAMS_PER_READ,
+                arrivals: list[float] | None = None) -> list:
         """The messages of the datagrams waiting on the socket (non-blocking): at most
         ``max_datagrams`` datagrams, and no more once ``budget_s`` wall seconds have passed; the
-        rest stay queued for the next call."""
+        rest stay queued for the next call.  With ``arrivals``, each message's arrival (UNIX s:
+        its datagram's kernel stamp after :meth:`enable_kernel_stamps`, else the read time) is
+        appended to it."""
         messages = []
         deadline_s = time.monotonic() + budget_s
         for _ in range(max_datagrams):
@@ -424,13 +468,15 @@ class UdpLink:
                 break
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable from an earlier send
-            _, drops = receive_metadata(ancillary)
+            stamp_s, drops = receive_metadata(ancillary)
             if drops is not None:
                 self.stats.kernel_drops = drops
             decoded = self._decoder.decode_datagram(data, self.stats)
             if decoded and self.endpoint.kind == "udpin":
                 self._follow(sender)
             messages.extend(decoded)
+            if arrivals is not None:
+                arrivals.extend([stamp_s if stamp_s is not None else time.time()] * len(decoded))
             if time.monotonic() >= deadline_s:
                 break
         return messages
@@ -509,12 +555,13 @@ class StreamLink:
     def fileno(self) -> int:
         return self._fd
 
-    def send_bytes(self, data: bytes) -> None:
+    def send_bytes(self, data: bytes, frames: int = 1) -> None:
         if not self.connected or len(self._out) + len(data) > STREAM_OUT_LIMIT_BYTES:
             self.stats.send_errors += 1
             return
         self._out += data
-        self.stats.messages_out += 1
+        self.stats.messages_out += frames
+        self.stats.datagrams_out += 1
         self._flush()
 
     def _flush(self) -> None:

@@ -196,17 +196,19 @@ def settle(sock: socket.socket, target: FloodTarget, marker: bytes, link_totals:
                          f"{target.address}: {totals}")
 
 
-def check_accounting(totals: dict, corpus: Corpus, markers: int, legit: int = 0) -> None:
+def check_accounting(totals: dict, corpus: Corpus, markers: int, legit: int = 0, legit_frames: int | None = None) -> None:
     """The counters of one link account for what was sent there: ``corpus`` (by category),
-    ``markers`` and ``legit`` datagrams (one valid frame each), within what the kernel dropped
-    (``kernel_drops``) and what noise may hold by chance (``CHANCE_FRACTION``)."""
+    ``markers`` and ``legit`` datagrams holding ``legit_frames`` valid frames (default: one
+    each), within what the kernel dropped (``kernel_drops``) and what noise may hold by chance
+    (``CHANCE_FRACTION``)."""
+    legit_frames = legit if legit_frames is None else legit_frames
     sent = len(corpus) + markers + legit
     kernel = totals["kernel_drops"]
     assert totals["datagrams_in"] + kernel == sent
     assert totals["messages_in"] == totals["used"] + totals["ignored"] + totals["rejected"], totals
     chance = math.ceil(CHANCE_FRACTION * len(corpus))
     unusable = corpus.count_of(UNUSABLE)
-    decodable = corpus.count_of(DECODABLE) + markers + legit
+    decodable = corpus.count_of(DECODABLE) + markers + legit_frames
     assert unusable - kernel - chance <= totals["datagrams_unusable"] <= unusable + chance, (unusable, totals)
     assert decodable - kernel - chance <= totals["messages_in"] <= decodable + chance, (decodable, totals)
     oversized = corpus.counts().get("oversized", 0)

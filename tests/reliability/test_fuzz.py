@@ -390,7 +390,9 @@ def test_agent_refuses_a_fuzz_flood_on_all_its_ports_and_keeps_flying(processes,
         after = read_stats(vehicle_stats)
         _, vehicle_err = processes.stop(vehicle)
         vehicle_final = read_stats(vehicle_stats)
-        legit = [vehicle_final["links"][f"udpout:127.0.0.1:{ap_port}"]["messages_out"], peer2.sent, sensor.sent]
+        vehicle_out = vehicle_final["links"][f"udpout:127.0.0.1:{ap_port}"]  # frames packed in datagrams
+        legit = [vehicle_out["datagrams_out"], peer2.sent, sensor.sent]
+        legit_frames = [vehicle_out["messages_out"], peer2.sent, sensor.sent]
         keys = [f"udpin:127.0.0.1:{ap_port}", f"udpout:127.0.0.1:{relay.port}", f"udpin:127.0.0.1:{sensor_port}"]
         totals = [settle(fuzz.sock, t, MARKER, _link(agent_stats, key),
                          lambda t=t, n=n: len(t.corpus) + t.markers + n, service=relay.pump)
@@ -436,8 +438,8 @@ def test_agent_refuses_a_fuzz_flood_on_all_its_ports_and_keeps_flying(processes,
         assert all(math.isfinite(v) for v in entry["position_m"] + [entry["heading_rad"], entry["speed_m_s"]])
 
     # Every datagram on every port is accounted for; only the test's own states were used.
-    for t, total, n in zip(targets, totals, legit):
-        check_accounting(total, t.corpus, t.markers, legit=n)
+    for t, total, n, frames in zip(targets, totals, legit, legit_frames):
+        check_accounting(total, t.corpus, t.markers, legit=n, legit_frames=frames)
     ap, swarm, target = totals
     assert {"out_of_range", "from_the_future", "too_old", "non_finite", "turn_rate"} <= set(ap["rejected_by_reason"])
     assert {"other_system", "no_time", "not_pending"} <= set(ap["ignored_by_reason"])
