@@ -541,5 +541,5 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     finally:
         stats = snapshot(False)
         close_all()
-        stats_out.write(stats)
+        stats_out.final_write(stats)
     return stats

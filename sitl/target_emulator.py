@@ -136,6 +136,6 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
         for link in links:
             link.close()
     final = counters()
-    stats_out.write(final)
+    stats_out.final_write(final)
     log.info("sitl target stopped: %s", json.dumps(final))
     return final

@@ -137,6 +137,6 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
         for link in links:
             link.close()
     counters = vehicle_counters(autopilot, channels, clock.now_s())
-    stats_out.write(counters)
+    stats_out.final_write(counters)
     log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))
     return counters

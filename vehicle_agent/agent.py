@@ -10,10 +10,11 @@ Links (pymavlink connection strings, ``vehicle_agent.links``):
 
 What it does, on the mission clock (``vehicle_agent.clock``):
 
-1. waits for its autopilot's HEARTBEAT; sets ATTITUDE, LOCAL_POSITION_NED and
-   GLOBAL_POSITION_INT to the control rate, asks for SYSTEM_TIME (to map the autopilot's boot
-   time onto mission time) and GPS_GLOBAL_ORIGIN (to place LOCAL_POSITION_NED, float metres, in
-   the mission frame; until it comes, the position is GLOBAL_POSITION_INT's, quantised to ~1 cm);
+1. waits for its autopilot's HEARTBEAT; sets ATTITUDE and LOCAL_POSITION_NED to the control
+   rate and GLOBAL_POSITION_INT to ``GLOBAL_POSITION_RATE_HZ`` (its altitude, for the take-off),
+   asks for SYSTEM_TIME (to map the autopilot's boot time onto mission time) and
+   GPS_GLOBAL_ORIGIN (to place LOCAL_POSITION_NED, float metres, in the mission frame; until it
+   comes, the position is GLOBAL_POSITION_INT's, quantised to ~1 cm);
 2. arms and switches to the profile's guided/offboard mode (``vehicle_agent.profiles``),
    streaming setpoints before the switch, retrying each command until it is acknowledged;
 3. every control tick (``control.rate_hz``) computes the turn rate of eq. (2) from its own
@@ -95,6 +96,11 @@ log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
 PRE_SWITCH_STREAM_S = 1.0
 REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
+#: GLOBAL_POSITION_INT is only the altitude once the EKF origin is known (the position is the
+#: origin plus LOCAL_POSITION_NED), so it need not come at the control rate: a third less
+#: telemetry to pack and decode per tick, and a 57600 baud radio is not filled by telemetry alone
+#: (ATTITUDE + LOCAL_POSITION_NED + GLOBAL_POSITION_INT at 50 Hz are 6000 B/s of its 5760).
+GLOBAL_POSITION_RATE_HZ = 5.0
 #: The latest peer drops and rejoins kept in ``peer_events``.
 PEER_EVENTS_KEPT = 100
 LINK_LOST = "autopilot link lost"
@@ -438,7 +444,7 @@ class Agent:
             rate_us = int(1e6 * self.control_period_s)
             for msg_id, interval in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, rate_us),
                                      (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_us),
-                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_us),
+                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, int(1e6 / GLOBAL_POSITION_RATE_HZ)),
                                      (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1_000_000)):
                 self._send(self.autopilot, mavlink2.MAVLink_command_long_message(
                     self.config.sysid, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
@@ -631,6 +637,6 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
     finally:
         counters = agent.close()
-        stats_out.write(counters)
+        stats_out.final_write(counters)
         log.info("agent %d stopped: %s", config.sysid, json.dumps(counters))
     return counters

@@ -9,6 +9,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Callable
 
@@ -69,9 +70,14 @@ def set_realtime_priority(priority: int, who: str = "process") -> bool:
 def write_stats_file(path: str, stats: dict) -> None:
     """Replace ``path`` atomically with ``stats`` as one line of JSON (tmp file, then os.replace):
     a reader sees the old file or the new one, never half of one."""
+    replace_file(path, json.dumps(stats) + "\n")
+
+
+def replace_file(path: str, text: str) -> None:
+    """Replace ``path`` atomically with ``text`` (tmp file, then os.replace)."""
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as f:
-        f.write(json.dumps(stats) + "\n")
+        f.write(text)
     os.replace(tmp, path)
 
 
@@ -79,7 +85,16 @@ class StatsFile:
     """A process's ``--stats-file``: its counters as one JSON line, rewritten atomically about
     every ``period_s`` wall seconds while it runs (when the loop asks, :meth:`due`) and at exit.
     With no path it does nothing.  A failed first write is a usage error; a failed rewrite is
-    logged, never fatal."""
+    logged, never fatal.
+
+    Periodic rewrites (:meth:`write`) go to the disk from a background thread: renaming over a
+    file makes ext4 write its data out first (``auto_da_alloc``), which took 15 ms a rewrite with
+    40 processes of a mission doing it (cProfile of an agent, ``bench/realtime_scale.py
+    --profile``), inside a loop with a 20 ms period.  The loop only serialises the counters; the
+    newest snapshot not yet written replaces an older one.  :meth:`final_write` waits for the
+    thread, then writes in the caller, so the file holds the final counters when the process
+    exits.  (The thread inherits the process's SCHED_FIFO priority on purpose: at a lower one it
+    could be preempted holding the interpreter lock that the control loop needs.)"""
 
     def __init__(self, path: str | None, period_s: float = STATS_PERIOD_S,
                  timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None) -> None:
@@ -88,6 +103,10 @@ class StatsFile:
         self.timer = timer
         self.log = log or logging.getLogger("swarmtrack")
         self._next_s = timer() + period_s
+        self._pending: str | None = None
+        self._closing = False
+        self._wake = threading.Condition()
+        self._thread: threading.Thread | None = None
 
     @property
     def next_s(self) -> float:
@@ -95,10 +114,11 @@ class StatsFile:
         return self._next_s
 
     def first_write(self, stats: dict) -> None:
-        """The write at start: an unwritable path is a usage error (``MissionError``, exit 2)."""
+        """The write at start, in the caller: an unwritable path is a usage error
+        (``MissionError``, exit 2)."""
         from vehicle_agent.mission import MissionError
 
-        reason = self._write(stats)
+        reason = self._write_now(stats)
         if reason is not None:
             raise MissionError("--stats-file", "", f"cannot write {self.path!r} ({reason})")
 
@@ -107,16 +127,57 @@ class StatsFile:
         return self.path is not None and self.timer() >= self._next_s
 
     def write(self, stats: dict) -> None:
-        """Rewrite the file now (and restart the period); a failure is logged."""
-        reason = self._write(stats)
+        """Rewrite the file soon, from the background thread (and restart the period); a failure
+        is logged."""
+        self._next_s = self.timer() + self.period_s
+        if self.path is None:
+            return
+        text = json.dumps(stats) + "\n"
+        with self._wake:
+            self._pending = text
+            self._wake.notify()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._writer, name="stats-file", daemon=True)
+            self._thread.start()
+
+    def final_write(self, stats: dict) -> None:
+        """The last rewrite, at exit: after any pending background one, in the caller."""
+        if self._thread is not None:
+            with self._wake:
+                self._closing = True
+                self._pending = None  # superseded by this one
+                self._wake.notify()
+            self._thread.join()
+            self._thread = None
+        reason = self._write_now(stats)
         if reason is not None:
             self.log.warning("cannot write %s (%s)", self.path, reason)
 
-    def _write(self, stats: dict) -> str | None:
-        """Write, restart the period; why it failed, or None."""
+    def _writer(self) -> None:
+        while True:
+            with self._wake:
+                while self._pending is None and not self._closing:
+                    self._wake.wait()
+                if self._closing:
+                    return
+                text, self._pending = self._pending, None
+            reason = self._replace(text)
+            if reason is not None:
+                self.log.warning("cannot write %s (%s)", self.path, reason)
+
+    def _write_now(self, stats: dict) -> str | None:
+        """Write in the caller, restart the period; why it failed, or None."""
         self._next_s = self.timer() + self.period_s
         if self.path is None:
             return None
+        return self._replace(json.dumps(stats) + "\n")
+
+    def _replace(self, text: str) -> str | None:
+        try:
+            replace_file(self.path, text)
+        except OSError as error:
+            return os.strerror(error.errno) if error.errno else str(error)
+        return None
         try:
             write_stats_file(self.path, stats)
         except OSError as error:

@@ -738,3 +738,41 @@ def test_a_non_finite_command_is_never_sent(tmp_path, monkeypatch):
     (setpoint,) = [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert setpoint.yaw_rate == pytest.approx(-0.25)  # the held command, NED
     assert agent.status.counters["bad_commands"] == 1 and agent.command_rad_s == 0.25
+
+
+def test_agent_asks_for_its_position_and_attitude_at_the_control_rate_and_the_global_fix_slower(tmp_path):
+    """Agent docstring, item 1: ATTITUDE and LOCAL_POSITION_NED at ``control.rate_hz`` (50 Hz:
+    20 000 us), GLOBAL_POSITION_INT at ``GLOBAL_POSITION_RATE_HZ`` (5 Hz: only its altitude is
+    used once the EKF origin is known), SYSTEM_TIME at 1 Hz; MAV_CMD_SET_MESSAGE_INTERVAL to the
+    autopilot, read back here over a real loopback socket."""
+    from vehicle_agent.agent import GLOBAL_POSITION_RATE_HZ
+
+    autopilot = _receiver()
+    agent_port = free_udp_port()
+    agent = _in_process_agent(tmp_path, -5.0, autopilot=f"udpin:127.0.0.1:{agent_port}")
+    agent_address = ("127.0.0.1", agent_port)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    intervals: dict[int, float] = {}
+    try:
+        heartbeat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_PX4, 0, 0,
+                                                       mavlink2.MAV_STATE_STANDBY, 3).pack(mav)
+        deadline = time.monotonic() + 5.0
+        while len(intervals) < 4 and time.monotonic() < deadline:
+            autopilot.sendto(heartbeat, agent_address)
+            time.sleep(0.01)
+            agent.step()
+            autopilot.settimeout(0.05)
+            try:
+                while True:
+                    for message in mavlink2.MAVLink(None).parse_buffer(autopilot.recv(65535)) or []:
+                        if message.get_type() == "COMMAND_LONG" and message.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                            intervals[int(message.param1)] = message.param2
+            except socket.timeout:
+                pass
+    finally:
+        agent.close()
+        autopilot.close()
+    assert intervals == {mavlink2.MAVLINK_MSG_ID_ATTITUDE: 20_000, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20_000,
+                         mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1e6 / GLOBAL_POSITION_RATE_HZ,
+                         mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000}
+    assert GLOBAL_POSITION_RATE_HZ == 5.0
