@@ -83,6 +83,23 @@ def test_an_agent_report_is_one_datagram_and_a_flying_agent_does_not_wake_for_te
         logger.close()
 
 
+def _wait_for_kernel_stamps(link, sender: socket.socket, timeout_s: float = 10.0) -> None:
+    """Until datagrams are stamped as they arrive.  Linux turns its software receive stamps on
+    for the whole system when the first socket asks (``net_enable_timestamp``), from a workqueue:
+    until that has run, a datagram gets its stamp when it is read.  A fresh machine, such as CI's,
+    has no socket asking yet; a mission's vehicle asks seconds before its first setpoint."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        sent_unix_s = time.time()
+        sender.sendto(_frames(1)[0], link.local_address)
+        time.sleep(0.05)
+        arrivals: list[float] = []
+        link.receive(arrivals=arrivals)
+        if arrivals and arrivals[-1] - sent_unix_s < 0.025:
+            return
+        assert time.monotonic() < deadline, f"datagrams still stamped when read after {timeout_s} s: {arrivals}"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_TIMESTAMPNS is Linux's")
 def test_a_vehicle_channel_dates_each_message_by_its_kernel_receive_stamp():
     """A setpoint read 100 ms after it came is dated when it came (mission time, speedup 10)."""
@@ -90,6 +107,7 @@ def test_a_vehicle_channel_dates_each_message_by_its_kernel_receive_stamp():
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         assert link.enable_kernel_stamps()
+        _wait_for_kernel_stamps(link, sender)
         channel = _Channel(link, LinkSession(), MavlinkEncoder(1, 1))
         clock = MissionClock(epoch_unix_s=time.time() - 5.0, speedup=10.0)
         sent_s = clock.now_s()
