@@ -118,7 +118,8 @@ class StatsFile:
         (``MissionError``, exit 2)."""
         from vehicle_agent.mission import MissionError
 
-        reason = self._write_now(stats)
+        text = self._restart_period(stats)
+        reason = None if text is None else self._replace(text)
         if reason is not None:
             raise MissionError("--stats-file", "", f"cannot write {self.path!r} ({reason})")
 
@@ -129,10 +130,9 @@ class StatsFile:
     def write(self, stats: dict) -> None:
         """Rewrite the file soon, from the background thread (and restart the period); a failure
         is logged."""
-        self._next_s = self.timer() + self.period_s
-        if self.path is None:
+        text = self._restart_period(stats)
+        if text is None:
             return
-        text = json.dumps(stats) + "\n"
         with self._wake:
             self._pending = text
             self._wake.notify()
@@ -149,9 +149,9 @@ class StatsFile:
                 self._wake.notify()
             self._thread.join()
             self._thread = None
-        reason = self._write_now(stats)
-        if reason is not None:
-            self.log.warning("cannot write %s (%s)", self.path, reason)
+        text = self._restart_period(stats)
+        if text is not None:
+            self._replace_or_warn(text)
 
     def _writer(self) -> None:
         while True:
@@ -161,25 +161,23 @@ class StatsFile:
                 if self._closing:
                     return
                 text, self._pending = self._pending, None
-            reason = self._replace(text)
-            if reason is not None:
-                self.log.warning("cannot write %s (%s)", self.path, reason)
+            self._replace_or_warn(text)
 
-    def _write_now(self, stats: dict) -> str | None:
-        """Write in the caller, restart the period; why it failed, or None."""
+    def _restart_period(self, stats: dict) -> str | None:
+        """Restart the period; ``stats`` as the file's text (None without a path)."""
         self._next_s = self.timer() + self.period_s
-        if self.path is None:
-            return None
-        return self._replace(json.dumps(stats) + "\n")
+        return None if self.path is None else json.dumps(stats) + "\n"
+
+
+    def _replace_or_warn(self, text: str) -> None:
+        reason = self._replace(text)
+        if reason is not None:
+            self.log.warning("cannot write %s (%s)", self.path, reason)
 
     def _replace(self, text: str) -> str | None:
+        """Replace the file with ``text``; why it failed, or None."""
         try:
             replace_file(self.path, text)
-        except OSError as error:
-            return os.strerror(error.errno) if error.errno else str(error)
-        return None
-        try:
-            write_stats_file(self.path, stats)
         except OSError as error:
             return os.strerror(error.errno) if error.errno else str(error)
         return None
