@@ -341,7 +341,9 @@ class FrameDecoder:
 
 def pack_frames(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_BYTES) -> list[list[bytes]]:
     """``frames`` grouped, in order, into as few datagrams as possible of at most ``limit_bytes``
-    each (what every receiver here parses; a frame is never split): the frames of each datagram."""
+    each (what every receiver here parses; a frame is never split): the frames of each datagram.
+    MAVLink over UDP may carry several frames in a datagram (PX4 does so; pymavlink, MAVSDK and
+    QGroundControl read them), and each datagram costs a system call and a wake-up at both ends."""
     groups: list[list[bytes]] = []
     pending: list[bytes] = []
     size = 0
@@ -354,13 +356,6 @@ def pack_frames(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_
     if pending:
         groups.append(pending)
     return groups
-
-
-def pack_datagrams(frames: Iterable[bytes], limit_bytes: int = MAX_PARSED_DATAGRAM_BYTES) -> list[bytes]:
-    """``frames`` joined, in order, into as few datagrams as possible (:func:`pack_frames`).
-    MAVLink over UDP may carry several frames in a datagram (PX4 does so; pymavlink, MAVSDK and
-    QGroundControl read them), and each datagram costs a system call and a wake-up at both ends."""
-    return [b"".join(group) for group in pack_frames(frames, limit_bytes)]
 
 
 def send_frames(link: "Link", frames: Iterable[bytes]) -> None:

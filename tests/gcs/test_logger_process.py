@@ -101,7 +101,7 @@ def test_logger_records_a_sitl_vehicle_and_the_target(processes, mission_file, t
     assert stats["running"] is False and stats["epoch_unix_s"] == epoch
     assert math.isfinite(stats["J"]) and stats["J"] > 0 and stats["samples"] >= 40
     assert stats["J"] == pytest.approx(stats["J_centroid"] + stats["J_vehicles"], rel=1e-12)
-    # (a vehicle sends the frames due together in one datagram: links.pack_datagrams)
+    # (a vehicle sends the frames due together in one datagram: links.send_frames)
     assert stats["bad_frames"] == 0 and stats["kernel_drops"] == 0 and 0 < stats["datagrams"] < stats["frames"]
     assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "FOLLOW_TARGET"} <= set(stats["by_type"])
     assert set(stats["by_sysid"]) == {"1", "200"}

@@ -1,5 +1,5 @@
 """Input and output for real time at scale: several MAVLink frames per datagram
-(``vehicle_agent.links.pack_datagrams``: fewer system calls and wake-ups per process), agents that
+(``vehicle_agent.links.pack_frames``, ``send_frames``: fewer system calls and wake-ups per process), agents that
 do not wake for their autopilot's telemetry once flying, and arrivals from the kernel's receive
 stamps (a SITL vehicle takes a setpoint at the instant it came, however late it wakes)."""
 
@@ -19,7 +19,12 @@ from sitl.autopilot import LinkSession
 from sitl.vehicle_process import _Channel
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MAX_PARSED_DATAGRAM_BYTES, FrameDecoder, LinkStats, MavlinkEncoder, open_link, \
-    pack_datagrams, send_frames
+    pack_frames, send_frames
+
+
+def pack_datagrams(frames: list[bytes], **limit) -> list[bytes]:
+    """The datagrams ``send_frames`` would send."""
+    return [b"".join(group) for group in pack_frames(frames, **limit)]
 
 
 def _frames(count: int) -> list[bytes]:
