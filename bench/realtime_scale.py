@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gcs.mission_runner as mission_runner
+from arguments import comma_separated
 from fidelity import fly
 from relay_delay import cpu_seconds
 from sim_scale import large_team_mission
@@ -369,14 +370,7 @@ def run(team_sizes: tuple[int, ...] = TEAM_SIZES, duration_s: float = 60.0, spee
     return rows
 
 
-def _sizes(text: str) -> tuple[int, ...]:
-    try:
-        sizes = tuple(int(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated team sizes, got {text!r}") from None
-    if not sizes or min(sizes) < 2:
-        raise argparse.ArgumentTypeError(f"team sizes must be >= 2, got {text!r}")
-    return sizes
+_sizes = comma_separated(int, "team sizes", lambda n: n >= 2, ">= 2")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ from typing import Callable
 
 import numpy as np
 
+from arguments import comma_separated
 from relay_delay import (
     AgentSocket,
     RelayProcess,
@@ -298,14 +299,7 @@ def _print_summary(result: dict, relay_stderr: str) -> None:
         print(f"relay stderr: {relay_stderr.strip()[-500:]}")
 
 
-def _rates(text: str) -> tuple[float, ...]:
-    try:
-        rates = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated rates, got {text!r}") from None
-    if not rates or not all(r > 0 for r in rates):
-        raise argparse.ArgumentTypeError(f"rates must be > 0, got {text!r}")
-    return rates
+_rates = comma_separated(float, "rates", lambda r: r > 0, "> 0")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from arguments import comma_separated
 from fidelity import stack_vs_simulator
 from realtime_scale import MISSED_LIMIT_PERCENT, QuietWaiter, agent_stats, load_text, logger_figures, relay_p99_ms, \
     tick_figures
@@ -76,14 +77,7 @@ def run(speedups: tuple[float, ...] = SPEEDUPS, mission_path: Path = DEFAULT_MIS
     return rows
 
 
-def _speedups(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated speed-ups, got {text!r}") from None
-    if not values or not all(v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"speed-ups must be > 0, got {text!r}")
-    return values
+_speedups = comma_separated(float, "speed-ups", lambda v: v > 0, "> 0")
 
 
 if __name__ == "__main__":
