@@ -30,6 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.target import TargetTrajectory
 from sitl.target_emulator import follow_target_message
+from gcs.mission_runner import PROCESS_RT_PRIORITY, TICK_RT_PRIORITY
 from tests.processes import ChildProcesses
 from tests.sitl.conftest import Client, mavlink
 from vehicle_agent import frames
@@ -155,10 +156,12 @@ def _agent_swarm_address(flight: Flight):
 def start_vehicle_and_target(children: ChildProcesses, mission_path: Path, ap_port: int, sensor_port: int,
                              watch_port: int, clock: list[str]) -> None:
     """SITL vehicle 1 (to the agent's autopilot port and to WATCH) and the target emulator (to the
-    agent's sensor port)."""
+    agent's sensor port), at their SCHED_FIFO priorities in missions (``gcs.mission_runner``)."""
     children.start("sitl", "vehicle", "--mission", str(mission_path), "--vehicle", "1",
-                   "--out", f"udpout:127.0.0.1:{ap_port}", "--out", f"udpout:127.0.0.1:{watch_port}", *clock)
-    children.start("sitl", "target", "--mission", str(mission_path), "--out", f"udpout:127.0.0.1:{sensor_port}", *clock)
+                   "--out", f"udpout:127.0.0.1:{ap_port}", "--out", f"udpout:127.0.0.1:{watch_port}", *clock,
+                   "--rt-priority", str(PROCESS_RT_PRIORITY))
+    children.start("sitl", "target", "--mission", str(mission_path), "--out", f"udpout:127.0.0.1:{sensor_port}", *clock,
+                   "--rt-priority", str(TICK_RT_PRIORITY))
 
 
 def ask_watch_rates(watch: Client) -> None:
@@ -192,7 +195,8 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
         start_vehicle_and_target(children, mission_path, ap_port, sensor_port, watch.port, clock)
         agent = children.start("vehicle_agent", "--sysid", "1", "--mission", str(mission_path),
                                "--autopilot", f"udpin:127.0.0.1:{ap_port}", "--swarm", f"udpout:127.0.0.1:{swarm_port}",
-                               "--target", f"udpin:127.0.0.1:{sensor_port}", *clock, "-v")
+                               "--target", f"udpin:127.0.0.1:{sensor_port}", *clock,
+                               "--rt-priority", str(TICK_RT_PRIORITY), "-v")  # as in missions
         rates_set = False
         next_fake_s = INJECT_FROM_S
         end_wall = epoch + FLIGHT_END_S / SPEEDUP
