@@ -5,6 +5,7 @@
     swarmtrack sweep SPEC.yaml [--scheduler ADDRESS]       a parameter sweep on Dask
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
     swarmtrack keygen FILE                                 a fresh MAVLink 2 signing key (mode 0600)
+    swarmtrack view RUN [--headless --screenshot F.png]    open a run's recording in the rerun viewer
 
 Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
 """
@@ -258,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
 DELEGATED_HELP = {
     "logger": "the mission logger: mission.tlog, mission.rrd (rerun) and cost.json from live MAVLink",
     "replay": "rebuild mission.rrd (and the cost) from a mission.tlog",
+    "view": "open a run's mission.rrd in the rerun viewer, following the newest data (or --headless --screenshot)",
 }
 
 
@@ -266,6 +268,10 @@ def _delegated(command: str, rest: list[str]) -> int:
         from gcs.logger_process import main as logger_main
 
         return logger_main(rest)
+    if command == "view":
+        from gcs.viewer import main as view_main
+
+        return view_main(rest)
     from gcs.replay import main as replay_main
 
     return replay_main(rest)
