@@ -139,11 +139,11 @@ def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes
 
 
 def test_the_readme_mavsdk_snippet_flies_a_sitl_vehicle(processes, tmp_path):
-    """The README's snippet, verbatim but for its port, against ``swarmtrack sitl vehicle``."""
+    """docs/sitl.md's snippet, verbatim but for its port, against ``swarmtrack sitl vehicle``."""
     from tests.processes import REPO
 
-    readme = (REPO / "README.md").read_text()
-    snippet = readme.split("<!-- mavsdk-snippet -->", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    page = (REPO / "docs" / "sitl.md").read_text()
+    snippet = page.split("<!-- mavsdk-snippet -->", 1)[1].split("```python", 1)[1].split("```", 1)[0]
     port = _free_udp_port()
     assert "PORT = 14540" in snippet
     script = tmp_path / "snippet.py"
