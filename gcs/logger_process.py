@@ -15,7 +15,7 @@ Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
   (``gcs.tlog``).  Flushed at least every 0.5 s of wall time: a ``kill -9`` loses at most that.
 * ``mission.rrd``: the rerun recording (``gcs.recording``: map, distances, running cost J(t) of
   eq. (29) from truth, turn rates, delays and neighbour ages, STATUSTEXT), with a default
-  blueprint; ``rerun mission.rrd`` opens it.  Flushed about once a second; after a kill -9 it has
+  blueprint; ``swarmtrack view RUN`` opens it following the newest data (``rerun mission.rrd`` at its start).  Flushed about once a second; after a kill -9 it has
   no footer but rerun still reads it.  ``--spawn`` also opens a viewer on it live (the one that
   comes with rerun-sdk), ``--connect [URL]`` streams to a running one.
 * ``cost.json`` (or ``--stats-file``): ``{"J", "J_centroid", "J_vehicles", "J_by_vehicle",
