@@ -140,7 +140,9 @@ def format_summary(summary: dict) -> str:
         f"mission {summary['name']}: {'completed' if summary['completed'] else 'INCOMPLETE'} in {summary['wall_time_s']:.1f} s "
         f"wall (speedup {summary['speedup']:g}), {summary['vehicles']} vehicles, {summary['law']} law, "
         f"{summary['estimator']} estimator",
-        f"  J = {number(summary['J'])}  (centroid {number(summary['J_centroid'])} + vehicles {number(summary['J_vehicles'])})",
+        f"  J = {number(summary['J'])}  (centroid {number(summary['J_centroid'])} + vehicles {number(summary['J_vehicles'])})"
+        + ("" if summary.get("J_complete") else "  NOT the mission's J: the recording is incomplete"),
+        *(f"  warning: {warning}" for warning in summary.get("warnings") or ()),
         f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
         f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
         f"p99 {number(delay.get('p99'))} ms",
@@ -232,7 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
                                  "the logger; show progress in mission time; stop everything at the end, on Ctrl-C or "
                                  "when a child dies (unless --keep-going); write mission.rrd, mission.tlog, summary.json and the resolved "
                                  "mission to the run folder and print a summary. OUT/processes.json lists every child "
-                                 "(pid, command line, log); children die with the runner.")
+                                 "(pid, command line, log); children die with the runner. Exit status: 0 flown and recorded whole; 1 a death "
+                                 "stopped it, or a child was down at the end; 2 a mission or flag it cannot run; 3 flown to its "
+                                 "end but the recording has gaps, so its J is not the mission's (summary.json: J_complete, "
+                                 "warnings); 130 interrupted.")
     run.add_argument("mission", metavar="MISSION.yaml")
     run.add_argument("--speedup", type=_positive, default=1.0, help="mission time / wall time (default: %(default)s)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")

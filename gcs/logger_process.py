@@ -252,6 +252,11 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                 write_json_atomic(stats_path, final)
     for warning in recording.warnings[warned:]:
         log.warning("logger: %s", warning)
+    for gap in final["gaps"]:
+        log.warning("logger: %s", gap)
+    if final["kernel_drops"]:
+        log.warning("logger: %d datagrams lost in the kernel (the logger fell behind): the recording has gaps",
+                    final["kernel_drops"])
     log.info("logger stopped: %d frames (%d bad), J = %s over %d samples", final["frames"], final["bad_frames"],
              final["J"], final["samples"])
     return final

@@ -91,6 +91,10 @@ PROCESS_RT_PRIORITY = 5  # SITL vehicles
 #: waits for no vehicle's loop, and a vehicle's lateness costs nothing (it takes each setpoint at
 #: its kernel receive stamp, and stamps its telemetry with the state's time).
 TICK_RT_PRIORITY = 6
+#: Exit statuses of ``mission run`` besides 0 (and 2, a mission it cannot run).
+EXIT_CHILD_DOWN = 1  # a death stopped the mission, or a child was down at its end
+EXIT_J_INCOMPLETE = 3  # the mission flew to its end, but its recording has gaps: J is not the mission's
+EXIT_INTERRUPTED = 130
 #: How often the runner looks at its children (wall seconds).
 POLL_S = 0.1
 #: A child is restarted at most this many times.
@@ -503,7 +507,12 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
         signal.signal(signal.SIGTERM, previous_handler)
     summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, run)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    status = 130 if interrupted else (1 if run.fatal is not None or summary["down_at_end"] else 0)
+    if interrupted:
+        status = EXIT_INTERRUPTED
+    elif run.fatal is not None or summary["down_at_end"]:
+        status = EXIT_CHILD_DOWN
+    else:
+        status = EXIT_J_INCOMPLETE if not summary["J_complete"] else 0
     return summary, status
 
 
@@ -520,6 +529,20 @@ def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:
             elif event["event"] == "rejoined" and name in dropped and name not in rejoined:
                 rejoined[name] = event["mission_s"]
     return {"dropped_by_peers_mission_s": dropped, "rejoined_peers_mission_s": rejoined}
+
+
+def data_warnings(cost: dict) -> list[str]:
+    """What is missing from the recording that J and the plots come from (the logger's
+    ``cost.json``): cost samples not taken or taken across gaps, and datagrams lost in the kernel."""
+    if not cost:
+        return ["the logger wrote no cost.json: no J"]
+    warnings = list(cost.get("gaps") or [])
+    if cost.get("samples") == 0:
+        warnings.append("no cost sample: not every vehicle and the target were heard by the logger")
+    drops = cost.get("kernel_drops") or 0
+    if drops:
+        warnings.append(f"the logger lost {drops} datagrams in the kernel (it fell behind): the recording has gaps")
+    return warnings
 
 
 def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
@@ -548,6 +571,9 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "died": deaths,
         "down_at_end": run.down(),
         "J": cost.get("J"),
+        # J is the mission's only when the recording holds all of it (gcs.recording.CostSummary)
+        "J_complete": bool(cost.get("complete")),
+        "warnings": data_warnings(cost),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,

@@ -114,6 +114,11 @@ MAX_EXTRAPOLATION_S = 0.5
 #: A system whose newest report is this much (source time) behind the newest report of any
 #: system is taken as silent: the cost samples go on without waiting for it (dead-reckoning it).
 STALE_S = 3.0
+#: A cost sample whose truth for some system rests on reports further apart than this (mission
+#: seconds), or this far from its nearest report, is *unsupported* for that system: the J of a
+#: recording with such samples is not the mission's J (a logger that fell behind and lost datagrams
+#: in the kernel, a silent vehicle).  Truth comes at 10 Hz or more: 1 s is ten lost in a row.
+MAX_SUPPORT_GAP_S = 1.0
 #: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
 MAX_TRACK_REPORTS = 600
 #: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
@@ -288,6 +293,17 @@ class _Track:
         b = self.reports[i]
         return a.position_m + (b.position_m - a.position_m) * ((time_s - a.time_s) / (b.time_s - a.time_s))
 
+    def support_gap_s(self, time_s: float) -> float:
+        """How far the position at ``time_s`` is from the data: the span between the two reports
+        it is interpolated from, or its distance from the one report it is taken or
+        dead-reckoned from (0 on a report)."""
+        i = bisect.bisect_right(self.times, time_s)
+        if i == 0:
+            return self.times[0] - time_s
+        if i == len(self.times) or self.times[i - 1] == time_s:
+            return time_s - self.times[i - 1]
+        return self.times[i] - self.times[i - 1]
+
     def drop_after(self, time_s: float) -> list[_Report]:
         """Remove (and return) the reports stamped after ``time_s``."""
         i = bisect.bisect_right(self.times, time_s)
@@ -327,7 +343,12 @@ class _Throttle:
 
 @dataclass
 class CostSummary:
-    """J of eq. (29) over the samples so far; None before the first sample."""
+    """J of eq. (29) over the samples so far; None before the first sample.
+
+    Whether it is the mission's J: ``expected_samples`` is the grid's size (t = 0 ..
+    ``duration_s``), ``unsupported_samples`` counts, per system (``vehicle_k``, ``target``), the
+    samples whose truth for it was more than ``MAX_SUPPORT_GAP_S`` from its reports, and
+    ``largest_gap_s`` is the widest such gap per system (mission s)."""
 
     J: float | None = None
     J_centroid: float | None = None
@@ -336,9 +357,31 @@ class CostSummary:
     samples: int = 0
     first_sample_s: float | None = None
     last_sample_s: float | None = None
+    expected_samples: int = 0
+    unsupported_samples: dict[str, int] = field(default_factory=dict)
+    largest_gap_s: dict[str, float] = field(default_factory=dict)
+
+    def gaps(self) -> list[str]:
+        """One line per way in which J falls short of the mission's (empty: it is the mission's J)."""
+        lines = []
+        if self.samples < self.expected_samples:
+            span = ("no sample" if self.first_sample_s is None
+                    else f"t = {self.first_sample_s:g} .. {self.last_sample_s:g} s")
+            lines.append(f"J covers {self.samples} of the {self.expected_samples} cost samples of the mission ({span})")
+        for who, count in sorted(self.unsupported_samples.items()):
+            if count:
+                lines.append(f"{who}: truth missing at {count} of {self.samples} cost samples (gaps over "
+                             f"{MAX_SUPPORT_GAP_S:g} s; the largest {self.largest_gap_s.get(who, 0.0):.1f} s)")
+        return lines
+
+    @property
+    def complete(self) -> bool:
+        """Every sample of the mission taken, each from truth at most ``MAX_SUPPORT_GAP_S`` away."""
+        return self.samples > 0 and not self.gaps()
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(vars(self))
+        return {**vars(self), "complete": self.complete, "gaps": self.gaps(),
+                "max_support_gap_s": MAX_SUPPORT_GAP_S}
 
 
 class MissionRecording:
@@ -372,7 +415,9 @@ class MissionRecording:
         self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
         self.rec.send_recording_name(mission.name)
         self._cost = RunningCost(np.asarray(self.rho_t0_m), self.vehicle_count)
-        self._summary = CostSummary()
+        self._summary = CostSummary(
+            expected_samples=int(math.floor(mission.duration_s * cost_rate_hz + 1e-9)) + 1,
+            unsupported_samples={self.who(k): 0 for k in [*range(1, self.vehicle_count + 1), self.target_sysid]})
         self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
         self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
         self._target_from_gpi = False
@@ -748,6 +793,14 @@ class MissionRecording:
                 track.prune(horizon_s)
 
     def _take_sample(self, time_s: float, tracks: list[_Track]) -> None:
+        summary = self._summary
+        for sysid, track in zip([*range(1, self.vehicle_count + 1), self.target_sysid], tracks):
+            gap_s = track.support_gap_s(time_s)
+            who = self.who(sysid)
+            if gap_s > summary.largest_gap_s.get(who, 0.0):
+                summary.largest_gap_s[who] = gap_s
+            if gap_s > MAX_SUPPORT_GAP_S:
+                summary.unsupported_samples[who] += 1
         positions = np.array([track.position_at(time_s) for track in tracks[:-1]])
         target = tracks[-1].position_at(time_s)
         centroid = complex(positions.mean())
@@ -768,7 +821,6 @@ class MissionRecording:
             "map/centroid/position", rr.Points2D(xy, colors=[CENTROID_COLOR], radii=rr.Radius.ui_points(4.0),
                                                  labels=["centroid"])))
         self._trail("map/centroid/trail", CENTROID_COLOR).add(time_s, centroid)
-        summary = self._summary
         summary.J, summary.J_centroid, summary.J_vehicles = float(terms.J), float(terms.J_centroid), float(terms.J_vehicles)
         per_vehicle = np.sqrt(self._cost.vehicle_sum / self._cost.samples)
         summary.J_by_vehicle = {str(k): float(per_vehicle[k - 1]) for k in range(1, self.vehicle_count + 1)}
@@ -780,7 +832,7 @@ class MissionRecording:
         """The cost so far (a copy)."""
         s = self._summary
         return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
-                           s.last_sample_s)
+                           s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s))
 
     # ------------------------------------------------------------------ output
 
@@ -815,7 +867,9 @@ class MissionRecording:
                         f"over {s.samples} samples, t = {s.first_sample_s:g} .. {s.last_sample_s:g} s")
             else:
                 text = "no cost: not every vehicle and the target were seen"
-            self._log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.samples
+            if s.samples and not s.complete:
+                text += "; not the mission's J: " + "; ".join(s.gaps())
+            self._log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.complete
                                                      else rr.TextLogLevel.WARN))
         finally:
             self.closed = True

@@ -292,3 +292,58 @@ def test_the_file_carries_a_blueprint_and_only_the_mission_timeline(flown):
     assert timelines == {"mission_time"}
     blueprint_entities = {chunk.entity_path for chunk in reader.stream(store=reader.blueprints()[0])}
     assert any(e.startswith("/view/") for e in blueprint_entities)
+
+
+def _fly_with_target_gap(recording: MissionRecording, feed: Feed, gap_s: tuple[float, float] | None) -> None:
+    """Three vehicles and the target at 10 Hz of source time, t = -0.3 .. 2.6 s, all from the
+    start; the target says nothing in ``gap_s`` (open interval), as if its datagrams were lost."""
+    for i in range(30):
+        t = round(-0.3 + 0.1 * i, 9)
+        for k, position in ((1, complex(t, 0.0)), (2, complex(3.0, 2.0 * t)), (3, complex(-2.0, 1.0))):
+            recording.handle(feed.gpi(k, position, t + 0.01 * k), t + 0.01 * k)
+        if gap_s is None or not gap_s[0] < t < gap_s[1]:
+            recording.handle(feed.gpi(200, complex(5.0 + 0.3 * t, 5.0), t + 0.05, (0.0, 0.3)), t + 0.05)
+
+
+def test_a_recording_that_holds_the_whole_mission_gives_the_missions_j(tmp_path):
+    mission = make_mission(duration_s=2.0)
+    recording = MissionRecording(mission, tmp_path / "mission.rrd", epoch_unix_s=EPOCH_S)
+    _fly_with_target_gap(recording, Feed(mission), None)
+    summary = recording.close()
+    assert summary.expected_samples == 21 and summary.samples == 21  # t = 0, 0.1, ... 2.0 s at 10 Hz
+    assert summary.complete and summary.gaps() == []
+    assert all(count == 0 for count in summary.unsupported_samples.values())
+    assert max(summary.largest_gap_s.values()) == pytest.approx(0.1, abs=1e-6)  # the reports' own period
+
+
+def test_truth_missing_for_over_a_second_marks_j_as_not_the_missions_and_says_whose(tmp_path):
+    """The target silent for 1.4 s (its reports, stamped at reception, at 0.75 s and 2.15 s, none
+    between): the 13 samples at 0.8 .. 2.0 s are interpolated across a 1.4 s gap, over
+    MAX_SUPPORT_GAP_S (1 s): J is computed, but it is not the mission's J (issue 13: a J from a
+    recording with gaps)."""
+    from gcs.recording import MAX_SUPPORT_GAP_S
+
+    mission = make_mission(duration_s=2.0)
+    recording = MissionRecording(mission, tmp_path / "mission.rrd", epoch_unix_s=EPOCH_S)
+    _fly_with_target_gap(recording, Feed(mission), (0.75, 2.05))
+    summary = recording.close()
+    assert MAX_SUPPORT_GAP_S == 1.0 and summary.samples == 21
+    assert summary.unsupported_samples == {"vehicle_1": 0, "vehicle_2": 0, "vehicle_3": 0, "target": 13}
+    assert summary.largest_gap_s["target"] == pytest.approx(1.4, abs=1e-6)
+    assert not summary.complete
+    (line,) = summary.gaps()
+    assert line.startswith("target: truth missing at 13 of 21 cost samples") and "1.4 s" in line
+    data = summary.to_dict()
+    assert data["complete"] is False and data["gaps"] == [line]
+    # the recording says so beside its final cost, as a warning
+    (text,) = read_recording(tmp_path / "mission.rrd")["/log/recording"].last("TextLog:text")
+    assert "not the mission's J" in text and "target" in text
+
+
+def test_a_recording_cut_short_covers_part_of_the_mission_only(tmp_path):
+    mission = make_mission(duration_s=5.0)
+    recording = MissionRecording(mission, tmp_path / "mission.rrd", epoch_unix_s=EPOCH_S)
+    _fly_with_target_gap(recording, Feed(mission), None)  # truth up to 2.65 s of a 5 s mission
+    summary = recording.close()
+    assert summary.expected_samples == 51 and summary.samples < 51 and not summary.complete
+    assert summary.gaps()[0].startswith(f"J covers {summary.samples} of the 51 cost samples of the mission")

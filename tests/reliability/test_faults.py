@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.mission_runner import POLL_S
+from gcs.mission_runner import EXIT_J_INCOMPLETE, POLL_S
 from gcs.tlog import mission_time_s, read_tlog
 from sitl.autopilot import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER
 from tests.processes import write_team_mission
@@ -42,17 +42,19 @@ LOITER = (PX4_MAIN_AUTO << 16) | (PX4_SUB_AUTO_LOITER << 24)
 
 
 def _fly(mission_runs, tmp_path: Path, duration_s: float, fault, *flags: str,
-         comms: str | None = None) -> tuple[dict, dict, list]:
+         comms: str | None = None, status: int = 0) -> tuple[dict, dict, list]:
     """Fly the team mission with ``fault(runner)`` played once agent 1 flies; ``(summary, what
-    fault returned, the tlog's records)``.  The mission must complete with exit status 0."""
+    fault returned, the tlog's records)``.  The mission must complete with exit status ``status``
+    (0; 3 where the fault leaves a gap in the truth that J is computed from)."""
     mission = write_team_mission(tmp_path / "mission.yaml", duration_s, *([comms] if comms else []))
     out = tmp_path / "run"
     runner = mission_runs(mission, out, "--speedup", f"{SPEEDUP:g}", "--json", *flags)
     runner.wait_for_log("agent1", "flying")
     played = fault(runner)
     stdout, stderr = runner.reap()
-    assert runner.returncode == 0, stderr
+    assert runner.returncode == status, stderr
     summary = json.loads(stdout)
+    assert summary["J_complete"] == (status == 0), summary["warnings"]
     assert summary["completed"] and not summary["down_at_end"], summary["died"]
     assert math.isfinite(summary["J"]), summary["cost"]
     epoch = runner.children()["epoch_unix_s"]
@@ -161,7 +163,8 @@ def test_the_autopilot_link_lost_the_agent_stops_says_so_and_starts_again_when_i
     lost" after 3 s of wall time without HEARTBEAT, withholds setpoints and broadcasts (so the
     others drop it), says "autopilot link back" when the new vehicle speaks, and arms it and puts
     it in OFFBOARD again."""
-    summary, played, records = _fly(mission_runs, tmp_path, 45.0, _kill("vehicle3", 6.0), "--restart-after-s", "15")
+    summary, played, records = _fly(mission_runs, tmp_path, 45.0, _kill("vehicle3", 6.0), "--restart-after-s", "15",
+                                    status=EXIT_J_INCOMPLETE)
     (death,) = summary["died"]
     died, restarted = death["died_mission_s"], death["restarted_mission_s"]
     assert death["process"] == "vehicle3"
@@ -187,6 +190,13 @@ def test_the_autopilot_link_lost_the_agent_stops_says_so_and_starts_again_when_i
     for observer in ("agent1", "agent2"):
         assert _events(summary, observer, 3, "dropped", died) and _events(summary, observer, 3, "rejoined", back_s)
     assert _offboard_throughout(records, 1) and _offboard_throughout(records, 2)
+    # J is not the mission's: vehicle 3's truth is missing from the kill to the restart (issue 13)
+    cost = summary["cost"]
+    gap_s = cost["largest_gap_s"]["vehicle_3"]
+    assert restarted - played["kill_s"] - DEATH_SLACK_S <= gap_s <= restarted - played["kill_s"] + RESTART_TO_WORKING_S
+    assert cost["unsupported_samples"]["vehicle_3"] >= (gap_s - 1.0) * cost["cost_rate_hz"] - 1
+    assert all(cost["unsupported_samples"][who] == 0 for who in ("vehicle_1", "vehicle_2", "target")), cost
+    assert any(w.startswith("vehicle_3: truth missing") for w in summary["warnings"]), summary["warnings"]
     print(f"\nvehicle3 killed at {played['kill_s']:.2f} s; agent 3: link lost at {lost_s:.2f} s, "
           f"{agent3['setpoints_withheld']} setpoints withheld; vehicle restarted at {restarted:.2f} s, {moved_m:.2f} m "
           f"from where it was; link back at {back_s:.2f} s; armed and OFFBOARD again at {flying_again_s:.2f} s; "
