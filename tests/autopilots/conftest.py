@@ -1,0 +1,40 @@
+"""Fixtures for the tests that fly real autopilot SITL (``sitl.autopilot_sitl``).
+
+They read only the environment variables ``SWARMTRACK_ARDUPILOT_DIR`` and ``SWARMTRACK_PX4_DIR``
+(CI's ``.ci/run`` sets them when the binaries are there); without them every test here is skipped,
+with the reason saying how to get the binaries."""
+
+from __future__ import annotations
+
+import pytest
+
+from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlInstance, SitlNotFound, sitl_directory
+
+def require_sitl(variable: str, needs: tuple[str, ...] = ()):
+    """The folder the variable names, or skip the test saying how to get one."""
+    try:
+        return sitl_directory(variable, needs=needs)
+    except SitlNotFound as missing:
+        pytest.skip(str(missing))  # (it names the variable and how to build the binaries)
+
+
+@pytest.fixture
+def ardupilot_dir():
+    """``SWARMTRACK_ARDUPILOT_DIR`` (skips without it)."""
+    return require_sitl(ARDUPILOT_DIR_VARIABLE, ("arducopter",))
+
+
+@pytest.fixture
+def px4_dir():
+    """``SWARMTRACK_PX4_DIR`` (skips without it)."""
+    return require_sitl(PX4_DIR_VARIABLE, ("bin/px4",))
+
+
+@pytest.fixture
+def sitl_instances():
+    """Collects started SITL instances (``sitl_instances.append(start_...(...))``); each is
+    stopped by pid (process group) at the end, even if the test failed."""
+    started: list[SitlInstance] = []
+    yield started
+    for instance in started:
+        instance.stop()

@@ -1,0 +1,82 @@
+"""The SITL launcher (``sitl.autopilot_sitl``) on the real binaries: each instance boots, speaks
+MAVLink with its own system id on the agent link and on the observer link, lives in its own run
+directory with the loopback shim, and stop() ends its process group."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, sitl_directory, \
+    start_ardupilot, start_px4
+from tests.processes import alive
+
+
+def _heartbeat(connection: str, sysid: int, timeout_s: float, announce: bool = False):
+    """The first HEARTBEAT from (sysid, compid 1) on ``connection`` (None if none in time)."""
+    link = mavutil.mavlink_connection(connection, source_system=250, source_component=190)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if announce:  # PX4's GCS link answers where it hears from
+                link.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            msg = link.recv_match(type="HEARTBEAT", blocking=True, timeout=0.3)
+            if msg is not None and msg.get_srcSystem() == sysid and msg.get_srcComponent() == 1:
+                return msg
+        return None
+    finally:
+        link.close()
+
+
+def _preload(pid: int) -> str:
+    with open(f"/proc/{pid}/environ", "rb") as environ:
+        entries = dict(e.split(b"=", 1) for e in environ.read().split(b"\0") if b"=" in e)
+    return entries.get(b"LD_PRELOAD", b"").decode()
+
+
+def test_missing_variable_names_it(monkeypatch):
+    monkeypatch.delenv(ARDUPILOT_DIR_VARIABLE, raising=False)
+    with pytest.raises(SitlNotFound, match=f"^{ARDUPILOT_DIR_VARIABLE} is not set.*waf configure --board sitl"):
+        start_ardupilot("copter")
+    monkeypatch.delenv(PX4_DIR_VARIABLE, raising=False)
+    with pytest.raises(SitlNotFound, match=f"^{PX4_DIR_VARIABLE} is not set.*make px4_sitl_default"):
+        start_px4("quadx")
+
+
+def test_folder_without_binaries_is_refused(tmp_path):
+    (tmp_path / "bindlo.so").write_bytes(b"")
+    with pytest.raises(SitlNotFound, match="has no arducopter, copter.parm"):
+        sitl_directory(ARDUPILOT_DIR_VARIABLE, tmp_path, needs=("arducopter", "copter.parm"))
+
+
+def test_ardupilot_instance_boots_with_its_sysid(ardupilot_dir, sitl_instances, tmp_path):
+    sitl = start_ardupilot("copter", instance=7, home=Home(-35.36, 149.16, 584.0, 90.0), sysid=5,
+                           directory=ardupilot_dir, run_dir=tmp_path / "run")
+    sitl_instances.append(sitl)
+    assert sitl.agent_connection == "tcp:127.0.0.1:5830"
+    assert sitl.observer_connections == ["tcp:127.0.0.1:5832", "tcp:127.0.0.1:5833"]
+    assert _preload(sitl.pid) == str(ardupilot_dir / "bindlo.so")
+    heartbeat = _heartbeat(sitl.agent_connection, 5, timeout_s=15.0)  # (connecting SERIAL0 boots it)
+    assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert heartbeat.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
+    assert _heartbeat(sitl.observer_connection, 5, timeout_s=10.0) is not None
+    assert (tmp_path / "run" / "eeprom.bin").exists()  # its files in its run directory, not the cwd
+    assert sitl.stop() is not None
+    assert not alive(sitl.pid)
+
+
+def test_px4_instance_boots_with_its_sysid(px4_dir, sitl_instances):
+    sitl = start_px4("quadx", instance=4, directory=px4_dir)
+    sitl_instances.append(sitl)
+    assert sitl.agent_connection == "udpin:127.0.0.1:14544" and sitl.sysid == 5
+    assert _preload(sitl.pid) == str(px4_dir / "bindlo.so")
+    heartbeat = _heartbeat(sitl.agent_connection, 5, timeout_s=15.0)
+    assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+    assert _heartbeat(sitl.observer_connection, 5, timeout_s=10.0, announce=True) is not None
+    assert "Startup script returned successfully" in sitl.log_text()
+    sitl.stop()
+    assert not alive(sitl.pid)
+    assert sitl.run_dir.name.startswith("swarmtrack-px4-quadx-4-") and os.path.isdir(sitl.run_dir / "tmp")
