@@ -30,8 +30,10 @@ What it answers (anything for another sysid/compid is ignored):
                                             or BODY_NED frames); without yaw_rate, a velocity
                                             setpoint steers onto the velocity's course
     SET_ATTITUDE_TARGET                     bank phi from the quaternion -> yaw rate g tan(phi)/V
-                                            (coordinated turn); or the body yaw rate if the
-                                            attitude is ignored
+                                            (coordinated turn); also ArduPlane's roll-only form
+                                            (type_mask 198: bit 7 set, bit 0 clear, bits 1-2 set,
+                                            which ArduPlane reads as "the quaternion's roll
+                                            alone"); or the body yaw rate if the attitude is ignored
 
 The aircraft flies at constant speed ``SIM_SPEED``: setpoint velocities set the course, never the
 speed.  Disarmed, it sits at its start.  Armed, it loiters (a clockwise circle of radius
@@ -109,6 +111,11 @@ QUATERNION_NORM_TOLERANCE = 0.1
 MAX_INTERVAL_US = 3.6e9
 #: Input-caused STATUSTEXT warnings: at most one per kind per this many mission seconds.
 INPUT_WARNING_PERIOD_S = 1.0
+
+#: ArduPlane's reading of SET_ATTITUDE_TARGET's type_mask: with bit 7 set, bits 0-2 clear mean "use
+#: this axis of the quaternion"; 0b10000110 of bits 7 and 0-2 is the roll alone (type_mask 198).
+ARDUPLANE_AXES_MASK = 0b10000111
+ARDUPLANE_ROLL_ONLY = 0b10000110
 
 
 @dataclass
@@ -465,7 +472,7 @@ class KinematicAutopilot:
     def _on_set_attitude_target(self, msg, session: LinkSession, now_s: float) -> list:
         mask = msg.type_mask
         speed = self.speed_m_s
-        if not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+        if not mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE or mask & ARDUPLANE_AXES_MASK == ARDUPLANE_ROLL_ONLY:
             norm = math.hypot(*msg.q)  # (no overflow for huge components)
             if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:  # (NaN fails too)
                 self._bad_setpoint()

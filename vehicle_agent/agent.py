@@ -88,19 +88,19 @@ from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
 from vehicle_agent.profiles import Profile
 from vehicle_agent.signing import SigningKey
+from vehicle_agent.startup import FLYING, PILOT, GLOBAL_POSITION_RATE_HZ, Startup
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
 from vehicle_agent.timing import TickAccounting
 
 log = logging.getLogger("swarmtrack.agent")
 COMMAND_RETRY_S = 1.0
-PRE_SWITCH_STREAM_S = 1.0
 REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission time
-#: GLOBAL_POSITION_INT is only the altitude once the EKF origin is known (the position is the
-#: origin plus LOCAL_POSITION_NED), so it need not come at the control rate: a third less
-#: telemetry to pack and decode per tick, and a 57600 baud radio is not filled by telemetry alone
-#: (ATTITUDE + LOCAL_POSITION_NED + GLOBAL_POSITION_INT at 50 Hz are 6000 B/s of its 5760).
-GLOBAL_POSITION_RATE_HZ = 5.0
+#: (``GLOBAL_POSITION_RATE_HZ``, from ``vehicle_agent.startup``: GLOBAL_POSITION_INT is only the
+#: altitude once the EKF origin is known (the position is the origin plus LOCAL_POSITION_NED), so it
+#: need not come at the control rate: a third less telemetry to pack and decode per tick, and a
+#: 57600 baud radio is not filled by telemetry alone (ATTITUDE + LOCAL_POSITION_NED +
+#: GLOBAL_POSITION_INT at 50 Hz are 6000 B/s of its 5760).)
 #: The latest peer drops and rejoins kept in ``peer_events``.
 PEER_EVENTS_KEPT = 100
 LINK_LOST = "autopilot link lost"
@@ -123,6 +123,9 @@ class AgentConfig:
     altitude_m: float = 50.0
     input_guard_wall_s: float = 1e-3  # a fresh input this long (wall time) after a tick revises it
     signing_key: SigningKey | None = None  # sign the swarm link (None: unsigned)
+    #: After a pilot took over, redo the start-up once the pilot's mode has lasted this long (wall
+    #: s; None: never, the pilot stays in charge until they hand the guided mode back).
+    retake_after_pilot_s: float | None = None
 
 
 @dataclass
@@ -149,7 +152,8 @@ class AgentStatus:
         "ticks": 0, "tick_revisions": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0,
         "target_samples": 0, "target_rejected": 0, "fix_rejected": 0, "bad_commands": 0, "peers_dropped": 0,
         "peers_rejoined": 0, "commands_sent": 0, "acks": 0, "autopilot_link_losses": 0,
-        "autopilot_link_recoveries": 0, "setpoints_withheld": 0, "own_sysid_heard": 0})
+        "autopilot_link_recoveries": 0, "setpoints_withheld": 0, "own_sysid_heard": 0, "commands_refused": 0,
+        "pilot_takeovers": 0})
 
 
 class Agent:
@@ -192,9 +196,9 @@ class Agent:
         self.input_guard_s = min(config.input_guard_wall_s * clock.speedup, 0.25 * self.control_period_s)
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
-        self._pending_command: tuple[int, list[float]] | None = None
-        self._command_sent_s = -math.inf
-        self._streaming_since_s: float | None = None
+        self.startup = Startup(config.profile, self.status, config.sysid, config.altitude_m, self.control_period_s,
+                               send=lambda message: self._send(self.autopilot, message), say=self._announce,
+                               wall_s=clock.wall_delay_s, retake_after_pilot_s=config.retake_after_pilot_s)
         self._last_delay_s = math.nan
         self.relative_altitude_m = 0.0
         self._next_heartbeat_s = -math.inf
@@ -208,16 +212,6 @@ class Agent:
     def _send(self, link, message) -> None:
         encoder = self.swarm_encoder if link is self.swarm else self.encoder
         link.send_bytes(encoder.pack(message))
-
-    def _command(self, command: int, params: list[float], now_s: float) -> None:
-        """Send one command to the autopilot; the same command again only after a second of
-        wall time (the caller keeps asking until the HEARTBEAT or the ACK shows it took)."""
-        if (self._pending_command != (command, params)
-                or self.clock.wall_delay_s(now_s - self._command_sent_s) >= COMMAND_RETRY_S):
-            p = params + [0.0] * (7 - len(params))
-            self._send(self.autopilot, mavlink2.MAVLink_command_long_message(self.config.sysid, 1, command, 0, *p))
-            self._pending_command, self._command_sent_s = (command, params), now_s
-            self.status.counters["commands_sent"] += 1
 
     def _read_autopilot(self, now_s: float) -> None:
         stats = self.autopilot.stats
@@ -235,14 +229,19 @@ class Agent:
         fix = self.fix
         try:
             if kind == "HEARTBEAT":
-                self.status.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-                self.status.in_mode = msg.custom_mode == self.config.profile.custom_mode
+                self.startup.take(msg, now_s)
                 if self.status.phase == LINK_LOST:
                     self._autopilot_back(now_s)
                 self._autopilot_heard_s = now_s
                 if self.status.phase == "waiting for autopilot":
                     self.status.phase = "configuring"
                     log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
+            elif kind == "SYSTEM_TIME" and self.config.profile.clock_from_arrival:
+                # The boot clock placed by arrival: the latest estimate that makes the link's
+                # latency smallest (a real SITL's UTC is not a clock: ArduPilot's ran 0.66 s behind).
+                candidate = now_s - msg.time_boot_ms / 1e3
+                if fix.boot_to_mission_s is None or candidate > fix.boot_to_mission_s:
+                    fix.boot_to_mission_s = candidate
             elif kind == "SYSTEM_TIME":
                 if msg.time_unix_usec == 0:
                     return ignored("no_time")
@@ -254,12 +253,19 @@ class Agent:
                                                         self.mission.home.lat_deg, self.mission.home.lon_deg))
                 check_position(origin, self.limits)
                 fix.origin_m = origin
+                self.startup.view.origin_known = True
             elif kind in ("ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED") and fix.boot_to_mission_s is None:
                 return ignored("no_clock_yet")
             elif kind == "ATTITUDE":
                 if not (math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed)):
                     raise Rejected("non_finite")
-                turn_rate = float(frames.yaw_rate_to_turn_rate(msg.yawspeed))
+                yaw_rate = msg.yawspeed
+                if self.config.profile.body_rates:  # body rates -> the Euler (heading) rate
+                    if not (math.isfinite(msg.roll) and math.isfinite(msg.pitch) and math.isfinite(msg.pitchspeed)):
+                        raise Rejected("non_finite")
+                    yaw_rate = (msg.pitchspeed * math.sin(msg.roll) + msg.yawspeed * math.cos(msg.roll)) / \
+                        max(math.cos(msg.pitch), 0.1)
+                turn_rate = float(frames.yaw_rate_to_turn_rate(yaw_rate))
                 check_turn_rate(turn_rate, self.limits)
                 fix.heading_rad, fix.turn_rate_rad_s = float(frames.yaw_to_heading(msg.yaw)), turn_rate
             elif kind == "LOCAL_POSITION_NED":
@@ -283,21 +289,11 @@ class Agent:
                 if fix.origin_m is None:
                     fix.position_m, fix.stamp_s = position, stamp
                 self.relative_altitude_m = msg.relative_alt / 1000.0
-            elif kind == "COMMAND_ACK":
-                if not self._pending_command or msg.command != self._pending_command[0]:
-                    return ignored("not_pending")
-                self.status.counters["acks"] += 1
-                if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
-                    # Take the ACK as done; the next HEARTBEAT confirms (or undoes) it.
-                    if msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-                        self.status.armed = True
-                    elif msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
-                        self.status.in_mode = True
-                else:
-                    log.warning("agent %d: autopilot refused command %d (result %d)", self.config.sysid,
-                                msg.command, msg.result)
-            elif kind == "STATUSTEXT":
-                log.info("agent %d: autopilot says: %s", self.config.sysid, msg.text)
+                self.startup.position_seen(self.relative_altitude_m)
+            elif kind in Startup.TAKES:  # (the start-up's: readiness, acks, STATUSTEXT, parameters)
+                reason = self.startup.take(msg, now_s)
+                if reason is not None:
+                    return ignored(reason)
             else:
                 return ignored("unused_type")
         except Rejected as refusal:
@@ -398,6 +394,12 @@ class Agent:
         self.peer_events.append({"peer": sysid, "event": event, "mission_s": round(now_s, 3)})
         del self.peer_events[:-PEER_EVENTS_KEPT]
 
+    def _announce(self, severity: int, text: str, swarm: bool) -> None:
+        """An event for the log and the logger, and with ``swarm`` for the peers too (STATUSTEXT)."""
+        self._say(severity, text)
+        if swarm:
+            self._send(self.swarm, mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
+
     def _say(self, severity: int, text: str) -> None:
         """An event worth a line in the log and (as STATUSTEXT) in the mission's record."""
         log.warning("agent %d: %s", self.config.sysid, text)
@@ -421,9 +423,7 @@ class Agent:
     def _autopilot_back(self, now_s: float) -> None:
         """A HEARTBEAT after the link was lost: start up again (rates, clock, origin, arm, mode)."""
         self.status.counters["autopilot_link_recoveries"] += 1
-        self.status.phase = "configuring"
-        self._pending_command = None
-        self._streaming_since_s = None
+        self.startup.restart()
         self._origin_requested_s = -math.inf
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
         self._say(mavlink2.MAV_SEVERITY_NOTICE, f"autopilot link back after {silent_wall_s:.1f} s: restarting")
@@ -438,55 +438,15 @@ class Agent:
             self.config.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
             0, 0, 0, 0, 0, 0))
 
-    def _advance_startup(self, now_s: float) -> None:
-        profile = self.config.profile
-        if self.status.phase == "configuring":
-            rate_us = int(1e6 * self.control_period_s)
-            for msg_id, interval in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, rate_us),
-                                     (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_us),
-                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, int(1e6 / GLOBAL_POSITION_RATE_HZ)),
-                                     (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1_000_000)):
-                self._send(self.autopilot, mavlink2.MAVLink_command_long_message(
-                    self.config.sysid, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0))
-            self._request_origin(now_s)
-            self.status.phase = "arming" if profile.arm_before_mode else "mode"
-        if self.status.phase == "arming":
-            if self.status.armed:
-                self.status.phase = "mode"
-            else:
-                self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
-        if self.status.phase == "mode":
-            if self._streaming_since_s is None:
-                self._streaming_since_s = now_s
-            if self.status.in_mode:
-                self.status.phase = "arming-after-mode"
-                log.info("agent %d: in %s's mode", self.config.sysid, profile.name)
-            elif self.clock.wall_delay_s(now_s - self._streaming_since_s) >= PRE_SWITCH_STREAM_S:
-                self._command(mavlink2.MAV_CMD_DO_SET_MODE, list(profile.mode_params), now_s)
-        if self.status.phase == "arming-after-mode":
-            if self.status.armed:
-                self.status.phase = "takeoff" if profile.takeoff_first else "flying"
-                if self.status.phase == "flying":
-                    log.info("agent %d: armed and in %s's mode, flying", self.config.sysid, profile.name)
-            else:
-                self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
-        if self.status.phase == "takeoff":
-            if self.relative_altitude_m >= 0.95 * self.config.altitude_m:
-                self.status.phase = "flying"
-                log.info("agent %d: at %.1f m, flying", self.config.sysid, self.relative_altitude_m)
-            else:
-                self._command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan,
-                                                             self.config.altitude_m], now_s)
-
     def step(self) -> float:
         """Do everything due now; return the mission time of the next thing to do."""
         now = self.clock.now_s()
         self._read_autopilot(now)
         self._check_autopilot_link(now)
         fresh_inputs = self._read_swarm(now) + self._read_target(now)
-        if self.status.phase not in ("waiting for autopilot", "flying", LINK_LOST):
-            self._advance_startup(now)
-            if self.status.phase == "flying" and self.flying_since_s is None:
+        if self.status.phase not in ("waiting for autopilot", FLYING, LINK_LOST, PILOT):
+            self.startup.advance(now)
+            if self.status.phase == FLYING and self.flying_since_s is None:
                 self.flying_since_s = now  # the first time (not again after a lost autopilot link)
         if self.fix.origin_m is None and self.status.phase not in ("waiting for autopilot", LINK_LOST):
             self._request_origin(now)
@@ -530,12 +490,22 @@ class Agent:
                 self.status.counters["bad_commands"] += 1
         if self.status.phase == LINK_LOST:
             self.status.counters["setpoints_withheld"] += 1
-        elif self.status.phase != "waiting for autopilot":
-            self._send(self.autopilot, self.config.profile.setpoint(
-                self.command_rad_s, own.heading_rad if own else 0.0, self.speed_m_s, self.config.sysid))
-            self.status.counters["setpoints"] += 1
-            if self.first_setpoint_s is None:
-                self.first_setpoint_s = now_s
+            return
+        stream = self.startup.stream()  # (none while waiting for the autopilot or the pilot has it)
+        heading = own.heading_rad if own else (self.fix.heading_rad or 0.0)
+        profile = self.config.profile
+        if stream == "law":
+            setpoint = profile.setpoint(self.command_rad_s, heading, self.speed_m_s, self.config.sysid,
+                                        altitude_m=self.config.altitude_m)
+        elif stream == "hold" and profile.hold_setpoint is not None:
+            setpoint = profile.hold_setpoint(heading, self.config.altitude_m, self.config.sysid)
+        else:
+            return
+        self._send(self.autopilot, setpoint)
+        self.startup.setpoint_sent(now_s)
+        self.status.counters["setpoints"] += 1
+        if self.first_setpoint_s is None and stream == "law":
+            self.first_setpoint_s = now_s
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
@@ -576,7 +546,7 @@ class Agent:
         """The links whose input wakes the loop: every link until flying; then all but the
         autopilot's, whose telemetry (stamped with the instant it describes) is read at the next
         control tick, when it is used: that halves the wake-ups of a flying agent."""
-        return [link.fileno() for link in self.links() if link is not self.autopilot or self.status.phase != "flying"]
+        return [link.fileno() for link in self.links() if link is not self.autopilot or self.status.phase != FLYING]
 
     def links(self) -> list:
         return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]
@@ -587,7 +557,7 @@ class Agent:
         key = self.config.signing_key
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
                 **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
-                "flying_since_s": self.flying_since_s,
+                "flying_since_s": self.flying_since_s, "pilot_since_s": self.startup.pilot_since_s,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "peer_events": list(self.peer_events),
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,

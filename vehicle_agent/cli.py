@@ -16,6 +16,7 @@ from typing import Sequence
 from vehicle_agent.clock import MissionClock, wait_for_epoch
 from vehicle_agent.links import ConnectionStringError, parse_connection
 from vehicle_agent.mission import MissionError
+from vehicle_agent.profiles import PROFILES
 from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
 
 EXIT_USAGE = 2
@@ -161,9 +162,13 @@ def add_agent_command(sub) -> None:
                        help="the target sensor feed (FOLLOW_TARGET), e.g. udpin:127.0.0.1:14800")
     agent.add_argument("--log", type=_connection, default=None, metavar="CONNECTION",
                        help="optional: the mission logger (NAMED_VALUE_FLOAT cmd_rate, msg_delay, nbr_age_k)")
-    agent.add_argument("--profile", default="kinematic",
-                       choices=["kinematic", "px4", "ardupilot-copter", "ardupilot-plane"],
-                       help="how to command the autopilot (default: %(default)s, our SITL)")
+    agent.add_argument("--profile", default="kinematic", choices=list(PROFILES),
+                       help="how to command the autopilot (default: %(default)s, our SITL; px4 is px4-copter); "
+                       "docs/autopilots.md says what each start-up waits for")
+    agent.add_argument("--retake-after-pilot", type=_positive, default=None, metavar="SECONDS",
+                       help="after a pilot or ground station took the vehicle out of its guided mode, take it back "
+                       "once their mode has lasted this long (wall s; default: never, the pilot stays in charge "
+                       "until they switch back to the guided mode)")
     agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--autopilot-timeout-s", type=_positive, default=3.0,
@@ -231,7 +236,8 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
                          autopilot_timeout_wall_s=args.autopilot_timeout_s,
                          input_guard_wall_s=args.input_guard_ms / 1e3,
-                         signing_key=signing_key_of(args.signing_key, mission))
+                         signing_key=signing_key_of(args.signing_key, mission),
+                         retake_after_pilot_s=args.retake_after_pilot)
     if args.rt_priority:
         set_realtime_priority(args.rt_priority, f"agent {args.sysid}")
     stop = StopFlag()

@@ -31,21 +31,23 @@ from vehicle_agent import frames
 
 GRAVITY_M_S2 = 9.80665
 VELOCITY_YAW_RATE_MASK = 1479  # use vx, vy, vz and yaw_rate; ignore position, acceleration, yaw
-ATTITUDE_ONLY_MASK = (
-    mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-)
+#: use z, vx, vy, vz (0: feed-forward) and yaw_rate; ignore x, y, acceleration, yaw
+VELOCITY_ALTITUDE_YAW_RATE_MASK = 1475
+#: SET_ATTITUDE_TARGET type_mask 198 = 0b11000110: ArduPlane takes the quaternion's roll alone
+#: (pitch, yaw and throttle stay the autopilot's); see ``_bank_attitude``.
+ARDUPLANE_ROLL_ONLY_MASK = 198
 AUTOPILOT_COMPONENT_ID = 1
 
 
-def _body_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int):
+def _body_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
+                            altitude_m: float = 0.0):
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
         0.0, 0.0, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
 
 
-def _local_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int):
+def _local_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
+                             altitude_m: float = 0.0):
     yaw = float(frames.heading_to_yaw(heading_rad))
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
@@ -59,11 +61,31 @@ def bank_angle_rad(turn_rate_rad_s: float, speed_m_s: float) -> float:
     return math.atan(speed_m_s * float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)) / GRAVITY_M_S2)
 
 
-def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int):
+def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float,
+                                      target_system: int, altitude_m: float = 0.0):
+    """LOCAL_NED velocity V along the heading, yaw rate, and the altitude as position z = -altitude_m
+    (PX4's local frame: z down from its origin, on the ground at home)."""
+    yaw = float(frames.heading_to_yaw(heading_rad))
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_ALTITUDE_YAW_RATE_MASK,
+        0.0, 0.0, -altitude_m, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
+        float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
+
+
+def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int):
+    """The hold setpoint: no horizontal velocity, no turn, at ``altitude_m``."""
+    return _local_velocity_altitude_yaw_rate(0.0, heading_rad, 0.0, target_system, altitude_m)
+
+
+def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
+                   altitude_m: float = 0.0):
+    """ArduPlane GUIDED: the coordinated-turn bank as the quaternion's roll, type_mask 198 (ArduPlane
+    reads the low bits as "ignore this axis of the quaternion": roll used, pitch and yaw ignored,
+    throttle ignored), so pitch, throttle, altitude and airspeed stay with the autopilot's TECS."""
     roll = bank_angle_rad(turn_rate_rad_s, speed_m_s)
     q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
-    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPONENT_ID, ATTITUDE_ONLY_MASK,
-                                                        q, 0.0, 0.0, 0.0, 0.5)
+    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPONENT_ID,
+                                                        ARDUPLANE_ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -73,20 +95,46 @@ class Profile:
     mode_params: tuple[float, float, float]
     #: The HEARTBEAT custom_mode value that means we are in that mode.
     custom_mode: int
-    takeoff_first: bool
-    arm_before_mode: bool
-    setpoint: Callable[[float, float, float, int], object]
+    #: The start-up sequence (``vehicle_agent.startup.sequence``).
+    sequence: str
+    setpoint: Callable[..., object]
+    #: The setpoint of the start-up's ``hold`` steps, ``(heading_rad, altitude_m, target_system)``.
+    hold_setpoint: Callable[[float, float, int], object] | None = None
+    #: The fastest telemetry it takes (ArduPlane refuses ATTITUDE above 25 Hz).
+    max_telemetry_hz: float = math.inf
+    #: ATTITUDE's rates are body rates (a real autopilot's gyros): the heading rate is
+    #: (q sin(roll) + r cos(roll)) / cos(pitch), not ``yawspeed`` (cos 30 deg of it at 30 deg bank).
+    body_rates: bool = False
+    #: Place the autopilot's boot clock by the arrival of SYSTEM_TIME (the smallest latency seen)
+    #: rather than by its UTC: ArduPilot SITL's UTC ran 0.66 s behind the host's, and a real
+    #: autopilot's UTC is unknown until its GPS has time.
+    clock_from_arrival: bool = False
 
+    @property
+    def takeoff_first(self) -> bool:
+        return "takeoff" in self.sequence_phases
+
+    @property
+    def sequence_phases(self) -> tuple[str, ...]:
+        from vehicle_agent.startup import sequence
+
+        return tuple(step.phase for step in sequence(self.sequence, self.custom_mode, self.mode_params))
+
+
+_OFFBOARD = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+_PX4_COPTER = Profile("px4-copter", _OFFBOARD, 6 << 16, "px4-copter", _local_velocity_altitude_yaw_rate,
+                      _hover_at_altitude, body_rates=True, clock_from_arrival=True)
 
 PROFILES: dict[str, Profile] = {
-    "kinematic": Profile("kinematic", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False, True,
-                         _body_velocity_yaw_rate),
-    "px4": Profile("px4", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False, True,
-                   _body_velocity_yaw_rate),
-    "ardupilot-copter": Profile("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4, True, False,
-                                _local_velocity_yaw_rate),
-    "ardupilot-plane": Profile("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15, False, True,
-                               _bank_attitude),
+    "kinematic": Profile("kinematic", _OFFBOARD, 6 << 16, "kinematic", _body_velocity_yaw_rate),
+    "px4-copter": _PX4_COPTER,
+    "px4": _PX4_COPTER,  # (the name before px4-plane existed)
+    "ardupilot-copter": Profile("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4,
+                                "ardupilot-copter", _local_velocity_yaw_rate, body_rates=True,
+                                clock_from_arrival=True),
+    "ardupilot-plane": Profile("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15,
+                               "ardupilot-plane", _bank_attitude, max_telemetry_hz=25.0, body_rates=True,
+                               clock_from_arrival=True),
 }
 
 

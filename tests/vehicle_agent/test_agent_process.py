@@ -653,7 +653,8 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
     first" and ``Profile.takeoff_first`` is True, but nothing in the agent reads it: against an
     ArduCopter-like autopilot (played here over UDP) the agent sets GUIDED, arms, and goes straight
     to velocity setpoints on the ground; it never sends MAV_CMD_NAV_TAKEOFF (a real ArduCopter
-    would sit on the ground and disarm itself)."""
+    would sit on the ground and disarm itself).  (The start-up now waits for the autopilot to be
+    ready first: the played autopilot says so; tests/autopilots fly the real one.)"""
     mission = tmp_path / "m.yaml"
     mission.write_text(MISSION_YAML)
     ap_port = free_udp_port()
@@ -680,6 +681,15 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
                 sock.sendto(encoder.pack(mavlink2.MAVLink_heartbeat_message(
                     mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode,
                     mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY, 3)), ("127.0.0.1", ap_port))
+                # what the start-up waits for (vehicle_agent.startup): pre-arm checks pass, a 3D fix,
+                # the EKF origin (at the mission's home)
+                prearm = 0x10000000
+                sock.sendto(encoder.pack(mavlink2.MAVLink_sys_status_message(
+                    prearm, prearm, prearm, 0, 12000, -1, -1, 0, 0, 0, 0, 0, 0)), ("127.0.0.1", ap_port))
+                sock.sendto(encoder.pack(mavlink2.MAVLink_gps_raw_int_message(
+                    0, 3, 473977420, 85455940, 488000, 100, 100, 0, 0, 10)), ("127.0.0.1", ap_port))
+                sock.sendto(encoder.pack(mavlink2.MAVLink_gps_global_origin_message(
+                    473977420, 85455940, 488000)), ("127.0.0.1", ap_port))
                 next_heartbeat = time.time() + 0.2
             select.select([sock], [], [], 0.02)
             while True:

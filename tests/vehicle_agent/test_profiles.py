@@ -45,12 +45,11 @@ def _roll_pitch_yaw(q):
     return roll, pitch, yaw
 
 
-@pytest.mark.parametrize("name", ["kinematic", "px4"])
 @pytest.mark.parametrize("u", TURN_RATES)
 @pytest.mark.parametrize("heading", HEADINGS)
-def test_body_velocity_yaw_rate_setpoint(name, u, heading):
+def test_body_velocity_yaw_rate_setpoint(u, heading):
     speed = 12.0
-    msg = _wire(get_profile(name).setpoint(u, heading, speed, SYSID))
+    msg = _wire(get_profile("kinematic").setpoint(u, heading, speed, SYSID))
     assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
     assert (msg.target_system, msg.target_component) == (SYSID, 1)
     assert msg.coordinate_frame == mavlink2.MAV_FRAME_BODY_NED
@@ -82,6 +81,28 @@ def test_ardupilot_copter_local_velocity_yaw_rate_setpoint(u, heading):
     assert msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)
 
 
+@pytest.mark.parametrize("name", ["px4-copter", "px4"])
+@pytest.mark.parametrize("u", TURN_RATES)
+@pytest.mark.parametrize("heading", HEADINGS)
+def test_px4_copter_setpoint_holds_the_altitude(name, u, heading):
+    """PX4 offboard: LOCAL_NED velocity along the heading and yaw rate, with the altitude as position
+    z (a velocity-only setpoint lets PX4's altitude drift); x and y ignored."""
+    speed, altitude = 3.0, 12.5
+    msg = _wire(get_profile(name).setpoint(u, heading, speed, SYSID, altitude_m=altitude))
+    assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and (msg.target_system, msg.target_component) == (SYSID, 1)
+    assert msg.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED
+    assert msg.type_mask == 1475
+    assert msg.type_mask & POSITION_BITS == 0b011  # x, y ignored; z used
+    assert msg.type_mask & (VELOCITY_BITS | YAW_RATE_BIT) == 0 and msg.type_mask & YAW_BIT
+    assert msg.z == pytest.approx(-altitude)
+    assert complex(frames.ned_to_mission([msg.vx, msg.vy])) == pytest.approx(speed * complex(math.cos(heading),
+                                                                                               math.sin(heading)),
+                                                                               abs=1e-5)
+    assert msg.vz == 0.0 and msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)
+    hold = _wire(get_profile(name).hold_setpoint(heading, altitude, SYSID))
+    assert (hold.vx, hold.vy, hold.yaw_rate, hold.z, hold.type_mask) == (0.0, 0.0, 0.0, pytest.approx(-altitude), 1475)
+
+
 @pytest.mark.parametrize("u", TURN_RATES + [-1.2])
 @pytest.mark.parametrize("speed", [1.0, 10.0, 25.0])
 def test_ardupilot_plane_bank_setpoint(u, speed):
@@ -93,13 +114,14 @@ def test_ardupilot_plane_bank_setpoint(u, speed):
     assert roll == pytest.approx(bank_angle_rad(u, speed), abs=1e-6)
     assert pitch == pytest.approx(0.0, abs=1e-7) and yaw == pytest.approx(0.0, abs=1e-7)
     assert math.sqrt(sum(c * c for c in msg.q)) == pytest.approx(1.0, abs=1e-6)
-    ignore_rates = (mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-                    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                    | mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
-    assert msg.type_mask & ignore_rates == ignore_rates
-    assert not msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
-    assert not msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
-    assert msg.thrust == pytest.approx(0.5)
+    # ArduPlane's reading of type_mask 198 (its GCS_Mavlink.cpp inverts the mask; with bit 7 set,
+    # bits 0-2 clear select the quaternion's axes): the roll alone; pitch, yaw and throttle stay
+    # with the autopilot (which holds altitude and airspeed).
+    assert msg.type_mask == 198
+    assert not msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE  # roll used
+    assert msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE  # pitch not forced
+    assert msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE  # yaw (rudder) not forced
+    assert msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE  # throttle not forced
 
 
 def test_ardupilot_plane_left_turn_banks_left():
@@ -111,21 +133,31 @@ def test_ardupilot_plane_left_turn_banks_left():
     assert math.degrees(abs(left)) == pytest.approx(math.degrees(math.atan(15.0 * 0.2 / 9.80665)), abs=1e-4)
 
 
-@pytest.mark.parametrize("name, mode_params, custom_mode, takeoff_first", [
-    ("kinematic", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False),
-    ("px4", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False),
-    ("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4, True),
-    ("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15, False),
+@pytest.mark.parametrize("name, mode_params, custom_mode, takeoff_first, phases", [
+    ("kinematic", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False,
+     ("configuring", "arming", "mode", "arming-after-mode", "flying")),
+    ("px4-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, False,
+     ("configuring", "waiting for ready", "mode", "arming", "climbing", "flying")),
+    ("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4, True,
+     ("configuring", "waiting for ready", "mode", "arming", "takeoff", "climbing", "flying")),
+    ("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15, False,
+     ("configuring", "waiting for ready", "parameter", "takeoff-mode", "arming", "climbing", "mode", "flying")),
 ])
-def test_mode_params_and_custom_mode(name, mode_params, custom_mode, takeoff_first):
+def test_mode_params_and_custom_mode(name, mode_params, custom_mode, takeoff_first, phases):
     """DO_SET_MODE params and the HEARTBEAT custom_mode: PX4 OFFBOARD (main mode 6, encoded
-    main << 16), ArduCopter GUIDED (4), ArduPlane GUIDED (15)."""
+    main << 16), ArduCopter GUIDED (4), ArduPlane GUIDED (15); and each start-up's steps
+    (``vehicle_agent.startup``)."""
     profile = get_profile(name)
     assert profile.name == name
     assert tuple(profile.mode_params) == mode_params
     assert profile.custom_mode == custom_mode
     assert profile.takeoff_first is takeoff_first
-    assert set(PROFILES) == {"kinematic", "px4", "ardupilot-copter", "ardupilot-plane"}
+    assert profile.sequence_phases == phases
+    assert set(PROFILES) >= {"kinematic", "px4", "px4-copter", "ardupilot-copter", "ardupilot-plane"}
+
+
+def test_px4_is_px4_copter():
+    assert get_profile("px4") is get_profile("px4-copter")
 
 
 @pytest.mark.parametrize("name", ["", "KINEMATIC", "ardupilot", "px5", "plane"])
