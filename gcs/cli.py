@@ -26,6 +26,8 @@ from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
 EXIT_USAGE = 2
+#: ``mission run --autopilot`` (gcs.mission_runner.AUTOPILOTS, without importing it here).
+AUTOPILOT_CHOICES = ("kinematic", "ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
 EXIT_INTERRUPTED = 130
 
 
@@ -113,7 +115,8 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
     mission = with_signing_key(load_mission(args.mission), args.signing_key)  # a bad key stops here, exit 2
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
-                                  keep_going=args.keep_going, restart_after_s=args.restart_after_s)
+                                  keep_going=args.keep_going, restart_after_s=args.restart_after_s,
+                                  autopilot=args.autopilot)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -138,11 +141,13 @@ def format_summary(summary: dict) -> str:
     delay = relay.get("delay_error_ms", {})
     lines = [
         f"mission {summary['name']}: {'completed' if summary['completed'] else 'INCOMPLETE'} in {summary['wall_time_s']:.1f} s "
-        f"wall (speedup {summary['speedup']:g}), {summary['vehicles']} vehicles, {summary['law']} law, "
+        f"wall (speedup {summary['speedup']:g}), {summary['vehicles']} vehicles"
+        f"{'' if summary.get('autopilot', 'kinematic') == 'kinematic' else ' (' + summary['autopilot'] + ' SITL)'}, {summary['law']} law, "
         f"{summary['estimator']} estimator",
         f"  J = {number(summary['J'])}  (centroid {number(summary['J_centroid'])} + vehicles {number(summary['J_vehicles'])})"
         + ("" if summary.get("J_complete") else "  NOT the mission's J: the recording is incomplete"),
         *(f"  warning: {warning}" for warning in summary.get("warnings") or ()),
+        *_as_flown_lines(summary),
         f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
         f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
         f"p99 {number(delay.get('p99'))} ms",
@@ -150,6 +155,17 @@ def format_summary(summary: dict) -> str:
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
     return "\n".join(lines)
+
+
+def _as_flown_lines(summary: dict) -> list[str]:
+    """Real autopilots: the simulator on the mission as flown (its real start states)."""
+    flown = summary.get("as_flown")
+    if not flown:
+        return []
+    ratio = flown["J_ratio"]
+    return [f"  simulator on the mission as flown (start states at t = {flown['first_sample_s']:g} s, steering lag "
+            f"{flown['steering_tau_s']:g} s from {flown['steering_tau_from']}): J = {flown['J_sim']:.3f}"
+            + (f", stack/sim {ratio:.3f}" if ratio else "") + f"; on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
 
 
 def _signing_lines(summary: dict) -> list[str]:
@@ -248,6 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--restart-after-s", type=_non_negative, default=None, metavar="S",
                      help="implies --keep-going: start a dead child again S mission seconds after its death, with "
                      "its command line (at most 3 times; a SITL vehicle where it last was); never the logger")
+    run.add_argument("--autopilot", choices=list(AUTOPILOT_CHOICES), default="kinematic",
+                     help="what flies the vehicles: kinematic (our SITL, default), or real autopilot SITL: "
+                     "ardupilot-copter, ardupilot-plane (SWARMTRACK_ARDUPILOT_DIR), px4-copter, px4-plane "
+                     "(SWARMTRACK_PX4_DIR); one instance per vehicle, started at its initial state, in real time")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_signing_key_flag(run)

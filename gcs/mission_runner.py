@@ -68,6 +68,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from vehicle_agent.cli import signing_key_of
@@ -100,14 +101,58 @@ POLL_S = 0.1
 #: A child is restarted at most this many times.
 MAX_RESTARTS = 3
 PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
-AGENT_COUNTERS = ("phase", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
+#: ``--autopilot``: what flies each vehicle.  ``kinematic`` is our SITL (``swarmtrack sitl
+#: vehicle``); the others are real autopilot SITL instances (``sitl.autopilot_sitl``), each with
+#: the agent profile of the same name: ``(autopilot, vehicle or SIH model, agent profile)``.
+AUTOPILOTS: dict[str, tuple[str, str, str] | None] = {
+    "kinematic": None,
+    "ardupilot-copter": ("ardupilot", "copter", "ardupilot-copter"),
+    "ardupilot-plane": ("ardupilot", "plane", "ardupilot-plane"),
+    "px4-copter": ("px4", "quadx", "px4-copter"),
+    "px4-plane": ("px4", "airplane", "px4-plane"),
+}
+#: Mission time 0 this long (wall s) after launch with real autopilots: their own start-up (EKF and
+#: GPS, arming, take-off) measured here, with margin for 2 cores shared by N instances (ArduCopter
+#: flew 52 s after launch, its EKF using GPS at ~43 s; ArduPlane's take-off ends at ~40 s; PX4 SIH
+#: flew in 12 s).  Agents that fly sooner wait where they are until t = 0 (the summary says when
+#: each one flew, and where every vehicle really was at t = 0).
+REAL_PREFLIGHT_WALL_S = {"ardupilot-copter": 95.0, "ardupilot-plane": 95.0, "px4-copter": 40.0, "px4-plane": 50.0}
+#: Flight altitude of vehicle k above home: apart, so that the team never collides (the paper's
+#: vehicles fly at different altitudes; collision avoidance is not part of the laws).
+REAL_BASE_ALTITUDE_M = {"ardupilot-copter": 10.0, "px4-copter": 10.0, "ardupilot-plane": 60.0, "px4-plane": 60.0}
+REAL_ALTITUDE_STEP_M = {"ardupilot-copter": 3.0, "px4-copter": 3.0, "ardupilot-plane": 15.0, "px4-plane": 15.0}
+#: The first-order steering lag tau (eq. (31)) fitted to each airframe's turn-rate step response
+#: (``bench/autopilot_turn_response.py``), for the simulation of a real-autopilot mission as
+#: flown; an airframe not measured yet keeps the mission file's tau (the summary says which).
+FITTED_TAU_S: dict[str, float] = {}
+#: Instances of one autopilot on one machine: ArduPilot's ports step by 10 from 5760, PX4's by 1 (0-9).
+MAX_REAL_VEHICLES = {"ardupilot": 20, "px4": 10}
+AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
                   "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard")
 
 
-def check_runnable(mission: Mission, out_dir: Path) -> None:
+def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic", speedup: float = 1.0) -> None:
     """What a multi-process run needs beyond a valid mission file, checked before any child
     starts; then ``out_dir`` is created.  Raises a one-line :class:`MissionError`."""
     n = mission.vehicle_count
+    if autopilot not in AUTOPILOTS:
+        raise MissionError("--autopilot", "", f"unknown autopilot {autopilot!r}; expected one of {', '.join(AUTOPILOTS)}")
+    real = AUTOPILOTS[autopilot]
+    if real is not None:
+        from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlNotFound, sitl_directory
+
+        if speedup != 1.0:
+            raise MissionError("--speedup", "", f"real autopilots fly in real time: --speedup 1 with --autopilot {autopilot}")
+        if n > MAX_REAL_VEHICLES[real[0]]:
+            raise MissionError(mission.source, "vehicles.initial", f"{n} vehicles, but at most "
+                               f"{MAX_REAL_VEHICLES[real[0]]} {real[0]} SITL instances fit their port layout")
+        try:
+            if real[0] == "ardupilot":
+                sitl_directory(ARDUPILOT_DIR_VARIABLE, needs=("ardu" + real[1],))
+            else:
+                sitl_directory(PX4_DIR_VARIABLE, needs=("bin/px4",))
+        except SitlNotFound as error:
+            raise MissionError("--autopilot", "", str(error)) from None
     if n >= TARGET_SYSID:
         raise MissionError(mission.source, "vehicles.initial",
                            f"{n} vehicles, but vehicle k flies as sysid k and the target as {TARGET_SYSID}: "
@@ -190,6 +235,8 @@ class Child:
     died: bool = False  # dead now (and not restarted yet)
     restarts: int = 0
     current_argv: list[str] = field(default_factory=list)
+    #: Says when it is loaded and waits for the epoch (``--epoch @FILE``); a real autopilot does not.
+    epoch_aware: bool = True
 
 
 @dataclass
@@ -226,6 +273,7 @@ class MissionPlan:
     signing: dict | None = None  # {"key_file", "key_id"}: never the key
     epoch_file: Path | None = None  # where the children wait for their epoch
     startup: dict = field(default_factory=dict)  # launch, all loaded and the lead, wall s
+    autopilot: str = "kinematic"  # what flies the vehicles (AUTOPILOTS)
 
     def mission_time_s(self) -> float:
         """The mission clock now (as every child reads it)."""
@@ -252,9 +300,29 @@ def signing_summary(mission: Mission) -> dict | None:
         return (time.time() - self.epoch_unix_s) * self.speedup
 
 
+def real_homes(mission: Mission, alt_m: float = 0.0):
+    """Each vehicle's SITL home: its initial position about the mission's home, its initial
+    heading as the heading the autopilot starts with (degrees clockwise from north), at ``alt_m``
+    above sea level (PX4's SIH starts facing north whatever it is given)."""
+    import math as _math
+
+    from sitl.autopilot_sitl import Home
+    from vehicle_agent import frames
+
+    positions, headings = mission.initial_states()
+    homes = []
+    for position, heading in zip(np.atleast_1d(positions), np.atleast_1d(headings)):
+        lat, lon = frames.local_to_global(complex(position), mission.home.lat_deg, mission.home.lon_deg)
+        yaw_deg = _math.degrees(float(frames.heading_to_yaw(float(heading)))) % 360.0
+        homes.append(Home(float(lat), float(lon), alt_m, yaw_deg))
+    return homes
+
+
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
-                 startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable) -> MissionPlan:
+                 startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable,
+                 autopilot: str = "kinematic") -> MissionPlan:
     n = mission.vehicle_count
+    real = AUTOPILOTS[autopilot]
     ports = free_udp_ports(2 + 2 * n)
     log_port, relay_port = ports[0], ports[1]
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
@@ -264,7 +332,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
                        ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
-                       epoch_file=epoch_file)
+                       epoch_file=epoch_file, autopilot=autopilot)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v"]))
@@ -280,13 +348,36 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
 
     key_file = mission.comms.signing_key_file
     signing = ["--signing-key", key_file] if key_file is not None else []  # the path, never the key
+    agent_links = [f"udpin:127.0.0.1:{p}" for p in autopilot_ports]
+    agent_flags: list[list[str]] = [[] for _ in range(n)]
+    if real is not None:
+        kind, vehicle, profile = real
+        homes = real_homes(mission)
+        for k in range(1, n + 1):
+            instance = k - 1
+            run_dir = out_dir / "processes" / f"vehicle{k}"
+            home = homes[k - 1]
+            add(Child(f"vehicle{k}", [python, "-m", "sitl.autopilot_sitl", kind, vehicle, "--instance", str(instance),
+                                      "--sysid", str(k), "--run-dir", str(run_dir),
+                                      "--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r},{home.heading_deg!r}"],
+                      epoch_aware=False))
+            if kind == "ardupilot":
+                base = 5760 + 10 * instance
+                agent_links[k - 1], observer = f"tcp:127.0.0.1:{base}", f"tcp:127.0.0.1:{base + 2}"
+            else:
+                agent_links[k - 1], observer = f"udpin:127.0.0.1:{14540 + instance}", f"udpout:127.0.0.1:{18570 + instance}"
+            add(Child(f"tap{k}", [python, "-m", "gcs.autopilot_tap", "--from", observer, "--to",
+                                  f"udpout:127.0.0.1:{log_port}", *clock, "--stats-file", str(stats_path(out_dir, f"tap{k}")),
+                                  "-v"]))
+            altitude_m = REAL_BASE_ALTITUDE_M[autopilot] + REAL_ALTITUDE_STEP_M[autopilot] * (k - 1)
+            agent_flags[k - 1] = ["--profile", profile, "--alt-m", f"{altitude_m:g}"]
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
-                                "--autopilot", f"udpin:127.0.0.1:{autopilot_ports[k - 1]}",
+                                "--autopilot", agent_links[k - 1], *agent_flags[k - 1],
                                 "--swarm", f"udpout:127.0.0.1:{relay_port}",
                                 "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
                                 "--log", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file(f"agent{k}"), "-v"]))
-    for k in range(1, n + 1):
+    for k in range(1, n + 1 if real is None else 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
                                   "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
@@ -294,8 +385,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
                          *[a for p in sensor_ports for a in ("--out", f"udpout:127.0.0.1:{p}")],
                          "--out", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file("target"), "-v"]))
-    for k, p in enumerate(autopilot_ports, 1):
-        plan.ports[f"autopilot{k}"] = p
+    for k, link in enumerate(agent_links, 1):
+        plan.ports[f"autopilot{k}"] = int(link.rsplit(":", 1)[1])
     for k, p in enumerate(sensor_ports, 1):
         plan.ports[f"sensor{k}"] = p
     return plan
@@ -356,7 +447,8 @@ class MissionRun:
         for, and without ``keep_going`` ends the wait; :meth:`watch` then records it."""
         plan = self.plan
         launched = plan.epoch_unix_s - min_lead_s
-        processes = {child.process.pid: child.process for child in plan.children if child.process is not None}
+        processes = {child.process.pid: child.process for child in plan.children
+                     if child.process is not None and child.epoch_aware}
         pending = set(processes)
         while pending and time.time() < launched + READY_TIMEOUT_S:
             exited = {pid for pid in pending if processes[pid].poll() is not None}
@@ -414,7 +506,7 @@ class MissionRun:
             os.replace(stats, kept)
             death.stats = str(kept)
         argv = list(child.argv)
-        if child.name.startswith("vehicle"):
+        if child.name.startswith("vehicle") and child.epoch_aware:  # (a real autopilot reboots at its home)
             last = _read_json(Path(death.stats)) if death.stats else {}
             if "position_m" in last and "heading_rad" in last:
                 x, y = last["position_m"]
@@ -431,7 +523,7 @@ class MissionRun:
     def stop(self) -> None:
         """SIGTERM everyone (agents first, then the world, the logger last), then SIGKILL stragglers."""
         order = ([c for c in self.plan.children if c.name.startswith("agent")]
-                 + [c for c in self.plan.children if c.name.startswith(("vehicle", "target", "relay"))]
+                 + [c for c in self.plan.children if c.name.startswith(("vehicle", "target", "relay", "tap"))]
                  + [c for c in self.plan.children if c.name == "logger"])
         for group, grace_s in ((order[:-1], STOP_GRACE_S), (order[-1:], LOGGER_STOP_GRACE_S)):
             for child in group:
@@ -467,17 +559,19 @@ def _read_json(path: Path) -> dict:
 
 
 def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float = 1.0,
-                progress: bool = True, startup_wall_s: float = STARTUP_WALL_S, keep_going: bool = False,
-                restart_after_s: float | None = None) -> tuple[dict, int]:
+                progress: bool = True, startup_wall_s: float | None = None, keep_going: bool = False,
+                restart_after_s: float | None = None, autopilot: str = "kinematic") -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  A mission it cannot run raises
     :class:`MissionError` before any child starts."""
     from tqdm import tqdm
 
-    check_runnable(mission, out_dir)
+    check_runnable(mission, out_dir, autopilot, speedup)
+    if startup_wall_s is None:
+        startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
-    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s)
+    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)
@@ -545,6 +639,46 @@ def data_warnings(cost: dict) -> list[str]:
     return warnings
 
 
+def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
+    """The in-process simulator on the mission as a real-autopilot team flew it: from where every
+    vehicle really was at the first cost sample (position, heading), with the airframe's fitted
+    steering lag, at the mission's speed; its J beside the stack's, and the mission file's.  None
+    without every vehicle's start state."""
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    starts = cost.get("start_states") or {}
+    if len(starts) != mission.vehicle_count:
+        return None
+    _, headings = mission.initial_states()
+    initial = []
+    for k in range(1, mission.vehicle_count + 1):
+        start = starts[f"vehicle_{k}"]
+        heading = start["heading_rad"] if start["heading_rad"] is not None else float(np.atleast_1d(headings)[k - 1])
+        initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
+    tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
+    flown = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s})
+    sim_flown, sim_file = (r.summary() for r in simulate([flown, mission], record=False))
+    j_stack = cost.get("J")
+    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
+            "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
+            "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
+            "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"]}
+
+
+def late_flyers(agents: dict[str, dict]) -> list[str]:
+    """The agents that were not flying their guided mode by mission time 0 (their vehicles then
+    did not start the mission where the simulator's mission file says)."""
+    late = []
+    for name, counters in sorted(agents.items()):
+        flying_s = counters.get("flying_since_s")
+        if flying_s is None:
+            late.append(f"{name} never flew (phase {counters.get('phase')!r} at the end)")
+        elif flying_s > 0.0:
+            late.append(f"{name} flew only from mission time {flying_s:.1f} s, not from 0")
+    return late
+
+
 def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
                   run: MissionRun) -> dict:
     cost = _read_json(out_dir / "cost.json")
@@ -573,7 +707,9 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J": cost.get("J"),
         # J is the mission's only when the recording holds all of it (gcs.recording.CostSummary)
         "J_complete": bool(cost.get("complete")),
-        "warnings": data_warnings(cost),
+        "warnings": data_warnings(cost) + late_flyers(agents),
+        "autopilot": plan.autopilot,
+        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,

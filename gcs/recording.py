@@ -119,12 +119,18 @@ STALE_S = 3.0
 #: recording with such samples is not the mission's J (a logger that fell behind and lost datagrams
 #: in the kernel, a silent vehicle).  Truth comes at 10 Hz or more: 1 s is ten lost in a row.
 MAX_SUPPORT_GAP_S = 1.0
+#: GLOBAL_POSITION_INT.hdg when the heading is not known (UINT16_MAX).
+UNKNOWN_HEADING_CDEG = 65535
 #: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
 MAX_TRACK_REPORTS = 600
 #: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
 #: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
 SOURCE_LEAD_S = 1.0
 SOURCE_LAG_S = 60.0
+#: A source whose SYSTEM_TIME (its UTC) places its boot clock more than this away from where its
+#: promptest message's arrival does is not on the mission clock (a real autopilot's GPS time):
+#: its messages are then placed by arrival.  Our SITL's and the target's UTC is the mission clock.
+SOURCE_CLOCK_AGREEMENT_S = 0.5
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
@@ -251,6 +257,8 @@ class _Report:
     position_m: complex
     velocity_m_s: complex
     time_s: float
+    #: the heading it reported (GLOBAL_POSITION_INT.hdg, mission frame), None if unknown
+    heading_rad: float | None = None
 
     def at(self, time_s: float) -> complex:
         """The position dead-reckoned to ``time_s`` (at most ``MAX_EXTRAPOLATION_S`` ahead)."""
@@ -292,6 +300,15 @@ class _Track:
             return a.at(time_s)
         b = self.reports[i]
         return a.position_m + (b.position_m - a.position_m) * ((time_s - a.time_s) / (b.time_s - a.time_s))
+
+    def heading_at(self, time_s: float) -> float | None:
+        """The heading (rad, mission frame) of the report nearest ``time_s``: its own, or else
+        the direction of its velocity; None if neither is known."""
+        i = min(range(len(self.times)), key=lambda j: abs(self.times[j] - time_s))
+        report = self.reports[i]
+        if report.heading_rad is not None:
+            return report.heading_rad
+        return math.atan2(report.velocity_m_s.imag, report.velocity_m_s.real) if report.velocity_m_s else None
 
     def support_gap_s(self, time_s: float) -> float:
         """How far the position at ``time_s`` is from the data: the span between the two reports
@@ -360,6 +377,9 @@ class CostSummary:
     expected_samples: int = 0
     unsupported_samples: dict[str, int] = field(default_factory=dict)
     largest_gap_s: dict[str, float] = field(default_factory=dict)
+    #: Where each vehicle really was at the first sample: ``{"vehicle_k": {"time_s", "position_m":
+    #: [x, y], "heading_rad"}}`` (mission frame): the mission as flown starts there.
+    start_states: dict[str, dict] = field(default_factory=dict)
 
     def gaps(self) -> list[str]:
         """One line per way in which J falls short of the mission's (empty: it is the mission's J)."""
@@ -420,6 +440,9 @@ class MissionRecording:
             unsupported_samples={self.who(k): 0 for k in [*range(1, self.vehicle_count + 1), self.target_sysid]})
         self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
         self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
+        #: (sysid, compid) -> the smallest (reception - boot time) seen, s: the source's boot clock
+        #: placed by its promptest message (reception is the kernel's receive stamp)
+        self._arrival_offsets: dict[tuple[int, int], float] = {}
         self._target_from_gpi = False
         self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
         self._trails: dict[str, _Trail] = {}
@@ -568,10 +591,19 @@ class MissionRecording:
         """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid), through
         that source's latest SYSTEM_TIME; its reception ``t`` if the source's clock is unknown
         (or gives an implausible time)."""
-        offset = self._offsets.get((sysid, compid))
+        key = (sysid, compid)
+        boot_s = time_boot_ms / 1e3
+        arrival = self._arrival_offsets.get(key, math.inf)
+        if time_boot_ms > 0:  # (our SITL and the target stamp 0 before mission time 0)
+            arrival = self._arrival_offsets[key] = min(arrival, t - boot_s)
+        offset = self._offsets.get(key)
         if offset is None:
             return t
-        source_s = time_boot_ms / 1e3 + offset
+        if abs(offset - arrival) > SOURCE_CLOCK_AGREEMENT_S:
+            # its UTC is not the mission's clock (ArduPilot SITL's ran 6-9 s behind the host's):
+            # its boot clock as its promptest arrival places it
+            return boot_s + arrival
+        source_s = boot_s + offset
         return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
 
     def _on_system_time(self, msg, sysid: int, compid: int, t: float) -> None:
@@ -618,7 +650,8 @@ class MissionRecording:
         if position is None:
             return
         velocity = complex(frames.ned_to_mission([msg.vx / 100.0, msg.vy / 100.0]))  # cm/s NED -> m/s mission
-        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t))
+        heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else float(frames.yaw_to_heading(math.radians(msg.hdg / 100.0)))
+        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
         if sysid == self.target_sysid and not self._target_from_gpi:
             self._target_from_gpi = True
             self._tracks.pop(sysid, None)  # from now on the target's own truth, not FOLLOW_TARGET samples
@@ -802,6 +835,12 @@ class MissionRecording:
             if gap_s > MAX_SUPPORT_GAP_S:
                 summary.unsupported_samples[who] += 1
         positions = np.array([track.position_at(time_s) for track in tracks[:-1]])
+        if not summary.start_states:
+            for k, track in enumerate(tracks[:-1], 1):
+                heading = track.heading_at(time_s)
+                summary.start_states[self.who(k)] = {"time_s": time_s, "position_m": [float(positions[k - 1].real),
+                                                                                      float(positions[k - 1].imag)],
+                                                     "heading_rad": heading}
         target = tracks[-1].position_at(time_s)
         centroid = complex(positions.mean())
         centroid_distance = abs(centroid - target)
@@ -832,7 +871,8 @@ class MissionRecording:
         """The cost so far (a copy)."""
         s = self._summary
         return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
-                           s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s))
+                           s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s),
+                           dict(s.start_states))
 
     # ------------------------------------------------------------------ output
 

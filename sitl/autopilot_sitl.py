@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import subprocess
 import tempfile
 import time
@@ -285,6 +286,26 @@ def _px4_command_links(bin_dir: Path, into: Path) -> Path:
     return into
 
 
+def ardupilot_command(vehicle: str, instance: int, home: Home, run_dir: Path, *, sysid: int, speedup: float = 1.0,
+                      model: str | None = None, directory: str | os.PathLike | None = None,
+                      params: dict[str, float] | None = None) -> tuple[list[str], dict[str, str]]:
+    """``(argv, environment)`` of ArduPilot SITL ``vehicle`` instance ``instance``, to be run in
+    ``run_dir`` (where its extra parameter file, ``SYSID_THISMAV`` and ``params``, is written)."""
+    if vehicle not in ARDUPILOT_VEHICLES:
+        raise ValueError(f"unknown ArduPilot vehicle {vehicle!r}; expected one of {', '.join(ARDUPILOT_VEHICLES)}")
+    if not 0 <= instance <= 99:
+        raise ValueError(f"instance must be 0-99, got {instance}")
+    if not 1 <= sysid <= 254:
+        raise ValueError(f"sysid must be 1-254, got {sysid}")
+    binary, defaults, default_model = ARDUPILOT_VEHICLES[vehicle]
+    folder = sitl_directory(ARDUPILOT_DIR_VARIABLE, directory, needs=(binary, defaults))
+    extra = Path(run_dir) / "swarmtrack.parm"
+    extra.write_text("".join(f"{name} {value}\n" for name, value in {"SYSID_THISMAV": sysid, **(params or {})}.items()))
+    argv = [str(folder / binary), "--model", model or default_model, "--speedup", f"{speedup:g}",
+            "--defaults", f"{folder / defaults},{extra}", "--home", home.ardupilot_arg(), "-I", str(instance)]
+    return argv, {**os.environ, "LD_PRELOAD": str(folder / SHIM)}
+
+
 def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, *, sysid: int | None = None,
                     speedup: float = 1.0, model: str | None = None, directory: str | os.PathLike | None = None,
                     run_dir: str | os.PathLike | None = None, params: dict[str, float] | None = None) -> SitlInstance:
@@ -298,20 +319,12 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     The caller must outlive it (it exits when its parent dies)."""
     if vehicle not in ARDUPILOT_VEHICLES:
         raise ValueError(f"unknown ArduPilot vehicle {vehicle!r}; expected one of {', '.join(ARDUPILOT_VEHICLES)}")
-    if not 0 <= instance <= 99:
-        raise ValueError(f"instance must be 0-99, got {instance}")
-    binary, defaults, default_model = ARDUPILOT_VEHICLES[vehicle]
-    folder = sitl_directory(ARDUPILOT_DIR_VARIABLE, directory, needs=(binary, defaults))
+    binary = ARDUPILOT_VEHICLES[vehicle][0]
     sysid = instance + 1 if sysid is None else sysid
-    if not 1 <= sysid <= 254:
-        raise ValueError(f"sysid must be 1-254, got {sysid}")
     where = _run_dir(run_dir, f"swarmtrack-{binary}-{instance}-")
-    extra = where / "swarmtrack.parm"
-    extra.write_text("".join(f"{name} {value}\n" for name, value in {"SYSID_THISMAV": sysid, **(params or {})}.items()))
+    argv, env = ardupilot_command(vehicle, instance, home, where, sysid=sysid, speedup=speedup, model=model,
+                                  directory=directory, params=params)
     log_path = where / "sitl.log"
-    argv = [str(folder / binary), "--model", model or default_model, "--speedup", f"{speedup:g}",
-            "--defaults", f"{folder / defaults},{extra}", "--home", home.ardupilot_arg(), "-I", str(instance)]
-    env = {**os.environ, "LD_PRELOAD": str(folder / SHIM)}
     started = time.monotonic()
     process = _spawn(argv, where, env, log_path)
     base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
@@ -319,6 +332,25 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     return SitlInstance("ardupilot", vehicle, instance, sysid, home, f"tcp:127.0.0.1:{base}",
                         [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"], None, where, log_path, process,
                         started)
+
+
+def px4_command(model: str, instance: int, home: Home, run_dir: Path,
+                directory: str | os.PathLike | None = None) -> tuple[list[str], dict[str, str]]:
+    """``(argv, environment)`` of PX4 SIH airframe ``sihsim_<model>`` instance ``instance``, to be
+    run in ``run_dir`` (its command links and PX4_TMPDIR are made there)."""
+    if model not in PX4_MODELS:
+        raise ValueError(f"unknown PX4 SIH model {model!r}; expected one of {', '.join(PX4_MODELS)}")
+    if not 0 <= instance <= 9:
+        raise ValueError(f"instance must be 0-9 (PX4's port layout), got {instance}")
+    folder = sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))
+    where = Path(run_dir)
+    (where / "tmp").mkdir(exist_ok=True)
+    commands = _px4_command_links(folder / "bin", where / "bin")
+    env = {**os.environ, "PX4_TMPDIR": str(where / "tmp"), "PX4_SIM_MODEL": f"sihsim_{model}",
+           "LD_PRELOAD": str(folder / SHIM), "PATH": f"{commands}{os.pathsep}{os.environ.get('PATH', '')}",
+           "PX4_HOME_LAT": f"{home.lat_deg:.9f}", "PX4_HOME_LON": f"{home.lon_deg:.9f}", "PX4_HOME_ALT": f"{home.alt_m:.3f}"}
+    argv = [str(commands / "px4"), "-d", "-i", str(instance), "-w", str(where), str(folder / "bin" / "etc")]
+    return argv, env
 
 
 def start_px4(model: str, instance: int = 0, home: Home | None = None, *, directory: str | os.PathLike | None = None,
@@ -332,21 +364,11 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
     does, inline: PX4_TMPDIR in the run directory (lock file and daemon socket), the shim, its command
     links in ``RUN_DIR/bin`` first on PATH, ``px4 -d -i I -w RUN_DIR <dir>/bin/etc``. Returns once its
     MAVLink links are up."""
-    if model not in PX4_MODELS:
-        raise ValueError(f"unknown PX4 SIH model {model!r}; expected one of {', '.join(PX4_MODELS)}")
-    if not 0 <= instance <= 9:
-        raise ValueError(f"instance must be 0-9 (PX4's port layout), got {instance}")
-    folder = sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))
     where = _run_dir(run_dir, f"swarmtrack-px4-{model}-{instance}-")
-    (where / "tmp").mkdir(exist_ok=True)
-    log_path = where / "sitl.log"
-    commands = _px4_command_links(folder / "bin", where / "bin")
-    env = {**os.environ, "PX4_TMPDIR": str(where / "tmp"), "PX4_SIM_MODEL": f"sihsim_{model}",
-           "LD_PRELOAD": str(folder / SHIM), "PATH": f"{commands}{os.pathsep}{os.environ.get('PATH', '')}"}
     if home is None:
         home = Home(PX4_DEFAULT_HOME.lat_deg, PX4_DEFAULT_HOME.lon_deg, 0.0 if model == "airplane" else PX4_DEFAULT_HOME.alt_m)
-    env.update(PX4_HOME_LAT=f"{home.lat_deg:.9f}", PX4_HOME_LON=f"{home.lon_deg:.9f}", PX4_HOME_ALT=f"{home.alt_m:.3f}")
-    argv = [str(commands / "px4"), "-d", "-i", str(instance), "-w", str(where), str(folder / "bin" / "etc")]
+    argv, env = px4_command(model, instance, home, where, directory=directory)
+    log_path = where / "sitl.log"
     started = time.monotonic()
     process = _spawn(argv, where, env, log_path)
     offboard_local = PX4_OFFBOARD_BASE_PORT + 40 + instance  # the offboard link's own port (14580+I)
@@ -355,3 +377,38 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
                         f"udpin:127.0.0.1:{PX4_OFFBOARD_BASE_PORT + instance}",
                         [f"udpout:127.0.0.1:{PX4_GCS_BASE_PORT + instance}"],
                         f"udpin:127.0.0.1:{PX4_SIH_TRUTH_BASE_PORT + instance}", where, log_path, process, started)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sitl.autopilot_sitl ardupilot VEHICLE|px4 MODEL --instance I --home LAT,LON,ALT,HDG
+    --run-dir DIR [--sysid S]``: become that SITL instance (exec, in ``--run-dir``), so that a
+    mission runner starts, watches and restarts it as any other child (its parent is the runner,
+    which ArduPilot needs to stay alive)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m sitl.autopilot_sitl", description=main.__doc__.split("\n\n")[0])
+    parser.add_argument("autopilot", choices=("ardupilot", "px4"))
+    parser.add_argument("vehicle", help="ArduPilot: copter | plane; PX4: a SIH model (quadx, airplane, ...)")
+    parser.add_argument("--instance", type=int, required=True)
+    parser.add_argument("--home", required=True, metavar="LAT,LON,ALT,HEADING")
+    parser.add_argument("--run-dir", type=Path, required=True)
+    parser.add_argument("--sysid", type=int, default=None)
+    args = parser.parse_args(argv)
+    try:
+        home = Home(*(float(v) for v in args.home.split(",")))
+        args.run_dir.mkdir(parents=True, exist_ok=True)
+        if args.autopilot == "ardupilot":
+            command, env = ardupilot_command(args.vehicle, args.instance, home, args.run_dir,
+                                             sysid=args.instance + 1 if args.sysid is None else args.sysid)
+        else:
+            command, env = px4_command(args.vehicle, args.instance, home, args.run_dir)
+    except (ValueError, TypeError, OSError) as error:
+        print(f"{parser.prog}: error: {error}", file=sys.stderr)
+        return 2
+    os.chdir(args.run_dir)
+    os.execve(command[0], command, env)
+    return 1  # (not reached)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
