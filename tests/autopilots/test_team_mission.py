@@ -1,0 +1,62 @@
+"""A team mission on real autopilots (``swarmtrack mission run --autopilot px4-copter``): two PX4
+SIH quadcopters, each started at its vehicle's initial state, two agents with the px4-copter
+profile, the relay, the target, a tap per autopilot and the logger, every one a real process.
+Read back: the summary (J, its completeness, when each agent flew, the start states as flown and
+the simulator's J on the mission as flown) and the tlog (the autopilots' modes, the agents'
+commands)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from gcs.tlog import mission_time_s, read_tlog
+
+REPO = Path(__file__).resolve().parents[2]
+DURATION_S = 25.0
+PX4_OFFBOARD = 6 << 16  # HEARTBEAT custom_mode: PX4 main mode 6 (OFFBOARD) in the second byte
+
+
+def _pair_mission(path: Path) -> Path:
+    """The shipped copter team at copter scale, two vehicles, DURATION_S."""
+    text = (REPO / "missions" / "autopilots" / "copter-team.yaml").read_text()
+    text = text.replace("duration_s: 150.0", f"duration_s: {DURATION_S}").replace("name: copter-team", "name: pair")
+    text = "\n".join(line for line in text.splitlines() if "[0.0, 6.0]" not in line)  # two vehicles
+    path.write_text(text)
+    return path
+
+
+def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_dir, mission_runs, tmp_path):
+    out = tmp_path / "run"
+    runner = mission_runs(_pair_mission(tmp_path / "pair.yaml"), out, "--autopilot", "px4-copter", "--json")
+    stdout, stderr = runner.reap(timeout_s=240.0)
+    assert runner.returncode == 0, (runner.returncode, stderr[-3000:], stdout[-3000:])
+    summary = json.loads(stdout)
+    assert summary["completed"] and summary["autopilot"] == "px4-copter"
+    assert summary["J_complete"] and summary["warnings"] == [], summary["warnings"]
+    for k in (1, 2):
+        agent = summary["agents"][f"agent{k}"]
+        assert agent["phase"] == "flying" and agent["flying_since_s"] < 0.0, agent  # flying before t = 0
+        assert agent["pilot_takeovers"] == 0
+    flown = summary["as_flown"]
+    assert flown["first_sample_s"] == pytest.approx(0.0, abs=0.11)
+    starts = {1: (0.0, 0.0), 2: (6.0, 0.0)}
+    for k, (x, y) in starts.items():
+        px, py = flown["start_states"][f"vehicle_{k}"]["position_m"]
+        # hovering at its take-off point: PX4 SIH's position hold drifts by about a metre
+        assert math.hypot(px - x, py - y) < 3.0, (k, px, py)
+    # the stack's J beside the simulator's on the mission as flown (same starts): the same law
+    assert math.isfinite(summary["J"]) and 0.5 < flown["J_ratio"] < 2.0, flown
+    epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
+    records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
+    for k in (1, 2):
+        modes = [m.custom_mode for t, m in records
+                 if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == k and m.get_srcComponent() == 1
+                 and 0.0 <= t <= DURATION_S - 1.0]
+        assert modes and all(mode == PX4_OFFBOARD for mode in modes), (k, set(modes))
+        commands = [m.value for t, m in records if m.get_type() == "NAMED_VALUE_FLOAT" and m.get_srcSystem() == k
+                    and m.name.rstrip("\0") == "cmd_rate" and t >= 0.0]
+        assert len(commands) > 10 and any(abs(c) > 0.05 for c in commands), (k, commands[:5])  # the law turns
