@@ -17,8 +17,9 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
+from gcs.progress import Progress
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
 from vehicle_agent.cli import _non_negative, _positive, add_agent_command, add_keygen_command, add_signing_key_flag
@@ -29,39 +30,36 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 
-class _Progress:
-    """tqdm bars, one per phase, on stderr (silent when ``enabled`` is False)."""
+class _Phases:
+    """Progress of one phase after another (``progress_factory`` of :func:`gcs.paper.run_study`),
+    on stderr; nothing when ``enabled`` is False."""
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
-        self._bar = None
+        self._phase: Progress | None = None
 
-    def __call__(self, total: int, label: str):
-        from tqdm import tqdm
-
+    def __call__(self, total: int, label: str) -> Callable[[int], None]:
         self.close()
-        self._bar = tqdm(total=total, desc=label, unit="step", unit_scale=True, disable=not self.enabled,
-                         file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
-        bar = self._bar
+        phase = self._phase = Progress(total, label, "steps", enabled=self.enabled)
 
         def update(steps: int) -> None:
-            bar.update(steps)
-            if bar.n >= bar.total:
-                bar.close()
+            phase.update(steps)
+            if phase.done >= phase.total:
+                phase.close()
 
         return update
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
+        if self._phase is not None:
+            self._phase.close()
+            self._phase = None
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sitl.simulator import simulate, work_units
 
     missions = [load_mission(path) for path in args.missions]
-    progress = _Progress(enabled=not args.quiet)
+    progress = _Phases(enabled=not args.quiet)
     results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"))
     progress.close()
     summaries = [r.summary() for r in results]
@@ -80,7 +78,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     if args.seeds < 2:
         raise MissionError("--seeds", "", f"must be at least 2 for a spread, got {args.seeds}")
     started = time.monotonic()
-    progress = _Progress(enabled=not args.quiet)
+    progress = _Phases(enabled=not args.quiet)
     results = run_study(Path(args.out), Path(args.missions), seeds=args.seeds, dt_check=not args.no_dt_check,
                         progress_factory=progress)
     progress.close()

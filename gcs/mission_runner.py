@@ -70,6 +70,7 @@ from pathlib import Path
 
 import yaml
 
+from gcs.progress import Progress
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
@@ -472,8 +473,6 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  A mission it cannot run raises
     :class:`MissionError` before any child starts."""
-    from tqdm import tqdm
-
     check_runnable(mission, out_dir)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
@@ -482,19 +481,17 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    tqdm.monitor_interval = 0  # no monitor thread: children are forked (restarts) while the bar runs
     bar = None
     started = time.time()
     try:
         run.start()
         run.release_epoch(startup_wall_s)
         run.write_processes()  # with the epoch now set
-        bar = tqdm(total=mission.duration_s, unit="s", desc=f"{mission.name} (mission time)", disable=not progress,
-                   file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
+        bar = Progress(mission.duration_s, f"mission {mission.name}", "s", quantity="mission time", decimals=1,
+                       enabled=progress)
         while True:
             now = plan.mission_time_s()
-            bar.n = min(max(now, 0.0), mission.duration_s)
-            bar.refresh()
+            bar.set(min(max(now, 0.0), mission.duration_s))
             if run.watch(now) or now >= mission.duration_s:
                 break
             time.sleep(POLL_S)

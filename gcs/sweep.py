@@ -66,6 +66,7 @@ from typing import Any, Iterator, NamedTuple, Sequence
 import numpy as np
 import yaml
 
+from gcs.progress import Progress
 from sitl.simulator import MissionResult, batch_key, simulate
 from vehicle_agent.mission import (
     MissionError,
@@ -449,7 +450,6 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
     raises cancels the rest and returns what finished with ``error`` set.
     """
     from distributed import Client, LocalCluster, as_completed
-    from tqdm import tqdm
 
     run = SweepRun()
     missions = [p.mission for p in points]
@@ -471,8 +471,7 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
         run.startup_s = time.perf_counter() - started
         batches = plan_batches(missions, run.workers, batch_missions)
         run.batches = len(batches)
-        bar = stack.enter_context(tqdm(total=len(missions), desc="sweep", unit="mission", file=sys.stderr,
-                                       disable=not progress, dynamic_ncols=True, mininterval=0.5))
+        bar = stack.enter_context(Progress(len(missions), "sweep", "missions", enabled=progress))
         submitted = time.perf_counter()
         futures = {client.submit(fly_batch, [missions[i] for i in batch], pure=False): batch for batch in batches}
         try:

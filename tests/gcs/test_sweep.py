@@ -195,7 +195,7 @@ def test_sweep_on_a_cluster_matches_simulate(tmp_path, cluster):
                       "--batch-missions", "3", timeout_s=120)
     assert done.returncode == 0, done.stderr
     assert re.search(r"16 missions .* on 2 workers, 6 batches: [\d.]+ missions/s", done.stdout), done.stdout
-    assert "16/16" in done.stderr  # the progress bar, in missions
+    assert "sweep: 16 / 16 missions (100 %)" in done.stderr  # the progress line (stderr is a pipe), in missions
 
     rows = read_rows(out / "results.csv")
     assert [int(r["index"]) for r in rows] == list(range(16))
