@@ -370,12 +370,13 @@ def run(team_sizes: tuple[int, ...] = TEAM_SIZES, duration_s: float = 60.0, spee
     return rows
 
 
-_sizes = comma_separated(int, "team sizes", lambda n: n >= 2, ">= 2")
+#: The ``--vehicles`` type of this benchmark and of ``startup.py``: ``"3,10,20"`` -> (3, 10, 20), each >= 2.
+parse_team_sizes = comma_separated(int, "team sizes", lambda n: n >= 2, ">= 2")
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--vehicles", type=_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
+    parser.add_argument("--vehicles", type=parse_team_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
     parser.add_argument("--duration-s", type=float, default=60.0, help="mission time per team (default: %(default)s)")
     parser.add_argument("--speedup", type=float, default=1.0, help="mission clock speed-up (default: %(default)s)")
     parser.add_argument("--quiet-load", type=float, default=QUIET_LOAD,

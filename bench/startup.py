@@ -29,7 +29,7 @@ from pathlib import Path
 
 import gcs.mission_runner as mission_runner
 from fidelity import fly
-from realtime_scale import TEAM_SIZES, QuietWaiter, _sizes, agent_stats, load_text, scale_mission
+from realtime_scale import TEAM_SIZES, QuietWaiter, parse_team_sizes, agent_stats, load_text, scale_mission
 
 TARGET_READY_S = 3.0
 
@@ -91,7 +91,7 @@ def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = mission_runner
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--vehicles", type=_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
+    parser.add_argument("--vehicles", type=parse_team_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
     parser.add_argument("--lead-s", type=float, default=mission_runner.STARTUP_WALL_S,
                         help="least wall seconds from launch to mission time 0 (default: the runner's, %(default)s)")
     parser.add_argument("--duration-s", type=float, default=5.0, help="mission time flown (default: %(default)s)")

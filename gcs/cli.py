@@ -22,7 +22,8 @@ from typing import Callable, Sequence
 from gcs.progress import Progress
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
-from vehicle_agent.cli import _non_negative, _positive, add_agent_command, add_keygen_command, add_signing_key_flag
+from vehicle_agent import arguments
+from vehicle_agent.cli import add_agent_command, add_keygen_command, add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -237,13 +238,13 @@ def build_parser() -> argparse.ArgumentParser:
                                  "end but the recording has gaps, so its J is not the mission's (summary.json: J_complete, "
                                  "warnings); 130 interrupted.")
     run.add_argument("mission", metavar="MISSION.yaml")
-    run.add_argument("--speedup", type=_positive, default=1.0, help="mission time / wall time (default: %(default)s)")
+    run.add_argument("--speedup", type=arguments.positive, default=1.0, help="mission time / wall time (default: %(default)s)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
     run.add_argument("--keep-going", action="store_true",
                      help="a child that dies is recorded (summary.json: died, with its mission time) and the others "
                      "fly on; the exit status is 1 if one is still down at the end (the logger's death always stops "
                      "the mission)")
-    run.add_argument("--restart-after-s", type=_non_negative, default=None, metavar="S",
+    run.add_argument("--restart-after-s", type=arguments.non_negative, default=None, metavar="S",
                      help="implies --keep-going: start a dead child again S mission seconds after its death, with "
                      "its command line (at most 3 times; a SITL vehicle where it last was); never the logger")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
@@ -270,14 +271,14 @@ def _delegated(command: str, rest: list[str]) -> int:
     if command == "logger":
         from gcs.logger_process import main as logger_main
 
-        return logger_main(rest)
+        return logger_main(rest, prog="swarmtrack logger")
     if command == "view":
         from gcs.viewer import main as view_main
 
         return view_main(rest)
     from gcs.replay import main as replay_main
 
-    return replay_main(rest)
+    return replay_main(rest, prog="swarmtrack replay")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

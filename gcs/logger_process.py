@@ -46,11 +46,12 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, mission_clock, run_command
+from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, mission_clock, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
+from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, FrameDecoder, UdpLink, enable_receive_metadata, \
-    open_link, parse_connection, receive_metadata
+from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, Endpoint, FrameDecoder, UdpLink, \
+    enable_receive_metadata, open_link, parse_connection, receive_metadata
 from vehicle_agent.mission import Mission, load_mission
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
@@ -265,20 +266,12 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
 # ---------------------------------------------------------------------- command line
 
 
-def _connection(text: str) -> str:
-    try:
-        endpoint = parse_connection(text)
-    except ConnectionStringError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+def _listen_endpoint(text: str) -> Endpoint:
+    """``--listen``: a ``udpin`` connection string."""
+    endpoint = parse_connection(text)
     if endpoint.kind != "udpin":
-        raise argparse.ArgumentTypeError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
-    return text
-
-
-def _sysid(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 254:
-        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
-    return int(text)
+        raise ConnectionStringError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
+    return endpoint
 
 
 def viewer_url(text: str) -> str:
@@ -294,7 +287,7 @@ def viewer_url(text: str) -> str:
 
 
 def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", type=_connection, default=DEFAULT_LISTEN, metavar="CONNECTION",
+    parser.add_argument("--listen", type=arguments.connection_of(_listen_endpoint), default=DEFAULT_LISTEN, metavar="CONNECTION",
                         help="where the mission's MAVLink arrives (default: %(default)s)")
     parser.add_argument("--mission", required=True, metavar="FILE",
                         help="mission file: home, team size, rho_t0 and duration of the cost")
@@ -302,9 +295,9 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder, created if needed (default: logs/<mission name>)")
     parser.add_argument("--stats-file", default=None, metavar="FILE",
                         help="where to keep the running cost and counters (default: DIR/cost.json)")
-    parser.add_argument("--target-sysid", type=_sysid, default=TARGET_SYSID,
+    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
                         help="the target emulator's system id (default: %(default)s)")
-    parser.add_argument("--cost-rate-hz", type=_positive, default=DEFAULT_COST_RATE_HZ,
+    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
                         help="cost samples per second of mission time (default: %(default)s)")
     parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer on the live recording")
     parser.add_argument("--connect", nargs="?", const=DEFAULT_GRPC_URL, default=None, type=viewer_url, metavar="URL",
@@ -338,17 +331,9 @@ DESCRIPTION = ("Log a mission: listen for its MAVLink (SITL vehicles, target emu
                "recording: map, distances, running cost J(t) of eq. (29), turn rates, delays) and cost.json.")
 
 
-def add_logger_command(subparsers) -> argparse.ArgumentParser:
-    """Add ``logger`` to a subparsers object (``swarmtrack logger ...``)."""
-    parser = subparsers.add_parser("logger", help="log a mission to mission.tlog, mission.rrd and cost.json",
-                                   description=DESCRIPTION)
-    add_logger_arguments(parser)
-    parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m gcs.logger_process", description=DESCRIPTION)
+def main(argv: Sequence[str] | None = None, prog: str = "python -m gcs.logger_process") -> int:
+    """The logger's command line; ``prog`` names it in usage and errors (``swarmtrack logger``)."""
+    parser = OneLineParser(prog=prog, description=DESCRIPTION)
     add_logger_arguments(parser)
     parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
     return run_command(parser.parse_args(argv), parser.prog)

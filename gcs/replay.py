@@ -32,6 +32,7 @@ from gcs.logger_process import write_json_atomic
 from gcs.recording import DEFAULT_COST_RATE_HZ, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogReadStats, frame_source, mission_time_s, read_tlog
 from sitl.cli import EXIT_USAGE, OneLineParser, run_command
+from vehicle_agent import arguments
 from vehicle_agent.mission import Mission, load_mission
 
 
@@ -133,9 +134,9 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
                         help="UNIX time of mission time 0 (default: inferred from the target's SYSTEM_TIME or "
                              "FOLLOW_TARGET)")
-    parser.add_argument("--target-sysid", type=int, default=TARGET_SYSID,
+    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
                         help="the target emulator's system id (default: %(default)s)")
-    parser.add_argument("--cost-rate-hz", type=float, default=DEFAULT_COST_RATE_HZ,
+    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
                         help="cost samples per second of mission time (default: %(default)s)")
     parser.add_argument("--stats-file", default=None, metavar="FILE", help="also write the cost and counters as JSON")
     parser.add_argument("--json", action="store_true", help="print the cost and counters as JSON")
@@ -146,10 +147,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     tlog = Path(args.tlog)
     output = Path(args.output) if args.output else tlog.with_suffix(".rrd")
     try:
-        if not 1 <= args.target_sysid <= 254:
-            raise ReplayError(f"--target-sysid: expected a system id 1-254, got {args.target_sysid}")
-        if not args.cost_rate_hz > 0:
-            raise ReplayError(f"--cost-rate-hz: expected a positive number, got {args.cost_rate_hz:g}")
         if not tlog.is_file():
             raise ReplayError(f"{tlog}: no such file")
         if output.resolve() == tlog.resolve():
@@ -177,17 +174,9 @@ DESCRIPTION = ("Rebuild a mission's rerun recording and its cost (29) from a tel
                "mission time = tlog timestamp - epoch.")
 
 
-def add_replay_command(subparsers) -> argparse.ArgumentParser:
-    """Add ``replay`` to a subparsers object (``swarmtrack replay mission.tlog -o mission.rrd``)."""
-    parser = subparsers.add_parser("replay", help="rebuild mission.rrd (and the cost) from mission.tlog",
-                                   description=DESCRIPTION)
-    add_replay_arguments(parser)
-    parser.set_defaults(run=_cmd_replay, error_prog=parser.prog)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m gcs.replay", description=DESCRIPTION)
+def main(argv: Sequence[str] | None = None, prog: str = "python -m gcs.replay") -> int:
+    """``replay``'s command line; ``prog`` names it in usage and errors (``swarmtrack replay``)."""
+    parser = OneLineParser(prog=prog, description=DESCRIPTION)
     add_replay_arguments(parser)
     parser.set_defaults(run=_cmd_replay, error_prog=parser.prog)
     return run_command(parser.parse_args(argv), parser.prog)

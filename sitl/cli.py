@@ -10,14 +10,10 @@ import sys
 from typing import Sequence
 
 from sitl.autopilot import VehicleConfig
+from vehicle_agent import arguments
 from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-exported)
     EXIT_USAGE,
     OneLineParser,
-    _connection,
-    _floats,
-    _non_negative,
-    _positive,
-    _sysid,
     add_clock_flags,
     add_rt_priority_flag,
     add_stats_file_flag,
@@ -39,22 +35,22 @@ def add_sitl_commands(sub) -> None:
         "setpoints steer, they never change speed. By default vehicle k sends to udpout:127.0.0.1:14540+k-1 "
         "(its agent or MAVSDK) and udpout:127.0.0.1:14550 (a ground station), as PX4 SITL instances do.",
     )
-    vehicle.add_argument("--sysid", type=_sysid, default=None, help="MAVLink system id (default: --vehicle, or 1)")
-    vehicle.add_argument("--out", action="append", type=_connection, metavar="CONNECTION",
+    vehicle.add_argument("--sysid", type=arguments.sysid, default=None, help="MAVLink system id (default: --vehicle, or 1)")
+    vehicle.add_argument("--out", action="append", type=arguments.connection, metavar="CONNECTION",
                          help="where to send telemetry and accept commands from; repeatable "
                          "(default: udpout:127.0.0.1:14540+sysid-1 and udpout:127.0.0.1:14550)")
     vehicle.add_argument("--mission", metavar="FILE", help="take speed, lag, home and start from a mission file")
     vehicle.add_argument("--vehicle", type=int, default=None, metavar="K",
                          help="with --mission: which vehicle of the mission this is (1-based)")
-    vehicle.add_argument("--speed-m-s", type=_positive, default=None, help="airspeed (default: mission, or 1.0)")
-    vehicle.add_argument("--tau-s", type=_non_negative, default=None, help="steering lag (default: mission, or 0)")
-    vehicle.add_argument("--home", type=_floats(2, "LAT,LON in degrees"), default=None, metavar="LAT,LON",
+    vehicle.add_argument("--speed-m-s", type=arguments.positive, default=None, help="airspeed (default: mission, or 1.0)")
+    vehicle.add_argument("--tau-s", type=arguments.non_negative, default=None, help="steering lag (default: mission, or 0)")
+    vehicle.add_argument("--home", type=arguments.floats(2, "LAT,LON in degrees"), default=None, metavar="LAT,LON",
                          help="mission-frame origin (default: mission, or 47.397742,8.545594)")
-    vehicle.add_argument("--start", type=_floats(3, "X,Y,HEADING (m, m, rad)"), default=None, metavar="X,Y,HEADING",
+    vehicle.add_argument("--start", type=arguments.floats(3, "X,Y,HEADING (m, m, rad)"), default=None, metavar="X,Y,HEADING",
                          help="start in the mission frame: x east, y north (m), heading CCW from east (rad)")
-    vehicle.add_argument("--alt-m", type=_non_negative, default=50.0, help="flight altitude above home (default: 50)")
-    vehicle.add_argument("--turn-max-rad-s", type=_positive, default=3.0, help="turn-rate limit (default: 3.0)")
-    vehicle.add_argument("--setpoint-timeout-s", type=_positive, default=3.0,
+    vehicle.add_argument("--alt-m", type=arguments.non_negative, default=50.0, help="flight altitude above home (default: 50)")
+    vehicle.add_argument("--turn-max-rad-s", type=arguments.positive, default=3.0, help="turn-rate limit (default: 3.0)")
+    vehicle.add_argument("--setpoint-timeout-s", type=arguments.positive, default=3.0,
                          help="setpoint silence before falling back to loiter (default: 3.0)")
     vehicle.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
     add_clock_flags(vehicle)
@@ -68,9 +64,9 @@ def add_sitl_commands(sub) -> None:
         "--out (the agents' sensor connections) and GLOBAL_POSITION_INT under its own sysid for ground stations.",
     )
     target.add_argument("--mission", metavar="FILE", required=True, help="mission file (target and home)")
-    target.add_argument("--out", action="append", type=_connection, required=True, metavar="CONNECTION",
+    target.add_argument("--out", action="append", type=arguments.connection, required=True, metavar="CONNECTION",
                         help="an agent's sensor connection; repeatable")
-    target.add_argument("--sysid", type=_sysid, default=200, help="the target's system id (default: %(default)s)")
+    target.add_argument("--sysid", type=arguments.sysid, default=200, help="the target's system id (default: %(default)s)")
     add_clock_flags(target)
     add_stats_file_flag(target)
     add_rt_priority_flag(target, "its sensor samples")

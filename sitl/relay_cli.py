@@ -15,9 +15,9 @@ import sys
 from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
-from vehicle_agent.cli import OneLineParser, _connection, _non_negative, add_clock_flags, add_rt_priority_flag, \
-    add_stats_file_flag, mission_clock, run_command
-from vehicle_agent.links import ConnectionStringError
+from vehicle_agent import arguments
+from vehicle_agent.cli import OneLineParser, add_clock_flags, add_rt_priority_flag, add_stats_file_flag, \
+    mission_clock, run_command
 from vehicle_agent.mission import load_mission
 from vehicle_agent.process import StopFlag, configure_logging
 
@@ -48,14 +48,6 @@ def _seed(text: str) -> int:
     return int(text)
 
 
-def _listen(text: str) -> str:
-    try:
-        listen_endpoint(text)
-    except ConnectionStringError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-    return text
-
-
 def add_relay_command(sub) -> None:
     """Add ``relay`` to a subparsers object."""
     relay = sub.add_parser("relay", help="the radio network: a delaying, lossy MAVLink-aware UDP relay",
@@ -65,20 +57,20 @@ def add_relay_command(sub) -> None:
 
 def add_relay_arguments(parser: argparse.ArgumentParser) -> None:
     """The relay's flags (and the shared clock flags) on ``parser``; ``run`` is set to the command."""
-    parser.add_argument("--listen", type=_listen, default=DEFAULT_LISTEN, metavar="CONNECTION",
+    parser.add_argument("--listen", type=arguments.connection_of(listen_endpoint), default=DEFAULT_LISTEN, metavar="CONNECTION",
                         help="udpin:HOST:PORT the agents send to (default: %(default)s)")
     parser.add_argument("--mission", metavar="FILE", required=True,
                         help="mission file: comms.delay_s, comms.jitter_s, comms.loss and seed")
-    parser.add_argument("--delay-s", type=_non_negative, default=None,
+    parser.add_argument("--delay-s", type=arguments.non_negative, default=None,
                         help="delivery delay, mission seconds (default: the mission's comms.delay_s)")
-    parser.add_argument("--jitter-s", type=_non_negative, default=None,
+    parser.add_argument("--jitter-s", type=arguments.non_negative, default=None,
                         help="extra uniform delay in [0, JITTER_S], mission seconds (default: comms.jitter_s)")
     parser.add_argument("--loss", type=_probability, default=None,
                         help="probability in [0, 1) that one copy to one receiver is lost (default: comms.loss)")
     parser.add_argument("--seed", type=_seed, default=None,
                         help="seed of the loss and jitter draws, stream default_rng([seed, 2]) "
                         "(default: the mission's seed)")
-    parser.add_argument("--tap", action="append", type=_connection, default=[], metavar="CONNECTION",
+    parser.add_argument("--tap", action="append", type=arguments.connection, default=[], metavar="CONNECTION",
                         help="send an undelayed copy of every valid frame here (e.g. the logger's "
                         "udpout:127.0.0.1:14700); repeatable")
     add_stats_file_flag(parser)

@@ -42,12 +42,15 @@ def default_outs(sysid: int) -> list[str]:
 
 
 @dataclass
-class _Channel:
+class VehicleChannel:
+    """One of the vehicle's links (an ``--out``), with its MAVLink session and its encoder
+    (the vehicle's sysid, compid 1)."""
+
     link: UdpLink
     session: LinkSession
     encoder: MavlinkEncoder
 
-    def receive(self, clock: MissionClock) -> list[tuple[float, _Channel, object]]:
+    def receive(self, clock: MissionClock) -> list[tuple[float, VehicleChannel, object]]:
         """The messages waiting on the link, each as ``(arrival in mission time, self, message)``:
         its datagram's kernel receive stamp on a UDP link (``UdpLink.enable_kernel_stamps``),
         else the time it was read."""
@@ -63,7 +66,7 @@ class _Channel:
         send_frames(self.link, (self.encoder.pack(message) for message in messages))
 
 
-def vehicle_counters(autopilot: KinematicAutopilot, channels: list[_Channel], now_s: float) -> dict:
+def vehicle_counters(autopilot: KinematicAutopilot, channels: list[VehicleChannel], now_s: float) -> dict:
     """What the vehicle reports (its exit line and ``--stats-file``)."""
     return {
         "sysid": autopilot.sysid,
@@ -87,7 +90,7 @@ def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, dur
     for link in links:
         if isinstance(link, UdpLink):
             link.enable_kernel_stamps()
-    channels = [_Channel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
+    channels = [VehicleChannel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
     autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
     stats_out = StatsFile(stats_file, log=log)
     try:

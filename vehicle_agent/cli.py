@@ -13,8 +13,9 @@ import sys
 from dataclasses import dataclass
 from typing import Sequence
 
+from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock, wait_for_epoch
-from vehicle_agent.links import ConnectionStringError, parse_connection
+from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError
 from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
 
@@ -26,54 +27,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def _floats(count: int, what: str):
-    def parse(text: str) -> tuple[float, ...]:
-        parts = text.split(",")
-        try:
-            values = tuple(float(p) for p in parts)
-        except ValueError:
-            values = ()
-        if len(values) != count or not all(v == v and abs(v) != float("inf") for v in values):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return values
-
-    return parse
-
-
-def _connection(text: str) -> str:
-    try:
-        parse_connection(text)
-    except ConnectionStringError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-    return text
-
-
-def _number_flag(minimum: float, inclusive: bool, what: str):
-    """An argparse type: a finite float above (or from, if ``inclusive``) ``minimum``."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = float("nan")
-        ok = value >= minimum if inclusive else value > minimum
-        if not ok or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return value
-
-    return parse
-
-
-_positive = _number_flag(0.0, False, "a positive number")
-_non_negative = _number_flag(0.0, True, "a number >= 0")
-
-
-def _sysid(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 254:
-        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
-    return int(text)
 
 
 @dataclass(frozen=True)
@@ -102,12 +55,12 @@ def mission_clock(args: argparse.Namespace) -> MissionClock:
 
 
 def add_clock_flags(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--speedup", type=_positive, default=1.0,
+    parser.add_argument("--speedup", type=arguments.positive, default=1.0,
                         help="mission time runs this many times faster than real time (default: %(default)s)")
     parser.add_argument("--epoch", type=_epoch, default=None, metavar="UNIX_S",
                         help="UNIX time of mission time 0, shared by every process of a mission (default: now); "
                         "@FILE: say ready (FILE.<pid>.ready) once loaded, then wait for FILE to hold it")
-    parser.add_argument("--duration-s", type=_positive, default=None,
+    parser.add_argument("--duration-s", type=arguments.positive, default=None,
                         help="stop at this mission time (default: run until SIGINT/SIGTERM)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log start, events and counters to stderr")
 
@@ -151,26 +104,26 @@ def add_agent_command(sub) -> None:
         "mode, stream turn-rate setpoints at the mission's control rate, broadcast its state as ODOMETRY every "
         "comms.period_s on the swarm link, and track the target from the FOLLOW_TARGET feed.",
     )
-    agent.add_argument("--sysid", type=_sysid, required=True, help="this vehicle's system id (1..N, its index in the mission)")
+    agent.add_argument("--sysid", type=arguments.sysid, required=True, help="this vehicle's system id (1..N, its index in the mission)")
     agent.add_argument("--mission", required=True, metavar="FILE", help="mission file (law, gains, periods, initial states)")
-    agent.add_argument("--autopilot", type=_connection, required=True, metavar="CONNECTION",
+    agent.add_argument("--autopilot", type=arguments.connection, required=True, metavar="CONNECTION",
                        help="the autopilot, e.g. udpin:127.0.0.1:14540 (SITL), /dev/ttyACM0,57600")
-    agent.add_argument("--swarm", type=_connection, required=True, metavar="CONNECTION",
+    agent.add_argument("--swarm", type=arguments.connection, required=True, metavar="CONNECTION",
                        help="the radio network, e.g. udpout:127.0.0.1:14600 (the relay)")
-    agent.add_argument("--target", type=_connection, required=True, metavar="CONNECTION",
+    agent.add_argument("--target", type=arguments.connection, required=True, metavar="CONNECTION",
                        help="the target sensor feed (FOLLOW_TARGET), e.g. udpin:127.0.0.1:14800")
-    agent.add_argument("--log", type=_connection, default=None, metavar="CONNECTION",
+    agent.add_argument("--log", type=arguments.connection, default=None, metavar="CONNECTION",
                        help="optional: the mission logger (NAMED_VALUE_FLOAT cmd_rate, msg_delay, nbr_age_k)")
     agent.add_argument("--profile", default="kinematic",
                        choices=["kinematic", "px4", "ardupilot-copter", "ardupilot-plane"],
                        help="how to command the autopilot (default: %(default)s, our SITL)")
-    agent.add_argument("--silence-timeout-s", type=_positive, default=5.0,
+    agent.add_argument("--silence-timeout-s", type=arguments.positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
-    agent.add_argument("--autopilot-timeout-s", type=_positive, default=3.0,
+    agent.add_argument("--autopilot-timeout-s", type=arguments.positive, default=3.0,
                        help="no HEARTBEAT from the autopilot for this long (wall s) and the link is lost: setpoints "
                        "and broadcasts stop until it is back, then the start-up is redone (default: %(default)s)")
-    agent.add_argument("--alt-m", type=_non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
-    agent.add_argument("--input-guard-ms", type=_non_negative, default=1.0,
+    agent.add_argument("--alt-m", type=arguments.non_negative, default=50.0, help="altitude reported in ODOMETRY (m)")
+    agent.add_argument("--input-guard-ms", type=arguments.non_negative, default=1.0,
                        help="a message arriving this many ms of wall time after a control tick at t revises that "
                             "tick's command, so a message due at t is used at t (capped at a quarter of the control "
                             "period; default 1)")

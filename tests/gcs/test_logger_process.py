@@ -240,21 +240,39 @@ def test_bad_inputs_print_one_line_and_exit_2(mission_file, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_commands_hang_off_a_subparsers_object():
-    from gcs.logger_process import add_logger_command
-    from gcs.replay import add_replay_command
-    from sitl.cli import OneLineParser
+def test_swarmtrack_logger_and_replay_name_themselves_so(mission_file, tmp_path):
+    """``swarmtrack logger`` and ``swarmtrack replay`` (the real command line, ``gcs/cli.py``)
+    parse the logger's and the replay's flags and say ``swarmtrack logger: error: ...``, not
+    their module's name, in their one-line errors and their usage."""
+    def swarmtrack(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "gcs", *args], cwd=REPO, capture_output=True, text=True,
+                              timeout=60)
 
-    parser = OneLineParser(prog="swarmtrack")
-    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
-    add_logger_command(sub)
-    add_replay_command(sub)
-    logger = parser.parse_args(["logger", "--mission", "m.yaml", "--connect", "10.0.0.5:9876", "--speedup", "4"])
-    assert logger.connect == "rerun+http://10.0.0.5:9876/proxy" and logger.listen == "udpin:127.0.0.1:14700"
-    assert logger.error_prog == "swarmtrack logger" and logger.speedup == 4.0 and not logger.spawn
-    replayed = parser.parse_args(["replay", "mission.tlog", "-o", "mission.rrd", "--mission", "m.yaml"])
-    assert (replayed.tlog, replayed.output, replayed.epoch) == ("mission.tlog", "mission.rrd", None)
-    assert replayed.error_prog == "swarmtrack replay"
+    bad_viewer = swarmtrack("logger", "--mission", str(mission_file), "--connect", "ftp://10.0.0.5:9876")
+    no_tlog = swarmtrack("replay", str(tmp_path / "nope.tlog"), "--mission", str(mission_file))
+    bad_sysid = swarmtrack("replay", str(tmp_path / "nope.tlog"), "--mission", str(mission_file),
+                           "--target-sysid", "999")
+    for done, text in ((bad_viewer, "swarmtrack logger: error: argument --connect: expected rerun+http://"),
+                       (no_tlog, "swarmtrack replay: error: " + str(tmp_path / "nope.tlog") + ": no such file"),
+                       (bad_sysid, "swarmtrack replay: error: argument --target-sysid: expected a system id 1-254")):
+        assert done.returncode == 2, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1 and done.stderr.startswith(text), done.stderr
+    for command in ("logger", "replay"):
+        shown = swarmtrack(command, "--help")
+        assert shown.returncode == 0 and shown.stdout.startswith(f"usage: swarmtrack {command} "), shown.stdout
+
+
+def test_viewer_addresses_become_rerun_urls():
+    import argparse
+
+    from gcs.logger_process import viewer_url
+
+    assert viewer_url("10.0.0.5:9876") == "rerun+http://10.0.0.5:9876/proxy"
+    assert viewer_url(":9876") == "rerun+http://127.0.0.1:9876/proxy"
+    assert viewer_url("rerun+http://10.0.0.5:9876/proxy") == "rerun+http://10.0.0.5:9876/proxy"
+    for bad in ("ftp://10.0.0.5:9876", "10.0.0.5", "10.0.0.5:0", "10.0.0.5:http"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected rerun"):
+            viewer_url(bad)
 
 
 def test_each_datagram_gets_its_own_arrival_stamp_though_read_in_one_batch():

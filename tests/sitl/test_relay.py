@@ -47,7 +47,7 @@ def _odometry(stamp_us: int, x: float = 1.0):
                                              nan_cov, nan_cov, 0, mavlink2.MAV_ESTIMATOR_TYPE_GPS, 100)
 
 
-def _heartbeat():
+def agent_heartbeat():
     return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
                                               0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
 
@@ -183,7 +183,7 @@ def join(agents: list[Agent], timeout_s: float = 5.0) -> None:
     relay knows them all), then forget what has arrived (with the jitter still to come)."""
     last = b""
     for agent in agents:
-        last, _ = agent.send(_heartbeat())
+        last, _ = agent.send(agent_heartbeat())
         time.sleep(0.01)
     wait_for(agents[0], last, timeout_s, others=agents[1:])
     pump(agents, 0.05)
@@ -202,7 +202,7 @@ def test_a_frame_reaches_every_other_agent_and_a_late_peer_only_gets_later_frame
     before, _ = a1.send(_odometry(1))
     time.sleep(0.05)                                   # the relay has it, 0.25 s before delivery
     a4 = endpoints(Agent, 4, relay.port)
-    hello4, _ = a4.send(_heartbeat())
+    hello4, _ = a4.send(agent_heartbeat())
     wait_for(a1, hello4, 2.0, others=[a2, a3, a4])     # agent 4 is known now
     after, _ = a1.send(_odometry(2))
     pump([a1, a2, a3, a4], 0.45)
@@ -253,7 +253,7 @@ def test_frames_pass_byte_identical_signed_ones_included(processes, tmp_path, en
     signer.signing.sign_outgoing = True
     signed = _odometry(42).pack(signer)
     assert signed[2] & mavlink2.MAVLINK_IFLAG_SIGNED and len(signed) > 13 + 2 + 13
-    plain = a1.encoder.pack(_heartbeat())
+    plain = a1.encoder.pack(agent_heartbeat())
     a1.send_bytes(signed + plain)                     # two frames in one datagram
     pump([a1, a2], 0.3)
     assert [data for data, _ in a2.take()] == [signed, plain]   # one frame per datagram, bytes as sent
@@ -267,7 +267,7 @@ def test_loss_drops_about_half_and_is_counted(processes, tmp_path, endpoints):
     relay = Relay(processes, tmp_path, "--delay-s", "0", "--loss", "0.5", "--seed", "7")
     agents = [endpoints(Agent, k, relay.port) for k in (1, 2, 3)]
     for agent in agents:                              # join without relying on delivery
-        agent.send(_heartbeat())
+        agent.send(agent_heartbeat())
         time.sleep(0.02)
     time.sleep(0.1)
     frames = [agents[0].encoder.pack(_odometry(i)) for i in range(300)]
@@ -335,7 +335,7 @@ def test_the_tap_gets_every_valid_frame_undelayed(processes, tmp_path, endpoints
     tap = endpoints()
     relay = Relay(processes, tmp_path, "--delay-s", "0.3", "--tap", f"udpout:127.0.0.1:{tap.sock.getsockname()[1]}")
     a1, a2 = endpoints(Agent, 1, relay.port), endpoints(Agent, 2, relay.port)
-    hellos = [a1.send(_heartbeat())[0], a2.send(_heartbeat())[0]]
+    hellos = [a1.send(agent_heartbeat())[0], a2.send(agent_heartbeat())[0]]
     time.sleep(0.05)
     frame, sent_s = a1.send(_odometry(3))
     a2.send_bytes(b"\x00garbage")
@@ -394,7 +394,7 @@ def test_the_core_schedules_per_copy_draws_from_the_seed_stream():
     comms = RelayComms(delay_s=1.0, jitter_s=0.5, loss=0.3, seed=11)
     clock = ManualClock(speedup=2.0)
     encoder = MavlinkEncoder(1, 191)
-    frame = encoder.pack(_heartbeat())
+    frame = encoder.pack(agent_heartbeat())
     core = RelayCore(comms, clock)
     for port in (2, 3, 4):
         core.receive(b"\x00", ("127.0.0.1", port), 0.0)   # address-only peers
@@ -416,9 +416,9 @@ def test_the_core_schedules_per_copy_draws_from_the_seed_stream():
 def test_a_sysid_seen_from_a_new_address_replaces_the_old_one():
     core = RelayCore(RelayComms(), ManualClock())
     old, new, other = ("127.0.0.1", 5001), ("127.0.0.1", 5002), ("127.0.0.1", 5003)
-    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), old, 0.0)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), new, 3.0)   # agent 1 restarted (old one silent 3 s)
+    core.receive(MavlinkEncoder(2, 191).pack(agent_heartbeat()), other, 0.0)
+    core.receive(MavlinkEncoder(1, 191).pack(agent_heartbeat()), old, 0.0)
+    core.receive(MavlinkEncoder(1, 191).pack(agent_heartbeat()), new, 3.0)   # agent 1 restarted (old one silent 3 s)
     assert set(core.peers) == {new, other}
     assert core.address_of[1] == new
     destinations = [d.address for d in core.pop_due(math.inf)]
@@ -430,14 +430,14 @@ def test_a_stranger_under_a_live_agents_sysid_does_not_take_its_place():
     address is forwarded but does not move sysid 1 there; agent 1 keeps getting its copies."""
     core = RelayCore(RelayComms(), ManualClock())
     agent, stranger, other = ("127.0.0.1", 5001), ("127.0.0.1", 5009), ("127.0.0.1", 5002)
-    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 0.0)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), agent, 0.0)
+    core.receive(MavlinkEncoder(2, 191).pack(agent_heartbeat()), other, 0.0)
+    core.receive(MavlinkEncoder(1, 191).pack(agent_heartbeat()), agent, 0.0)
     core.pop_due(math.inf)
-    core.receive(MavlinkEncoder(1, 191).pack(_heartbeat()), stranger, 1.0)
+    core.receive(MavlinkEncoder(1, 191).pack(agent_heartbeat()), stranger, 1.0)
     assert core.address_of[1] == agent and core.peers[agent].sysids == {1} and core.peers[stranger].sysids == set()
     assert core.stats()["totals"]["sysid_conflicts"] == 1
     assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, other]  # forwarded all the same
-    core.receive(MavlinkEncoder(2, 191).pack(_heartbeat()), other, 1.5)
+    core.receive(MavlinkEncoder(2, 191).pack(agent_heartbeat()), other, 1.5)
     assert sorted(d.address for d in core.pop_due(math.inf)) == [agent, stranger]
 
 

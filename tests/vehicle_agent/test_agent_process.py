@@ -127,7 +127,7 @@ class Flight:
         self._track = self.own_track()
 
 
-def _drain_watch(client: Client, flight: Flight) -> None:
+def drain_watch(client: Client, flight: Flight) -> None:
     while True:
         msg = client.conn.recv_match(blocking=False)
         if msg is None:
@@ -205,7 +205,7 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
                 break
             readable, _, _ = select.select([watch.conn.port, swarm], [], [], 0.01)
             if watch.conn.port in readable:
-                _drain_watch(watch, flight)
+                drain_watch(watch, flight)
             if swarm in readable:
                 _drain_swarm(swarm, parser, flight)
             if not rates_set and flight.watch:
@@ -220,7 +220,7 @@ def _fly(children: ChildProcesses, tmp: Path) -> Flight:
                 swarm.sendto(fake_encoder.pack(encode_odometry(state, epoch, 50.0)), address)
                 flight.peer2_sent_mission_s.append(now_s)
                 next_fake_s += INJECT_EVERY_S
-        _drain_watch(watch, flight)
+        drain_watch(watch, flight)
         _drain_swarm(swarm, parser, flight)
         _, flight.agent_stderr = children.stop(agent)
         flight.agent_returncode = agent.returncode
@@ -483,7 +483,7 @@ def _receiver() -> socket.socket:
     return receiver
 
 
-def _in_process_agent(tmp_path: Path, start_s: float, **links: str):
+def in_process_agent(tmp_path: Path, start_s: float, **links: str):
     """Agent 1 of MISSION_YAML on a manual clock at ``start_s``, its links on free loopback ports
     unless given (``autopilot``, ``swarm``, ``target``)."""
     from vehicle_agent.agent import Agent, AgentConfig
@@ -510,7 +510,7 @@ def test_broadcast_state_is_the_state_at_its_stamp_even_when_the_fix_is_newer(tm
     from vehicle_agent.kinematics import propagate_arc
 
     receiver = _receiver()
-    agent = _in_process_agent(tmp_path, 5.05, swarm=f"udpout:127.0.0.1:{receiver.getsockname()[1]}")
+    agent = in_process_agent(tmp_path, 5.05, swarm=f"udpout:127.0.0.1:{receiver.getsockname()[1]}")
     try:
         agent.status.armed = True
         agent.fix = OwnFix(position_m=10.0 + 20.0j, heading_rad=0.5, turn_rate_rad_s=0.2, stamp_s=5.04,
@@ -725,7 +725,7 @@ def test_a_non_finite_command_is_never_sent(tmp_path, monkeypatch):
     from vehicle_agent.agent import OwnFix
 
     autopilot = _receiver()
-    agent = _in_process_agent(tmp_path, 1.0, autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}")
+    agent = in_process_agent(tmp_path, 1.0, autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}")
     try:
         agent.status.phase, agent.status.armed = "flying", True
         agent.fix = OwnFix(position_m=0j, heading_rad=0.0, turn_rate_rad_s=0.0, stamp_s=1.0, boot_to_mission_s=0.0)
@@ -753,7 +753,7 @@ def test_agent_asks_for_its_position_and_attitude_at_the_control_rate_and_the_gl
 
     autopilot = _receiver()
     agent_port = free_udp_port()
-    agent = _in_process_agent(tmp_path, -5.0, autopilot=f"udpin:127.0.0.1:{agent_port}")
+    agent = in_process_agent(tmp_path, -5.0, autopilot=f"udpin:127.0.0.1:{agent_port}")
     agent_address = ("127.0.0.1", agent_port)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     intervals: dict[int, float] = {}

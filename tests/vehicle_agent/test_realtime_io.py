@@ -13,10 +13,10 @@ import pytest
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tests.vehicle_agent.test_agent_process import _in_process_agent
+from tests.vehicle_agent.test_agent_process import in_process_agent
 from gcs.mission_runner import free_udp_ports
 from sitl.autopilot import LinkSession
-from sitl.vehicle_process import _Channel
+from sitl.vehicle_process import VehicleChannel
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MAX_PARSED_DATAGRAM_BYTES, FrameDecoder, LinkStats, MavlinkEncoder, open_link, \
     pack_frames, send_frames
@@ -73,7 +73,7 @@ def test_an_agent_report_is_one_datagram_and_a_flying_agent_does_not_wake_for_te
     logger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     logger.bind(("127.0.0.1", 0))
     logger.settimeout(2.0)
-    agent = _in_process_agent(tmp_path, 1.0, log_link=f"udpout:127.0.0.1:{logger.getsockname()[1]}")
+    agent = in_process_agent(tmp_path, 1.0, log_link=f"udpout:127.0.0.1:{logger.getsockname()[1]}")
     try:
         agent._report(1.0)
         logger.recv(65535)  # SYSTEM_TIME first (once a second), then the values:
@@ -113,7 +113,7 @@ def test_a_vehicle_channel_dates_each_message_by_its_kernel_receive_stamp():
     try:
         assert link.enable_kernel_stamps()
         _wait_for_kernel_stamps(link, sender)
-        channel = _Channel(link, LinkSession(), MavlinkEncoder(1, 1))
+        channel = VehicleChannel(link, LinkSession(), MavlinkEncoder(1, 1))
         clock = MissionClock(epoch_unix_s=time.time() - 5.0, speedup=10.0)
         sent_s = clock.now_s()
         sender.sendto(b"".join(_frames(2)), link.local_address)

@@ -32,9 +32,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs.tlog import frame_source
 from tests.processes import ChildProcesses
 from tests.sitl.conftest import Client
-from tests.sitl.test_relay import Relay, _heartbeat
+from tests.sitl.test_relay import Relay, agent_heartbeat
 from tests.vehicle_agent.test_agent_process import (EPOCH_LEAD_S, FAKE_PEER, FLIGHT_END_S, INJECT_EVERY_S,
-                                                    INJECT_FROM_S, MISSION_YAML, SPEEDUP, Flight, _drain_watch,
+                                                    INJECT_FROM_S, MISSION_YAML, SPEEDUP, Flight, drain_watch,
                                                     agreement_after, ask_watch_rates, check_flies_the_law,
                                                     free_udp_port, start_vehicle_and_target)
 from vehicle_agent.links import FrameDecoder, LinkStats, MavlinkEncoder
@@ -97,9 +97,9 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
     ap_port, sensor_port = free_udp_port(), free_udp_port()
     try:
         # Peer 2 and the observer join the relay first (the observer's hello is signed too).
-        peer2.sendto(peer2_encoder.pack(_heartbeat()), relay_address)
+        peer2.sendto(peer2_encoder.pack(agent_heartbeat()), relay_address)
         observer.sendto(MavlinkEncoder(OBSERVER_SYSID, AGENT_COMPONENT_ID, signing=key, link_id=OBSERVER_SYSID)
-                        .pack(_heartbeat()), relay_address)
+                        .pack(agent_heartbeat()), relay_address)
         rogue = children.start("tests.vehicle_agent.rogue_peer", "--relay-port", str(relay.port), *clock,
                                "--position", f"{FAKE_PEER.position_m.real},{FAKE_PEER.position_m.imag}",
                                "--heading-rad", repr(FAKE_PEER.heading_rad), "--from-s", repr(INJECT_FROM_S),
@@ -114,7 +114,7 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
         while time.time() < end_wall and agent.poll() is None:
             readable, _, _ = select.select([watch.conn.port, peer2, observer], [], [], 0.01)
             if watch.conn.port in readable:
-                _drain_watch(watch, flight)
+                drain_watch(watch, flight)
             _drain(peer2)
             record.observed += _drain(observer)
             if not rates_set and flight.watch:
@@ -131,7 +131,7 @@ def _fly_signed(children: ChildProcesses, tmp: Path) -> SignedFlight:
         # The rogue ends by itself at ROGUE_UNTIL_S (on a loaded machine it may lag behind).
         rogue_out, rogue_err = rogue.communicate(timeout=30)
         assert rogue.returncode == 0, rogue_err
-        _drain_watch(watch, flight)
+        drain_watch(watch, flight)
         time.sleep(0.05)
         record.observed += _drain(observer)
         _, agent_stderr = children.stop(agent)

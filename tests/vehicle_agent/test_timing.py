@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.vehicle_agent.test_agent_process import _in_process_agent
+from tests.vehicle_agent.test_agent_process import in_process_agent
 from vehicle_agent.timing import LatenessHistogram, TickAccounting
 
 PERIOD_S = 0.02
@@ -63,7 +63,7 @@ def test_histogram_overflow_keeps_the_exact_maximum():
 def test_the_agent_counts_mission_ticks_late_and_skipped(tmp_path):
     """Pre-flight ticks (t < 0) are not accounted; a tick taken 50 ms late is a miss with the two
     it skips; the first setpoint's mission time is kept."""
-    agent = _in_process_agent(tmp_path, -PERIOD_S)
+    agent = in_process_agent(tmp_path, -PERIOD_S)
     try:
         agent.status.phase = "flying"  # (its links lead nowhere: setpoints go unanswered)
         agent.step()  # the pre-flight tick at -0.02 s
