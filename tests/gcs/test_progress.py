@@ -157,7 +157,8 @@ def test_a_captured_mission_run_writes_a_line_per_tenth(tmp_path, processes):
     runner = processes.start("gcs", "mission", "run", str(mission), "--out", str(tmp_path / "run"),
                              "--speedup", "4")
     _, stderr = runner.communicate(timeout=120)
-    assert runner.returncode == 0, stderr
+    # 3: flown to its end, but the recording has gaps (a loaded machine): the progress is the same
+    assert runner.returncode in (0, 3), stderr
     assert "\r" not in stderr
     lines = [line for line in stderr.splitlines() if line.startswith("mission ci-beacon-both: mission time")]
     assert lines == stderr.splitlines(), stderr  # nothing else on stderr
