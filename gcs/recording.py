@@ -453,7 +453,7 @@ class MissionRecording:
         if self.rrd_path is not None:
             sinks.append(rr.FileSink(str(self.rrd_path)))
         urls: list[str] = []
-        if spawn and not _has_display():
+        if spawn and not has_display():
             self.warnings.append("not spawning a rerun viewer: no display (DISPLAY or WAYLAND_DISPLAY); "
                                  "recording to the file only")
         elif spawn:
@@ -894,7 +894,7 @@ def _first_line(error: BaseException) -> str:
     return text.splitlines()[0] if text else type(error).__name__
 
 
-def _has_display() -> bool:
+def has_display() -> bool:
     """Whether a viewer window can open (always assumed off Linux/BSD)."""
     if not sys.platform.startswith(("linux", "freebsd", "openbsd")):
         return True

@@ -152,9 +152,9 @@ def show_recording(rrd_path: Path, *, headless: bool = False, screenshot: Path |
     """Start a viewer on ``rrd_path``, set it following the newest data on mission time, and save
     ``screenshot`` (PNG) if given.  A headless viewer quits at the end; a windowed one is left
     running, in a session of its own.  Raises :class:`ViewerError` with a one-line reason."""
-    from gcs.recording import _has_display
+    from gcs.recording import has_display
 
-    if not headless and not _has_display():
+    if not headless and not has_display():
         raise ViewerInputError("no display (DISPLAY or WAYLAND_DISPLAY) for a viewer window: use --headless --screenshot "
                           "FILE.png, or open the file on a machine with a screen (`rerun mission.rrd`, same version)")
     rrd_path = rrd_path.resolve()
