@@ -1,0 +1,218 @@
+"""Fit a first-order lag with dead time to a measured turn-rate response.
+
+The paper's steering dynamics, eq. (31) of *Target Tracking Control with Limited Communication and
+Steering Dynamics*, are a first-order lag ``tau * d(omega)/dt = u - omega`` between the commanded
+turn rate ``u`` and the flown one ``omega``. Real autopilots add a gain ``K`` (they fly K u, not
+u) and a dead time ``d``, so the model fitted here is
+
+    tau * d(omega)/dt = K * u(t - d) - omega,      measured rate = omega + b
+
+with ``u`` piecewise constant (the bench's steps) and ``b`` a constant rate offset.
+
+The measured rate is never differentiated from noisy samples point by point: it is the central
+difference of the unwrapped heading over ``2 h`` (``h`` a few samples), and the model is put
+through the *same* operator (the difference of its closed-form integral), so the window's
+smoothing does not bias ``tau``. ``K`` and ``b`` enter linearly (least squares for each
+``(tau, d)``); ``tau`` and ``d`` come from a grid refined twice. Only numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+@dataclass(frozen=True)
+class Fit:
+    """A fitted response. Rates in rad/s, times in s."""
+
+    gain: float
+    tau_s: float
+    dead_time_s: float
+    bias_rad_s: float
+    rms_rad_s: float
+    #: 1-sigma of tau from the fit's curvature, widened for the residuals' autocorrelation.
+    tau_sigma_s: float
+    samples: int
+    #: tau fitted on each transition alone (the model's history kept), in step order.
+    tau_per_step_s: tuple[float, ...] = field(default=())
+
+
+def heading_integral(t_s: NDArray[np.float64], switch_s: NDArray[np.float64], levels: NDArray[np.float64],
+                     tau_s: float, dead_time_s: float) -> NDArray[np.float64]:
+    """Integral of the unit-gain first-order response to piecewise-constant ``levels``.
+
+    ``levels[k]`` is commanded from ``switch_s[k]`` on (0 before ``switch_s[0]``), the response
+    starts at rest; returns ``int_{-inf}^{t} omega`` (rad) at each ``t_s`` (n,), where
+    ``omega`` answers ``u(t - dead_time_s)`` with time constant ``tau_s``.
+    """
+    steps = np.diff(np.concatenate([[0.0], levels]))
+    s = t_s[:, None] - (switch_s[None, :] + dead_time_s)
+    sp = np.maximum(s, 0.0)
+    return (steps[None, :] * (sp - tau_s * (1.0 - np.exp(-sp / tau_s)))).sum(axis=1)
+
+
+def model_rate(t_s: NDArray[np.float64], switch_s: NDArray[np.float64], levels: NDArray[np.float64],
+               tau_s: float, dead_time_s: float, half_window_samples: int) -> NDArray[np.float64]:
+    """The unit-gain model seen through the same central difference as the measurement, (n,)
+    rad/s, NaN at the ends where the window does not fit."""
+    integral = heading_integral(t_s, switch_s, levels, tau_s, dead_time_s)
+    return central_difference(t_s, integral, half_window_samples)
+
+
+def central_difference(t_s: NDArray[np.float64], value: NDArray[np.float64],
+                       half_window_samples: int) -> NDArray[np.float64]:
+    """``(value[i+h] - value[i-h]) / (t[i+h] - t[i-h])`` (n,), NaN for the first and last ``h``."""
+    h = half_window_samples
+    out = np.full(len(t_s), np.nan)
+    if len(t_s) > 2 * h:
+        out[h:-h] = (value[2 * h:] - value[:-2 * h]) / (t_s[2 * h:] - t_s[:-2 * h])
+    return out
+
+
+def _grid_fit(t_s, rate, mask, switch_s, levels, h, taus, deads):
+    """Best ``(rss, tau, d, K, b)`` over the grid ``taus`` x ``deads`` (vectorised over tau);
+    the model is evaluated only at the window ends of the masked samples."""
+    taus = np.asarray(taus, dtype=float)[:, None, None]
+    steps = np.diff(np.concatenate([[0.0], levels]))
+    index = np.flatnonzero(mask)
+    t_plus, t_minus = t_s[index + h], t_s[index - h]
+    ends = np.concatenate([t_plus, t_minus])
+    y = rate[mask]
+    ym = y.mean()
+    best = (np.inf, 0.0, 0.0, 0.0, 0.0)
+    for d in deads:
+        sp = np.maximum(ends[:, None] - (switch_s[None, :] + d), 0.0)[None]              # (1, 2n, m)
+        integral = (steps * (sp - taus * (1.0 - np.exp(-sp / taus)))).sum(axis=2)          # (T, 2n)
+        x = (integral[:, :len(index)] - integral[:, len(index):]) / (t_plus - t_minus)    # (T, n)
+        xm = x.mean(axis=1)
+        xc = x - xm[:, None]
+        sxx = (xc ** 2).sum(axis=1)
+        k = np.where(sxx > 0, (xc @ (y - ym)) / np.where(sxx > 0, sxx, 1.0), 0.0)
+        b = ym - k * xm
+        rss = ((y[None, :] - (k[:, None] * x + b[:, None])) ** 2).sum(axis=1)
+        i = int(np.argmin(rss))
+        if rss[i] < best[0]:
+            best = (float(rss[i]), float(taus[i, 0, 0]), float(d), float(k[i]), float(b[i]))
+    return best
+
+
+def fit_first_order(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, levels: ArrayLike,
+                    half_window_samples: int = 3, max_dead_time_s: float = 1.5,
+                    min_dead_time_s: float = -0.2, dead_time_s: float | None = None) -> Fit:
+    """Fit ``K, tau, d, b`` to a heading record.
+
+    ``t_s`` (n,) sample times and ``heading_rad`` (n,) the heading, counter-clockwise positive
+    (unwrapped here); ``switch_s`` (m,) the times the commanded rate changed to ``levels`` (m,)
+    rad/s, on the same clock. Only samples from ``switch_s[0] - 1 s`` on are fitted. The dead time
+    may come out negative down to ``min_dead_time_s``: physically it cannot, so a negative one says
+    the two clocks disagree (the bench maps the autopilot's onto its own). ``dead_time_s`` given
+    fixes it (0: eq. (31) as the paper writes it, a pure lag).
+    """
+    t = np.asarray(t_s, dtype=float)
+    heading = np.unwrap(np.asarray(heading_rad, dtype=float))
+    switch = np.asarray(switch_s, dtype=float)
+    lv = np.asarray(levels, dtype=float)
+    h = half_window_samples
+    rate = central_difference(t, heading, h)
+    mask = np.isfinite(rate) & (t >= switch[0] - 1.0)
+    if mask.sum() < 20:
+        raise ValueError(f"too few samples to fit ({int(mask.sum())})")
+
+    taus = np.geomspace(0.02, 8.0, 40)
+    if dead_time_s is not None:
+        min_dead_time_s = max_dead_time_s = dead_time_s
+    deads = np.arange(min_dead_time_s, max_dead_time_s + 1e-9, 0.05) if dead_time_s is None else np.array([dead_time_s])
+    rss, tau, d, k, b = _grid_fit(t, rate, mask, switch, lv, h, taus, deads)
+    for span_tau, span_d, n in ((1.25, 0.06, 15), (1.04, 0.012, 13)):
+        taus = np.geomspace(tau / span_tau, tau * span_tau, n)
+        deads = np.clip(np.linspace(d - span_d, d + span_d, n), min_dead_time_s, max_dead_time_s)
+        rss, tau, d, k, b = _grid_fit(t, rate, mask, switch, lv, h, taus, np.unique(deads))
+
+    residual = rate[mask] - (k * model_rate(t, switch, lv, tau, d, h)[mask] + b)
+    n = int(mask.sum())
+    rms = float(np.sqrt(np.mean(residual ** 2)))
+    tau_sigma = _tau_sigma(t, rate, mask, switch, lv, h, (k, tau, d, b), residual, dead_time_s is None)
+
+    per_step = []
+    for i in range(len(switch)):
+        end = switch[i + 1] if i + 1 < len(switch) else t[-1]
+        window = mask & (t >= switch[i]) & (t < end)
+        if window.sum() < 20 or (i > 0 and lv[i] == lv[i - 1]):
+            continue
+        taus = np.geomspace(tau / 3.0, tau * 3.0, 25)
+        deads = np.unique(np.clip(np.linspace(d - 0.2, d + 0.2, 11), min_dead_time_s, max_dead_time_s))
+        _, tau_i, d_i, _, _ = _grid_fit(t, rate, window, switch, lv, h, taus, deads)
+        taus = np.geomspace(tau_i / 1.06, tau_i * 1.06, 13)
+        deads = np.unique(np.clip(np.linspace(d_i - 0.02, d_i + 0.02, 9), min_dead_time_s, max_dead_time_s))
+        per_step.append(_grid_fit(t, rate, window, switch, lv, h, taus, deads)[1])
+    return Fit(k, tau, d, b, rms, tau_sigma, n, tuple(float(x) for x in per_step))
+
+
+def _tau_sigma(t, rate, mask, switch, lv, h, params, residual, free_dead_time: bool) -> float:
+    """1-sigma of tau from the Gauss-Newton covariance ``s^2 (J^T J)^-1``, with the effective
+    sample count reduced by the residuals' lag-1 autocorrelation ``rho``: N (1 - rho) / (1 + rho)."""
+    k, tau, d, b = params
+
+    def predict(p):
+        return p[0] * model_rate(t, switch, lv, p[1], p[2], h)[mask] + p[3]
+
+    p0 = np.array([k, tau, d, b])
+    steps = np.array([1e-4 * max(abs(k), 1e-3), 1e-4 * tau, 1e-3, 1e-5])
+    jac = np.stack([(predict(p0 + e) - predict(p0 - e)) / (2 * e[i])
+                    for i, e in enumerate(np.diag(steps)) if free_dead_time or i != 2], axis=1)
+    n, p = jac.shape
+    s2 = float(residual @ residual) / max(n - p, 1)
+    rho = float(np.corrcoef(residual[:-1], residual[1:])[0, 1]) if n > 3 else 0.0
+    rho = min(max(rho, 0.0), 0.99)
+    inflation = (1 + rho) / (1 - rho)
+    try:
+        cov = np.linalg.inv(jac.T @ jac) * s2 * inflation
+    except np.linalg.LinAlgError:
+        return float("nan")
+    return float(np.sqrt(max(cov[1, 1], 0.0)))
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Model-free figures of one transition: times from the command (s), overshoot as a fraction."""
+
+    t63_s: float
+    t90_s: float
+    overshoot: float
+
+
+def step_metrics(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, levels: ArrayLike,
+                 half_window_samples: int = 3) -> list[StepMetrics]:
+    """For each transition of the command: when the measured rate (central difference of the heading,
+    as in :func:`fit_first_order`) first covers 63 % and 90 % of the way from its level before the
+    switch (mean of the last second) to its level at the end of the step (mean of the step's last
+    half), and how far it went beyond (fraction of the change). Transitions of zero size are skipped."""
+    t = np.asarray(t_s, dtype=float)
+    rate = central_difference(t, np.unwrap(np.asarray(heading_rad, dtype=float)), half_window_samples)
+    switch = np.asarray(switch_s, dtype=float)
+    lv = np.asarray(levels, dtype=float)
+    out = []
+    for i, start in enumerate(switch):
+        end = switch[i + 1] if i + 1 < len(switch) else t[-1]
+        before_level = lv[i - 1] if i > 0 else 0.0
+        if lv[i] == before_level:
+            continue
+        ok = np.isfinite(rate)
+        before = rate[ok & (t >= start - 1.0) & (t < start)]
+        during = ok & (t >= start) & (t < end)
+        final = rate[ok & (t >= (start + end) / 2) & (t < end)]
+        if len(before) == 0 or len(final) == 0:
+            continue
+        r0, r1 = float(np.mean(before)), float(np.mean(final))
+        progress = (rate[during] - r0) / (r1 - r0)
+        times = t[during] - start
+
+        def first(fraction: float) -> float:
+            hit = np.flatnonzero(progress >= fraction)
+            return float(times[hit[0]]) if len(hit) else float("nan")
+
+        out.append(StepMetrics(first(0.632), first(0.9), max(float(np.max(progress)) - 1.0, 0.0)))
+    return out
