@@ -21,18 +21,27 @@ How each airframe is commanded (what the setpoint stream is, per airframe):
     px4-copter        stream first, DO_SET_MODE(1, 6) OFFBOARD, arm; SET_POSITION_TARGET_LOCAL_NED,
                       LOCAL_NED, type_mask 1475: vx, vy along the current yaw, vz 0 and a position
                       z (the altitude anchor: velocity alone drifts) + yaw_rate = -u
-    px4-plane         MAV_CMD_NAV_TAKEOFF (explicit altitude), arm; then OFFBOARD with
-                      SET_ATTITUDE_TARGET type_mask 7 (attitude + thrust): PX4's fixed-wing
-                      offboard attitude mode runs no TECS, so this bench holds altitude and
-                      airspeed itself (pitch from a PD on altitude, thrust from a P on airspeed,
-                      around FW_PSP_OFF and FW_THR_TRIM), bank phi = atan(V yaw_rate / g)
+    px4-plane         MAV_CMD_NAV_TAKEOFF (explicit altitude), arm, climb; then OFFBOARD with
+                      SET_ATTITUDE_TARGET type_mask 7 (attitude quaternion + thrust, the
+                      combination PX4's offboard documentation lists for fixed-wing): the setpoint
+                      carries pitch and thrust, so in this mode the autopilot does not hold
+                      altitude or airspeed, and this bench does (pitch from a PD on altitude, thrust
+                      from a P on airspeed, around FW_PSP_OFF and FW_THR_TRIM, at the airspeed PX4
+                      flew in its own loiter); bank phi = atan(V yaw_rate / g), yaw = current yaw
 
     python bench/autopilot_turn_response.py [--airframes ardupilot-copter,ardupilot-plane,px4-copter,px4-plane]
-        [--step-rad-s 0.2] [--step-s 8] [--rate-hz 10] [--instance 8] [--png DIR] [-v]
+        [--step-rad-s 0.2] [--step-s 8] [--rate-hz 10] [--copter-velocity yaw|integrated] [--instance 8]
+        [--png DIR] [--data DIR | --from-data DIR] [--window-s 0.2] [-v]
 
-It prints, per airframe, the wall time from launch to flying in the guided mode, the CPU share of
-one core the SITL process used over the flight (/proc/PID/stat utime + stime), and a table:
-steady-state gain K, tau, dead time, the RMS residual of the fit, tau's uncertainty, tau per step.
+It prints, per airframe, the wall time from launch to flying in the guided mode at altitude, the
+CPU share of one core the SITL process used over the steps (/proc/PID/stat utime + stime), the
+SITL's clock rate against wall time, speed and bank flown, the load average, and a table: per
+turn-rate source (heading, course; for PX4 SIH also the simulator truth, HIL_STATE_QUATERNION)
+the steady-state gain K, tau and dead time with tau's 1-sigma, the RMS residual, tau with the dead
+time fixed at 0 (eq. (31) as written), model-free t63 / t90 / overshoot, and tau of each step
+fitted alone. Times are on the autopilot's clock (the physics' time: a loaded SITL runs slow).
+``--data`` keeps each flight's record, ``--from-data`` fits kept records again without flying.
+Needs a few minutes (ArduCopter's EKF takes ~40 s to use GPS) and about a quarter of a core.
 """
 
 from __future__ import annotations
@@ -94,6 +103,9 @@ class Telemetry:
     armed: bool = False
     acks: dict[int, int] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
+    #: PX4 SIH's simulator truth (HIL_STATE_QUATERNION): recv, time_usec (0 in SIH: dated on arrival), yaw,
+    #: v north, v east
+    truth: list[tuple[float, float, float, float, float]] = field(default_factory=list)
 
     def yaw_rad(self) -> float:
         return self.attitude[-1][2] if self.attitude else 0.0
@@ -106,9 +118,11 @@ class Link:
     """One pymavlink connection to the autopilot, read without blocking; STATUSTEXT shown."""
 
     def __init__(self, connection: str, target_system: int, verbose: bool, t0_s: float,
-                 alive: Callable[[], bool]) -> None:
+                 alive: Callable[[], bool], truth_connection: str | None = None) -> None:
         self.mav = mavutil.mavlink_connection(connection, source_system=GCS_SYSID, source_component=190,
                                               dialect="common", autoreconnect=False)
+        self.truth = None if truth_connection is None else mavutil.mavlink_connection(truth_connection,
+                                                                                       dialect="common")
         self.target = target_system
         self.verbose = verbose
         self.t0 = t0_s
@@ -130,6 +144,13 @@ class Link:
                     raise FlightError("the SITL process exited (see its sitl.log)")
                 self.mav.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 self._last_heartbeat_s = now
+            while self.truth is not None:
+                truth = self.truth.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
+                if truth is None:
+                    break
+                w, x, y, z = truth.attitude_quaternion
+                self.tm.truth.append((now, truth.time_usec / 1e6, math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
+                                      truth.vx / 100.0, truth.vy / 100.0))
             message = self.mav.recv_match(blocking=True, timeout=max(0.0, min(0.02, end - now)))
             if message is None:
                 if time.monotonic() >= end:
@@ -192,6 +213,8 @@ class Link:
 
     def close(self) -> None:
         self.mav.close()
+        if self.truth is not None:
+            self.truth.close()
 
 
 # --- Airframes: take-off and setpoint encoders -------------------------------------------------
@@ -212,20 +235,32 @@ class Airframe:
     attitude_rate_hz: float = 50.0
 
 
+def _velocity_yaw_rad(link: Link, yaw_rate_rad_s: float, state: dict) -> float:
+    """Direction (yaw, rad) of a copter's velocity setpoint: the current yaw (``--copter-velocity yaw``,
+    as the agent's profiles do), or the command integrated on this side from the yaw at the first
+    setpoint (``integrated``: the velocity turns at the commanded rate whatever the nose does)."""
+    if state.get("velocity") != "integrated":
+        return link.tm.yaw_rad()
+    now = link.tm.attitude[-1][1] if link.tm.attitude else 0.0  # the autopilot's clock: SITL may run slow
+    if "velocity_yaw_rad" not in state:
+        state["velocity_yaw_rad"] = link.tm.yaw_rad()
+    else:
+        state["velocity_yaw_rad"] += yaw_rate_rad_s * (now - state["velocity_sent_s"])
+    state["velocity_sent_s"] = now
+    return state["velocity_yaw_rad"]
+
+
 def _copter_setpoint(link: Link, turn_rate_rad_s: float, speed_m_s: float, state: dict):
-    yaw = link.tm.yaw_rad()
+    """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED: velocity V (north, east) + yaw rate, and with
+    ``state["z_m"]`` (PX4) a position z as the altitude anchor, else vz 0 (ArduCopter holds it)."""
+    yaw_rate = float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s))
+    direction = _velocity_yaw_rad(link, yaw_rate, state)
+    z = state.get("z_m")
     return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, link.target, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, COPTER_VELOCITY_YAW_RATE_MASK,
-        0.0, 0.0, 0.0, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
-        float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
-
-
-def _px4_copter_setpoint(link: Link, turn_rate_rad_s: float, speed_m_s: float, state: dict):
-    yaw = link.tm.yaw_rad()
-    return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, link.target, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, PX4_VELOCITY_Z_YAW_RATE_MASK,
-        0.0, 0.0, state["z_m"], speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
-        float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
+        0, link.target, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED,
+        COPTER_VELOCITY_YAW_RATE_MASK if z is None else PX4_VELOCITY_Z_YAW_RATE_MASK,
+        0.0, 0.0, 0.0 if z is None else z, speed_m_s * math.cos(direction), speed_m_s * math.sin(direction), 0.0,
+        0.0, 0.0, 0.0, 0.0, yaw_rate)
 
 
 def _quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
@@ -309,7 +344,7 @@ def _px4_copter_take_off(link: Link, args: argparse.Namespace, state: dict) -> f
     while not link.tm.velocity:
         link.pump(0.5)
     state["z_m"] = link.tm.velocity[-1][4] - args.copter_alt_m
-    hover = lambda: link.mav.mav.send(_px4_copter_setpoint(link, 0.0, 0.0, state))  # noqa: E731
+    hover = lambda: link.mav.mav.send(_copter_setpoint(link, 0.0, 0.0, state))  # noqa: E731
     deadline = time.monotonic() + args.ready_timeout_s
     while not (link.tm.armed and link.tm.custom_mode == _px4_mode(PX4_OFFBOARD_MAIN_MODE)):
         if time.monotonic() > deadline:
@@ -374,19 +409,20 @@ def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
         return lambda instance, run_dir: start_px4(model, instance, run_dir=run_dir)
 
     rate = f"{args.rate_hz:g} Hz"
+    velocity = "v along the current yaw" if args.copter_velocity == "yaw" else "v turned at the commanded rate"
     return {
         "ardupilot-copter": Airframe(
             "ardupilot-copter", ardupilot("copter"), _arducopter_take_off, _copter_setpoint,
             ARDUCOPTER_GUIDED, f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {COPTER_VELOCITY_YAW_RATE_MASK} "
-                               f"(v along yaw + yaw_rate), {rate}"),
+                               f"({velocity} + yaw_rate), {rate}"),
         "ardupilot-plane": Airframe(
             "ardupilot-plane", ardupilot("plane"), _arduplane_take_off, _arduplane_setpoint, ARDUPLANE_GUIDED,
             f"SET_ATTITUDE_TARGET mask {ARDUPLANE_ROLL_ONLY_MASK} (roll = atan(V w/g)), {rate}", 25.0),
         "px4-copter": Airframe(
             "px4-copter", px4("quadx"), _px4_copter_take_off,
-            _px4_copter_setpoint, _px4_mode(PX4_OFFBOARD_MAIN_MODE),
+            _copter_setpoint, _px4_mode(PX4_OFFBOARD_MAIN_MODE),
             f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {PX4_VELOCITY_Z_YAW_RATE_MASK} "
-            f"(v along yaw, z held, yaw_rate), {rate}"),
+            f"({velocity}, z held, yaw_rate), {rate}"),
         "px4-plane": Airframe(
             "px4-plane", px4("airplane"), _px4_plane_take_off,
             _px4_plane_setpoint, _px4_mode(PX4_OFFBOARD_MAIN_MODE),
@@ -429,22 +465,31 @@ class Flight:
     #: ATTITUDE as received: local monotonic arrival and autopilot boot time (s), for the clock map.
     attitude_recv_s: np.ndarray
     attitude_boot_s: np.ndarray
+    #: simulator truth (PX4 SIH only; empty otherwise): heading, course (rad) and their local arrival
+    #: times (SIH leaves time_usec 0: the analysis dates them on the boot clock with ``local_to_boot``)
+    truth_t_s: np.ndarray
+    truth_heading_rad: np.ndarray
+    truth_course_rad: np.ndarray
+    #: when the command changed, local monotonic s (``switch_s`` is the same on the boot clock)
+    switch_local_s: np.ndarray
 
 
-def local_to_boot(samples: list[tuple]) -> tuple[float, float]:
-    """The line ``boot = (local - intercept) / slope`` that maps the local monotonic clock onto the
-    autopilot's boot clock, from samples ``(arrival local s, boot s, ...)``: through the
-    least-delayed arrival of every 2 s of boot time. ``slope`` is local seconds per autopilot second:
-    above 1 when the SITL's clock runs slower than wall time (a loaded machine). Returns
-    ``(intercept, slope)``."""
+def local_to_boot(samples: list[tuple], local_s: np.ndarray) -> tuple[np.ndarray, float]:
+    """Local monotonic times ``local_s`` (m,) on the autopilot's boot clock, from samples
+    ``(arrival local s, boot s, ...)``, and the SITL's clock rate (autopilot s per wall s, over the
+    whole record).
+
+    The offset ``arrival - boot`` of the least-delayed sample of every 1 s of arrivals is
+    interpolated (linearly, in arrival time): a SITL under load runs slow and stalls unevenly
+    (ArduPilot at 0.85 x wall time on a load of 9 here), so one line for the whole record would
+    misdate later steps, and dating each time by its nearest sample alone would jitter."""
     recv = np.array([s[0] for s in samples])
     boot = np.array([s[1] for s in samples])
-    chunk = np.floor((boot - boot[0]) / 2.0).astype(int)
-    lows = [int(np.argmin(np.where(chunk == c, recv - boot, np.inf))) for c in np.unique(chunk)]
-    if len(lows) < 2:
-        return float(np.min(recv - boot)), 1.0
-    slope, intercept = np.polyfit(boot[lows], recv[lows], 1)
-    return float(intercept), float(slope)
+    rate = float((boot[-1] - boot[0]) / (recv[-1] - recv[0])) if recv[-1] > recv[0] else 1.0
+    chunk = np.floor((recv - recv[0]) / 1.0).astype(int)
+    lows = np.array([int(np.argmin(np.where(chunk == c, recv - boot, np.inf))) for c in np.unique(chunk)])
+    offset = np.interp(local_s, recv[lows], (recv - boot)[lows])
+    return np.asarray(local_s) - offset, rate
 
 
 def schedule(step_rad_s: float, step_s: float) -> list[tuple[float, float]]:
@@ -457,7 +502,7 @@ def fly(airframe: Airframe, args: argparse.Namespace, run_dir: Path) -> Flight:
     sitl = airframe.start(args.instance, run_dir)
     link = None
     try:
-        link = Link(sitl.agent_connection, sitl.sysid, args.verbose, launched, sitl.alive)
+        link = Link(sitl.agent_connection, sitl.sysid, args.verbose, launched, sitl.alive, sitl.truth_connection)
         link.pump(2.0)
         for message_id, rate_hz in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, airframe.attitude_rate_hz),
                                     (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 25.0),
@@ -465,8 +510,9 @@ def fly(airframe: Airframe, args: argparse.Namespace, run_dir: Path) -> Flight:
                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0)):
             link.stream(message_id, rate_hz)
             link.pump(0.1)
-        state: dict = {}
+        state: dict = {"velocity": args.copter_velocity}
         speed = airframe.take_off(link, args, state)
+        startup = time.monotonic() - launched  # in the guided/offboard mode, airborne at altitude
         send = lambda u=0.0: link.mav.mav.send(airframe.setpoint(link, u, speed, state))  # noqa: E731
         if math.isnan(speed):  # ArduPlane: measure its cruise on a straight line first (wings level
             # needs no speed; a NaN in the quaternion would stop ArduPilot SITL on a floating-point trap)
@@ -474,15 +520,14 @@ def fly(airframe: Airframe, args: argparse.Namespace, run_dir: Path) -> Flight:
             speed = _settle_speed(link, send, 6.0)
         if link.tm.custom_mode != airframe.guided_mode:
             raise FlightError(f"left the guided mode during take-off (mode {link.tm.custom_mode})")
-        startup = time.monotonic() - launched
-        link.log(f"flying in the guided mode at {speed:.2f} m/s, {startup:.1f} s after launch")
+        link.log(f"flying straight in the guided mode at {speed:.2f} m/s (in it {startup:.1f} s after launch)")
         cpu0, wall0 = cpu_seconds(sitl.pid), time.monotonic()
         load_start = Path("/proc/loadavg").read_text().split()[:3]
 
         period = 1.0 / args.rate_hz
         plan = [(args.hold_s, 0.0)] + schedule(args.step_rad_s, args.step_s)
         switches, levels = [], []
-        first_sample = len(link.tm.attitude), len(link.tm.velocity), len(link.tm.hud)
+        first_sample = len(link.tm.attitude), len(link.tm.velocity), len(link.tm.hud), len(link.tm.truth)
         for index, (duration, level) in enumerate(plan):
             end = time.monotonic() + duration
             next_send = time.monotonic()
@@ -504,21 +549,24 @@ def fly(airframe: Airframe, args: argparse.Namespace, run_dir: Path) -> Flight:
 
     attitude = link.tm.attitude[first_sample[0]:]
     velocity = link.tm.velocity[first_sample[1]:]
+    truth = link.tm.truth[first_sample[3]:]
     if len(attitude) < 50 or len(velocity) < 50:
         raise FlightError(f"too little telemetry over the steps ({len(attitude)} ATTITUDE, {len(velocity)} "
                           "LOCAL_POSITION_NED)")
-    intercept, slope = local_to_boot(attitude)
     t = np.array([a[1] for a in attitude])
-    switch_boot_s = (np.array(switches) - intercept) / slope
+    switch_boot_s, clock_rate = local_to_boot(attitude, np.array(switches))
     heading = frames.yaw_to_heading(np.unwrap([a[2] for a in attitude]))
     tc = np.array([v[1] for v in velocity])
     course = np.arctan2([v[2] for v in velocity], [v[3] for v in velocity])  # atan2(north, east)
     altitudes = [h[3] for h in link.tm.hud[first_sample[2]:]]
     return Flight(airframe.name, airframe.how, speed, startup, cpu,
-                  f"{' '.join(load_start)} -> {' '.join(load_end)}", 1.0 / slope, switch_boot_s, np.array(levels),
+                  f"{' '.join(load_start)} -> {' '.join(load_end)}", clock_rate, switch_boot_s, np.array(levels),
                   t, np.unwrap(heading), tc, np.unwrap(course), float(np.ptp(altitudes)) if altitudes else float("nan"),
                   float(np.mean([h[2] for h in link.tm.hud[first_sample[2]:]])), _bank_flown_deg(attitude, switch_boot_s, levels),
-                  np.array([a[0] for a in attitude]), np.array([a[1] for a in attitude]))
+                  np.array([a[0] for a in attitude]), np.array([a[1] for a in attitude]),
+                  np.array([x[0] for x in truth]),
+                  np.unwrap(frames.yaw_to_heading([x[2] for x in truth])),
+                  np.unwrap(np.arctan2([x[3] for x in truth], [x[4] for x in truth])), np.array(switches))
 
 
 def _bank_flown_deg(attitude: list[tuple], switch_boot_s: np.ndarray, levels: list[float]) -> float:
@@ -543,8 +591,15 @@ def load_flight(path: Path) -> Flight:
         values = {k: data[k] for k in data.files}
     values.setdefault("bank_flown_deg", np.asarray(np.nan))  # (records from before it was kept)
     arrays = {"switch_s", "levels", "t_s", "heading_rad", "course_t_s", "course_rad", "attitude_recv_s",
-              "attitude_boot_s"}
-    return Flight(**{k: (v if k in arrays else v.item()) for k, v in values.items()})
+              "attitude_boot_s", "truth_t_s", "truth_heading_rad", "truth_course_rad", "switch_local_s"}
+    values.setdefault("switch_local_s", np.full(len(values["switch_s"]), np.nan))
+    for name in ("truth_t_s", "truth_heading_rad", "truth_course_rad"):
+        values.setdefault(name, np.zeros(0))
+    flight = Flight(**{k: (v if k in arrays else v.item()) for k, v in values.items()})
+    if np.isfinite(flight.switch_local_s).all():  # (date them again: the clock map may have improved)
+        flight.switch_s = local_to_boot(list(zip(flight.attitude_recv_s, flight.attitude_boot_s)),
+                                        flight.switch_local_s)[0]
+    return flight
 
 
 def _plot(flight: Flight, fits: dict[str, Fit], windows: dict[str, int], out_dir: Path) -> Path:
@@ -615,8 +670,12 @@ def _analyse(flight: Flight, window_s: float, png: Path | None) -> list[str]:
           f"{len(flight.course_t_s) / (flight.course_t_s[-1] - flight.course_t_s[0]):.0f} Hz LOCAL_POSITION_NED; "
           f"load {flight.loadavg}\n  setpoints: {flight.how}")
     rows, fits, windows = [], {}, {}
-    for name, t, theta in (("heading", flight.t_s, flight.heading_rad),
-                           ("course", flight.course_t_s, flight.course_rad)):
+    records = [("heading", flight.t_s, flight.heading_rad), ("course", flight.course_t_s, flight.course_rad)]
+    if len(flight.truth_t_s) > 50:
+        truth_t = local_to_boot(list(zip(flight.attitude_recv_s, flight.attitude_boot_s)), flight.truth_t_s)[0]
+        records += [("heading, SIH truth", truth_t, flight.truth_heading_rad),
+                    ("course, SIH truth", truth_t, flight.truth_course_rad)]
+    for name, t, theta in records:
         h = windows[name] = _half_window(t, window_s)
         fits[name] = fit_first_order(t, theta, flight.switch_s, flight.levels, h)
         pure = fit_first_order(t, theta, flight.switch_s, flight.levels, h, dead_time_s=0.0)
@@ -637,6 +696,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate-hz", type=float, default=10.0, help="setpoint stream rate (Hz)")
     parser.add_argument("--copter-speed-m-s", type=float, default=3.0)
     parser.add_argument("--copter-alt-m", type=float, default=10.0)
+    parser.add_argument("--copter-velocity", choices=("yaw", "integrated"), default="yaw",
+                        help="copters' velocity setpoint along the current yaw (as the agent's profiles) or turned "
+                             "at the commanded rate on this side")
     parser.add_argument("--plane-alt-m", type=float, default=35.0, help="altitude above home before GUIDED/OFFBOARD")
     parser.add_argument("--ready-timeout-s", type=float, default=180.0)
     parser.add_argument("--instance", type=int, default=8, help="SITL instance number (ports; default 8)")

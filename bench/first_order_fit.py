@@ -64,11 +64,13 @@ def model_rate(t_s: NDArray[np.float64], switch_s: NDArray[np.float64], levels: 
 
 def central_difference(t_s: NDArray[np.float64], value: NDArray[np.float64],
                        half_window_samples: int) -> NDArray[np.float64]:
-    """``(value[i+h] - value[i-h]) / (t[i+h] - t[i-h])`` (n,), NaN for the first and last ``h``."""
+    """``(value[i+h] - value[i-h]) / (t[i+h] - t[i-h])`` (n,), NaN for the first and last ``h`` and
+    where the two ends share a time stamp."""
     h = half_window_samples
     out = np.full(len(t_s), np.nan)
     if len(t_s) > 2 * h:
-        out[h:-h] = (value[2 * h:] - value[:-2 * h]) / (t_s[2 * h:] - t_s[:-2 * h])
+        span = t_s[2 * h:] - t_s[:-2 * h]
+        out[h:-h] = np.where(span > 0, value[2 * h:] - value[:-2 * h], np.nan) / np.where(span > 0, span, 1.0)
     return out
 
 
