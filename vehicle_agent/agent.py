@@ -86,7 +86,7 @@ from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_su
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
-from vehicle_agent.profiles import Profile
+from vehicle_agent.profiles import Profile, TurnRateRatio
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import FLYING, PILOT, GLOBAL_POSITION_RATE_HZ, Startup
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
@@ -196,6 +196,8 @@ class Agent:
         self.input_guard_s = min(config.input_guard_wall_s * clock.speedup, 0.25 * self.control_period_s)
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
+        self.turn_ratio = TurnRateRatio() if config.profile.adapt_turn_ratio else None
+        self._last_law_setpoint_s = -math.inf
         self.startup = Startup(config.profile, self.status, config.sysid, config.altitude_m, self.control_period_s,
                                send=lambda message: self._send(self.autopilot, message), say=self._announce,
                                wall_s=clock.wall_delay_s, retake_after_pilot_s=config.retake_after_pilot_s)
@@ -495,7 +497,12 @@ class Agent:
         heading = own.heading_rad if own else (self.fix.heading_rad or 0.0)
         profile = self.config.profile
         if stream == "law":
-            setpoint = profile.setpoint(self.command_rad_s, heading, self.speed_m_s, self.config.sysid,
+            requested = self.command_rad_s
+            if self.turn_ratio is not None:
+                requested = self.turn_ratio.request(requested, self.fix.turn_rate_rad_s,
+                                                    self.clock.wall_delay_s(now_s - self._last_law_setpoint_s))
+                self._last_law_setpoint_s = now_s
+            setpoint = profile.setpoint(requested, heading, self.speed_m_s, self.config.sysid,
                                         altitude_m=self.config.altitude_m)
         elif stream == "hold" and profile.hold_setpoint is not None:
             setpoint = profile.hold_setpoint(heading, self.config.altitude_m, self.config.sysid)
@@ -558,6 +565,7 @@ class Agent:
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
                 **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
                 "flying_since_s": self.flying_since_s, "pilot_since_s": self.startup.pilot_since_s,
+                "turn_rate_ratio": self.turn_ratio.ratio if self.turn_ratio else None,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "peer_events": list(self.peer_events),
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,

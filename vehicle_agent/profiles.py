@@ -88,6 +88,36 @@ def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float,
                                                         ARDUPLANE_ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0)
 
 
+class TurnRateRatio:
+    """An airframe that turns slower than its bank says: the ratio r of the turn rate it flies to
+    the coordinated-turn rate g tan(phi) / V of the bank it was given, estimated online (a first-order
+    low-pass of measured / requested over ``time_constant_s`` of samples where both are clearly
+    turning), and the rate to request so that it flies the commanded one: u / r.
+
+    ArduPlane SITL's plane flew 0.62 of the coordinated rate (its bank followed the request within a
+    degree; it slips: 14.8 deg of bank at 21-27 m/s gave 0.077 rad/s for 0.125 asked), so without this
+    the law's commands came out at 60 % (``docs/autopilots.md``).  r stays in [0.3, 1.5]; 1 until
+    measured."""
+
+    MIN_RATE_RAD_S = 0.05
+
+    def __init__(self, time_constant_s: float = 10.0) -> None:
+        self.time_constant_s = time_constant_s
+        self.ratio = 1.0
+        self._last_request = 0.0
+
+    def request(self, command_rad_s: float, measured_rad_s: float, dt_s: float) -> float:
+        """The rate to ask for now, given the command, the rate measured now (both mission frame, rad/s)
+        and the time since the last call (s)."""
+        last = self._last_request
+        if abs(last) > self.MIN_RATE_RAD_S and abs(measured_rad_s) > 0.5 * self.MIN_RATE_RAD_S \
+                and last * measured_rad_s > 0 and 0.0 < dt_s < 1.0:
+            weight = dt_s / self.time_constant_s
+            self.ratio += weight * (min(max(measured_rad_s / last, 0.3), 1.5) - self.ratio)
+        self._last_request = command_rad_s / self.ratio
+        return self._last_request
+
+
 @dataclass(frozen=True)
 class Profile:
     name: str
@@ -109,6 +139,8 @@ class Profile:
     #: rather than by its UTC: ArduPilot SITL's UTC ran 0.66 s behind the host's, and a real
     #: autopilot's UTC is unknown until its GPS has time.
     clock_from_arrival: bool = False
+    #: Request the turn rate through a :class:`TurnRateRatio` (an airframe that slips in turns).
+    adapt_turn_ratio: bool = False
 
     @property
     def takeoff_first(self) -> bool:
@@ -134,7 +166,7 @@ PROFILES: dict[str, Profile] = {
                                 clock_from_arrival=True),
     "ardupilot-plane": Profile("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15,
                                "ardupilot-plane", _bank_attitude, max_telemetry_hz=25.0, body_rates=True,
-                               clock_from_arrival=True),
+                               clock_from_arrival=True, adapt_turn_ratio=True),
 }
 
 

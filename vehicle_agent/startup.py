@@ -48,8 +48,9 @@ for, or disarmed, means someone else (a pilot, a ground station) took the vehicl
 becomes ``pilot in charge``, setpoints stop, and the agent says "pilot took over" (its log, a
 STATUSTEXT to its swarm link and its logger, ``pilot_takeovers`` in its stats).  It does not
 switch back by itself; if the vehicle comes back to the guided mode (the pilot hands it back) it
-flies the law again, and with ``retake_after_pilot_s`` it redoes its start-up from the mode step
-once the pilot's mode has lasted that long.  Two exceptions, both the agent's own doing: within
+flies the law again (PX4 refuses OFFBOARD without a setpoint stream, so there a ground station cannot
+hand it back: use ``retake_after_pilot_s``), and with ``retake_after_pilot_s`` it redoes its start-up
+from the mode step once the pilot's mode has lasted that long.  Two exceptions, both the agent's own doing: within
 ``MODE_SETTLE_WALL_S`` of its own mode command a HEARTBEAT in the old mode may still be in flight
 (ignored), and a mode change while its own setpoints had stopped for over ``STALL_WALL_S`` (the
 agent was stalled: the autopilot's offboard-loss failsafe) sends it back to the mode step instead.
@@ -99,6 +100,17 @@ class RepeatFilter:
         suffix = f" (and {repeats} more times in the last {now - logged:.0f} s)" if repeats else ""
         log.warning("%s%s", line, suffix)
         self._last[line] = (now, 0)
+
+
+def mode_name(heartbeat) -> str:
+    """The flight mode a HEARTBEAT shows, by name (``LOITER``, ``AUTO_LOITER``: pymavlink's table,
+    imported here only, when it is needed: it takes a third of a second)."""
+    from pymavlink import mavutil
+
+    try:
+        return f"{mavutil.mode_string_v10(heartbeat)} ({heartbeat.custom_mode})"
+    except (AttributeError, KeyError, TypeError):
+        return str(heartbeat.custom_mode)
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -287,6 +299,7 @@ class Startup:
         self.clock_wall_s = wall_s
         self.retake_after_pilot_s = retake_after_pilot_s
         self.view = AutopilotView()
+        self.heartbeat = None  # the latest HEARTBEAT
         self._lines = RepeatFilter(time.monotonic)
         self.configured = False
         self.step_started_s = -math.inf
@@ -352,6 +365,7 @@ class Startup:
         if kind == "HEARTBEAT":
             view.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             view.custom_mode = msg.custom_mode
+            self.heartbeat = msg
             self.status.armed = view.armed
             self.status.in_mode = msg.custom_mode == self.profile.custom_mode
             self._watch_flight(now_s)
@@ -464,16 +478,16 @@ class Startup:
                 return  # (a HEARTBEAT sent before our own mode change took)
             if view.armed and self.clock_wall_s(now_s - self.last_setpoint_s) > STALL_WALL_S:
                 self._say(mavlink2.MAV_SEVERITY_WARNING,
-                          f"autopilot left {self.profile.name}'s mode (now {view.custom_mode}) after our setpoints "
-                          "stopped: asking again", False)
+                          f"autopilot left {self.profile.name}'s mode (now {mode_name(self.heartbeat)}) after our "
+                          "setpoints stopped: asking again", False)
                 self._enter(self.index_of["mode"], now_s)
                 return
             self.status.phase = PILOT
             self.pilot_since_s = now_s
             self.pilot_mode = view.custom_mode
             self.status.counters["pilot_takeovers"] += 1
-            what = f"mode {view.custom_mode}" if view.armed else "disarmed"
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{PILOT_TOOK_OVER} ({what}): setpoints stop", True)
+            what = mode_name(self.heartbeat) if view.armed else "disarmed"
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{PILOT_TOOK_OVER}: {what}; setpoints stop", True)
         elif self.status.phase == PILOT:
             if ours and view.armed:
                 self.status.phase = FLYING

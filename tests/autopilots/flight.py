@@ -24,8 +24,9 @@ from sitl.autopilot_sitl import SitlInstance
 from tests.processes import REPO
 
 OBSERVER_SYSID = 245  # a ground station's own system id (not a vehicle of the mission)
-#: A one-vehicle beacon mission at V = 1 m/s: the law's command sweeps about -0.6..0 rad/s as the
-#: vehicle circles the target, so the yaw rate is checked over a range of commands.
+#: A beacon mission at V = 1 m/s whose last vehicle is the one flown (its sysid is the SITL's; the
+#: others never speak and drop out after the silence timeout): the law's command sweeps about
+#: -0.6..0 rad/s as the vehicle circles the target, so the yaw rate is checked over a range.
 SOLO_MISSION = """
 name: autopilot-solo
 duration_s: 600.0
@@ -34,10 +35,15 @@ target: {{start_m: [5.0, 5.0], speed_m_s: 0.3, sensor_period_s: 1.0}}
 vehicles:
   speed_m_s: {speed}
   steering_tau_s: 1.0
-  initial: [{{position_m: [0.0, 0.0], heading_rad: 1.5708}}]
+  initial: [{initial}]
 control: {{law: beacon, rate_hz: 20}}
 comms: {{period_s: 1.0}}
 """
+
+
+def solo_mission(sitl: SitlInstance, speed_m_s: float) -> str:
+    initial = ", ".join(f"{{position_m: [{-3.0 * k:.1f}, 0.0], heading_rad: 1.5708}}" for k in range(sitl.sysid))
+    return SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s, initial=initial)
 
 
 def free_udp_port() -> int:
@@ -145,32 +151,39 @@ class AgentFlight:
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
         self.mission = folder / "mission.yaml"
-        self.mission.write_text(SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s))
+        self.mission.write_text(solo_mission(sitl, speed_m_s))
         self.stats_path = folder / "stats.json"
         self.log_path = folder / "agent.log"
         self.epoch_unix_s = time.time()
         self.report = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.report.bind(("127.0.0.1", 0))
         self.report.settimeout(0.2)
+        self.swarm = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # (plays the radio: what the agent says to peers)
+        self.swarm.bind(("127.0.0.1", 0))
+        self.swarm.settimeout(0.2)
         self.reports: list[tuple[float, str, float]] = []  # (mission s, name, value)
-        self.statustexts: list[str] = []
+        self.statustexts: list[str] = []  # to the logger
+        self.swarm_statustexts: list[str] = []  # to the peers
         self._stop = threading.Event()
-        self._reader = threading.Thread(target=self._read_reports, daemon=True)
-        self._reader.start()
+        self._readers = [threading.Thread(target=self._read_reports, args=(self.report, self.statustexts), daemon=True),
+                         threading.Thread(target=self._read_reports, args=(self.swarm, self.swarm_statustexts), daemon=True)]
+        for reader in self._readers:
+            reader.start()
         argv = [sys.executable, "-m", "vehicle_agent", "--sysid", str(sitl.sysid), "--mission", str(self.mission),
                 "--profile", profile, "--autopilot", sitl.agent_connection,
-                "--swarm", f"udpout:127.0.0.1:{free_udp_port()}", "--target", f"udpin:127.0.0.1:{free_udp_port()}",
+                "--swarm", f"udpout:127.0.0.1:{self.swarm.getsockname()[1]}", "--target", f"udpin:127.0.0.1:{free_udp_port()}",
                 "--log", f"udpout:127.0.0.1:{self.report.getsockname()[1]}", "--alt-m", f"{alt_m:g}",
                 "--epoch", f"{self.epoch_unix_s:.6f}", "--stats-file", str(self.stats_path), "-v", *extra]
         with open(self.log_path, "w") as log:
             self.agent = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
         self.observer = Observer(sitl.observer_connection, sitl.sysid, self.epoch_unix_s, sitl.truth_connection)
 
-    def _read_reports(self) -> None:
+    def _read_reports(self, sock: socket.socket, texts: list[str]) -> None:
         parser = mavutil.mavlink.MAVLink(None)
+        parser.robust_parsing = True
         while not self._stop.is_set():
             try:
-                data = self.report.recv(65535)
+                data = sock.recv(65535)
             except (socket.timeout, OSError):
                 continue
             for msg in parser.parse_buffer(data) or ():
@@ -178,7 +191,7 @@ class AgentFlight:
                     name = msg.name if isinstance(msg.name, str) else msg.name.decode()
                     self.reports.append((msg.time_boot_ms / 1e3, name.rstrip("\x00"), msg.value))
                 elif msg.get_type() == "STATUSTEXT":
-                    self.statustexts.append(msg.text if isinstance(msg.text, str) else msg.text.decode())
+                    texts.append(msg.text if isinstance(msg.text, str) else msg.text.decode())
 
     def stats(self) -> dict:
         try:
@@ -205,6 +218,8 @@ class AgentFlight:
         return [(t, v) for t, name, v in self.reports if name == "cmd_rate" and start_s <= t <= end_s]
 
     def stop(self) -> dict:
+        if self._stop.is_set():
+            return self.stats()
         if self.agent.poll() is None:
             os.kill(self.agent.pid, signal.SIGTERM)
             try:
@@ -213,8 +228,10 @@ class AgentFlight:
                 os.kill(self.agent.pid, signal.SIGKILL)
                 self.agent.wait()
         self._stop.set()
-        self._reader.join(timeout=2.0)
+        for reader in self._readers:
+            reader.join(timeout=2.0)
         self.report.close()
+        self.swarm.close()
         self.observer.close()
         return self.stats()
 

@@ -1,0 +1,228 @@
+"""The agent flies real autopilots (ArduCopter SITL, PX4 SIH quadcopter) from power-on: the whole
+start-up of its profile (``vehicle_agent.startup``), then the law's turn-rate setpoints, with the
+autopilot's own estimate and (PX4) its simulator's truth watched on a ground-station link; then a
+pilot on that link takes the vehicle and the agent yields (and flies again when handed back).
+
+The instances start together, once per session (ArduCopter's EKF takes about 45 s to use its GPS;
+PX4 is armable in 4 s), each with its agent; the tests take turns on them.  Tolerances, from what
+was measured here (30 s of setpoints; figures in docs/autopilots.md):
+
+* yaw rate: ATTITUDE's heading rate against the negated command (NED yaw rate = -u) reported on the
+  agent's log link, shifted by the autopilot's response lag (0.1 s ArduCopter, 0.3 s PX4).  ArduCopter
+  followed with an RMS error of 0.0044 rad/s, PX4 SIH with 0.030 rad/s (its simulated gyro noise);
+  the tolerances are 0.02 and 0.08 rad/s, against commands averaging over 0.1 rad/s in magnitude
+  (a vehicle not turning at all would be 0.1+ rad/s off);
+* altitude, for --alt-m 10: ArduCopter held 9.87-9.91 m (GLOBAL_POSITION_INT relative_alt): within
+  0.5 m here; PX4's estimate (-LOCAL_POSITION_NED.z) 9.77-10.28 m and the simulator's truth 9.20-11.10 m
+  above home: within 1.0 and 2.0 m (a velocity-only setpoint drifted 3.6 m in 20 s).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, sitl_directory, \
+    start_ardupilot, start_px4
+from tests.autopilots.flight import AgentFlight, heading_rate_rad_s, interpolate
+from vehicle_agent.startup import PILOT
+
+HOME = Home(47.397742, 8.545594, 488.0, 0.0)
+ALT_M = 10.0
+#: The plane flies the law at about its cruise speed (ArduPlane SITL: 21-27 m/s over the ground).
+PLANE_SPEED_M_S = 22.0
+PLANE_ALT_M = 50.0
+STARTUP_TIMEOUT_S = 150.0
+SETPOINTS_S = 8.0
+#: Instance numbers away from 0 (another bench may run instance 0 of either).
+ARDUPILOT_INSTANCE = 5
+PX4_INSTANCE = 5
+ARDUCOPTER_GUIDED, ARDUCOPTER_LOITER = 4, 5
+ARDUPLANE_GUIDED = 15
+PX4_OFFBOARD = 6 << 16
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+
+
+@pytest.fixture(scope="session")
+def copters(tmp_path_factory):
+    """Every available autopilot (ArduCopter, PX4 quadcopter, ArduPlane) started at once with its
+    agent: ``{profile: AgentFlight or skip reason}``; all stopped by pid at the end of the session."""
+    started, flights = [], {}
+    folder = tmp_path_factory.mktemp("copters")
+    try:
+        for profile, variable, start in (
+                ("ardupilot-copter", ARDUPILOT_DIR_VARIABLE,
+                 lambda d: start_ardupilot("copter", ARDUPILOT_INSTANCE, home=HOME, directory=d,
+                                           run_dir=folder / "arducopter")),
+                ("px4-copter", PX4_DIR_VARIABLE,
+                 lambda d: start_px4("quadx", PX4_INSTANCE, home=HOME, directory=d, run_dir=folder / "px4")),
+                ("ardupilot-plane", ARDUPILOT_DIR_VARIABLE,
+                 lambda d: start_ardupilot("plane", ARDUPILOT_INSTANCE + 1, home=HOME, sysid=1, directory=d,
+                                           run_dir=folder / "arduplane"))):
+            try:
+                directory = sitl_directory(variable)
+            except SitlNotFound as missing:
+                flights[profile] = str(missing)
+                continue
+            sitl = start(directory)
+            started.append(sitl)
+            plane = profile.endswith("plane")
+            flights[profile] = AgentFlight(sitl, profile, folder / profile, alt_m=PLANE_ALT_M if plane else ALT_M,
+                                           speed_m_s=PLANE_SPEED_M_S if plane else 1.0)
+        yield flights
+    finally:
+        for flight in flights.values():
+            if isinstance(flight, AgentFlight):
+                flight.stop()
+        for sitl in started:
+            sitl.stop()
+
+
+def _flight(copters, profile: str) -> AgentFlight:
+    flight = copters[profile]
+    if isinstance(flight, str):
+        pytest.skip(flight)
+    return flight
+
+
+def _flying(flight: AgentFlight) -> float:
+    """Wait for the agent to fly the law (once per session); the mission time it started."""
+    if not hasattr(flight, "flying_at_s"):
+        flight.flying_at_s = flight.wait_for_phase("flying", STARTUP_TIMEOUT_S)
+    return flight.flying_at_s
+
+
+def _undisturbed_window(flight: AgentFlight, flying_at: float, guided_mode: int) -> tuple[float, float]:
+    """``SETPOINTS_S`` of mission time, from now on, in which the agent flew throughout (no lost
+    autopilot link, no mode change: a machine loaded by other work has starved PX4 into its
+    offboard-loss failsafe for a second); tries three times."""
+    for _ in range(3):
+        before = flight.stats()
+        start = max(flying_at + 2.0, flight.observer.mission_now_s())  # (2 s: the climb's end settles)
+        time.sleep(max(0.0, start + SETPOINTS_S - flight.observer.mission_now_s()))
+        end = flight.observer.mission_now_s() - 0.5
+        after = flight.stats()
+        modes = {m.custom_mode for t, m in flight.observer.get("HEARTBEAT") if start - 1.0 <= t <= end}
+        if after.get("phase") == "flying" and modes == {guided_mode} and all(
+                after[k] == before[k] for k in ("autopilot_link_losses", "pilot_takeovers")):
+            return start, end
+        print(f"{flight.sitl.vehicle}: disturbed window (modes {modes}, phase {after.get('phase')}): again")
+    raise AssertionError(f"no undisturbed {SETPOINTS_S} s: {flight.log_text()[-2000:]}")
+
+
+@pytest.mark.parametrize("profile, guided_mode, max_lag_s, rms_tolerance", [
+    ("ardupilot-copter", ARDUCOPTER_GUIDED, 0.3, 0.02), ("px4-copter", PX4_OFFBOARD, 0.6, 0.08),
+    ("ardupilot-plane", ARDUPLANE_GUIDED, 0.6, 0.15)])
+def test_start_up_then_the_yaw_rate_follows_the_law(copters, profile, guided_mode, max_lag_s, rms_tolerance):
+    flight = _flight(copters, profile)
+    flying_at = _flying(flight)
+    stats = flight.stats()
+    print(f"{profile}: flying at {flying_at:.1f} s after the agent started (first setpoint {stats['first_setpoint_s']:.1f} s)")
+    start, end = _undisturbed_window(flight, flying_at, guided_mode)
+    commands = flight.commands(start - 2.0, end + 0.5)
+    assert len(commands) >= 0.8 * 10 * (end - start), "the agent's cmd_rate reports (10 Hz) did not come"
+    rates = [(t, heading_rate_rad_s(m)) for t, m in flight.observer.get("ATTITUDE") if start <= t <= end]
+    assert len(rates) >= 5 * (end - start), f"too few ATTITUDE samples ({len(rates)})"
+    by_lag = {}
+    for lag_s in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6):
+        if lag_s <= max_lag_s:
+            errors = [rate + command for t, rate in rates if (command := interpolate(commands, t - lag_s)) is not None]
+            by_lag[lag_s] = math.sqrt(statistics.mean(e * e for e in errors))
+    lag_s, rms = min(by_lag.items(), key=lambda item: item[1])
+    mean_command = statistics.mean(abs(v) for _, v in commands)
+    print(f"{profile}: {len(rates)} ATTITUDE samples over {end - start:.1f} s: heading rate vs -command RMS "
+          f"{rms:.4f} rad/s at a lag of {lag_s} s ({', '.join(f'{k}: {v:.3f}' for k, v in by_lag.items())}); "
+          f"commands |u| mean {mean_command:.3f} rad/s")
+    assert mean_command > 0.05  # (the check can tell turning from not turning)
+    assert rms < rms_tolerance
+    assert flight.stats()["phase"] == "flying" and flight.agent.poll() is None
+
+
+def test_arducopter_holds_the_altitude(copters):
+    flight = _flight(copters, "ardupilot-copter")
+    flying_at = _flying(flight)
+    time.sleep(max(0.0, flying_at + 6.0 - flight.observer.mission_now_s()))
+    alts = [m.relative_alt / 1e3 for t, m in flight.observer.get("GLOBAL_POSITION_INT") if t >= flying_at + 2.0]
+    print(f"ArduCopter altitude {min(alts):.2f}-{max(alts):.2f} m for {ALT_M} m")
+    assert len(alts) >= 20 and all(abs(a - ALT_M) < 0.5 for a in alts)
+
+
+def test_arduplane_holds_altitude_and_speed_while_banking(copters):
+    """ArduPlane keeps pitch and throttle (type_mask 198: roll only): its TECS holds the altitude and
+    the airspeed through the law's turns (measured 44-55 m for 50 m and 20-27 m/s, banking up to 64
+    deg: within 10 m, and above 15 m/s: no stall, no dive)."""
+    flight = _flight(copters, "ardupilot-plane")
+    flying_at = _flying(flight)
+    time.sleep(max(0.0, flying_at + 10.0 - flight.observer.mission_now_s()))
+    fixes = [m for t, m in flight.observer.get("GLOBAL_POSITION_INT") if t >= flying_at + 2.0]
+    alts = [m.relative_alt / 1e3 for m in fixes]
+    speeds = [math.hypot(m.vx, m.vy) / 100 for m in fixes]
+    rolls = [abs(math.degrees(m.roll)) for t, m in flight.observer.get("ATTITUDE") if t >= flying_at + 2.0]
+    print(f"ArduPlane: altitude {min(alts):.1f}-{max(alts):.1f} m for {PLANE_ALT_M} m, ground speed "
+          f"{min(speeds):.1f}-{max(speeds):.1f} m/s, bank up to {max(rolls):.0f} deg, turn-rate ratio "
+          f"{flight.stats().get('turn_rate_ratio')}")
+    assert len(alts) >= 40 and all(abs(a - PLANE_ALT_M) < 10.0 for a in alts) and min(speeds) > 15.0
+    assert max(rolls) > 5.0  # (it banks: the law's turns reach the autopilot)
+
+
+def test_px4_copter_holds_the_altitude(copters):
+    flight = _flight(copters, "px4-copter")
+    flying_at = _flying(flight)
+    time.sleep(max(0.0, flying_at + 8.0 - flight.observer.mission_now_s()))
+    estimate = [-m.z for t, m in flight.observer.get("LOCAL_POSITION_NED") if t >= flying_at + 2.0]
+    truth = [m.alt / 1e3 - HOME.alt_m for t, m in flight.observer.get("HIL_STATE_QUATERNION") if t >= flying_at + 2.0]
+    print(f"PX4 altitude: estimate {min(estimate):.2f}-{max(estimate):.2f} m, truth {min(truth):.2f}-{max(truth):.2f} m "
+          f"for {ALT_M} m")
+    assert len(estimate) >= 20 and all(abs(a - ALT_M) < 1.0 for a in estimate)
+    assert len(truth) >= 20 and all(abs(a - ALT_M) < 2.0 for a in truth)
+
+
+@pytest.mark.parametrize("profile, pilot_mode, pilot_params, guided_params", [
+    ("ardupilot-copter", ARDUCOPTER_LOITER, (1, ARDUCOPTER_LOITER, 0), (1, ARDUCOPTER_GUIDED, 0)),
+    # (PX4 refuses OFFBOARD without a setpoint stream, and the agent streams none while the pilot
+    # has it: a ground station cannot hand it back; --retake-after-pilot is the way there)
+    ("px4-copter", PX4_AUTO_LOITER, (1, 4, 3), None),
+])
+def test_pilot_takes_over_and_the_agent_yields(copters, profile, pilot_mode, pilot_params, guided_params):
+    """A ground station on the autopilot's other link switches the flying vehicle to LOITER: the
+    agent stops its setpoints, says "pilot took over" to its peers and its logger, and leaves the
+    mode alone; when the ground station switches back to the guided mode it flies the law again."""
+    flight = _flight(copters, profile)
+    _flying(flight)
+    observer = flight.observer
+    deadline = time.monotonic() + 10.0
+    asked = -math.inf
+    while flight.stats().get("phase") != PILOT:  # (the ground station asks again each second, as one does)
+        acks = [(m.command, m.result) for t, m in observer.get("COMMAND_ACK")]
+        assert time.monotonic() < deadline, f"the agent never yielded (ACKs {acks}): {flight.log_text()[-2000:]}"
+        if time.monotonic() - asked > 1.0 and (observer.latest("HEARTBEAT") is None
+                                                or observer.latest("HEARTBEAT").custom_mode != pilot_mode):
+            observer.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, *pilot_params)
+            asked = time.monotonic()
+        time.sleep(0.1)
+    took_over = observer.mission_now_s()
+    setpoints = flight.stats()["setpoints"]
+    time.sleep(5.0)
+    stats = flight.stats()
+    modes = [m.custom_mode for t, m in observer.get("HEARTBEAT") if t > took_over + 0.5]
+    print(f"{profile}: pilot took over; HEARTBEAT modes since {sorted(set(modes))}, setpoints {setpoints} -> "
+          f"{stats['setpoints']}")
+    assert stats["phase"] == PILOT and stats["pilot_takeovers"] >= 1
+    assert stats["setpoints"] == setpoints  # none sent while the pilot has it
+    assert modes and all(mode == pilot_mode for mode in modes)  # and the agent did not switch back
+    assert any(text.startswith("pilot took over") for text in flight.swarm_statustexts)
+    assert any(text.startswith("pilot took over") for text in flight.statustexts)
+    assert "pilot took over: " in flight.log_text() and "LOITER" in flight.log_text()
+    if guided_params is None:
+        return
+    observer.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, *guided_params)  # the pilot hands it back
+    deadline = time.monotonic() + 5.0
+    while flight.stats().get("phase") != "flying":
+        assert time.monotonic() < deadline, f"not flying again: {flight.log_text()[-2000:]}"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert flight.stats()["setpoints"] > setpoints
