@@ -51,6 +51,9 @@ API (all that a bench or a test needs)::
 
 :class:`SitlNotFound` (a ``ValueError``: one line, naming the variable or the missing file) is
 raised when the binaries are not there; :func:`sitl_directory` only finds the folder.
+:class:`SitlPortsInUse` is raised when something already holds the instance's ports (another
+bench's instance of the same number: an agent would connect to it); :func:`free_instance` gives the
+first free instance number.
 """
 
 from __future__ import annotations
@@ -89,6 +92,12 @@ BUILD_HINT = {
 
 class SitlNotFound(ValueError):
     """The SITL binaries are not where the argument or the environment variable says (one line)."""
+
+
+class SitlPortsInUse(RuntimeError):
+    """Another process (another instance with the same number, someone else's) holds the instance's
+    ports: starting it would hand our agent someone else's autopilot.  Pick another instance
+    (:func:`free_instance`)."""
 
 
 @dataclass(frozen=True)
@@ -209,8 +218,10 @@ def _run_dir(run_dir: str | os.PathLike | None, prefix: str) -> Path:
     return path
 
 
-def _listening_tcp_ports() -> set[int]:
-    """The loopback/any TCP ports in LISTEN state (/proc/net/tcp; state 0A)."""
+def listening_tcp_ports() -> set[int]:
+    """The TCP ports in LISTEN state on this machine (/proc/net/tcp, state 0A): e.g. whether an
+    ArduPilot instance has booted far enough to listen on SERIAL1 (it does after the first client
+    connected to SERIAL0)."""
     ports: set[int] = set()
     try:
         with open("/proc/net/tcp") as table:
@@ -234,6 +245,39 @@ def _bound_udp_ports() -> set[int]:
     except OSError:
         pass
     return ports
+
+
+def instance_ports(autopilot: str, instance: int) -> tuple[set[int], set[int]]:
+    """The (TCP, UDP) ports that instance ``instance`` of ``autopilot`` ("ardupilot", "px4") binds."""
+    if autopilot == "ardupilot":
+        base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
+        return {base, base + 2, base + 3}, {5501 + ARDUPILOT_INSTANCE_PORT_STEP * instance}
+    # its own ports, and those its agent and a truth observer listen on
+    return set(), {PX4_OFFBOARD_BASE_PORT + 40 + instance, PX4_GCS_BASE_PORT + instance,
+                   PX4_SIH_TRUTH_BASE_PORT + 40 + instance, PX4_OFFBOARD_BASE_PORT + instance,
+                   PX4_SIH_TRUTH_BASE_PORT + instance}
+
+
+def ports_in_use(autopilot: str, instance: int) -> set[int]:
+    """Those of the instance's ports that something on this machine already holds."""
+    tcp, udp = instance_ports(autopilot, instance)
+    return (tcp & listening_tcp_ports()) | (udp & _bound_udp_ports())
+
+
+def free_instance(autopilot: str, first: int = 0) -> int:
+    """The first instance number from ``first`` whose ports are all free ("ardupilot": 0-99, "px4": 0-9)."""
+    last = 99 if autopilot == "ardupilot" else 9
+    for instance in range(first, last + 1):
+        if not ports_in_use(autopilot, instance):
+            return instance
+    raise SitlPortsInUse(f"every {autopilot} instance from {first} to {last} has its ports in use")
+
+
+def _check_free(autopilot: str, instance: int) -> None:
+    busy = ports_in_use(autopilot, instance)
+    if busy:
+        raise SitlPortsInUse(f"{autopilot} instance {instance}: ports {', '.join(map(str, sorted(busy)))} are in use "
+                             f"(another instance?); free_instance({autopilot!r}) finds a free one")
 
 
 def _wait_until(ready, process: subprocess.Popen, log_path: Path, what: str, timeout_s: float) -> None:
@@ -305,6 +349,7 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     sysid = instance + 1 if sysid is None else sysid
     if not 1 <= sysid <= 254:
         raise ValueError(f"sysid must be 1-254, got {sysid}")
+    _check_free("ardupilot", instance)
     where = _run_dir(run_dir, f"swarmtrack-{binary}-{instance}-")
     extra = where / "swarmtrack.parm"
     extra.write_text("".join(f"{name} {value}\n" for name, value in {"SYSID_THISMAV": sysid, **(params or {})}.items()))
@@ -315,7 +360,7 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     started = time.monotonic()
     process = _spawn(argv, where, env, log_path)
     base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
-    _wait_until(lambda: base in _listening_tcp_ports(), process, log_path, f"{binary} -I {instance}", LISTEN_TIMEOUT_S)
+    _wait_until(lambda: base in listening_tcp_ports(), process, log_path, f"{binary} -I {instance}", LISTEN_TIMEOUT_S)
     return SitlInstance("ardupilot", vehicle, instance, sysid, home, f"tcp:127.0.0.1:{base}",
                         [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"], None, where, log_path, process,
                         started)
@@ -337,6 +382,7 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
     if not 0 <= instance <= 9:
         raise ValueError(f"instance must be 0-9 (PX4's port layout), got {instance}")
     folder = sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))
+    _check_free("px4", instance)
     where = _run_dir(run_dir, f"swarmtrack-px4-{model}-{instance}-")
     (where / "tmp").mkdir(exist_ok=True)
     log_path = where / "sitl.log"

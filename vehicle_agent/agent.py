@@ -197,6 +197,7 @@ class Agent:
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
         self.turn_ratio = TurnRateRatio() if config.profile.adapt_turn_ratio else None
+        self._phase_before_loss = self.status.phase
         self._last_law_setpoint_s = -math.inf
         self.startup = Startup(config.profile, self.status, config.sysid, config.altitude_m, self.control_period_s,
                                send=lambda message: self._send(self.autopilot, message), say=self._announce,
@@ -231,9 +232,9 @@ class Agent:
         fix = self.fix
         try:
             if kind == "HEARTBEAT":
-                self.startup.take(msg, now_s)
                 if self.status.phase == LINK_LOST:
                     self._autopilot_back(now_s)
+                self.startup.take(msg, now_s)
                 self._autopilot_heard_s = now_s
                 if self.status.phase == "waiting for autopilot":
                     self.status.phase = "configuring"
@@ -415,6 +416,7 @@ class Agent:
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
         if silent_wall_s < self.config.autopilot_timeout_wall_s:
             return
+        self._phase_before_loss = self.status.phase
         self.status.phase = LINK_LOST
         self.status.counters["autopilot_link_losses"] += 1
         # A rebooted autopilot has another boot time and may have another EKF origin.
@@ -425,7 +427,7 @@ class Agent:
     def _autopilot_back(self, now_s: float) -> None:
         """A HEARTBEAT after the link was lost: start up again (rates, clock, origin, arm, mode)."""
         self.status.counters["autopilot_link_recoveries"] += 1
-        self.startup.restart()
+        self.startup.restart(was_flying=self._phase_before_loss in (FLYING, PILOT))
         self._origin_requested_s = -math.inf
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
         self._say(mavlink2.MAV_SEVERITY_NOTICE, f"autopilot link back after {silent_wall_s:.1f} s: restarting")

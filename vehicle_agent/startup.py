@@ -313,6 +313,7 @@ class Startup:
         self.last_setpoint_s = -math.inf
         self.pilot_since_s: float | None = None
         self.pilot_mode: int | None = None
+        self._resume_check = False
 
     # ---------------------------------------------------------- commands
 
@@ -411,8 +412,13 @@ class Startup:
     def phase(self) -> str:
         return self.status.phase
 
-    def restart(self) -> None:
-        """From the first step again (the autopilot link came back: it may have rebooted)."""
+    def restart(self, was_flying: bool = False) -> None:
+        """From the first step again (the autopilot link came back: it may have rebooted).  With
+        ``was_flying`` (the link went while flying the law or while a pilot had the vehicle), an
+        autopilot found armed in a mode we did not ask for is the pilot's: the agent yields
+        instead of asking for its mode again."""
+        self._resume_check = was_flying
+        self.heartbeat = None
         self.view = AutopilotView()
         self.configured = False
         self._pending = None
@@ -440,6 +446,11 @@ class Startup:
         index = self.index_of.get(self.status.phase)
         if index is None or self.steps[index].phase == FLYING:
             return
+        if self._resume_check and self.heartbeat is not None:
+            self._resume_check = False
+            if self.view.armed and self.view.custom_mode != self.profile.custom_mode:
+                self._yield(now_s, "after the link came back")
+                return
         for earlier in range(index):
             holds = self.steps[earlier].holds
             if holds is not None and not holds(self):
@@ -468,6 +479,16 @@ class Startup:
 
     # ---------------------------------------------------------- in flight: the pilot stays in charge
 
+    def _yield(self, now_s: float, when: str = "") -> None:
+        view = self.view
+        self.status.phase = PILOT
+        self.pilot_since_s = now_s
+        self.pilot_mode = view.custom_mode
+        self.status.counters["pilot_takeovers"] += 1
+        what = mode_name(self.heartbeat) if view.armed else "disarmed"
+        self._say(mavlink2.MAV_SEVERITY_WARNING,
+                  f"{PILOT_TOOK_OVER}: {what}{f' {when}' if when else ''}; setpoints stop", True)
+
     def _watch_flight(self, now_s: float) -> None:
         view = self.view
         ours = view.custom_mode == self.profile.custom_mode
@@ -482,12 +503,7 @@ class Startup:
                           "setpoints stopped: asking again", False)
                 self._enter(self.index_of["mode"], now_s)
                 return
-            self.status.phase = PILOT
-            self.pilot_since_s = now_s
-            self.pilot_mode = view.custom_mode
-            self.status.counters["pilot_takeovers"] += 1
-            what = mode_name(self.heartbeat) if view.armed else "disarmed"
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{PILOT_TOOK_OVER}: {what}; setpoints stop", True)
+            self._yield(now_s)
         elif self.status.phase == PILOT:
             if ours and view.armed:
                 self.status.phase = FLYING

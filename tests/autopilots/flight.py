@@ -20,7 +20,7 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-from sitl.autopilot_sitl import SitlInstance
+from sitl.autopilot_sitl import SitlInstance, listening_tcp_ports
 from tests.processes import REPO
 
 OBSERVER_SYSID = 245  # a ground station's own system id (not a vehicle of the mission)
@@ -176,6 +176,11 @@ class AgentFlight:
                 "--epoch", f"{self.epoch_unix_s:.6f}", "--stats-file", str(self.stats_path), "-v", *extra]
         with open(self.log_path, "w") as log:
             self.agent = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
+        if sitl.autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
+            port = int(sitl.observer_connection.rsplit(":", 1)[1])
+            deadline = time.monotonic() + 60.0
+            while port not in listening_tcp_ports() and time.monotonic() < deadline and self.agent.poll() is None:
+                time.sleep(0.1)
         self.observer = Observer(sitl.observer_connection, sitl.sysid, self.epoch_unix_s, sitl.truth_connection)
 
     def _read_reports(self, sock: socket.socket, texts: list[str]) -> None:

@@ -10,8 +10,8 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, sitl_directory, \
-    start_ardupilot, start_px4
+from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, SitlPortsInUse, \
+    free_instance, sitl_directory, start_ardupilot, start_px4
 from tests.processes import alive
 
 
@@ -53,11 +53,15 @@ def test_folder_without_binaries_is_refused(tmp_path):
 
 
 def test_ardupilot_instance_boots_with_its_sysid(ardupilot_dir, sitl_instances, tmp_path):
-    sitl = start_ardupilot("copter", instance=7, home=Home(-35.36, 149.16, 584.0, 90.0), sysid=5,
+    instance = free_instance("ardupilot", 7)
+    sitl = start_ardupilot("copter", instance=instance, home=Home(-35.36, 149.16, 584.0, 90.0), sysid=5,
                            directory=ardupilot_dir, run_dir=tmp_path / "run")
     sitl_instances.append(sitl)
-    assert sitl.agent_connection == "tcp:127.0.0.1:5830"
-    assert sitl.observer_connections == ["tcp:127.0.0.1:5832", "tcp:127.0.0.1:5833"]
+    base = 5760 + 10 * instance
+    assert sitl.agent_connection == f"tcp:127.0.0.1:{base}"
+    assert sitl.observer_connections == [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"]
+    with pytest.raises(SitlPortsInUse, match=f"ardupilot instance {instance}: ports {base} .* in use"):
+        start_ardupilot("copter", instance=instance, directory=ardupilot_dir, run_dir=tmp_path / "second")
     assert _preload(sitl.pid) == str(ardupilot_dir / "bindlo.so")
     heartbeat = _heartbeat(sitl.agent_connection, 5, timeout_s=15.0)  # (connecting SERIAL0 boots it)
     assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -69,14 +73,17 @@ def test_ardupilot_instance_boots_with_its_sysid(ardupilot_dir, sitl_instances, 
 
 
 def test_px4_instance_boots_with_its_sysid(px4_dir, sitl_instances):
-    sitl = start_px4("quadx", instance=4, directory=px4_dir)
+    instance = free_instance("px4", 4)
+    sitl = start_px4("quadx", instance=instance, directory=px4_dir)
     sitl_instances.append(sitl)
-    assert sitl.agent_connection == "udpin:127.0.0.1:14544" and sitl.sysid == 5
+    assert sitl.agent_connection == f"udpin:127.0.0.1:{14540 + instance}" and sitl.sysid == instance + 1
     assert _preload(sitl.pid) == str(px4_dir / "bindlo.so")
-    heartbeat = _heartbeat(sitl.agent_connection, 5, timeout_s=15.0)
+    with pytest.raises(SitlPortsInUse, match=f"px4 instance {instance}: ports"):
+        start_px4("quadx", instance=instance, directory=px4_dir)
+    heartbeat = _heartbeat(sitl.agent_connection, sitl.sysid, timeout_s=15.0)
     assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
-    assert _heartbeat(sitl.observer_connection, 5, timeout_s=10.0, announce=True) is not None
+    assert _heartbeat(sitl.observer_connection, sitl.sysid, timeout_s=10.0, announce=True) is not None
     assert "Startup script returned successfully" in sitl.log_text()
     sitl.stop()
     assert not alive(sitl.pid)
-    assert sitl.run_dir.name.startswith("swarmtrack-px4-quadx-4-") and os.path.isdir(sitl.run_dir / "tmp")
+    assert sitl.run_dir.name.startswith(f"swarmtrack-px4-quadx-{instance}-") and os.path.isdir(sitl.run_dir / "tmp")

@@ -26,8 +26,8 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, sitl_directory, \
-    start_ardupilot, start_px4
+from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, free_instance, \
+    sitl_directory, start_ardupilot, start_px4
 from tests.autopilots.flight import AgentFlight, heading_rate_rad_s, interpolate
 from vehicle_agent.startup import PILOT
 
@@ -38,9 +38,9 @@ PLANE_SPEED_M_S = 22.0
 PLANE_ALT_M = 50.0
 STARTUP_TIMEOUT_S = 150.0
 SETPOINTS_S = 8.0
-#: Instance numbers away from 0 (another bench may run instance 0 of either).
-ARDUPILOT_INSTANCE = 5
-PX4_INSTANCE = 5
+#: The first instance number tried (free_instance takes the first whose ports are free: another bench
+#: on this machine may run some).
+FIRST_INSTANCE = 3
 ARDUCOPTER_GUIDED, ARDUCOPTER_LOITER = 4, 5
 ARDUPLANE_GUIDED = 15
 PX4_OFFBOARD = 6 << 16
@@ -56,13 +56,14 @@ def copters(tmp_path_factory):
     try:
         for profile, variable, start in (
                 ("ardupilot-copter", ARDUPILOT_DIR_VARIABLE,
-                 lambda d: start_ardupilot("copter", ARDUPILOT_INSTANCE, home=HOME, directory=d,
-                                           run_dir=folder / "arducopter")),
+                 lambda d: start_ardupilot("copter", free_instance("ardupilot", FIRST_INSTANCE), home=HOME, sysid=1,
+                                           directory=d, run_dir=folder / "arducopter")),
                 ("px4-copter", PX4_DIR_VARIABLE,
-                 lambda d: start_px4("quadx", PX4_INSTANCE, home=HOME, directory=d, run_dir=folder / "px4")),
+                 lambda d: start_px4("quadx", free_instance("px4", FIRST_INSTANCE), home=HOME, directory=d,
+                                     run_dir=folder / "px4")),
                 ("ardupilot-plane", ARDUPILOT_DIR_VARIABLE,
-                 lambda d: start_ardupilot("plane", ARDUPILOT_INSTANCE + 1, home=HOME, sysid=1, directory=d,
-                                           run_dir=folder / "arduplane"))):
+                 lambda d: start_ardupilot("plane", free_instance("ardupilot", FIRST_INSTANCE), home=HOME, sysid=1,
+                                           directory=d, run_dir=folder / "arduplane"))):
             try:
                 directory = sitl_directory(variable)
             except SitlNotFound as missing:
@@ -92,7 +93,12 @@ def _flight(copters, profile: str) -> AgentFlight:
 def _flying(flight: AgentFlight) -> float:
     """Wait for the agent to fly the law (once per session); the mission time it started."""
     if not hasattr(flight, "flying_at_s"):
-        flight.flying_at_s = flight.wait_for_phase("flying", STARTUP_TIMEOUT_S)
+        try:
+            flight.flying_at_s = flight.wait_for_phase("flying", STARTUP_TIMEOUT_S)
+        except AssertionError as failure:
+            flight.flying_at_s = failure  # (the next test on it fails at once, with the same reason)
+    if isinstance(flight.flying_at_s, AssertionError):
+        raise flight.flying_at_s
     return flight.flying_at_s
 
 
