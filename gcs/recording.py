@@ -114,12 +114,23 @@ MAX_EXTRAPOLATION_S = 0.5
 #: A system whose newest report is this much (source time) behind the newest report of any
 #: system is taken as silent: the cost samples go on without waiting for it (dead-reckoning it).
 STALE_S = 3.0
+#: A cost sample whose truth for some system rests on reports further apart than this (mission
+#: seconds), or this far from its nearest report, is *unsupported* for that system: the J of a
+#: recording with such samples is not the mission's J (a logger that fell behind and lost datagrams
+#: in the kernel, a silent vehicle).  Truth comes at 10 Hz or more: 1 s is ten lost in a row.
+MAX_SUPPORT_GAP_S = 1.0
+#: GLOBAL_POSITION_INT.hdg when the heading is not known (UINT16_MAX).
+UNKNOWN_HEADING_CDEG = 65535
 #: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
 MAX_TRACK_REPORTS = 600
 #: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
 #: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
 SOURCE_LEAD_S = 1.0
 SOURCE_LAG_S = 60.0
+#: A source whose SYSTEM_TIME (its UTC) places its boot clock more than this away from where its
+#: promptest message's arrival does is not on the mission clock (a real autopilot's GPS time):
+#: its messages are then placed by arrival.  Our SITL's and the target's UTC is the mission clock.
+SOURCE_CLOCK_AGREEMENT_S = 0.5
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
@@ -182,7 +193,7 @@ def mission_blueprint(mission: Mission) -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline=TIMELINE, play_state="following"),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
         collapse_panels=True,
     )
 
@@ -246,6 +257,8 @@ class _Report:
     position_m: complex
     velocity_m_s: complex
     time_s: float
+    #: the heading it reported (GLOBAL_POSITION_INT.hdg, mission frame), None if unknown
+    heading_rad: float | None = None
 
     def at(self, time_s: float) -> complex:
         """The position dead-reckoned to ``time_s`` (at most ``MAX_EXTRAPOLATION_S`` ahead)."""
@@ -288,6 +301,26 @@ class _Track:
         b = self.reports[i]
         return a.position_m + (b.position_m - a.position_m) * ((time_s - a.time_s) / (b.time_s - a.time_s))
 
+    def heading_at(self, time_s: float) -> float | None:
+        """The heading (rad, mission frame) of the report nearest ``time_s``: its own, or else
+        the direction of its velocity; None if neither is known."""
+        i = min(range(len(self.times)), key=lambda j: abs(self.times[j] - time_s))
+        report = self.reports[i]
+        if report.heading_rad is not None:
+            return report.heading_rad
+        return math.atan2(report.velocity_m_s.imag, report.velocity_m_s.real) if report.velocity_m_s else None
+
+    def support_gap_s(self, time_s: float) -> float:
+        """How far the position at ``time_s`` is from the data: the span between the two reports
+        it is interpolated from, or its distance from the one report it is taken or
+        dead-reckoned from (0 on a report)."""
+        i = bisect.bisect_right(self.times, time_s)
+        if i == 0:
+            return self.times[0] - time_s
+        if i == len(self.times) or self.times[i - 1] == time_s:
+            return time_s - self.times[i - 1]
+        return self.times[i] - self.times[i - 1]
+
     def drop_after(self, time_s: float) -> list[_Report]:
         """Remove (and return) the reports stamped after ``time_s``."""
         i = bisect.bisect_right(self.times, time_s)
@@ -327,7 +360,12 @@ class _Throttle:
 
 @dataclass
 class CostSummary:
-    """J of eq. (29) over the samples so far; None before the first sample."""
+    """J of eq. (29) over the samples so far; None before the first sample.
+
+    Whether it is the mission's J: ``expected_samples`` is the grid's size (t = 0 ..
+    ``duration_s``), ``unsupported_samples`` counts, per system (``vehicle_k``, ``target``), the
+    samples whose truth for it was more than ``MAX_SUPPORT_GAP_S`` from its reports, and
+    ``largest_gap_s`` is the widest such gap per system (mission s)."""
 
     J: float | None = None
     J_centroid: float | None = None
@@ -336,9 +374,34 @@ class CostSummary:
     samples: int = 0
     first_sample_s: float | None = None
     last_sample_s: float | None = None
+    expected_samples: int = 0
+    unsupported_samples: dict[str, int] = field(default_factory=dict)
+    largest_gap_s: dict[str, float] = field(default_factory=dict)
+    #: Where each vehicle really was at the first sample: ``{"vehicle_k": {"time_s", "position_m":
+    #: [x, y], "heading_rad"}}`` (mission frame): the mission as flown starts there.
+    start_states: dict[str, dict] = field(default_factory=dict)
+
+    def gaps(self) -> list[str]:
+        """One line per way in which J falls short of the mission's (empty: it is the mission's J)."""
+        lines = []
+        if self.samples < self.expected_samples:
+            span = ("no sample" if self.first_sample_s is None
+                    else f"t = {self.first_sample_s:g} .. {self.last_sample_s:g} s")
+            lines.append(f"J covers {self.samples} of the {self.expected_samples} cost samples of the mission ({span})")
+        for who, count in sorted(self.unsupported_samples.items()):
+            if count:
+                lines.append(f"{who}: truth missing at {count} of {self.samples} cost samples (gaps over "
+                             f"{MAX_SUPPORT_GAP_S:g} s; the largest {self.largest_gap_s.get(who, 0.0):.1f} s)")
+        return lines
+
+    @property
+    def complete(self) -> bool:
+        """Every sample of the mission taken, each from truth at most ``MAX_SUPPORT_GAP_S`` away."""
+        return self.samples > 0 and not self.gaps()
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(vars(self))
+        return {**vars(self), "complete": self.complete, "gaps": self.gaps(),
+                "max_support_gap_s": MAX_SUPPORT_GAP_S}
 
 
 class MissionRecording:
@@ -372,9 +435,14 @@ class MissionRecording:
         self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
         self.rec.send_recording_name(mission.name)
         self._cost = RunningCost(np.asarray(self.rho_t0_m), self.vehicle_count)
-        self._summary = CostSummary()
+        self._summary = CostSummary(
+            expected_samples=int(math.floor(mission.duration_s * cost_rate_hz + 1e-9)) + 1,
+            unsupported_samples={self.who(k): 0 for k in [*range(1, self.vehicle_count + 1), self.target_sysid]})
         self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
         self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
+        #: (sysid, compid) -> the smallest (reception - boot time) seen, s: the source's boot clock
+        #: placed by its promptest message (reception is the kernel's receive stamp)
+        self._arrival_offsets: dict[tuple[int, int], float] = {}
         self._target_from_gpi = False
         self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
         self._trails: dict[str, _Trail] = {}
@@ -523,10 +591,19 @@ class MissionRecording:
         """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid), through
         that source's latest SYSTEM_TIME; its reception ``t`` if the source's clock is unknown
         (or gives an implausible time)."""
-        offset = self._offsets.get((sysid, compid))
+        key = (sysid, compid)
+        boot_s = time_boot_ms / 1e3
+        arrival = self._arrival_offsets.get(key, math.inf)
+        if time_boot_ms > 0:  # (our SITL and the target stamp 0 before mission time 0)
+            arrival = self._arrival_offsets[key] = min(arrival, t - boot_s)
+        offset = self._offsets.get(key)
         if offset is None:
             return t
-        source_s = time_boot_ms / 1e3 + offset
+        if abs(offset - arrival) > SOURCE_CLOCK_AGREEMENT_S:
+            # its UTC is not the mission's clock (ArduPilot SITL's ran 6-9 s behind the host's):
+            # its boot clock as its promptest arrival places it
+            return boot_s + arrival
+        source_s = boot_s + offset
         return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
 
     def _on_system_time(self, msg, sysid: int, compid: int, t: float) -> None:
@@ -573,7 +650,8 @@ class MissionRecording:
         if position is None:
             return
         velocity = complex(frames.ned_to_mission([msg.vx / 100.0, msg.vy / 100.0]))  # cm/s NED -> m/s mission
-        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t))
+        heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else float(frames.yaw_to_heading(math.radians(msg.hdg / 100.0)))
+        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
         if sysid == self.target_sysid and not self._target_from_gpi:
             self._target_from_gpi = True
             self._tracks.pop(sysid, None)  # from now on the target's own truth, not FOLLOW_TARGET samples
@@ -748,7 +826,21 @@ class MissionRecording:
                 track.prune(horizon_s)
 
     def _take_sample(self, time_s: float, tracks: list[_Track]) -> None:
+        summary = self._summary
+        for sysid, track in zip([*range(1, self.vehicle_count + 1), self.target_sysid], tracks):
+            gap_s = track.support_gap_s(time_s)
+            who = self.who(sysid)
+            if gap_s > summary.largest_gap_s.get(who, 0.0):
+                summary.largest_gap_s[who] = gap_s
+            if gap_s > MAX_SUPPORT_GAP_S:
+                summary.unsupported_samples[who] += 1
         positions = np.array([track.position_at(time_s) for track in tracks[:-1]])
+        if not summary.start_states:
+            for k, track in enumerate(tracks[:-1], 1):
+                heading = track.heading_at(time_s)
+                summary.start_states[self.who(k)] = {"time_s": time_s, "position_m": [float(positions[k - 1].real),
+                                                                                      float(positions[k - 1].imag)],
+                                                     "heading_rad": heading}
         target = tracks[-1].position_at(time_s)
         centroid = complex(positions.mean())
         centroid_distance = abs(centroid - target)
@@ -768,7 +860,6 @@ class MissionRecording:
             "map/centroid/position", rr.Points2D(xy, colors=[CENTROID_COLOR], radii=rr.Radius.ui_points(4.0),
                                                  labels=["centroid"])))
         self._trail("map/centroid/trail", CENTROID_COLOR).add(time_s, centroid)
-        summary = self._summary
         summary.J, summary.J_centroid, summary.J_vehicles = float(terms.J), float(terms.J_centroid), float(terms.J_vehicles)
         per_vehicle = np.sqrt(self._cost.vehicle_sum / self._cost.samples)
         summary.J_by_vehicle = {str(k): float(per_vehicle[k - 1]) for k in range(1, self.vehicle_count + 1)}
@@ -780,7 +871,8 @@ class MissionRecording:
         """The cost so far (a copy)."""
         s = self._summary
         return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
-                           s.last_sample_s)
+                           s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s),
+                           dict(s.start_states))
 
     # ------------------------------------------------------------------ output
 
@@ -815,7 +907,9 @@ class MissionRecording:
                         f"over {s.samples} samples, t = {s.first_sample_s:g} .. {s.last_sample_s:g} s")
             else:
                 text = "no cost: not every vehicle and the target were seen"
-            self._log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.samples
+            if s.samples and not s.complete:
+                text += "; not the mission's J: " + "; ".join(s.gaps())
+            self._log("log/recording", rr.TextLog(text, level=rr.TextLogLevel.INFO if s.complete
                                                      else rr.TextLogLevel.WARN))
         finally:
             self.closed = True

@@ -29,7 +29,7 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     """Beacon law, 0.5 s delay and tau = 1 s (a configuration insensitive to perturbations):
     the multi-process J agrees with the in-process simulator's.  Over 40 s the simulator's own J
     moves by under 0.3 % for centimetre perturbations of the starts, so 2 % is the stack's error
-    (ties, actuation, quantisation: README, Fidelity), not the loop's sensitivity."""
+    (ties, actuation, quantisation: docs/fidelity.md), not the loop's sensitivity."""
     path = mission_file(40.0)
     out = tmp_path / "run"
     runner = mission_runs(path, out, "--speedup", "2", "--json")
