@@ -292,7 +292,7 @@ class Agent:
                 if fix.origin_m is None:
                     fix.position_m, fix.stamp_s = position, stamp
                 self.relative_altitude_m = msg.relative_alt / 1000.0
-                self.startup.position_seen(self.relative_altitude_m)
+                self.startup.position_seen(self.relative_altitude_m, msg.alt / 1000.0)
             elif kind in Startup.TAKES:  # (the start-up's: readiness, acks, STATUSTEXT, parameters)
                 reason = self.startup.take(msg, now_s)
                 if reason is not None:
@@ -509,9 +509,10 @@ class Agent:
                                                     self.clock.wall_delay_s(now_s - self._last_law_setpoint_s))
                 self._last_law_setpoint_s = now_s
             setpoint = profile.setpoint(requested, heading, self.speed_m_s, self.config.sysid,
-                                        altitude_m=self.config.altitude_m)
+                                        altitude_m=self.config.altitude_m, measured_altitude_m=self.relative_altitude_m)
         elif stream == "hold" and profile.hold_setpoint is not None:
-            setpoint = profile.hold_setpoint(heading, self.config.altitude_m, self.config.sysid)
+            setpoint = profile.hold_setpoint(heading, self.config.altitude_m, self.config.sysid,
+                                             speed_m_s=self.speed_m_s, measured_altitude_m=self.relative_altitude_m)
         else:
             return
         self._send(self.autopilot, setpoint)

@@ -40,14 +40,14 @@ AUTOPILOT_COMPONENT_ID = 1
 
 
 def _body_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
-                            altitude_m: float = 0.0):
+                            altitude_m: float = 0.0, **_):
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
         0.0, 0.0, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
 
 
 def _local_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
-                             altitude_m: float = 0.0):
+                             altitude_m: float = 0.0, **_):
     yaw = float(frames.heading_to_yaw(heading_rad))
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
@@ -62,7 +62,7 @@ def bank_angle_rad(turn_rate_rad_s: float, speed_m_s: float) -> float:
 
 
 def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float,
-                                      target_system: int, altitude_m: float = 0.0):
+                                      target_system: int, altitude_m: float = 0.0, **_):
     """LOCAL_NED velocity V along the heading, yaw rate, and the altitude as position z = -altitude_m
     (PX4's local frame: z down from its origin, on the ground at home)."""
     yaw = float(frames.heading_to_yaw(heading_rad))
@@ -72,13 +72,13 @@ def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float
         float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
 
 
-def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int):
+def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int, **_):
     """The hold setpoint: no horizontal velocity, no turn, at ``altitude_m``."""
     return _local_velocity_altitude_yaw_rate(0.0, heading_rad, 0.0, target_system, altitude_m)
 
 
 def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
-                   altitude_m: float = 0.0):
+                   altitude_m: float = 0.0, **_):
     """ArduPlane GUIDED: the coordinated-turn bank as the quaternion's roll, type_mask 198 (ArduPlane
     reads the low bits as "ignore this axis of the quaternion": roll used, pitch and yaw ignored,
     throttle ignored), so pitch, throttle, altitude and airspeed stay with the autopilot's TECS."""
@@ -118,6 +118,38 @@ class TurnRateRatio:
         return self._last_request
 
 
+#: PX4 fixed-wing offboard: SET_ATTITUDE_TARGET drives its attitude controller directly (no TECS),
+#: so the agent gives the throttle and holds the altitude with the pitch (measured on PX4 SIH's
+#: airplane: 0.6 kept 9.3-10.1 m/s level; 20 deg of bank then turned at 0.368 rad/s, 97 % of the
+#: coordinated rate).  (Throttle / cos(bank) plus 0.02 per metre below, tried too, flew it into the
+#: ground in a steep turn of the law: the fixed throttle stays.)
+PX4_PLANE_THRUST = 0.6
+PX4_PLANE_PITCH_PER_M = math.radians(3.0)  # pitch up per metre below the flight altitude
+PX4_PLANE_PITCH_MAX_RAD = math.radians(15.0)
+#: Before mission time 0 the PX4 plane circles left at this rate where it is (its "hold").
+PX4_PLANE_HOLD_RATE_RAD_S = 0.15
+
+
+def _px4_plane_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
+                        altitude_m: float = 0.0, measured_altitude_m: float | None = None, **_):
+    """PX4 fixed-wing offboard: the coordinated-turn bank, the pitch of a proportional altitude hold
+    (``PX4_PLANE_PITCH_PER_M``, clipped to +-15 deg) and a fixed throttle; type_mask 7 (body rates
+    ignored: attitude and thrust used)."""
+    roll = bank_angle_rad(turn_rate_rad_s, speed_m_s)
+    error_m = 0.0 if measured_altitude_m is None else altitude_m - measured_altitude_m
+    pitch = max(-PX4_PLANE_PITCH_MAX_RAD, min(PX4_PLANE_PITCH_MAX_RAD, PX4_PLANE_PITCH_PER_M * error_m))
+    cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
+    q = [cr * cp, sr * cp, cr * sp, -sr * sp]  # roll, then pitch, yaw 0 (ZYX Euler)
+    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPONENT_ID, 0b111, q,
+                                                        0.0, 0.0, 0.0, PX4_PLANE_THRUST)
+
+
+def _px4_plane_circle(heading_rad: float, altitude_m: float, target_system: int, speed_m_s: float = 10.0,
+                      measured_altitude_m: float | None = None, **_):
+    return _px4_plane_attitude(PX4_PLANE_HOLD_RATE_RAD_S, heading_rad, speed_m_s, target_system, altitude_m,
+                               measured_altitude_m)
+
+
 @dataclass(frozen=True)
 class Profile:
     name: str
@@ -141,6 +173,10 @@ class Profile:
     clock_from_arrival: bool = False
     #: Request the turn rate through a :class:`TurnRateRatio` (an airframe that slips in turns).
     adapt_turn_ratio: bool = False
+    #: The autopilot leaves the guided mode by itself when the setpoints stop (PX4's offboard-loss
+    #: failsafe; our SITL's loiter): a mode change while the agent's own stream had stopped is
+    #: then the agent's doing, not a pilot's (ArduPilot's GUIDED stays without setpoints).
+    leaves_mode_without_stream: bool = False
 
     @property
     def takeoff_first(self) -> bool:
@@ -155,15 +191,18 @@ class Profile:
 
 _OFFBOARD = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
 _PX4_COPTER = Profile("px4-copter", _OFFBOARD, 6 << 16, "px4-copter", _local_velocity_altitude_yaw_rate,
-                      _hover_at_altitude, body_rates=True, clock_from_arrival=True)
+                      _hover_at_altitude, body_rates=True, clock_from_arrival=True, leaves_mode_without_stream=True)
 
 PROFILES: dict[str, Profile] = {
-    "kinematic": Profile("kinematic", _OFFBOARD, 6 << 16, "kinematic", _body_velocity_yaw_rate),
+    "kinematic": Profile("kinematic", _OFFBOARD, 6 << 16, "kinematic", _body_velocity_yaw_rate,
+                         leaves_mode_without_stream=True),
     "px4-copter": _PX4_COPTER,
     "px4": _PX4_COPTER,  # (the name before px4-plane existed)
     "ardupilot-copter": Profile("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4,
                                 "ardupilot-copter", _local_velocity_yaw_rate, body_rates=True,
                                 clock_from_arrival=True),
+    "px4-plane": Profile("px4-plane", _OFFBOARD, 6 << 16, "px4-plane", _px4_plane_attitude, _px4_plane_circle,
+                         body_rates=True, clock_from_arrival=True, adapt_turn_ratio=True, leaves_mode_without_stream=True),
     "ardupilot-plane": Profile("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15,
                                "ardupilot-plane", _bank_attitude, max_telemetry_hz=25.0, body_rates=True,
                                clock_from_arrival=True, adapt_turn_ratio=True),

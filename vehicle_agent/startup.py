@@ -130,6 +130,7 @@ class AutopilotView:
     gps_fix_type: int = 0
     position_valid: bool = False
     relative_altitude_m: float = 0.0
+    home_amsl_m: float | None = None
     params: dict | None = None
 
     def __post_init__(self) -> None:
@@ -215,9 +216,14 @@ def arm_step(phase: str, stream: str) -> Step:
                 lambda s: s.view.armed, lambda s: s.view.armed)
 
 
-def takeoff_command_step() -> Step:
+def takeoff_command_step(amsl: bool = False) -> Step:
+    """NAV_TAKEOFF to --alt-m above home: ArduCopter reads param7 as that; PX4 (``amsl``) as the
+    altitude above mean sea level (home's, from GLOBAL_POSITION_INT alt - relative_alt, plus --alt-m)."""
     def act(s: Startup, now_s: float) -> None:
-        s.command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, s.altitude_m], now_s)
+        if amsl and s.view.home_amsl_m is None:
+            return
+        altitude = s.altitude_m + (s.view.home_amsl_m if amsl else 0.0)
+        s.command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude], now_s)
 
     def done(s: Startup) -> bool:
         return (s.accepted(mavlink2.MAV_CMD_NAV_TAKEOFF)
@@ -259,6 +265,12 @@ def sequence(profile_name: str, custom_mode: int, mode_params: tuple[float, floa
         return (configure_step(True, "none"), ready_step("ardupilot"),
                 mode_step("mode", custom_mode, mode_params, "none", stream_first=False),
                 arm_step("arming", "none"), takeoff_command_step(), climb_step("none"), flying)
+    if profile_name == "px4-plane":
+        # NAV_TAKEOFF (with its altitude: AUTO.TAKEOFF by a mode change leaves it undefined in this
+        # PX4), arm, climb (PX4 then loiters by itself), then OFFBOARD after a second of setpoints.
+        return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
+                arm_step("arming", "none"), climb_step("none", fraction=0.9),
+                mode_step("mode", custom_mode, mode_params, "hold", stream_first=True), flying)
     if profile_name == "ardupilot-plane":
         # TAKEOFF mode climbs to TKOFF_ALT by itself; then GUIDED, which loiters until setpoints come.
         return (configure_step(True, "none"), ready_step("ardupilot"),
@@ -401,10 +413,12 @@ class Startup:
                                     f"{enum_name('MAV_RESULT', msg.result)}")
         return None
 
-    def position_seen(self, relative_altitude_m: float) -> None:
-        """A GLOBAL_POSITION_INT with a position: its altitude above home."""
+    def position_seen(self, relative_altitude_m: float, amsl_m: float | None = None) -> None:
+        """A GLOBAL_POSITION_INT with a position: its altitude above home (and above mean sea level)."""
         self.view.position_valid = True
         self.view.relative_altitude_m = relative_altitude_m
+        if amsl_m is not None:
+            self.view.home_amsl_m = amsl_m - relative_altitude_m
 
     # ---------------------------------------------------------- the sequence
 
@@ -497,7 +511,8 @@ class Startup:
                 return
             if self.clock_wall_s(now_s - self._mode_asked_s) < MODE_SETTLE_WALL_S:
                 return  # (a HEARTBEAT sent before our own mode change took)
-            if view.armed and self.clock_wall_s(now_s - self.last_setpoint_s) > STALL_WALL_S:
+            if (view.armed and self.profile.leaves_mode_without_stream
+                    and self.clock_wall_s(now_s - self.last_setpoint_s) > STALL_WALL_S):
                 self._say(mavlink2.MAV_SEVERITY_WARNING,
                           f"autopilot left {self.profile.name}'s mode (now {mode_name(self.heartbeat)}) after our "
                           "setpoints stopped: asking again", False)

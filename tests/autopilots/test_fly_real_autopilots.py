@@ -33,9 +33,12 @@ from vehicle_agent.startup import PILOT
 
 HOME = Home(47.397742, 8.545594, 488.0, 0.0)
 ALT_M = 10.0
-#: The plane flies the law at about its cruise speed (ArduPlane SITL: 21-27 m/s over the ground).
-PLANE_SPEED_M_S = 22.0
-PLANE_ALT_M = 50.0
+#: Planes fly the law at about their cruise speed (ArduPlane SITL: 21-27 m/s over the ground; PX4
+#: SIH's airplane at throttle 0.6: 9-10 m/s).
+PLANE_SPEED_M_S = {"ardupilot-plane": 22.0, "px4-plane": 10.0}
+PLANE_ALT_M = 40.0
+#: PX4's airplane needs a sea-level home in this version (its README; upstream issue #27344).
+PX4_PLANE_HOME = Home(HOME.lat_deg, HOME.lon_deg, 0.0)
 STARTUP_TIMEOUT_S = 150.0
 SETPOINTS_S = 8.0
 #: The first instance number tried (free_instance takes the first whose ports are free: another bench
@@ -61,6 +64,9 @@ def copters(tmp_path_factory):
                 ("px4-copter", PX4_DIR_VARIABLE,
                  lambda d: start_px4("quadx", free_instance("px4", FIRST_INSTANCE), home=HOME, directory=d,
                                      run_dir=folder / "px4")),
+                ("px4-plane", PX4_DIR_VARIABLE,
+                 lambda d: start_px4("airplane", free_instance("px4", FIRST_INSTANCE), home=PX4_PLANE_HOME,
+                                     directory=d, run_dir=folder / "px4-airplane")),
                 ("ardupilot-plane", ARDUPILOT_DIR_VARIABLE,
                  lambda d: start_ardupilot("plane", free_instance("ardupilot", FIRST_INSTANCE), home=HOME, sysid=1,
                                            directory=d, run_dir=folder / "arduplane"))):
@@ -73,7 +79,7 @@ def copters(tmp_path_factory):
             started.append(sitl)
             plane = profile.endswith("plane")
             flights[profile] = AgentFlight(sitl, profile, folder / profile, alt_m=PLANE_ALT_M if plane else ALT_M,
-                                           speed_m_s=PLANE_SPEED_M_S if plane else 1.0)
+                                           speed_m_s=PLANE_SPEED_M_S[profile] if plane else 1.0)
         yield flights
     finally:
         for flight in flights.values():
@@ -122,7 +128,7 @@ def _undisturbed_window(flight: AgentFlight, flying_at: float, guided_mode: int)
 
 @pytest.mark.parametrize("profile, guided_mode, max_lag_s, rms_tolerance", [
     ("ardupilot-copter", ARDUCOPTER_GUIDED, 0.3, 0.02), ("px4-copter", PX4_OFFBOARD, 0.6, 0.08),
-    ("ardupilot-plane", ARDUPLANE_GUIDED, 0.6, 0.15)])
+    ("ardupilot-plane", ARDUPLANE_GUIDED, 0.6, 0.15), ("px4-plane", PX4_OFFBOARD, 0.6, 0.08)])
 def test_start_up_then_the_yaw_rate_follows_the_law(copters, profile, guided_mode, max_lag_s, rms_tolerance):
     flight = _flight(copters, profile)
     flying_at = _flying(flight)
@@ -173,6 +179,20 @@ def test_arduplane_holds_altitude_and_speed_while_banking(copters):
           f"{flight.stats().get('turn_rate_ratio')}")
     assert len(alts) >= 40 and all(abs(a - PLANE_ALT_M) < 10.0 for a in alts) and min(speeds) > 15.0
     assert max(rolls) > 5.0  # (it banks: the law's turns reach the autopilot)
+
+
+def test_px4_plane_holds_the_altitude_on_the_agents_pitch(copters):
+    """PX4's fixed-wing offboard attitude setpoint bypasses its TECS: the agent's pitch loop (and a
+    fixed throttle) holds the altitude, loosely (measured true altitude 39.6-41.8 m in one run,
+    33.9-38.8 m in another, for 40 m, at 9-10 m/s: within 8 m)."""
+    flight = _flight(copters, "px4-plane")
+    flying_at = _flying(flight)
+    time.sleep(max(0.0, flying_at + 10.0 - flight.observer.mission_now_s()))
+    truth = [m.alt / 1e3 for t, m in flight.observer.get("HIL_STATE_QUATERNION") if t >= flying_at + 3.0]
+    speeds = [math.hypot(m.vx, m.vy) / 100 for t, m in flight.observer.get("GLOBAL_POSITION_INT") if t >= flying_at + 3.0]
+    print(f"PX4 plane: true altitude {min(truth):.1f}-{max(truth):.1f} m for {PLANE_ALT_M} m, ground speed "
+          f"{min(speeds):.1f}-{max(speeds):.1f} m/s")
+    assert len(truth) >= 40 and all(abs(a - PLANE_ALT_M) < 8.0 for a in truth) and min(speeds) > 6.0
 
 
 def test_px4_copter_holds_the_altitude(copters):

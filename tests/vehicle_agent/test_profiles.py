@@ -124,6 +124,22 @@ def test_ardupilot_plane_bank_setpoint(u, speed):
     assert msg.type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE  # throttle not forced
 
 
+@pytest.mark.parametrize("u", [0.3, -0.2, 0.0])
+@pytest.mark.parametrize("altitude_error_m, pitch_deg", [(0.0, 0.0), (2.0, 6.0), (-1.0, -3.0), (30.0, 15.0), (-30.0, -15.0)])
+def test_px4_plane_bank_pitch_and_thrust(u, altitude_error_m, pitch_deg):
+    """PX4 fixed-wing offboard: the coordinated-turn bank, pitch 3 deg per metre below the flight
+    altitude (clipped at 15 deg), throttle 0.6, type_mask 7 (attitude and thrust used)."""
+    speed = 10.0
+    msg = _wire(get_profile("px4-plane").setpoint(u, 0.7, speed, SYSID, altitude_m=40.0,
+                                                  measured_altitude_m=40.0 - altitude_error_m))
+    assert msg.get_type() == "SET_ATTITUDE_TARGET" and msg.type_mask == 0b111
+    roll, pitch, yaw = _roll_pitch_yaw(msg.q)
+    assert roll == pytest.approx(bank_angle_rad(u, speed), abs=1e-6)
+    assert math.degrees(pitch) == pytest.approx(pitch_deg, abs=1e-4)
+    assert yaw == pytest.approx(0.0, abs=1e-6)
+    assert msg.thrust == pytest.approx(0.6)
+
+
 def test_ardupilot_plane_left_turn_banks_left():
     """u > 0 is a left turn; in the body frame (FRD) a left bank is a negative roll."""
     left = _roll_pitch_yaw(_wire(get_profile("ardupilot-plane").setpoint(0.2, 0.0, 15.0, SYSID)).q)[0]
@@ -140,6 +156,8 @@ def test_ardupilot_plane_left_turn_banks_left():
      ("configuring", "waiting for ready", "mode", "arming", "climbing", "flying")),
     ("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4, True,
      ("configuring", "waiting for ready", "mode", "arming", "takeoff", "climbing", "flying")),
+    ("px4-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0), 6 << 16, True,
+     ("configuring", "waiting for ready", "takeoff", "arming", "climbing", "mode", "flying")),
     ("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15, False,
      ("configuring", "waiting for ready", "parameter", "takeoff-mode", "arming", "climbing", "mode", "flying")),
 ])
@@ -153,7 +171,7 @@ def test_mode_params_and_custom_mode(name, mode_params, custom_mode, takeoff_fir
     assert profile.custom_mode == custom_mode
     assert profile.takeoff_first is takeoff_first
     assert profile.sequence_phases == phases
-    assert set(PROFILES) >= {"kinematic", "px4", "px4-copter", "ardupilot-copter", "ardupilot-plane"}
+    assert set(PROFILES) >= {"kinematic", "px4", "px4-copter", "px4-plane", "ardupilot-copter", "ardupilot-plane"}
 
 
 def test_px4_is_px4_copter():
