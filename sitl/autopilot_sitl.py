@@ -51,12 +51,16 @@ API (all that a bench or a test needs)::
 
 :class:`SitlNotFound` (a ``ValueError``: one line, naming the variable or the missing file) is
 raised when the binaries are not there; :func:`sitl_directory` only finds the folder.
+:class:`SitlPortsInUse` is raised when something already holds the instance's ports (another
+bench's instance of the same number: an agent would connect to it); :func:`free_instance` gives the
+first free instance number.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import sys
 import subprocess
 import tempfile
 import time
@@ -89,6 +93,12 @@ BUILD_HINT = {
 
 class SitlNotFound(ValueError):
     """The SITL binaries are not where the argument or the environment variable says (one line)."""
+
+
+class SitlPortsInUse(RuntimeError):
+    """Another process (another instance with the same number, someone else's) holds the instance's
+    ports: starting it would hand our agent someone else's autopilot.  Pick another instance
+    (:func:`free_instance`)."""
 
 
 @dataclass(frozen=True)
@@ -209,8 +219,10 @@ def _run_dir(run_dir: str | os.PathLike | None, prefix: str) -> Path:
     return path
 
 
-def _listening_tcp_ports() -> set[int]:
-    """The loopback/any TCP ports in LISTEN state (/proc/net/tcp; state 0A)."""
+def listening_tcp_ports() -> set[int]:
+    """The TCP ports in LISTEN state on this machine (/proc/net/tcp, state 0A): e.g. whether an
+    ArduPilot instance has booted far enough to listen on SERIAL1 (it does after the first client
+    connected to SERIAL0)."""
     ports: set[int] = set()
     try:
         with open("/proc/net/tcp") as table:
@@ -234,6 +246,39 @@ def _bound_udp_ports() -> set[int]:
     except OSError:
         pass
     return ports
+
+
+def instance_ports(autopilot: str, instance: int) -> tuple[set[int], set[int]]:
+    """The (TCP, UDP) ports that instance ``instance`` of ``autopilot`` ("ardupilot", "px4") binds."""
+    if autopilot == "ardupilot":
+        base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
+        return {base, base + 2, base + 3}, {5501 + ARDUPILOT_INSTANCE_PORT_STEP * instance}
+    # its own ports, and those its agent and a truth observer listen on
+    return set(), {PX4_OFFBOARD_BASE_PORT + 40 + instance, PX4_GCS_BASE_PORT + instance,
+                   PX4_SIH_TRUTH_BASE_PORT + 40 + instance, PX4_OFFBOARD_BASE_PORT + instance,
+                   PX4_SIH_TRUTH_BASE_PORT + instance}
+
+
+def ports_in_use(autopilot: str, instance: int) -> set[int]:
+    """Those of the instance's ports that something on this machine already holds."""
+    tcp, udp = instance_ports(autopilot, instance)
+    return (tcp & listening_tcp_ports()) | (udp & _bound_udp_ports())
+
+
+def free_instance(autopilot: str, first: int = 0) -> int:
+    """The first instance number from ``first`` whose ports are all free ("ardupilot": 0-99, "px4": 0-9)."""
+    last = 99 if autopilot == "ardupilot" else 9
+    for instance in range(first, last + 1):
+        if not ports_in_use(autopilot, instance):
+            return instance
+    raise SitlPortsInUse(f"every {autopilot} instance from {first} to {last} has its ports in use")
+
+
+def _check_free(autopilot: str, instance: int) -> None:
+    busy = ports_in_use(autopilot, instance)
+    if busy:
+        raise SitlPortsInUse(f"{autopilot} instance {instance}: ports {', '.join(map(str, sorted(busy)))} are in use "
+                             f"(another instance?); free_instance({autopilot!r}) finds a free one")
 
 
 def _wait_until(ready, process: subprocess.Popen, log_path: Path, what: str, timeout_s: float) -> None:
@@ -285,6 +330,26 @@ def _px4_command_links(bin_dir: Path, into: Path) -> Path:
     return into
 
 
+def ardupilot_command(vehicle: str, instance: int, home: Home, run_dir: Path, *, sysid: int, speedup: float = 1.0,
+                      model: str | None = None, directory: str | os.PathLike | None = None,
+                      params: dict[str, float] | None = None) -> tuple[list[str], dict[str, str]]:
+    """``(argv, environment)`` of ArduPilot SITL ``vehicle`` instance ``instance``, to be run in
+    ``run_dir`` (where its extra parameter file, ``SYSID_THISMAV`` and ``params``, is written)."""
+    if vehicle not in ARDUPILOT_VEHICLES:
+        raise ValueError(f"unknown ArduPilot vehicle {vehicle!r}; expected one of {', '.join(ARDUPILOT_VEHICLES)}")
+    if not 0 <= instance <= 99:
+        raise ValueError(f"instance must be 0-99, got {instance}")
+    if not 1 <= sysid <= 254:
+        raise ValueError(f"sysid must be 1-254, got {sysid}")
+    binary, defaults, default_model = ARDUPILOT_VEHICLES[vehicle]
+    folder = sitl_directory(ARDUPILOT_DIR_VARIABLE, directory, needs=(binary, defaults))
+    extra = Path(run_dir) / "swarmtrack.parm"
+    extra.write_text("".join(f"{name} {value}\n" for name, value in {"SYSID_THISMAV": sysid, **(params or {})}.items()))
+    argv = [str(folder / binary), "--model", model or default_model, "--speedup", f"{speedup:g}",
+            "--defaults", f"{folder / defaults},{extra}", "--home", home.ardupilot_arg(), "-I", str(instance)]
+    return argv, {**os.environ, "LD_PRELOAD": str(folder / SHIM)}
+
+
 def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, *, sysid: int | None = None,
                     speedup: float = 1.0, model: str | None = None, directory: str | os.PathLike | None = None,
                     run_dir: str | os.PathLike | None = None, params: dict[str, float] | None = None) -> SitlInstance:
@@ -298,27 +363,39 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     The caller must outlive it (it exits when its parent dies)."""
     if vehicle not in ARDUPILOT_VEHICLES:
         raise ValueError(f"unknown ArduPilot vehicle {vehicle!r}; expected one of {', '.join(ARDUPILOT_VEHICLES)}")
-    if not 0 <= instance <= 99:
-        raise ValueError(f"instance must be 0-99, got {instance}")
-    binary, defaults, default_model = ARDUPILOT_VEHICLES[vehicle]
-    folder = sitl_directory(ARDUPILOT_DIR_VARIABLE, directory, needs=(binary, defaults))
+    binary = ARDUPILOT_VEHICLES[vehicle][0]
     sysid = instance + 1 if sysid is None else sysid
-    if not 1 <= sysid <= 254:
-        raise ValueError(f"sysid must be 1-254, got {sysid}")
+    _check_free("ardupilot", instance)
     where = _run_dir(run_dir, f"swarmtrack-{binary}-{instance}-")
-    extra = where / "swarmtrack.parm"
-    extra.write_text("".join(f"{name} {value}\n" for name, value in {"SYSID_THISMAV": sysid, **(params or {})}.items()))
+    argv, env = ardupilot_command(vehicle, instance, home, where, sysid=sysid, speedup=speedup, model=model,
+                                  directory=directory, params=params)
     log_path = where / "sitl.log"
-    argv = [str(folder / binary), "--model", model or default_model, "--speedup", f"{speedup:g}",
-            "--defaults", f"{folder / defaults},{extra}", "--home", home.ardupilot_arg(), "-I", str(instance)]
-    env = {**os.environ, "LD_PRELOAD": str(folder / SHIM)}
     started = time.monotonic()
     process = _spawn(argv, where, env, log_path)
     base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
-    _wait_until(lambda: base in _listening_tcp_ports(), process, log_path, f"{binary} -I {instance}", LISTEN_TIMEOUT_S)
+    _wait_until(lambda: base in listening_tcp_ports(), process, log_path, f"{binary} -I {instance}", LISTEN_TIMEOUT_S)
     return SitlInstance("ardupilot", vehicle, instance, sysid, home, f"tcp:127.0.0.1:{base}",
                         [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"], None, where, log_path, process,
                         started)
+
+
+def px4_command(model: str, instance: int, home: Home, run_dir: Path,
+                directory: str | os.PathLike | None = None) -> tuple[list[str], dict[str, str]]:
+    """``(argv, environment)`` of PX4 SIH airframe ``sihsim_<model>`` instance ``instance``, to be
+    run in ``run_dir`` (its command links and PX4_TMPDIR are made there)."""
+    if model not in PX4_MODELS:
+        raise ValueError(f"unknown PX4 SIH model {model!r}; expected one of {', '.join(PX4_MODELS)}")
+    if not 0 <= instance <= 9:
+        raise ValueError(f"instance must be 0-9 (PX4's port layout), got {instance}")
+    folder = sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))
+    where = Path(run_dir)
+    (where / "tmp").mkdir(exist_ok=True)
+    commands = _px4_command_links(folder / "bin", where / "bin")
+    env = {**os.environ, "PX4_TMPDIR": str(where / "tmp"), "PX4_SIM_MODEL": f"sihsim_{model}",
+           "LD_PRELOAD": str(folder / SHIM), "PATH": f"{commands}{os.pathsep}{os.environ.get('PATH', '')}",
+           "PX4_HOME_LAT": f"{home.lat_deg:.9f}", "PX4_HOME_LON": f"{home.lon_deg:.9f}", "PX4_HOME_ALT": f"{home.alt_m:.3f}"}
+    argv = [str(commands / "px4"), "-d", "-i", str(instance), "-w", str(where), str(folder / "bin" / "etc")]
+    return argv, env
 
 
 def start_px4(model: str, instance: int = 0, home: Home | None = None, *, directory: str | os.PathLike | None = None,
@@ -334,19 +411,13 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
     MAVLink links are up."""
     if model not in PX4_MODELS:
         raise ValueError(f"unknown PX4 SIH model {model!r}; expected one of {', '.join(PX4_MODELS)}")
-    if not 0 <= instance <= 9:
-        raise ValueError(f"instance must be 0-9 (PX4's port layout), got {instance}")
-    folder = sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))
+    sitl_directory(PX4_DIR_VARIABLE, directory, needs=("bin/px4", "bin/etc"))  # (before making a run directory)
+    _check_free("px4", instance)
     where = _run_dir(run_dir, f"swarmtrack-px4-{model}-{instance}-")
-    (where / "tmp").mkdir(exist_ok=True)
-    log_path = where / "sitl.log"
-    commands = _px4_command_links(folder / "bin", where / "bin")
-    env = {**os.environ, "PX4_TMPDIR": str(where / "tmp"), "PX4_SIM_MODEL": f"sihsim_{model}",
-           "LD_PRELOAD": str(folder / SHIM), "PATH": f"{commands}{os.pathsep}{os.environ.get('PATH', '')}"}
     if home is None:
         home = Home(PX4_DEFAULT_HOME.lat_deg, PX4_DEFAULT_HOME.lon_deg, 0.0 if model == "airplane" else PX4_DEFAULT_HOME.alt_m)
-    env.update(PX4_HOME_LAT=f"{home.lat_deg:.9f}", PX4_HOME_LON=f"{home.lon_deg:.9f}", PX4_HOME_ALT=f"{home.alt_m:.3f}")
-    argv = [str(commands / "px4"), "-d", "-i", str(instance), "-w", str(where), str(folder / "bin" / "etc")]
+    argv, env = px4_command(model, instance, home, where, directory=directory)
+    log_path = where / "sitl.log"
     started = time.monotonic()
     process = _spawn(argv, where, env, log_path)
     offboard_local = PX4_OFFBOARD_BASE_PORT + 40 + instance  # the offboard link's own port (14580+I)
@@ -355,3 +426,38 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
                         f"udpin:127.0.0.1:{PX4_OFFBOARD_BASE_PORT + instance}",
                         [f"udpout:127.0.0.1:{PX4_GCS_BASE_PORT + instance}"],
                         f"udpin:127.0.0.1:{PX4_SIH_TRUTH_BASE_PORT + instance}", where, log_path, process, started)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sitl.autopilot_sitl ardupilot VEHICLE|px4 MODEL --instance I --home LAT,LON,ALT,HDG
+    --run-dir DIR [--sysid S]``: become that SITL instance (exec, in ``--run-dir``), so that a
+    mission runner starts, watches and restarts it as any other child (its parent is the runner,
+    which ArduPilot needs to stay alive)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m sitl.autopilot_sitl", description=main.__doc__.split("\n\n")[0])
+    parser.add_argument("autopilot", choices=("ardupilot", "px4"))
+    parser.add_argument("vehicle", help="ArduPilot: copter | plane; PX4: a SIH model (quadx, airplane, ...)")
+    parser.add_argument("--instance", type=int, required=True)
+    parser.add_argument("--home", required=True, metavar="LAT,LON,ALT,HEADING")
+    parser.add_argument("--run-dir", type=Path, required=True)
+    parser.add_argument("--sysid", type=int, default=None)
+    args = parser.parse_args(argv)
+    try:
+        home = Home(*(float(v) for v in args.home.split(",")))
+        args.run_dir.mkdir(parents=True, exist_ok=True)
+        if args.autopilot == "ardupilot":
+            command, env = ardupilot_command(args.vehicle, args.instance, home, args.run_dir,
+                                             sysid=args.instance + 1 if args.sysid is None else args.sysid)
+        else:
+            command, env = px4_command(args.vehicle, args.instance, home, args.run_dir)
+    except (ValueError, TypeError, OSError) as error:
+        print(f"{parser.prog}: error: {error}", file=sys.stderr)
+        return 2
+    os.chdir(args.run_dir)
+    os.execve(command[0], command, env)
+    return 1  # (not reached)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
