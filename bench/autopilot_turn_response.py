@@ -30,7 +30,7 @@ How each airframe is commanded (what the setpoint stream is, per airframe):
                       flew in its own loiter); bank phi = atan(V yaw_rate / g), yaw = current yaw
 
     python bench/autopilot_turn_response.py [--airframes ardupilot-copter,ardupilot-plane,px4-copter,px4-plane]
-        [--step-rad-s 0.2] [--step-s 8] [--rate-hz 10] [--copter-velocity yaw|integrated] [--instance 8]
+        [--step-rad-s 0.2] [--step-s 8] [--rate-hz 10] [--copter-velocity yaw|integrated] [--instance I]
         [--png DIR] [--data DIR | --from-data DIR] [--window-s 0.2] [-v]
 
 It prints, per airframe, the wall time from launch to flying in the guided mode at altitude, the
@@ -66,7 +66,7 @@ from first_order_fit import Fit, fit_first_order, step_metrics  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from sitl.autopilot_sitl import SitlInstance, SitlNotFound, start_ardupilot, start_px4  # noqa: E402
+from sitl.autopilot_sitl import SitlInstance, SitlNotFound, free_instance, start_ardupilot, start_px4  # noqa: E402
 from vehicle_agent import frames  # noqa: E402
 from vehicle_agent.profiles import bank_angle_rad  # noqa: E402
 
@@ -224,7 +224,8 @@ class Airframe:
     """How the bench flies one airframe."""
 
     name: str
-    start: Callable[[int, Path], SitlInstance]
+    #: (instance number or None for the first free one from 8, run directory) -> the running SITL
+    start: Callable[[int | None, Path], SitlInstance]
     #: (link, args, state) takes the vehicle to flight in its guided mode, filling ``state`` (what the
     #: setpoint encoder needs); returns the nominal speed (m/s), NaN to measure it in straight flight.
     take_off: Callable[[Link, argparse.Namespace, dict], float]
@@ -403,10 +404,12 @@ def _px4_plane_take_off(link: Link, args: argparse.Namespace, state: dict) -> fl
 
 def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
     def ardupilot(vehicle):
-        return lambda instance, run_dir: start_ardupilot(vehicle, instance, ardupilot_home, run_dir=run_dir)
+        return lambda instance, run_dir: start_ardupilot(
+            vehicle, free_instance("ardupilot", 8) if instance is None else instance, ardupilot_home, run_dir=run_dir)
 
     def px4(model):
-        return lambda instance, run_dir: start_px4(model, instance, run_dir=run_dir)
+        return lambda instance, run_dir: start_px4(
+            model, free_instance("px4", 8) if instance is None else instance, run_dir=run_dir)
 
     rate = f"{args.rate_hz:g} Hz"
     velocity = "v along the current yaw" if args.copter_velocity == "yaw" else "v turned at the commanded rate"
@@ -701,7 +704,8 @@ def main(argv: list[str] | None = None) -> int:
                              "at the commanded rate on this side")
     parser.add_argument("--plane-alt-m", type=float, default=35.0, help="altitude above home before GUIDED/OFFBOARD")
     parser.add_argument("--ready-timeout-s", type=float, default=180.0)
-    parser.add_argument("--instance", type=int, default=8, help="SITL instance number (ports; default 8)")
+    parser.add_argument("--instance", type=int, default=None,
+                        help="SITL instance number (its ports); default the first free one from 8")
     parser.add_argument("--png", type=Path, default=None, help="save commanded vs measured vs fitted plots here")
     parser.add_argument("--data", type=Path, default=None, help="save each flight's record here (AIRFRAME.npz)")
     parser.add_argument("--from-data", type=Path, default=None,
