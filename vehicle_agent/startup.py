@@ -48,8 +48,9 @@ for, or disarmed, means someone else (a pilot, a ground station) took the vehicl
 becomes ``pilot in charge``, setpoints stop, and the agent says "pilot took over" (its log, a
 STATUSTEXT to its swarm link and its logger, ``pilot_takeovers`` in its stats).  It does not
 switch back by itself; if the vehicle comes back to the guided mode (the pilot hands it back) it
-flies the law again, and with ``retake_after_pilot_s`` it redoes its start-up from the mode step
-once the pilot's mode has lasted that long.  Two exceptions, both the agent's own doing: within
+flies the law again (PX4 refuses OFFBOARD without a setpoint stream, so there a ground station cannot
+hand it back: use ``retake_after_pilot_s``), and with ``retake_after_pilot_s`` it redoes its start-up
+from the mode step once the pilot's mode has lasted that long.  Two exceptions, both the agent's own doing: within
 ``MODE_SETTLE_WALL_S`` of its own mode command a HEARTBEAT in the old mode may still be in flight
 (ignored), and a mode change while its own setpoints had stopped for over ``STALL_WALL_S`` (the
 agent was stalled: the autopilot's offboard-loss failsafe) sends it back to the mode step instead.
@@ -101,6 +102,17 @@ class RepeatFilter:
         self._last[line] = (now, 0)
 
 
+def mode_name(heartbeat) -> str:
+    """The flight mode a HEARTBEAT shows, by name (``LOITER``, ``AUTO_LOITER``: pymavlink's table,
+    imported here only, when it is needed: it takes a third of a second)."""
+    from pymavlink import mavutil
+
+    try:
+        return f"{mavutil.mode_string_v10(heartbeat)} ({heartbeat.custom_mode})"
+    except (AttributeError, KeyError, TypeError):
+        return str(heartbeat.custom_mode)
+
+
 def enum_name(enum: str, value: int) -> str:
     """``MAV_CMD_NAV_TAKEOFF`` for (``MAV_CMD``, 22); the number if the dialect does not know it."""
     entry = mavlink2.enums.get(enum, {}).get(value)
@@ -118,6 +130,7 @@ class AutopilotView:
     gps_fix_type: int = 0
     position_valid: bool = False
     relative_altitude_m: float = 0.0
+    home_amsl_m: float | None = None
     params: dict | None = None
 
     def __post_init__(self) -> None:
@@ -203,9 +216,14 @@ def arm_step(phase: str, stream: str) -> Step:
                 lambda s: s.view.armed, lambda s: s.view.armed)
 
 
-def takeoff_command_step() -> Step:
+def takeoff_command_step(amsl: bool = False) -> Step:
+    """NAV_TAKEOFF to --alt-m above home: ArduCopter reads param7 as that; PX4 (``amsl``) as the
+    altitude above mean sea level (home's, from GLOBAL_POSITION_INT alt - relative_alt, plus --alt-m)."""
     def act(s: Startup, now_s: float) -> None:
-        s.command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, s.altitude_m], now_s)
+        if amsl and s.view.home_amsl_m is None:
+            return
+        altitude = s.altitude_m + (s.view.home_amsl_m if amsl else 0.0)
+        s.command(mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude], now_s)
 
     def done(s: Startup) -> bool:
         return (s.accepted(mavlink2.MAV_CMD_NAV_TAKEOFF)
@@ -247,6 +265,12 @@ def sequence(profile_name: str, custom_mode: int, mode_params: tuple[float, floa
         return (configure_step(True, "none"), ready_step("ardupilot"),
                 mode_step("mode", custom_mode, mode_params, "none", stream_first=False),
                 arm_step("arming", "none"), takeoff_command_step(), climb_step("none"), flying)
+    if profile_name == "px4-plane":
+        # NAV_TAKEOFF (with its altitude: AUTO.TAKEOFF by a mode change leaves it undefined in this
+        # PX4), arm, climb (PX4 then loiters by itself), then OFFBOARD after a second of setpoints.
+        return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
+                arm_step("arming", "none"), climb_step("none", fraction=0.9),
+                mode_step("mode", custom_mode, mode_params, "hold", stream_first=True), flying)
     if profile_name == "ardupilot-plane":
         # TAKEOFF mode climbs to TKOFF_ALT by itself; then GUIDED, which loiters until setpoints come.
         return (configure_step(True, "none"), ready_step("ardupilot"),
@@ -287,6 +311,7 @@ class Startup:
         self.clock_wall_s = wall_s
         self.retake_after_pilot_s = retake_after_pilot_s
         self.view = AutopilotView()
+        self.heartbeat = None  # the latest HEARTBEAT
         self._lines = RepeatFilter(time.monotonic)
         self.configured = False
         self.step_started_s = -math.inf
@@ -300,6 +325,7 @@ class Startup:
         self.last_setpoint_s = -math.inf
         self.pilot_since_s: float | None = None
         self.pilot_mode: int | None = None
+        self._resume_check = False
 
     # ---------------------------------------------------------- commands
 
@@ -352,6 +378,7 @@ class Startup:
         if kind == "HEARTBEAT":
             view.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             view.custom_mode = msg.custom_mode
+            self.heartbeat = msg
             self.status.armed = view.armed
             self.status.in_mode = msg.custom_mode == self.profile.custom_mode
             self._watch_flight(now_s)
@@ -386,10 +413,12 @@ class Startup:
                                     f"{enum_name('MAV_RESULT', msg.result)}")
         return None
 
-    def position_seen(self, relative_altitude_m: float) -> None:
-        """A GLOBAL_POSITION_INT with a position: its altitude above home."""
+    def position_seen(self, relative_altitude_m: float, amsl_m: float | None = None) -> None:
+        """A GLOBAL_POSITION_INT with a position: its altitude above home (and above mean sea level)."""
         self.view.position_valid = True
         self.view.relative_altitude_m = relative_altitude_m
+        if amsl_m is not None:
+            self.view.home_amsl_m = amsl_m - relative_altitude_m
 
     # ---------------------------------------------------------- the sequence
 
@@ -397,8 +426,13 @@ class Startup:
     def phase(self) -> str:
         return self.status.phase
 
-    def restart(self) -> None:
-        """From the first step again (the autopilot link came back: it may have rebooted)."""
+    def restart(self, was_flying: bool = False) -> None:
+        """From the first step again (the autopilot link came back: it may have rebooted).  With
+        ``was_flying`` (the link went while flying the law or while a pilot had the vehicle), an
+        autopilot found armed in a mode we did not ask for is the pilot's: the agent yields
+        instead of asking for its mode again."""
+        self._resume_check = was_flying
+        self.heartbeat = None
         self.view = AutopilotView()
         self.configured = False
         self._pending = None
@@ -426,6 +460,11 @@ class Startup:
         index = self.index_of.get(self.status.phase)
         if index is None or self.steps[index].phase == FLYING:
             return
+        if self._resume_check and self.heartbeat is not None:
+            self._resume_check = False
+            if self.view.armed and self.view.custom_mode != self.profile.custom_mode:
+                self._yield(now_s, "after the link came back")
+                return
         for earlier in range(index):
             holds = self.steps[earlier].holds
             if holds is not None and not holds(self):
@@ -454,6 +493,16 @@ class Startup:
 
     # ---------------------------------------------------------- in flight: the pilot stays in charge
 
+    def _yield(self, now_s: float, when: str = "") -> None:
+        view = self.view
+        self.status.phase = PILOT
+        self.pilot_since_s = now_s
+        self.pilot_mode = view.custom_mode
+        self.status.counters["pilot_takeovers"] += 1
+        what = mode_name(self.heartbeat) if view.armed else "disarmed"
+        self._say(mavlink2.MAV_SEVERITY_WARNING,
+                  f"{PILOT_TOOK_OVER}: {what}{f' {when}' if when else ''}; setpoints stop", True)
+
     def _watch_flight(self, now_s: float) -> None:
         view = self.view
         ours = view.custom_mode == self.profile.custom_mode
@@ -462,18 +511,14 @@ class Startup:
                 return
             if self.clock_wall_s(now_s - self._mode_asked_s) < MODE_SETTLE_WALL_S:
                 return  # (a HEARTBEAT sent before our own mode change took)
-            if view.armed and self.clock_wall_s(now_s - self.last_setpoint_s) > STALL_WALL_S:
+            if (view.armed and self.profile.leaves_mode_without_stream
+                    and self.clock_wall_s(now_s - self.last_setpoint_s) > STALL_WALL_S):
                 self._say(mavlink2.MAV_SEVERITY_WARNING,
-                          f"autopilot left {self.profile.name}'s mode (now {view.custom_mode}) after our setpoints "
-                          "stopped: asking again", False)
+                          f"autopilot left {self.profile.name}'s mode (now {mode_name(self.heartbeat)}) after our "
+                          "setpoints stopped: asking again", False)
                 self._enter(self.index_of["mode"], now_s)
                 return
-            self.status.phase = PILOT
-            self.pilot_since_s = now_s
-            self.pilot_mode = view.custom_mode
-            self.status.counters["pilot_takeovers"] += 1
-            what = f"mode {view.custom_mode}" if view.armed else "disarmed"
-            self._say(mavlink2.MAV_SEVERITY_WARNING, f"{PILOT_TOOK_OVER} ({what}): setpoints stop", True)
+            self._yield(now_s)
         elif self.status.phase == PILOT:
             if ours and view.armed:
                 self.status.phase = FLYING
