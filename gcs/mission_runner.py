@@ -125,7 +125,12 @@ REAL_ALTITUDE_STEP_M = {"ardupilot-copter": 3.0, "px4-copter": 3.0, "ardupilot-p
 #: The first-order steering lag tau (eq. (31)) fitted to each airframe's turn-rate step response
 #: (``bench/autopilot_turn_response.py``), for the simulation of a real-autopilot mission as
 #: flown; an airframe not measured yet keeps the mission file's tau (the summary says which).
-FITTED_TAU_S: dict[str, float] = {}
+#: The course rate's fit with no dead time (eq. (31) as written: the direction of motion is what
+#: the laws' heading is), 2026-12-18, ``docs/performance.md``: ArduCopter 0.81 +- 0.16 s, ArduPlane
+#: 0.28 +- 0.09 s (not first-order: it overshoots and rings), PX4 quad 1.45 +- 0.25 s (its course
+#: wanders about its yaw), PX4 plane 0.39 +- 0.04 s.
+FITTED_TAU_S: dict[str, float] = {"ardupilot-copter": 0.81, "ardupilot-plane": 0.28, "px4-copter": 1.45,
+                                  "px4-plane": 0.39}
 #: Instances of one autopilot on one machine: ArduPilot's ports step by 10 from 5760, PX4's by 1 (0-9).
 MAX_REAL_VEHICLES = {"ardupilot": 20, "px4": 10}
 AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
