@@ -15,8 +15,9 @@ What it does, on the mission clock (``vehicle_agent.clock``):
    asks for SYSTEM_TIME (to map the autopilot's boot time onto mission time) and
    GPS_GLOBAL_ORIGIN (to place LOCAL_POSITION_NED, float metres, in the mission frame; until it
    comes, the position is GLOBAL_POSITION_INT's, quantised to ~1 cm);
-2. arms and switches to the profile's guided/offboard mode (``vehicle_agent.profiles``),
-   streaming setpoints before the switch, retrying each command until it is acknowledged;
+2. runs its profile's start-up (``vehicle_agent.startup``: wait until the autopilot is ready,
+   mode, arm, take off; each step retried until the message that proves it comes) and, in
+   flight, yields to a pilot who takes the vehicle out of its guided mode ("pilot took over");
 3. every control tick (``control.rate_hz``) computes the turn rate of eq. (2) from its own
    state (the latest fix, carried forward to now along its arc), its neighbour table
    (``vehicle_agent.neighbours``: hold or predict) and its target estimate, and sends the

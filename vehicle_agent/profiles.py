@@ -1,22 +1,32 @@
 """Autopilot profiles: how a turn-rate command becomes what a given autopilot takes.
 
-A profile says which mode to ask for and how, whether to take off first, and how to encode a
-turn-rate setpoint (mission frame, rad/s, left positive) at the vehicle's speed:
+A profile says which mode to ask for, which start-up sequence brings the vehicle there
+(``vehicle_agent.startup``), how to read its telemetry, and how to encode a turn-rate setpoint
+(mission frame, rad/s, left positive) at the vehicle's speed V:
 
     kinematic         our SITL (PX4 custom modes): SET_POSITION_TARGET_LOCAL_NED, BODY_NED,
                       type_mask 1479 (velocity + yaw rate), forward speed V, yaw_rate = -u;
                       OFFBOARD via DO_SET_MODE(custom, 6)
-    px4               the same setpoint and mode; the agent streams setpoints before the mode
-                      switch, as PX4 requires (>= 2 Hz for about a second)
-    ardupilot-copter  GUIDED (custom mode 4), takeoff to the mission altitude first;
+    px4-copter (px4)  PX4 multicopter OFFBOARD: LOCAL_NED, type_mask 1475: velocity V along the
+                      heading, yaw rate, and the altitude as position z = -altitude_m (velocity-only
+                      setpoints let PX4's altitude drift: 3.6 m in 20 s); a hold setpoint (no
+                      velocity, no turn, at the altitude) streams before the mode switch
+    px4-plane         PX4 fixed-wing OFFBOARD: SET_ATTITUDE_TARGET, type_mask 7: the coordinated
+                      bank, the agent's pitch altitude hold and a fixed throttle (PX4's fixed-wing
+                      attitude setpoint bypasses its TECS); measured: 20 deg of roll turned at 97 %
+                      of the coordinated rate
+    ardupilot-copter  GUIDED (custom mode 4), take-off to the altitude first;
                       SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, velocity V along the heading
                       (north = V cos yaw, east = V sin yaw) plus yaw_rate, type_mask 1479
-    ardupilot-plane   GUIDED (custom mode 15); SET_ATTITUDE_TARGET with bank
-                      phi = atan(V * yaw_rate / g) (coordinated turn), level pitch, the
-                      body rates ignored, thrust 0.5
+    ardupilot-plane   GUIDED (custom mode 15) after its TAKEOFF mode; SET_ATTITUDE_TARGET with the
+                      bank phi = atan(V * r / g) as the quaternion's roll alone (type_mask 198:
+                      ArduPlane keeps pitch, throttle and rudder, so its TECS holds altitude and
+                      airspeed), r = u / (the airframe's measured ratio of flown to coordinated
+                      turn rate: ArduPlane SITL's plane slips, 0.62-0.71; ``TurnRateRatio``)
 
-Encoders are pure: ``setpoint(turn_rate_rad_s, heading_rad, speed_m_s, target_system)`` returns
-one pymavlink message; tests decode each profile's bytes back.
+Measurements and the reasons are in docs/autopilots.md.  Encoders are pure:
+``setpoint(turn_rate_rad_s, heading_rad, speed_m_s, target_system, altitude_m=..., measured_altitude_m=...)``
+returns one pymavlink message; tests decode each profile's bytes back.
 """
 
 from __future__ import annotations
