@@ -129,7 +129,7 @@ SOURCE_LEAD_S = 1.0
 SOURCE_LAG_S = 60.0
 #: A source whose SYSTEM_TIME (its UTC) places its boot clock more than this away from where its
 #: promptest message's arrival does is not on the mission clock (a real autopilot's GPS time):
-#: its messages are then placed by arrival.  Our SITL's and the target's UTC is the mission clock.
+#: its messages are then stamped at their arrival (the kernel's receive stamp).  Our SITL's and the target's UTC is the mission clock.
 SOURCE_CLOCK_AGREEMENT_S = 0.5
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
@@ -600,9 +600,9 @@ class MissionRecording:
         if offset is None:
             return t
         if abs(offset - arrival) > SOURCE_CLOCK_AGREEMENT_S:
-            # its UTC is not the mission's clock (ArduPilot SITL's ran 6-9 s behind the host's):
-            # its boot clock as its promptest arrival places it
-            return boot_s + arrival
+            # its UTC is not the mission's clock (ArduPilot SITL's ran 6-9 s behind the host's,
+            # and its clock runs slower than the host's when the machine is loaded): its arrival
+            return t
         source_s = boot_s + offset
         return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
 
