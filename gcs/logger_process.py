@@ -152,7 +152,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                target_sysid: int = TARGET_SYSID, stats_file: str | Path | None = None,
                duration_s: float | None = None, stop: StopFlag | None = None, spawn: bool = False,
                connect_url: str | None = None, cost_rate_hz: float = DEFAULT_COST_RATE_HZ,
-               monotonic: Callable[[], float] = time.monotonic) -> dict[str, Any]:
+               monotonic: Callable[[], float] = time.monotonic, vehicle_clocks: str = "mission") -> dict[str, Any]:
     """Log until ``stop`` is set (or mission time passes ``duration_s``); returns the final stats.
 
     ``listen``: a ``udpin:`` connection string.  ``out_dir`` must exist.  ``clock``: the
@@ -174,7 +174,8 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
         raise LoggerError(str(error)) from None
     try:
         recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
-                                     epoch_unix_s=clock.epoch_unix_s, spawn=spawn, connect_url=connect_url)
+                                     epoch_unix_s=clock.epoch_unix_s, spawn=spawn, connect_url=connect_url,
+                                     vehicle_clocks_on_mission_time=vehicle_clocks == "mission")
     except (OSError, RuntimeError, ValueError) as error:
         tlog.close()
         link.close()
@@ -299,6 +300,9 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the target emulator's system id (default: %(default)s)")
     parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
                         help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
+                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
+                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
     parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer on the live recording")
     parser.add_argument("--connect", nargs="?", const=DEFAULT_GRPC_URL, default=None, type=viewer_url, metavar="URL",
                         help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
@@ -319,7 +323,7 @@ def _cmd_logger(args: argparse.Namespace) -> int:
         stop.install()
         run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
-                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz)
+                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks)
     except (LoggerError, TlogError) as error:
         print(f"{args.error_prog}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

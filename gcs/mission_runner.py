@@ -341,7 +341,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                        epoch_file=epoch_file, autopilot=autopilot)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
-                         "--mission", m, "--out", str(out_dir), *clock, "-v"]))
+                         "--mission", m, "--out", str(out_dir), *clock, "-v",
+                         *([] if real is None else ["--vehicle-clocks", "arrival"])]))
     add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
                         "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(stats_path(out_dir, "relay")),
                         # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).

@@ -127,10 +127,6 @@ MAX_TRACK_REPORTS = 600
 #: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
 SOURCE_LEAD_S = 1.0
 SOURCE_LAG_S = 60.0
-#: A source whose SYSTEM_TIME (its UTC) places its boot clock more than this away from where its
-#: promptest message's arrival does is not on the mission clock (a real autopilot's GPS time):
-#: its messages are then stamped at their arrival (the kernel's receive stamp).  Our SITL's and the target's UTC is the mission clock.
-SOURCE_CLOCK_AGREEMENT_S = 0.5
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
@@ -415,12 +411,16 @@ class MissionRecording:
     everything is stamped at reception.
     ``spawn``: also start a rerun viewer (if one is installed) and stream to it;
     ``connect_url``: also stream to a running viewer (``rerun+http://HOST:PORT/proxy``).
+    ``vehicle_clocks_on_mission_time``: the vehicles' SYSTEM_TIME is the mission clock (our SITL);
+    False for real autopilots, whose UTC is their GPS's (ArduPilot SITL's ran 6-9 s behind the
+    host's, and slower than it on a loaded machine): their truth is then stamped at reception
+    (the kernel's receive stamp), the target's and the agents' still by their own clocks.
     """
 
     def __init__(self, mission: Mission, rrd_path: str | Path | None = None, *, target_sysid: int = TARGET_SYSID,
                  cost_rate_hz: float = DEFAULT_COST_RATE_HZ, epoch_unix_s: float | None = None,
                  stream: rr.RecordingStream | None = None, spawn: bool = False, connect_url: str | None = None,
-                 application_id: str = "swarmtrack") -> None:
+                 application_id: str = "swarmtrack", vehicle_clocks_on_mission_time: bool = True) -> None:
         if not cost_rate_hz > 0:
             raise ValueError(f"cost_rate_hz must be > 0, got {cost_rate_hz}")
         self.mission = mission
@@ -440,9 +440,7 @@ class MissionRecording:
             unsupported_samples={self.who(k): 0 for k in [*range(1, self.vehicle_count + 1), self.target_sysid]})
         self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
         self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
-        #: (sysid, compid) -> the smallest (reception - boot time) seen, s: the source's boot clock
-        #: placed by its promptest message (reception is the kernel's receive stamp)
-        self._arrival_offsets: dict[tuple[int, int], float] = {}
+        self.vehicle_clocks_on_mission_time = vehicle_clocks_on_mission_time
         self._target_from_gpi = False
         self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
         self._trails: dict[str, _Trail] = {}
@@ -591,19 +589,12 @@ class MissionRecording:
         """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid), through
         that source's latest SYSTEM_TIME; its reception ``t`` if the source's clock is unknown
         (or gives an implausible time)."""
-        key = (sysid, compid)
-        boot_s = time_boot_ms / 1e3
-        arrival = self._arrival_offsets.get(key, math.inf)
-        if time_boot_ms > 0:  # (our SITL and the target stamp 0 before mission time 0)
-            arrival = self._arrival_offsets[key] = min(arrival, t - boot_s)
-        offset = self._offsets.get(key)
+        if not self.vehicle_clocks_on_mission_time and compid == AUTOPILOT_COMPID and self._is_vehicle(sysid):
+            return t  # a real autopilot: its UTC is not the mission's clock
+        offset = self._offsets.get((sysid, compid))
         if offset is None:
             return t
-        if abs(offset - arrival) > SOURCE_CLOCK_AGREEMENT_S:
-            # its UTC is not the mission's clock (ArduPilot SITL's ran 6-9 s behind the host's,
-            # and its clock runs slower than the host's when the machine is loaded): its arrival
-            return t
-        source_s = boot_s + offset
+        source_s = time_boot_ms / 1e3 + offset
         return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
 
     def _on_system_time(self, msg, sysid: int, compid: int, t: float) -> None:

@@ -81,7 +81,8 @@ def infer_epoch(tlog_path: str | Path, target_sysid: int = TARGET_SYSID) -> floa
 
 
 def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epoch_unix_s: float | None = None,
-           target_sysid: int = TARGET_SYSID, cost_rate_hz: float = DEFAULT_COST_RATE_HZ) -> dict[str, Any]:
+           target_sysid: int = TARGET_SYSID, cost_rate_hz: float = DEFAULT_COST_RATE_HZ,
+           vehicle_clocks: str = "mission") -> dict[str, Any]:
     """Write the recording of ``tlog_path`` to ``rrd_path``; returns the cost and counters (the
     keys of the live logger's ``cost.json``)."""
     tlog_path = Path(tlog_path)
@@ -91,7 +92,7 @@ def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epo
     read_stats = TlogReadStats()
     try:
         recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
-                                     epoch_unix_s=epoch_unix_s)
+                                     epoch_unix_s=epoch_unix_s, vehicle_clocks_on_mission_time=vehicle_clocks == "mission")
     except (OSError, RuntimeError, ValueError) as error:
         raise ReplayError(f"cannot record ({str(error).splitlines()[0]})") from None
     by_sysid: dict[str, int] = {}
@@ -138,6 +139,9 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the target emulator's system id (default: %(default)s)")
     parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
                         help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
+                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
+                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
     parser.add_argument("--stats-file", default=None, metavar="FILE", help="also write the cost and counters as JSON")
     parser.add_argument("--json", action="store_true", help="print the cost and counters as JSON")
 
@@ -154,7 +158,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         if output.exists() and not args.force:
             raise ReplayError(f"{output}: exists (the mission's own recording?); give -o NEW.rrd, or --force")
         data = replay(tlog, output, mission, epoch_unix_s=args.epoch, target_sysid=args.target_sysid,
-                      cost_rate_hz=args.cost_rate_hz)
+                      cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks)
     except (ReplayError, TlogError) as error:
         print(f"{args.error_prog}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
