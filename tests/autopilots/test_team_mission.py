@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -20,10 +22,10 @@ DURATION_S = 25.0
 PX4_OFFBOARD = 6 << 16  # HEARTBEAT custom_mode: PX4 main mode 6 (OFFBOARD) in the second byte
 
 
-def _pair_mission(path: Path) -> Path:
-    """The shipped copter team at copter scale, two vehicles, DURATION_S."""
+def _pair_mission(path: Path, duration_s: float = DURATION_S) -> Path:
+    """The shipped copter team at copter scale, two vehicles, ``duration_s``."""
     text = (REPO / "missions" / "autopilots" / "copter-team.yaml").read_text()
-    text = text.replace("duration_s: 150.0", f"duration_s: {DURATION_S}").replace("name: copter-team", "name: pair")
+    text = text.replace("duration_s: 150.0", f"duration_s: {duration_s}").replace("name: copter-team", "name: pair")
     text = "\n".join(line for line in text.splitlines() if "[0.0, 6.0]" not in line)  # two vehicles
     path.write_text(text)
     return path
@@ -60,3 +62,42 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
         commands = [m.value for t, m in records if m.get_type() == "NAMED_VALUE_FLOAT" and m.get_srcSystem() == k
                     and m.name.rstrip("\0") == "cmd_rate" and t >= 0.0]
         assert len(commands) > 10 and any(abs(c) > 0.05 for c in commands), (k, commands[:5])  # the law turns
+
+
+def test_a_px4_instance_killed_and_restarted_the_agent_says_so_and_flies_it_again(px4_dir, mission_runs, tmp_path):
+    """``kill -9`` of PX4 instance 2 at mission time 8 s, restarted by the runner 4 s later (it
+    reboots on the ground at its home, disarmed): agent 2 says "autopilot link lost" and stops its
+    setpoints, agent 1 drops it and takes it back, and agent 2 redoes its start-up (ready, OFFBOARD,
+    arm, climb) and flies the law again; J is reported as not the mission's (vehicle 2's truth has
+    a gap), exit status 3."""
+    duration_s = 45.0
+    out = tmp_path / "run"
+    runner = mission_runs(_pair_mission(tmp_path / "pair.yaml", duration_s), out, "--autopilot", "px4-copter",
+                          "--restart-after-s", "4", "--json")
+    kill_s = runner.wait_until(8.0, timeout_s=120.0)
+    os.kill(runner.pid_of("vehicle2"), signal.SIGKILL)
+    stdout, stderr = runner.reap(timeout_s=180.0)
+    assert runner.returncode == 3, (runner.returncode, stderr[-3000:])
+    summary = json.loads(stdout)
+    (death,) = summary["died"]
+    assert death["process"] == "vehicle2" and death["restarted_mission_s"] is not None
+    agent2 = summary["agents"]["agent2"]
+    assert agent2["autopilot_link_losses"] == agent2["autopilot_link_recoveries"] == 1
+    assert agent2["setpoints_withheld"] > 0 and agent2["phase"] == "flying"
+    assert not summary["J_complete"] and any(w.startswith("vehicle_2: truth missing") for w in summary["warnings"])
+    assert summary["cost"]["unsupported_samples"]["vehicle_1"] == 0
+    epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
+    records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
+    said = [(t, m.text) for t, m in records if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2
+            and m.get_srcComponent() == 191]
+    assert any("autopilot link lost" in text and t > kill_s for t, text in said), said
+    restarted = death["restarted_mission_s"]
+    back = [m for t, m in records if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2
+            and m.get_srcComponent() == 1 and t > restarted]
+    assert back and not back[0].base_mode & 128, "the restarted PX4 boots disarmed"
+    flying_again = [t for t, m in records if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2
+                    and m.get_srcComponent() == 1 and t > restarted and m.base_mode & 128
+                    and m.custom_mode == PX4_OFFBOARD]
+    assert flying_again and flying_again[0] < duration_s - 5.0, "armed in OFFBOARD again well before the end"
+    events = summary["agents"]["agent1"]["peer_events"]
+    assert [e["event"] for e in events if e["peer"] == 2] == ["dropped", "rejoined"], events
