@@ -126,7 +126,10 @@ MAX_TRACK_REPORTS = 600
 #: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
 #: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
 SOURCE_LEAD_S = 1.0
-SOURCE_LAG_S = 60.0
+#: The lag covers a logger that fell behind by up to the logger's drain budget (60 wall s) at a
+#: speed-up of 10: a starved logger read a 150 s mission's truth up to 108 mission s late (its
+#: datagrams queued in its 8 MiB socket buffer), which a 60 s window stamped at reading time.
+SOURCE_LAG_S = 600.0
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
