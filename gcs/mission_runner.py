@@ -362,7 +362,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
         homes = real_homes(mission)
         for k in range(1, n + 1):
             instance = k - 1
-            run_dir = out_dir / "processes" / f"vehicle{k}"
+            run_dir = out_dir.resolve() / "processes" / f"vehicle{k}"
             home = homes[k - 1]
             add(Child(f"vehicle{k}", [python, "-m", "sitl.autopilot_sitl", kind, vehicle, "--instance", str(instance),
                                       "--sysid", str(k), "--run-dir", str(run_dir),

@@ -445,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         home = Home(*(float(v) for v in args.home.split(",")))
+        args.run_dir = args.run_dir.resolve()  # (it runs there: every path it is given must be absolute)
         args.run_dir.mkdir(parents=True, exist_ok=True)
         if args.autopilot == "ardupilot":
             command, env = ardupilot_command(args.vehicle, args.instance, home, args.run_dir,
