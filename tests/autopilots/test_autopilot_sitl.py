@@ -87,3 +87,31 @@ def test_px4_instance_boots_with_its_sysid(px4_dir, sitl_instances):
     sitl.stop()
     assert not alive(sitl.pid)
     assert sitl.run_dir.name.startswith(f"swarmtrack-px4-quadx-{instance}-") and os.path.isdir(sitl.run_dir / "tmp")
+
+
+def test_the_exec_entry_point_runs_an_instance_from_a_relative_run_directory(px4_dir, tmp_path):
+    """``python -m sitl.autopilot_sitl`` (what ``mission run --autopilot`` starts, with the run
+    folder under ``--out``, often relative): the instance it becomes answers with its sysid."""
+    import signal
+    import subprocess
+    import sys
+
+    from sitl.autopilot_sitl import free_instance
+    from tests.processes import REPO
+
+    instance = free_instance("px4", first=6)
+    child = subprocess.Popen([sys.executable, "-m", "sitl.autopilot_sitl", "px4", "quadx", "--instance", str(instance),
+                              "--home", "47.397742,8.545594,488.0,0.0", "--run-dir", "rel/vehicle1"],
+                             cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        heartbeat = _heartbeat(f"udpin:127.0.0.1:{14540 + instance}", instance + 1, timeout_s=30.0)
+        assert heartbeat is not None, child.stderr.read1().decode() if child.poll() is not None else "no HEARTBEAT"
+        assert (tmp_path / "rel" / "vehicle1" / "bin" / "px4").exists()
+    finally:
+        os.killpg(child.pid, signal.SIGTERM)
+        try:
+            child.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
