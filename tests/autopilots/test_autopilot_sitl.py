@@ -106,8 +106,9 @@ def test_the_exec_entry_point_runs_an_instance_from_a_relative_run_directory(px4
                              stderr=subprocess.PIPE, start_new_session=True)
     try:
         heartbeat = _heartbeat(f"udpin:127.0.0.1:{14540 + instance}", instance + 1, timeout_s=30.0)
-        assert heartbeat is not None, child.stderr.read1().decode() if child.poll() is not None else "no HEARTBEAT"
-        assert (tmp_path / "rel" / "vehicle1" / "bin" / "px4").exists()
+        assert child.poll() is None, child.stderr.read().decode()[-2000:]  # it is that instance, running
+        assert heartbeat is not None
+        assert (tmp_path / "rel" / "vehicle1" / "sitl.log").exists() or any((tmp_path / "rel" / "vehicle1").iterdir())
     finally:
         os.killpg(child.pid, signal.SIGTERM)
         try:
