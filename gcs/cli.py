@@ -164,7 +164,9 @@ def _as_flown_lines(summary: dict) -> list[str]:
     ratio = flown["J_ratio"]
     return [f"  simulator on the mission as flown (start states at t = {flown['first_sample_s']:g} s, steering lag "
             f"{flown['steering_tau_s']:g} s from {flown['steering_tau_from']}): J = {flown['J_sim']:.3f}"
-            + (f", stack/sim {ratio:.3f}" if ratio else "") + f"; on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
+            + (f", stack/sim {ratio:.3f}" if ratio else "")
+            + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f});"
+            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
 
 
 def _signing_lines(summary: dict) -> list[str]:

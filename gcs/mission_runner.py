@@ -661,11 +661,14 @@ def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
         initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
     tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
     flown = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s})
-    sim_flown, sim_file = (r.summary() for r in simulate([flown, mission], record=False))
+    flown_file_tau = with_overrides(mission, {"vehicles.initial": initial})
+    sim_flown, sim_flown_file_tau, sim_file = (r.summary() for r in simulate([flown, flown_file_tau, mission],
+                                                                                record=False))
     j_stack = cost.get("J")
     return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
             "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
             "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
+            "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
             "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"]}
 
 
