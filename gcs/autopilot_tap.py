@@ -17,8 +17,12 @@ MAV_COMP_ID_MISSIONPLANNER, as a ground station):
   ``TRUTH_RATE_HZ``, ``SYSTEM_TIME`` at 1 Hz, at start and again every ``RATE_REQUEST_PERIOD_S``
   until positions come at least at half that rate (an autopilot that reboots forgets them).
 
-It never commands the vehicle.  Frames of messages outside MAVLink's common dialect
-(ArduPilot's own, e.g. ``SIMSTATE``) cannot be checked and are counted, not forwarded.  A TCP
+It never commands the vehicle.  It forwards the messages of ``FORWARDED`` (what the recording
+uses and what a ground station's log shows: state, position, attitude, setpoints, status, text),
+unless ``--all``: PX4's GCS link alone streams about 280 frames a second, and three of them
+starved a logger on a loaded machine (4 847 datagrams lost in its kernel queue).  Frames of
+messages outside MAVLink's common dialect (ArduPilot's own, e.g. ``SIMSTATE``) cannot be checked
+and are counted, not forwarded.  A TCP
 link that drops is retried every second (``vehicle_agent.links``).  Counters (frames in and out,
 datagrams out, positions per second) go to ``--stats-file``.
 """
@@ -49,6 +53,10 @@ TRUTH_RATE_HZ = 10.0
 REQUESTED_RATES_HZ = {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: TRUTH_RATE_HZ,
                       mavlink2.MAVLINK_MSG_ID_ATTITUDE: TRUTH_RATE_HZ,
                       mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}
+#: Forwarded to the logger (without --all).
+FORWARDED = frozenset({"HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "STATUSTEXT", "COMMAND_ACK", "GPS_RAW_INT",
+                       "GLOBAL_POSITION_INT", "ATTITUDE", "POSITION_TARGET_LOCAL_NED", "HOME_POSITION",
+                       "GPS_GLOBAL_ORIGIN", "EXTENDED_SYS_STATE", "VFR_HUD"})
 RATE_REQUEST_PERIOD_S = 5.0
 HEARTBEAT_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
@@ -57,12 +65,14 @@ IDLE_WAIT_S = 0.05
 class Tap:
     """Forwards one autopilot's frames to the logger.  ``step(now_wall_s)`` does what is due."""
 
-    def __init__(self, source: str, sink: str, sysid: int = GCS_SYSID) -> None:
+    def __init__(self, source: str, sink: str, sysid: int = GCS_SYSID, forward_all: bool = False) -> None:
         self.source = open_link(source)
         self.sink = open_link(sink)
         self.encoder = MavlinkEncoder(sysid, GCS_COMPID)
         self.autopilot_sysid: int | None = None
         self.frames_forwarded = 0
+        self.frames_not_forwarded = 0
+        self.forward_all = forward_all
         self.positions: list[float] = []  # wall times of the latest GLOBAL_POSITION_INTs (for the rate)
         self._next_heartbeat_s = 0.0
         self._next_request_s = 0.0
@@ -78,7 +88,10 @@ class Tap:
     def step(self, now_s: float) -> None:
         frames = []
         for message in self.source.receive():
-            frames.append(bytes(message.get_msgbuf()))
+            if self.forward_all or message.get_type() in FORWARDED:
+                frames.append(bytes(message.get_msgbuf()))
+            else:
+                self.frames_not_forwarded += 1
             if message.get_type() == "HEARTBEAT" and message.get_srcComponent() == 1 \
                     and message.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:
                 if self.autopilot_sysid != message.get_srcSystem():
@@ -106,6 +119,7 @@ class Tap:
 
     def counters(self) -> dict:
         return {"autopilot_sysid": self.autopilot_sysid, "frames_forwarded": self.frames_forwarded,
+                "frames_not_forwarded": self.frames_not_forwarded,
                 "input": input_summary([self.source.stats]), "output": input_summary([self.sink.stats])}
 
     def close(self) -> None:
@@ -118,7 +132,7 @@ def run_tap(args: argparse.Namespace) -> int:
     clock = mission_clock(args)
     stop = StopFlag()
     stop.install()
-    tap = Tap(args.source, args.sink, args.sysid)
+    tap = Tap(args.source, args.sink, args.sysid, forward_all=args.all)
     stats = StatsFile(args.stats_file)
     stats.first_write(tap.counters())
     log.info("tap: %s -> %s", args.source, args.sink)
@@ -142,6 +156,8 @@ def build_parser(prog: str = "python -m gcs.autopilot_tap") -> argparse.Argument
     parser.add_argument("--to", dest="sink", type=arguments.connection, required=True, metavar="CONN",
                         help="the logger (udpout:127.0.0.1:PORT)")
     parser.add_argument("--sysid", type=int, default=GCS_SYSID, help="our system id (default: %(default)s)")
+    parser.add_argument("--all", action="store_true",
+                        help="forward every frame, not only the state, position, attitude, setpoint and status messages")
     add_clock_flags(parser)
     add_stats_file_flag(parser)
     parser.set_defaults(run=run_tap)

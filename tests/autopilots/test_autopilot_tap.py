@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.autopilot_tap import TRUTH_RATE_HZ
+from gcs.autopilot_tap import FORWARDED, TRUTH_RATE_HZ
 from gcs.mission_runner import free_udp_ports
 from sitl.autopilot_sitl import start_ardupilot, start_px4
 from vehicle_agent.links import open_link
@@ -75,5 +75,8 @@ def test_the_tap_brings_a_px4s_truth_to_the_logger(px4_dir, sitl_instances):
     sitl_instances.append(sitl)
     counts, positions, sources = _tap_and_listen(sitl, keep_agent_link=False)
     assert counts.get("HEARTBEAT", 0) >= 5, counts
-    assert _rate_after_request_hz(positions) >= 0.7 * TRUTH_RATE_HZ, counts
+    # PX4 sends it at 6-10 Hz of the 10 asked for (its link's budget; 6.2 Hz seen under load): the
+    # tap asks again below half, and the recording needs a report every MAX_SUPPORT_GAP_S (1 s)
+    assert _rate_after_request_hz(positions) >= 0.5 * TRUTH_RATE_HZ, counts
+    assert set(counts) <= FORWARDED, set(counts) - FORWARDED  # the state the logger needs, not PX4's whole stream
     assert (8, 1) in sources
