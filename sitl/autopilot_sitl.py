@@ -253,10 +253,9 @@ def instance_ports(autopilot: str, instance: int) -> tuple[set[int], set[int]]:
     if autopilot == "ardupilot":
         base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
         return {base, base + 2, base + 3}, {5501 + ARDUPILOT_INSTANCE_PORT_STEP * instance}
-    # its own ports, and those its agent and a truth observer listen on
+    # its own (not those its agent and a truth observer listen on: they may be waiting for it)
     return set(), {PX4_OFFBOARD_BASE_PORT + 40 + instance, PX4_GCS_BASE_PORT + instance,
-                   PX4_SIH_TRUTH_BASE_PORT + 40 + instance, PX4_OFFBOARD_BASE_PORT + instance,
-                   PX4_SIH_TRUTH_BASE_PORT + instance}
+                   PX4_SIH_TRUTH_BASE_PORT + 40 + instance}
 
 
 def ports_in_use(autopilot: str, instance: int) -> set[int]:
@@ -446,12 +445,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         home = Home(*(float(v) for v in args.home.split(",")))
         args.run_dir.mkdir(parents=True, exist_ok=True)
+        _check_free(args.autopilot, args.instance)  # (else its agent may talk to someone else's instance)
         if args.autopilot == "ardupilot":
             command, env = ardupilot_command(args.vehicle, args.instance, home, args.run_dir,
                                              sysid=args.instance + 1 if args.sysid is None else args.sysid)
         else:
             command, env = px4_command(args.vehicle, args.instance, home, args.run_dir)
-    except (ValueError, TypeError, OSError) as error:
+    except (ValueError, TypeError, OSError, SitlPortsInUse) as error:
         print(f"{parser.prog}: error: {error}", file=sys.stderr)
         return 2
     os.chdir(args.run_dir)
