@@ -176,12 +176,17 @@ class AgentFlight:
                 "--epoch", f"{self.epoch_unix_s:.6f}", "--stats-file", str(self.stats_path), "-v", *extra]
         with open(self.log_path, "w") as log:
             self.agent = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
-        if sitl.autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
-            port = int(sitl.observer_connection.rsplit(":", 1)[1])
-            deadline = time.monotonic() + 60.0
-            while port not in listening_tcp_ports() and time.monotonic() < deadline and self.agent.poll() is None:
-                time.sleep(0.1)
-        self.observer = Observer(sitl.observer_connection, sitl.sysid, self.epoch_unix_s, sitl.truth_connection)
+        try:
+            if sitl.autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
+                port = int(sitl.observer_connection.rsplit(":", 1)[1])
+                deadline = time.monotonic() + 60.0
+                while port not in listening_tcp_ports() and time.monotonic() < deadline and self.agent.poll() is None:
+                    time.sleep(0.1)
+            self.observer = Observer(sitl.observer_connection, sitl.sysid, self.epoch_unix_s, sitl.truth_connection)
+        except BaseException:
+            self._kill_agent()  # (the caller never gets this object to stop)
+            self._stop.set()
+            raise
 
     def _read_reports(self, sock: socket.socket, texts: list[str]) -> None:
         parser = mavutil.mavlink.MAVLink(None)
@@ -222,9 +227,7 @@ class AgentFlight:
     def commands(self, start_s: float, end_s: float) -> list[tuple[float, float]]:
         return [(t, v) for t, name, v in self.reports if name == "cmd_rate" and start_s <= t <= end_s]
 
-    def stop(self) -> dict:
-        if self._stop.is_set():
-            return self.stats()
+    def _kill_agent(self) -> None:
         if self.agent.poll() is None:
             os.kill(self.agent.pid, signal.SIGTERM)
             try:
@@ -232,6 +235,11 @@ class AgentFlight:
             except subprocess.TimeoutExpired:
                 os.kill(self.agent.pid, signal.SIGKILL)
                 self.agent.wait()
+
+    def stop(self) -> dict:
+        if self._stop.is_set():
+            return self.stats()
+        self._kill_agent()
         self._stop.set()
         for reader in self._readers:
             reader.join(timeout=2.0)
