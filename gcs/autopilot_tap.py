@@ -34,7 +34,8 @@ from typing import Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vehicle_agent.cli import OneLineParser, _connection, add_clock_flags, add_stats_file_flag, mission_clock, \
+from vehicle_agent import arguments
+from vehicle_agent.cli import OneLineParser, add_clock_flags, add_stats_file_flag, mission_clock, \
     run_command
 from vehicle_agent.links import MavlinkEncoder, input_summary, open_link, send_frames
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging
@@ -136,9 +137,9 @@ def run_tap(args: argparse.Namespace) -> int:
 
 def build_parser(prog: str = "python -m gcs.autopilot_tap") -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0].replace("``", ""))
-    parser.add_argument("--from", dest="source", type=_connection, required=True, metavar="CONN",
+    parser.add_argument("--from", dest="source", type=arguments.connection, required=True, metavar="CONN",
                         help="the autopilot's ground-station port (tcp:127.0.0.1:5762, udpout:127.0.0.1:18570)")
-    parser.add_argument("--to", dest="sink", type=_connection, required=True, metavar="CONN",
+    parser.add_argument("--to", dest="sink", type=arguments.connection, required=True, metavar="CONN",
                         help="the logger (udpout:127.0.0.1:PORT)")
     parser.add_argument("--sysid", type=int, default=GCS_SYSID, help="our system id (default: %(default)s)")
     add_clock_flags(parser)

@@ -17,11 +17,13 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
+from gcs.progress import Progress
 from sitl.cli import OneLineParser, add_sitl_commands
 from sitl.relay_cli import add_relay_command
-from vehicle_agent.cli import _non_negative, _positive, add_agent_command, add_keygen_command, add_signing_key_flag
+from vehicle_agent import arguments
+from vehicle_agent.cli import add_agent_command, add_keygen_command, add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -31,39 +33,36 @@ AUTOPILOT_CHOICES = ("kinematic", "ardupilot-copter", "ardupilot-plane", "px4-co
 EXIT_INTERRUPTED = 130
 
 
-class _Progress:
-    """tqdm bars, one per phase, on stderr (silent when ``enabled`` is False)."""
+class _Phases:
+    """Progress of one phase after another (``progress_factory`` of :func:`gcs.paper.run_study`),
+    on stderr; nothing when ``enabled`` is False."""
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
-        self._bar = None
+        self._phase: Progress | None = None
 
-    def __call__(self, total: int, label: str):
-        from tqdm import tqdm
-
+    def __call__(self, total: int, label: str) -> Callable[[int], None]:
         self.close()
-        self._bar = tqdm(total=total, desc=label, unit="step", unit_scale=True, disable=not self.enabled,
-                         file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
-        bar = self._bar
+        phase = self._phase = Progress(total, label, "steps", enabled=self.enabled)
 
         def update(steps: int) -> None:
-            bar.update(steps)
-            if bar.n >= bar.total:
-                bar.close()
+            phase.update(steps)
+            if phase.done >= phase.total:
+                phase.close()
 
         return update
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
+        if self._phase is not None:
+            self._phase.close()
+            self._phase = None
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sitl.simulator import simulate, work_units
 
     missions = [load_mission(path) for path in args.missions]
-    progress = _Progress(enabled=not args.quiet)
+    progress = _Phases(enabled=not args.quiet)
     results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"))
     progress.close()
     summaries = [r.summary() for r in results]
@@ -82,7 +81,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     if args.seeds < 2:
         raise MissionError("--seeds", "", f"must be at least 2 for a spread, got {args.seeds}")
     started = time.monotonic()
-    progress = _Progress(enabled=not args.quiet)
+    progress = _Phases(enabled=not args.quiet)
     results = run_study(Path(args.out), Path(args.missions), seeds=args.seeds, dt_check=not args.no_dt_check,
                         progress_factory=progress)
     progress.close()
@@ -255,13 +254,13 @@ def build_parser() -> argparse.ArgumentParser:
                                  "end but the recording has gaps, so its J is not the mission's (summary.json: J_complete, "
                                  "warnings); 130 interrupted.")
     run.add_argument("mission", metavar="MISSION.yaml")
-    run.add_argument("--speedup", type=_positive, default=1.0, help="mission time / wall time (default: %(default)s)")
+    run.add_argument("--speedup", type=arguments.positive, default=1.0, help="mission time / wall time (default: %(default)s)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default: logs/<name>-<date>-<time>)")
     run.add_argument("--keep-going", action="store_true",
                      help="a child that dies is recorded (summary.json: died, with its mission time) and the others "
                      "fly on; the exit status is 1 if one is still down at the end (the logger's death always stops "
                      "the mission)")
-    run.add_argument("--restart-after-s", type=_non_negative, default=None, metavar="S",
+    run.add_argument("--restart-after-s", type=arguments.non_negative, default=None, metavar="S",
                      help="implies --keep-going: start a dead child again S mission seconds after its death, with "
                      "its command line (at most 3 times; a SITL vehicle where it last was); never the logger")
     run.add_argument("--autopilot", choices=list(AUTOPILOT_CHOICES), default="kinematic",
@@ -292,14 +291,14 @@ def _delegated(command: str, rest: list[str]) -> int:
     if command == "logger":
         from gcs.logger_process import main as logger_main
 
-        return logger_main(rest)
+        return logger_main(rest, prog="swarmtrack logger")
     if command == "view":
         from gcs.viewer import main as view_main
 
         return view_main(rest)
     from gcs.replay import main as replay_main
 
-    return replay_main(rest)
+    return replay_main(rest, prog="swarmtrack replay")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

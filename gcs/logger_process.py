@@ -46,11 +46,12 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, _positive, add_clock_flags, mission_clock, run_command
+from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, mission_clock, run_command
 from sitl.vehicle_process import StopFlag, configure_logging
+from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, FrameDecoder, UdpLink, enable_receive_metadata, \
-    open_link, parse_connection, receive_metadata
+from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, Endpoint, FrameDecoder, UdpLink, \
+    enable_receive_metadata, open_link, parse_connection, receive_metadata
 from vehicle_agent.mission import Mission, load_mission
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
@@ -151,7 +152,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                target_sysid: int = TARGET_SYSID, stats_file: str | Path | None = None,
                duration_s: float | None = None, stop: StopFlag | None = None, spawn: bool = False,
                connect_url: str | None = None, cost_rate_hz: float = DEFAULT_COST_RATE_HZ,
-               monotonic: Callable[[], float] = time.monotonic) -> dict[str, Any]:
+               monotonic: Callable[[], float] = time.monotonic, vehicle_clocks: str = "mission") -> dict[str, Any]:
     """Log until ``stop`` is set (or mission time passes ``duration_s``); returns the final stats.
 
     ``listen``: a ``udpin:`` connection string.  ``out_dir`` must exist.  ``clock``: the
@@ -173,7 +174,8 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
         raise LoggerError(str(error)) from None
     try:
         recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
-                                     epoch_unix_s=clock.epoch_unix_s, spawn=spawn, connect_url=connect_url)
+                                     epoch_unix_s=clock.epoch_unix_s, spawn=spawn, connect_url=connect_url,
+                                     vehicle_clocks_on_mission_time=vehicle_clocks == "mission")
     except (OSError, RuntimeError, ValueError) as error:
         tlog.close()
         link.close()
@@ -265,20 +267,12 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
 # ---------------------------------------------------------------------- command line
 
 
-def _connection(text: str) -> str:
-    try:
-        endpoint = parse_connection(text)
-    except ConnectionStringError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+def _listen_endpoint(text: str) -> Endpoint:
+    """``--listen``: a ``udpin`` connection string."""
+    endpoint = parse_connection(text)
     if endpoint.kind != "udpin":
-        raise argparse.ArgumentTypeError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
-    return text
-
-
-def _sysid(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 254:
-        raise argparse.ArgumentTypeError(f"expected a system id 1-254, got {text!r}")
-    return int(text)
+        raise ConnectionStringError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
+    return endpoint
 
 
 def viewer_url(text: str) -> str:
@@ -294,7 +288,7 @@ def viewer_url(text: str) -> str:
 
 
 def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", type=_connection, default=DEFAULT_LISTEN, metavar="CONNECTION",
+    parser.add_argument("--listen", type=arguments.connection_of(_listen_endpoint), default=DEFAULT_LISTEN, metavar="CONNECTION",
                         help="where the mission's MAVLink arrives (default: %(default)s)")
     parser.add_argument("--mission", required=True, metavar="FILE",
                         help="mission file: home, team size, rho_t0 and duration of the cost")
@@ -302,10 +296,13 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder, created if needed (default: logs/<mission name>)")
     parser.add_argument("--stats-file", default=None, metavar="FILE",
                         help="where to keep the running cost and counters (default: DIR/cost.json)")
-    parser.add_argument("--target-sysid", type=_sysid, default=TARGET_SYSID,
+    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
                         help="the target emulator's system id (default: %(default)s)")
-    parser.add_argument("--cost-rate-hz", type=_positive, default=DEFAULT_COST_RATE_HZ,
+    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
                         help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
+                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
+                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
     parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer on the live recording")
     parser.add_argument("--connect", nargs="?", const=DEFAULT_GRPC_URL, default=None, type=viewer_url, metavar="URL",
                         help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
@@ -326,7 +323,7 @@ def _cmd_logger(args: argparse.Namespace) -> int:
         stop.install()
         run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
-                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz)
+                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks)
     except (LoggerError, TlogError) as error:
         print(f"{args.error_prog}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -338,17 +335,9 @@ DESCRIPTION = ("Log a mission: listen for its MAVLink (SITL vehicles, target emu
                "recording: map, distances, running cost J(t) of eq. (29), turn rates, delays) and cost.json.")
 
 
-def add_logger_command(subparsers) -> argparse.ArgumentParser:
-    """Add ``logger`` to a subparsers object (``swarmtrack logger ...``)."""
-    parser = subparsers.add_parser("logger", help="log a mission to mission.tlog, mission.rrd and cost.json",
-                                   description=DESCRIPTION)
-    add_logger_arguments(parser)
-    parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m gcs.logger_process", description=DESCRIPTION)
+def main(argv: Sequence[str] | None = None, prog: str = "python -m gcs.logger_process") -> int:
+    """The logger's command line; ``prog`` names it in usage and errors (``swarmtrack logger``)."""
+    parser = OneLineParser(prog=prog, description=DESCRIPTION)
     add_logger_arguments(parser)
     parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
     return run_command(parser.parse_args(argv), parser.prog)

@@ -71,6 +71,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from gcs.progress import Progress
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
@@ -124,7 +125,12 @@ REAL_ALTITUDE_STEP_M = {"ardupilot-copter": 3.0, "px4-copter": 3.0, "ardupilot-p
 #: The first-order steering lag tau (eq. (31)) fitted to each airframe's turn-rate step response
 #: (``bench/autopilot_turn_response.py``), for the simulation of a real-autopilot mission as
 #: flown; an airframe not measured yet keeps the mission file's tau (the summary says which).
-FITTED_TAU_S: dict[str, float] = {}
+#: The course rate's fit with no dead time (eq. (31) as written: the direction of motion is what
+#: the laws' heading is), 2026-12-18, ``docs/performance.md``: ArduCopter 0.81 +- 0.16 s, ArduPlane
+#: 0.28 +- 0.09 s (not first-order: it overshoots and rings), PX4 quad 1.45 +- 0.25 s (its course
+#: wanders about its yaw), PX4 plane 0.39 +- 0.04 s.
+FITTED_TAU_S: dict[str, float] = {"ardupilot-copter": 0.81, "ardupilot-plane": 0.28, "px4-copter": 1.45,
+                                  "px4-plane": 0.39}
 #: Instances of one autopilot on one machine: ArduPilot's ports step by 10 from 5760, PX4's by 1 (0-9).
 MAX_REAL_VEHICLES = {"ardupilot": 20, "px4": 10}
 AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
@@ -335,7 +341,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                        epoch_file=epoch_file, autopilot=autopilot)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
-                         "--mission", m, "--out", str(out_dir), *clock, "-v"]))
+                         "--mission", m, "--out", str(out_dir), *clock, "-v",
+                         *([] if real is None else ["--vehicle-clocks", "arrival"])]))
     add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
                         "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(stats_path(out_dir, "relay")),
                         # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
@@ -355,7 +362,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
         homes = real_homes(mission)
         for k in range(1, n + 1):
             instance = k - 1
-            run_dir = out_dir / "processes" / f"vehicle{k}"
+            run_dir = out_dir.resolve() / "processes" / f"vehicle{k}"
             home = homes[k - 1]
             add(Child(f"vehicle{k}", [python, "-m", "sitl.autopilot_sitl", kind, vehicle, "--instance", str(instance),
                                       "--sysid", str(k), "--run-dir", str(run_dir),
@@ -564,8 +571,6 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  A mission it cannot run raises
     :class:`MissionError` before any child starts."""
-    from tqdm import tqdm
-
     check_runnable(mission, out_dir, autopilot, speedup)
     if startup_wall_s is None:
         startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
@@ -576,19 +581,17 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    tqdm.monitor_interval = 0  # no monitor thread: children are forked (restarts) while the bar runs
     bar = None
     started = time.time()
     try:
         run.start()
         run.release_epoch(startup_wall_s)
         run.write_processes()  # with the epoch now set
-        bar = tqdm(total=mission.duration_s, unit="s", desc=f"{mission.name} (mission time)", disable=not progress,
-                   file=sys.stderr, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
+        bar = Progress(mission.duration_s, f"mission {mission.name}", "s", quantity="mission time", decimals=1,
+                       enabled=progress)
         while True:
             now = plan.mission_time_s()
-            bar.n = min(max(now, 0.0), mission.duration_s)
-            bar.refresh()
+            bar.set(min(max(now, 0.0), mission.duration_s))
             if run.watch(now) or now >= mission.duration_s:
                 break
             time.sleep(POLL_S)
