@@ -362,8 +362,9 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     The caller must outlive it (it exits when its parent dies)."""
     if vehicle not in ARDUPILOT_VEHICLES:
         raise ValueError(f"unknown ArduPilot vehicle {vehicle!r}; expected one of {', '.join(ARDUPILOT_VEHICLES)}")
-    binary = ARDUPILOT_VEHICLES[vehicle][0]
+    binary, defaults, _ = ARDUPILOT_VEHICLES[vehicle]
     sysid = instance + 1 if sysid is None else sysid
+    sitl_directory(ARDUPILOT_DIR_VARIABLE, directory, needs=(binary, defaults))  # (before looking at ports)
     _check_free("ardupilot", instance)
     where = _run_dir(run_dir, f"swarmtrack-{binary}-{instance}-")
     argv, env = ardupilot_command(vehicle, instance, home, where, sysid=sysid, speedup=speedup, model=model,
