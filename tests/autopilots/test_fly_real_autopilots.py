@@ -3,7 +3,7 @@ start-up of its profile (``vehicle_agent.startup``), then the law's turn-rate se
 autopilot's own estimate and (PX4) its simulator's truth watched on a ground-station link; then a
 pilot on that link takes the vehicle and the agent yields (and flies again when handed back).
 
-The instances start together, once per session (ArduCopter's EKF takes about 45 s to use its GPS;
+The instances start together, once for this module (ArduCopter's EKF takes about 45 s to use its GPS;
 PX4 is armable in 4 s), each with its agent; the tests take turns on them.  Tolerances, from what
 was measured here (30 s of setpoints; figures in docs/autopilots.md):
 
@@ -51,10 +51,11 @@ PX4_OFFBOARD = 6 << 16
 PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def copters(tmp_path_factory):
     """Every available autopilot (ArduCopter, PX4 quadcopter, ArduPlane) started at once with its
-    agent: ``{profile: AgentFlight or skip reason}``; all stopped by pid at the end of the session."""
+    agent: ``{profile: AgentFlight or skip reason}``; all stopped by pid at the end of this module
+    (not of the session: the next module's team mission needs the cores)."""
     started, flights = [], {}
     folder = tmp_path_factory.mktemp("copters")
     try:
