@@ -48,8 +48,12 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
     starts = {1: (0.0, 0.0), 2: (6.0, 0.0)}
     for k, (x, y) in starts.items():
         px, py = flown["start_states"][f"vehicle_{k}"]["position_m"]
-        # hovering at its take-off point: PX4 SIH's position hold drifts by about a metre
-        assert math.hypot(px - x, py - y) < 3.0, (k, px, py)
+        # hovering over its take-off point, on the hold setpoint (zero velocity at its altitude, no
+        # position anchor): PX4 SIH drifted 1-4.4 m in the 20-40 s before t = 0 here; still nearer
+        # its own start than the other vehicle's (6 m apart)
+        assert math.hypot(px - x, py - y) < 5.0, (k, px, py)
+        other = starts[3 - k]
+        assert math.hypot(px - x, py - y) < math.hypot(px - other[0], py - other[1]), (k, px, py)
     # the stack's J beside the simulator's on the mission as flown (same starts): the same law
     assert math.isfinite(summary["J"]) and 0.5 < flown["J_ratio"] < 2.0, flown
     epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
