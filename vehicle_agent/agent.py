@@ -142,6 +142,8 @@ class OwnFix:
     #: position comes from LOCAL_POSITION_NED (float metres) instead of GLOBAL_POSITION_INT
     #: (1e-7 degree, about 1 cm: enough noise to move J by a few per cent on a sensitive mission).
     origin_m: complex | None = None
+    #: The latest LOCAL_POSITION_NED (north, east) in metres, in the autopilot's own frame.
+    local_ned_m: tuple[float, float] | None = None
 
 
 @dataclass
@@ -200,6 +202,9 @@ class Agent:
         self.turn_ratio = TurnRateRatio() if config.profile.adapt_turn_ratio else None
         self._phase_before_loss = self.status.phase
         self._last_law_setpoint_s = -math.inf
+        #: Where the current hold stream began, ``((north_m, east_m) in LOCAL_NED, heading_rad)``:
+        #: the vehicle hovers over it (None outside a hold, or before a local position came).
+        self._hold_anchor: tuple[tuple[float, float], float] | None = None
         self.startup = Startup(config.profile, self.status, config.sysid, config.altitude_m, self.control_period_s,
                                send=lambda message: self._send(self.autopilot, message), say=self._announce,
                                wall_s=clock.wall_delay_s, retake_after_pilot_s=config.retake_after_pilot_s)
@@ -273,10 +278,12 @@ class Agent:
                 check_turn_rate(turn_rate, self.limits)
                 fix.heading_rad, fix.turn_rate_rad_s = float(frames.yaw_to_heading(msg.yaw)), turn_rate
             elif kind == "LOCAL_POSITION_NED":
-                if fix.origin_m is None:
-                    return ignored("no_origin_yet")
                 if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
                     raise Rejected("non_finite")
+                check_position(complex(msg.x, msg.y), self.limits)  # (from its origin: near home too)
+                fix.local_ned_m = (msg.x, msg.y)
+                if fix.origin_m is None:
+                    return ignored("no_origin_yet")
                 position = fix.origin_m + complex(frames.ned_to_mission([msg.x, msg.y]))
                 check_position(position, self.limits)
                 stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
@@ -423,6 +430,7 @@ class Agent:
         # A rebooted autopilot has another boot time and may have another EKF origin.
         self.fix.boot_to_mission_s = None
         self.fix.origin_m = None
+        self.fix.local_ned_m = None  # (and its local frame: a hold must not anchor to the old one)
         self._say(mavlink2.MAV_SEVERITY_WARNING, f"{LINK_LOST}, no HEARTBEAT for {silent_wall_s:.1f} s: setpoints stop")
 
     def _autopilot_back(self, now_s: float) -> None:
@@ -503,6 +511,10 @@ class Agent:
             stream = "hold"
         heading = own.heading_rad if own else (self.fix.heading_rad or 0.0)
         profile = self.config.profile
+        if stream != "hold":
+            self._hold_anchor = None
+        elif self._hold_anchor is None and self.fix.local_ned_m is not None:
+            self._hold_anchor = (self.fix.local_ned_m, heading)  # (it waits over where the hold began)
         if stream == "law":
             requested = self.command_rad_s
             if self.turn_ratio is not None:
@@ -512,8 +524,10 @@ class Agent:
             setpoint = profile.setpoint(requested, heading, self.speed_m_s, self.config.sysid,
                                         altitude_m=self.config.altitude_m, measured_altitude_m=self.relative_altitude_m)
         elif stream == "hold" and profile.hold_setpoint is not None:
-            setpoint = profile.hold_setpoint(heading, self.config.altitude_m, self.config.sysid,
-                                             speed_m_s=self.speed_m_s, measured_altitude_m=self.relative_altitude_m)
+            hold_ned_m, hold_heading = self._hold_anchor if self._hold_anchor else (None, heading)
+            setpoint = profile.hold_setpoint(hold_heading, self.config.altitude_m, self.config.sysid,
+                                             speed_m_s=self.speed_m_s, measured_altitude_m=self.relative_altitude_m,
+                                             hold_ned_m=hold_ned_m)
         else:
             return
         self._send(self.autopilot, setpoint)

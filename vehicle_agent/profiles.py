@@ -9,8 +9,9 @@ A profile says which mode to ask for, which start-up sequence brings the vehicle
                       OFFBOARD via DO_SET_MODE(custom, 6)
     px4-copter (px4)  PX4 multicopter OFFBOARD: LOCAL_NED, type_mask 1475: velocity V along the
                       heading, yaw rate, and the altitude as position z = -altitude_m (velocity-only
-                      setpoints let PX4's altitude drift: 3.6 m in 20 s); a hold setpoint (no
-                      velocity, no turn, at the altitude) streams before the mode switch
+                      setpoints let PX4's altitude drift: 3.6 m in 20 s); a hold setpoint (a
+                      hover over where the hold began, at the altitude) streams before the mode
+                      switch, through the climb and until mission time 0
     px4-plane         PX4 fixed-wing OFFBOARD: SET_ATTITUDE_TARGET, type_mask 7: the coordinated
                       bank, the agent's pitch altitude hold and a fixed throttle (PX4's fixed-wing
                       attitude setpoint bypasses its TECS); measured: 20 deg of roll turned at 97 %
@@ -43,6 +44,8 @@ GRAVITY_M_S2 = 9.80665
 VELOCITY_YAW_RATE_MASK = 1479  # use vx, vy, vz and yaw_rate; ignore position, acceleration, yaw
 #: use z, vx, vy, vz (0: feed-forward) and yaw_rate; ignore x, y, acceleration, yaw
 VELOCITY_ALTITUDE_YAW_RATE_MASK = 1475
+#: use x, y, z and yaw; ignore velocity, acceleration and yaw rate (a hover over a point)
+POSITION_YAW_MASK = 2552
 #: SET_ATTITUDE_TARGET type_mask 198 = 0b11000110: ArduPlane takes the quaternion's roll alone
 #: (pitch, yaw and throttle stay the autopilot's); see ``_bank_attitude``.
 ARDUPLANE_ROLL_ONLY_MASK = 198
@@ -82,9 +85,19 @@ def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float
         float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
 
 
-def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int, **_):
-    """The hold setpoint: no horizontal velocity, no turn, at ``altitude_m``."""
-    return _local_velocity_altitude_yaw_rate(0.0, heading_rad, 0.0, target_system, altitude_m)
+def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int,
+                       hold_ned_m: tuple[float, float] | None = None, **_):
+    """The hold setpoint at ``altitude_m``: over the point ``hold_ned_m`` (north, east in metres in the
+    autopilot's LOCAL_NED: where the hold began) facing ``heading_rad`` (type_mask 2552, position and
+    yaw), or, while that point is unknown, with no horizontal velocity and no turn (type_mask 1475:
+    PX4 SIH hovering that way drifted 3.4-4.4 m in the 20-40 s before mission time 0)."""
+    if hold_ned_m is None:
+        return _local_velocity_altitude_yaw_rate(0.0, heading_rad, 0.0, target_system, altitude_m)
+    north_m, east_m = hold_ned_m
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, POSITION_YAW_MASK,
+        float(north_m), float(east_m), -altitude_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        float(frames.heading_to_yaw(heading_rad)), 0.0)
 
 
 def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
@@ -170,7 +183,8 @@ class Profile:
     #: The start-up sequence (``vehicle_agent.startup.sequence``).
     sequence: str
     setpoint: Callable[..., object]
-    #: The setpoint of the start-up's ``hold`` steps, ``(heading_rad, altitude_m, target_system)``.
+    #: The setpoint of the start-up's ``hold`` steps and of the wait for mission time 0,
+    #: ``(heading_rad, altitude_m, target_system, speed_m_s=, measured_altitude_m=, hold_ned_m=)``.
     hold_setpoint: Callable[[float, float, int], object] | None = None
     #: The fastest telemetry it takes (ArduPlane refuses ATTITUDE above 25 Hz).
     max_telemetry_hz: float = math.inf

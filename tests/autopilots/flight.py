@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega
 
 from sitl.autopilot_sitl import SitlInstance, listening_tcp_ports
 from tests.processes import REPO
@@ -78,6 +79,7 @@ class Observer:
         self.series: dict[str, Series] = {kind: Series() for kind in self.KINDS}
         self._stop = threading.Event()
         self._lock = threading.Lock()
+        self.failure: BaseException | None = None
         self._threads = [threading.Thread(target=self._run, args=(self.link, True), daemon=True)]
         if self.truth is not None:
             self._threads.append(threading.Thread(target=self._run, args=(self.truth, False), daemon=True))
@@ -88,6 +90,15 @@ class Observer:
         return time.time() - self.epoch_unix_s
 
     def _run(self, link, main: bool) -> None:
+        try:
+            self._record(link, main)
+        except BaseException as failure:  # (a dead observer must fail the test that reads it, not pass silently)
+            self.failure = failure
+            raise
+
+    def _record(self, link, main: bool) -> None:
+        # (ids from ArduPilot's dialect by name, not from mavutil.mavlink: that is whichever dialect the
+        # session last set, and tests/sitl's conftest sets "common", which has no SIMSTATE)
         next_beat = 0.0
         asked = 0.0
         while not self._stop.is_set():
@@ -98,7 +109,7 @@ class Observer:
                 next_beat = now + 1.0
             if main and now >= asked:  # (again every 5 s: an autopilot that booted late missed the first)
                 for msg_id, hz in ((mavutil.mavlink.MAVLINK_MSG_ID_ATTITUDE, 25), (mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10),
-                                   (mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10), (mavutil.mavlink.MAVLINK_MSG_ID_SIMSTATE, 10)):
+                                   (mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10), (ardupilotmega.MAVLINK_MSG_ID_SIMSTATE, 10)):
                     self.command(mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
                 asked = now + 5.0
             try:
@@ -125,6 +136,8 @@ class Observer:
         self.send(mavutil.mavlink.MAVLink_command_long_message(self.sysid, 1, command, 0, *p))
 
     def get(self, kind: str) -> list:
+        if self.failure is not None:
+            raise AssertionError(f"the observer's thread died: {self.failure!r}")
         with self._lock:
             return list(self.series[kind].samples)
 

@@ -48,12 +48,10 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
     starts = {1: (0.0, 0.0), 2: (6.0, 0.0)}
     for k, (x, y) in starts.items():
         px, py = flown["start_states"][f"vehicle_{k}"]["position_m"]
-        # hovering over its take-off point, on the hold setpoint (zero velocity at its altitude, no
-        # position anchor): PX4 SIH drifted 1-4.4 m in the 20-40 s before t = 0 here; still nearer
-        # its own start than the other vehicle's (6 m apart)
-        assert math.hypot(px - x, py - y) < 5.0, (k, px, py)
-        other = starts[3 - k]
-        assert math.hypot(px - x, py - y) < math.hypot(px - other[0], py - other[1]), (k, px, py)
+        # hovering over its take-off point on the hold setpoint (a position setpoint where the hold
+        # began): 0.21 and 0.27 m from the file's start here (a zero-velocity hold without the point
+        # drifted 1-4.4 m in the 20-40 s before t = 0, once nearer the other vehicle's start)
+        assert math.hypot(px - x, py - y) < 1.0, (k, px, py)
     # the stack's J beside the simulator's on the mission as flown (same starts): the same law
     assert math.isfinite(summary["J"]) and 0.5 < flown["J_ratio"] < 2.0, flown
     epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
@@ -69,15 +67,17 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
 
 
 def test_a_px4_instance_killed_and_restarted_the_agent_says_so_and_flies_it_again(px4_dir, mission_runs, tmp_path):
-    """``kill -9`` of PX4 instance 2 at mission time 8 s, restarted by the runner 4 s later (it
+    """``kill -9`` of PX4 instance 2 at mission time 8 s, restarted by the runner 9 s later (it
     reboots on the ground at its home, disarmed): agent 2 says "autopilot link lost" and stops its
-    setpoints, agent 1 drops it and takes it back, and agent 2 redoes its start-up (ready, OFFBOARD,
+    setpoints and its broadcasts (3 s after the last HEARTBEAT), agent 1 drops it (5 s of silence)
+    and takes it back once it broadcasts again (an outage of 4 s gave agent 1 only 3-4 s of silence:
+    correctly not dropped), and agent 2 redoes its start-up (ready, OFFBOARD,
     arm, climb) and flies the law again; J is reported as not the mission's (vehicle 2's truth has
     a gap), exit status 3."""
     duration_s = 45.0
     out = tmp_path / "run"
     runner = mission_runs(_pair_mission(tmp_path / "pair.yaml", duration_s), out, "--autopilot", "px4-copter",
-                          "--restart-after-s", "4", "--json")
+                          "--restart-after-s", "9", "--json")
     kill_s = runner.wait_until(8.0, timeout_s=120.0)
     os.kill(runner.pid_of("vehicle2"), signal.SIGKILL)
     stdout, stderr = runner.reap(timeout_s=180.0)

@@ -239,7 +239,7 @@ def test_ctrl_c_writes_what_finished_and_exits_130(tmp_path):
     def read_stderr() -> None:
         while text := child.stderr.read(1):
             stderr.append(text)
-            if re.search(r"\b[1-9]\d*/24\b", "".join(stderr[-200:])):
+            if re.search(r"\b[1-9]\d* ?/ ?24\b", "".join(stderr[-200:])):
                 first_done.set()
 
     reader = threading.Thread(target=read_stderr, daemon=True)

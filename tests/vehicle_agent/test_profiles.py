@@ -101,6 +101,13 @@ def test_px4_copter_setpoint_holds_the_altitude(name, u, heading):
     assert msg.vz == 0.0 and msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)
     hold = _wire(get_profile(name).hold_setpoint(heading, altitude, SYSID))
     assert (hold.vx, hold.vy, hold.yaw_rate, hold.z, hold.type_mask) == (0.0, 0.0, 0.0, pytest.approx(-altitude), 1475)
+    # once the point where the hold began is known: a hover over it, facing the heading
+    anchored = _wire(get_profile(name).hold_setpoint(heading, altitude, SYSID, hold_ned_m=(3.25, -1.5)))
+    assert anchored.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED and anchored.type_mask == 2552
+    assert anchored.type_mask & POSITION_BITS == 0 and anchored.type_mask & VELOCITY_BITS == VELOCITY_BITS
+    assert anchored.type_mask & YAW_BIT == 0 and anchored.type_mask & YAW_RATE_BIT
+    assert (anchored.x, anchored.y, anchored.z) == (pytest.approx(3.25), pytest.approx(-1.5), pytest.approx(-altitude))
+    assert anchored.yaw == pytest.approx(float(frames.heading_to_yaw(heading)), abs=1e-6)
 
 
 @pytest.mark.parametrize("u", TURN_RATES + [-1.2])
