@@ -34,18 +34,13 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs.mission_runner import free_udp_ports
 from vehicle_agent.links import SO_TIMESTAMPNS, enable_receive_metadata, receive_metadata
 
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "paper" / "beacon-both.yaml"
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
 
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def odometry_frame(mav, stamp_us: int) -> bytes:
@@ -123,7 +118,7 @@ class RelayProcess:
     waited for: the stats file appears once it listens) on construction."""
 
     def __init__(self, delay_s: float, rt_priority: int = 0, startup_timeout_s: float = 15.0) -> None:
-        port = free_udp_port()
+        (port,) = free_udp_ports(1)
         self.address = ("127.0.0.1", port)
         self._workdir = tempfile.TemporaryDirectory(prefix="relay-bench-")
         self.stats_path = Path(self._workdir.name) / "relay.json"

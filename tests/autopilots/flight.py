@@ -22,7 +22,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
 from sitl.autopilot_sitl import SitlInstance, listening_tcp_ports
-from tests.processes import REPO
+from tests.processes import REPO, free_udp_port
 
 OBSERVER_SYSID = 245  # a ground station's own system id (not a vehicle of the mission)
 #: A beacon mission at V = 1 m/s whose last vehicle is the one flown (its sysid is the SITL's; the
@@ -46,11 +46,6 @@ def solo_mission(sitl: SitlInstance, speed_m_s: float) -> str:
     initial = ", ".join(f"{{position_m: [{-3.0 * k:.1f}, 0.0], heading_rad: 1.5708}}" for k in range(sitl.sysid))
     return SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s, initial=initial)
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs.recording import read_recording
 from gcs.tlog import TlogReadStats, read_tlog
 from sitl.target import TargetTrajectory
-from tests.processes import REPO, ChildProcesses
+from tests.processes import REPO, ChildProcesses, free_udp_port
 from vehicle_agent.mission import load_mission
 
 SPEEDUP = 4.0
@@ -43,11 +43,6 @@ def mission_file(tmp_path) -> Path:
     path.write_text(MISSION_YAML)
     return path
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def read_stats(path: Path) -> dict | None:

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from tests.processes import free_udp_port
 from tests.sitl.conftest import Client, mavlink
 from vehicle_agent import frames
 
@@ -19,14 +20,6 @@ mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python 4 i
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-
-
-def _free_udp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def _first_finite(stream, is_finite, timeout_s: float = 10.0):
@@ -72,7 +65,7 @@ def test_mavsdk_connects_arms_and_turns_at_the_commanded_rate_through_the_lag(pr
     """MAVSDK: connected, position and attitude read, arm, offboard, set_velocity_body with a
     yaw rate of -20 deg/s.  The heading in telemetry turns at that rate through the lag (31):
     omega(t) = u (1 - exp(-(t - t0)/tau)), tau = 1 s."""
-    port = _free_udp_port()
+    port = free_udp_port()
     processes.start("sitl", "vehicle", "--out", f"udpout:127.0.0.1:{port}", "--tau-s", "1.0",
                     "--start", "100,50,1.5708", "-v")
     position, attitude, samples, mode = asyncio.run(_fly_with_mavsdk(port, -20.0, 6.0))
@@ -107,7 +100,7 @@ def _mavproxy(cwd, port: int, command: str) -> subprocess.Popen:
 def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes, tmp_path):
     """MAVProxy, headless: it sees the vehicle and its mode, fetches the parameter list (saved
     to mav.parm), and a parameter it sets changes the running simulation's speed."""
-    mavproxy_port = _free_udp_port()
+    mavproxy_port = free_udp_port()
     client = Client()
     processes.start("sitl", "vehicle", "--out", f"udpout:127.0.0.1:{mavproxy_port}",
                     "--out", f"udpout:127.0.0.1:{client.port}")
@@ -144,7 +137,7 @@ def test_the_readme_mavsdk_snippet_flies_a_sitl_vehicle(processes, tmp_path):
 
     page = (REPO / "docs" / "sitl.md").read_text()
     snippet = page.split("<!-- mavsdk-snippet -->", 1)[1].split("```python", 1)[1].split("```", 1)[0]
-    port = _free_udp_port()
+    port = free_udp_port()
     assert "PORT = 14540" in snippet
     script = tmp_path / "snippet.py"
     script.write_text(snippet.replace("PORT = 14540", f"PORT = {port}").replace("0.0.0.0", "127.0.0.1"))

@@ -28,16 +28,12 @@ from sitl import relay as relay_module
 from sitl.relay import DelayErrorHistogram, RelayComms, RelayCore
 from vehicle_agent.clock import ManualClock
 from vehicle_agent.links import MavlinkEncoder
+from tests.processes import free_udp_port
 
 MISSION = "missions/paper/beacon-both.yaml"  # comms: delay 0.5 s, no jitter, no loss, seed 0
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 TOL_S = 0.02  # loose: the machine is shared
 
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _odometry(stamp_us: int, x: float = 1.0):
@@ -142,7 +138,7 @@ class Relay:
 
     def __init__(self, processes, tmp_path: Path, *flags: str, mission: str | Path = MISSION) -> None:
         self.processes = processes
-        self.port = _free_udp_port()
+        self.port = free_udp_port()
         self.stats_path = tmp_path / f"relay-{self.port}.json"
         self.child = processes.start("sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{self.port}",
                                      "--mission", str(mission), "--stats-file", str(self.stats_path),

@@ -31,7 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl.target import TargetTrajectory
 from sitl.target_emulator import follow_target_message
 from gcs.mission_runner import PROCESS_RT_PRIORITY, TICK_RT_PRIORITY
-from tests.processes import ChildProcesses
+from tests.processes import ChildProcesses, free_udp_port
 from tests.sitl.conftest import Client, mavlink
 from vehicle_agent import frames
 from vehicle_agent.laws import turn_rate_command
@@ -70,11 +70,6 @@ control: {law: beacon, K: 0.5, alpha: 0.3, omega0: 0.2, Ks: 0.1, rate_hz: 50, es
 comms: {period_s: 1.0, delay_s: 0.0, jitter_s: 0.0, loss: 0.0}
 """
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass
