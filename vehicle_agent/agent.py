@@ -64,7 +64,8 @@ simulator does.  SIGINT/SIGTERM stop it; it logs one JSON line of counters on ex
 written to ``--stats-file``, about once a second and at exit): the counters above, ``input``
 (what its links received and dropped), its neighbour table, target estimate and command, whether
 the mission's ticks met the control period (``ticks_due``, ``ticks_missed``: served more than one
-period late or skipped, ``tick_late_ms``: lateness percentiles in wall ms;
+period late or skipped, ``tick_late_ms``: lateness percentiles in wall ms, ``tick_cost_ms``: the
+CPU time of a tick, reading its inputs to sending its setpoint;
 ``vehicle_agent.timing.TickAccounting``), and the mission times of the first setpoint and of
 reaching "flying" (``first_setpoint_s``, ``flying_since_s``).
 """
@@ -74,6 +75,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -453,6 +455,7 @@ class Agent:
 
     def step(self) -> float:
         """Do everything due now; return the mission time of the next thing to do."""
+        cpu_started_s = time.thread_time()  # (a tick's cost: reading its inputs to sending its setpoint)
         now = self.clock.now_s()
         self._read_autopilot(now)
         self._check_autopilot_link(now)
@@ -470,6 +473,7 @@ class Agent:
             self.tick_timing.record(tick, self.clock.now_s(), self.next_tick_s)
             self._revise_until_s = tick + self.input_guard_s
             self._control(now, revision=False)
+            self.tick_timing.record_cost(tick, time.thread_time() - cpu_started_s)
             if self.log_link is not None and now >= self._next_report_s:
                 self._report(now)
                 self._next_report_s = now + REPORT_PERIOD_S

@@ -16,6 +16,9 @@ HISTOGRAM_RANGE_S = 0.1          # beyond this a value goes to the overflow bin 
 #: An agent's control-tick lateness: 20 us bins up to 200 ms (10 000 bins, 80 kB).
 TICK_LATENESS_BIN_S = 20e-6
 TICK_LATENESS_RANGE_S = 0.2
+#: An agent's control-tick cost (CPU): 1 us bins up to 20 ms (20 000 bins, 160 kB).
+TICK_COST_BIN_S = 1e-6
+TICK_COST_RANGE_S = 0.02
 
 
 class LatenessHistogram:
@@ -82,6 +85,7 @@ class TickAccounting:
         self.speedup = speedup
         self.from_s = from_s
         self.lateness = LatenessHistogram(TICK_LATENESS_BIN_S, TICK_LATENESS_RANGE_S)
+        self.cost = LatenessHistogram(TICK_COST_BIN_S, TICK_COST_RANGE_S)
         self.served = 0
         self.late = 0
         self.skipped = 0
@@ -99,8 +103,16 @@ class TickAccounting:
         if next_tick_s > first_skipped_s:
             self.skipped += round((next_tick_s - first_skipped_s) / self.period_s)
 
+    def record_cost(self, tick_s: float, cost_s: float) -> None:
+        """The CPU seconds the loop spent on tick ``tick_s``, from reading its inputs to sending its
+        setpoint (counted, like the lateness, from ``from_s`` on)."""
+        if tick_s >= self.from_s:
+            self.cost.add(cost_s)
+
     def counters(self) -> dict:
-        """``ticks_due``, ``ticks_missed`` (late + skipped), ``ticks_late``, ``ticks_skipped``
-        and ``tick_late_ms`` (the lateness summary, wall milliseconds)."""
+        """``ticks_due``, ``ticks_missed`` (late + skipped), ``ticks_late``, ``ticks_skipped``,
+        ``tick_late_ms`` (the lateness summary, wall milliseconds) and ``tick_cost_ms`` (the CPU
+        cost summary of a tick, milliseconds)."""
         return {"ticks_due": self.served + self.skipped, "ticks_missed": self.late + self.skipped,
-                "ticks_late": self.late, "ticks_skipped": self.skipped, "tick_late_ms": self.lateness.summary_ms()}
+                "ticks_late": self.late, "ticks_skipped": self.skipped, "tick_late_ms": self.lateness.summary_ms(),
+                "tick_cost_ms": self.cost.summary_ms()}

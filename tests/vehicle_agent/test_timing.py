@@ -79,3 +79,29 @@ def test_the_agent_counts_mission_ticks_late_and_skipped(tmp_path):
     assert (counters["ticks_due"], counters["ticks_missed"], counters["ticks_skipped"]) == (4, 3, 2)
     assert agent.next_tick_s == pytest.approx(0.08)
     assert counters["tick_late_ms"]["max"] == pytest.approx(50.0)
+
+
+def test_tick_cost_counts_mission_ticks_only():
+    timing = TickAccounting(PERIOD_S, speedup=1.0)
+    timing.record_cost(-0.02, 0.5)  # pre-flight: not counted
+    for cost_s in (100e-6, 200e-6, 300e-6):
+        timing.record_cost(0.0, cost_s)
+    cost = timing.counters()["tick_cost_ms"]
+    assert cost["count"] == 3 and cost["median"] == pytest.approx(0.2, abs=0.001)  # 1 us bins
+    assert cost["max"] == pytest.approx(0.3)
+
+
+def test_the_agent_reports_the_cpu_cost_of_its_mission_ticks(tmp_path):
+    """Every tick of the mission (t >= 0) has its CPU cost counted, from reading inputs to the
+    setpoint: positive, and below the control period (an idle in-process agent)."""
+    agent = in_process_agent(tmp_path, -PERIOD_S)
+    try:
+        agent.status.phase = "flying"
+        for _ in range(11):  # the ticks at -0.02 (not counted) and 0 .. 0.18 s
+            agent.step()
+            agent.clock.advance(PERIOD_S)
+        cost = agent.counters()["tick_cost_ms"]
+    finally:
+        agent.close()
+    assert cost["count"] == 10
+    assert 0.0 < cost["median"] <= cost["max"] < PERIOD_S * 1e3
