@@ -166,7 +166,20 @@ def _as_flown_lines(summary: dict) -> list[str]:
             f"{flown['steering_tau_s']:g} s from {flown['steering_tau_from']}): J = {flown['J_sim']:.3f}"
             + (f", stack/sim {ratio:.3f}" if ratio else "")
             + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f});"
-            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
+            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"] + _spread_lines(summary)
+
+
+def _spread_lines(summary: dict) -> list[str]:
+    """How much the simulator's J moves with the start states: the range the stack's J is judged by."""
+    flown = summary["as_flown"]
+    spread = flown.get("J_sim_start_spread")
+    if not spread:
+        return []
+    within = flown.get("J_within_start_spread")
+    verdict = "" if within is None else ("; the stack's J is within it" if within else "; the stack's J is OUTSIDE it")
+    return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
+            f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
+            f"{spread['J_median']:.3f}{verdict}"]
 
 
 def _signing_lines(summary: dict) -> list[str]:

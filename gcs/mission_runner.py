@@ -642,11 +642,46 @@ def data_warnings(cost: dict) -> list[str]:
     return warnings
 
 
+#: The scatter of the start states a real-autopilot team flies from (the simulator's ensemble on
+#: the mission as flown): three PX4 SIH quadcopters hovering over their take-off points started
+#: 0.1-0.9 m and 0.02-0.04 rad from the file's in two runs, and the law's J on the copter team moved
+#: from 3.9 to 10.3 between those two sets of starts.
+START_SPREAD_POSITION_SIGMA_M = 0.5
+START_SPREAD_HEADING_SIGMA_RAD = 0.05
+START_SPREAD_SAMPLES = 64
+
+
+def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMPLES,
+                 position_sigma_m: float = START_SPREAD_POSITION_SIGMA_M,
+                 heading_sigma_rad: float = START_SPREAD_HEADING_SIGMA_RAD) -> dict:
+    """The simulator's J over ``samples`` missions like ``flown`` whose start states are moved by
+    Gaussian noise (``position_sigma_m`` on each axis, ``heading_sigma_rad`` on the heading;
+    seeded): how much J depends on where exactly a team starts.  Returns the 5th, 50th and 95th
+    percentiles with the noise used."""
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    rng = np.random.default_rng(seed)
+    positions, headings = flown.initial_states()
+    missions = []
+    for _ in range(samples):
+        moved = positions + position_sigma_m * (rng.standard_normal(positions.shape)
+                                                + 1j * rng.standard_normal(positions.shape))
+        turned = headings + heading_sigma_rad * rng.standard_normal(headings.shape)
+        missions.append(with_overrides(flown, {"vehicles.initial": [
+            {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h)} for p, h in zip(moved, turned)]}))
+    js = np.array([r.summary()["J"] for r in simulate(missions, record=False)])
+    p5, p50, p95 = (float(v) for v in np.percentile(js, [5, 50, 95]))
+    return {"samples": samples, "position_sigma_m": position_sigma_m,
+            "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}
+
+
 def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
     """The in-process simulator on the mission as a real-autopilot team flew it: from where every
     vehicle really was at the first cost sample (position, heading), with the airframe's fitted
-    steering lag, at the mission's speed; its J beside the stack's, and the mission file's.  None
-    without every vehicle's start state."""
+    steering lag, at the mission's speed; its J beside the stack's, and the mission file's; and the
+    spread of its J over starts scattered about those (:func:`start_spread`), with whether the
+    stack's J falls within its 5-95 % range.  None without every vehicle's start state."""
     from sitl.simulator import simulate
     from vehicle_agent.mission import with_overrides
 
@@ -665,11 +700,14 @@ def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
     sim_flown, sim_flown_file_tau, sim_file = (r.summary() for r in simulate([flown, flown_file_tau, mission],
                                                                                 record=False))
     j_stack = cost.get("J")
+    spread = start_spread(flown)
     return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
             "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
             "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
             "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
-            "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"]}
+            "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"],
+            "J_sim_start_spread": spread,
+            "J_within_start_spread": None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])}
 
 
 def late_flyers(agents: dict[str, dict]) -> list[str]:
