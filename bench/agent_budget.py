@@ -33,7 +33,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import socket
 import statistics
 import subprocess
@@ -46,7 +45,7 @@ import yaml
 
 from arguments import comma_separated
 from realtime_scale import profile_top
-from relay_delay import cpu_seconds
+from relay_delay import cpu_seconds, stop_process
 from sim_scale import large_team_mission
 from gcs.mission_runner import free_udp_ports
 from sitl.simulator import simulate
@@ -74,8 +73,6 @@ class PeerFeed:
 
     def __init__(self, mission: Mission, epoch_unix_s: float) -> None:
         (result,) = simulate([mission], record=True, record_period_s=mission.comms.period_s)
-        self.mission = mission
-        self.epoch_unix_s = epoch_unix_s
         self.period_s = mission.comms.period_s
         self.delay_s = mission.comms.delay_s
         self.frames_by_k: list[list[bytes]] = []  # (a datagram each, as the relay sends them)
@@ -103,18 +100,6 @@ def _wait_for_stats(path: Path, timeout_s: float) -> dict:
         except (OSError, ValueError):
             time.sleep(0.1)
     raise RuntimeError(f"no stats file {path} after {timeout_s:.0f} s")
-
-
-def _stop(children: list[subprocess.Popen]) -> None:
-    for child in children:
-        if child.poll() is None:
-            os.kill(child.pid, signal.SIGTERM)
-    for child in children:
-        try:
-            child.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.kill(child.pid, signal.SIGKILL)
-            child.wait()
 
 
 def fly(vehicles: int, duration_s: float, work: Path, profile: bool = False) -> dict:
@@ -179,7 +164,8 @@ def fly(vehicles: int, duration_s: float, work: Path, profile: bool = False) -> 
             time.sleep(max(0.0, min(0.05, next_s - (time.time() - epoch))))
         load_after = os.getloadavg()
     finally:
-        _stop(children)
+        for child in reversed(children):  # (the agent first: its final stats come from its own exit)
+            stop_process(child)
         logs.close()
         radio.close()
     stats = _wait_for_stats(stats_path, 5.0)

@@ -42,7 +42,6 @@ MISSION = REPO / "missions" / "paper" / "beacon-both.yaml"
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
 
 
-
 def odometry_frame(mav, stamp_us: int) -> bytes:
     """One ODOMETRY frame as an agent sends it; ``stamp_us`` (and the sender's sysid and
     sequence number) make it unique, so a receiver can find its send time by its bytes."""

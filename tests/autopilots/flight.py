@@ -47,7 +47,6 @@ def solo_mission(sitl: SitlInstance, speed_m_s: float) -> str:
     return SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s, initial=initial)
 
 
-
 @dataclass
 class Series:
     """Samples ``(mission s of arrival, message)`` of one kind."""

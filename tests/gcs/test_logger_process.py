@@ -44,7 +44,6 @@ def mission_file(tmp_path) -> Path:
     return path
 
 
-
 def read_stats(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())

@@ -35,7 +35,6 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith
 TOL_S = 0.02  # loose: the machine is shared
 
 
-
 def _odometry(stamp_us: int, x: float = 1.0):
     nan_cov = [math.nan] + [0.0] * 20
     return mavlink2.MAVLink_odometry_message(stamp_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,

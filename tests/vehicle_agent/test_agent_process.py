@@ -71,7 +71,6 @@ comms: {period_s: 1.0, delay_s: 0.0, jitter_s: 0.0, loss: 0.0}
 """
 
 
-
 @dataclass
 class Flight:
     """What one flight recorded (wall times are ``time.time()`` at reception)."""
