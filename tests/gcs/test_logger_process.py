@@ -78,7 +78,10 @@ def replay(*args: str) -> subprocess.CompletedProcess:
 def test_logger_records_a_sitl_vehicle_and_the_target(processes, mission_file, tmp_path):
     out = tmp_path / "run"
     port = free_udp_port()
-    epoch = time.time() + 1.0
+    # (3 s: the target must be running by t = 0 for its first sample to be on time, and it starts
+    # only once the logger is up; with 1 s, the first run in a fresh venv, importing rerun and
+    # compiling every module, stamped the t = 0 sample 0.52 s late)
+    epoch = time.time() + 3.0
     clock = ["--speedup", str(SPEEDUP), "--epoch", repr(epoch)]
     logger = start_logger(processes, mission_file, out, port, epoch)
     vehicle = processes.start("sitl", "vehicle", "--mission", str(mission_file), "--vehicle", "1",
