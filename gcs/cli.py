@@ -58,12 +58,20 @@ class _Phases:
             self._phase = None
 
 
+def _add_engine_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--engine", choices=("auto", "numpy", "numba"), default="auto",
+                        help="the simulator's engine: numba compiles its step loop (same results, several times "
+                             "faster, needs pip install 'swarmtrack[fast]'; the first run compiles it, about 20 s); "
+                             "auto uses numba when installed (default: %(default)s)")
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sitl.simulator import simulate, work_units
 
     missions = [load_mission(path) for path in args.missions]
     progress = _Phases(enabled=not args.quiet)
-    results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"))
+    results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"),
+                       engine=args.engine)
     progress.close()
     summaries = [r.summary() for r in results]
     if args.json:
@@ -83,7 +91,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     started = time.monotonic()
     progress = _Phases(enabled=not args.quiet)
     results = run_study(Path(args.out), Path(args.missions), seeds=args.seeds, dt_check=not args.no_dt_check,
-                        progress_factory=progress)
+                        progress_factory=progress, engine=args.engine)
     progress.close()
     out = Path(args.out)
     print(f"paper study written to {out}/ in {time.monotonic() - started:.0f} s: fig1.png ... fig8.png, "
@@ -215,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("missions", nargs="+", metavar="MISSION.yaml", help="mission files (see missions/)")
     sim.add_argument("--json", action="store_true", help="print JSON: an object, or a list for several files")
     sim.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_engine_argument(sim)
     sim.set_defaults(run=_cmd_sim)
 
     paper = sub.add_parser("paper", help="reproduce the paper's study: Figs. 1-8, results.md, results.json",
@@ -227,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="folder holding paper/*.yaml (default: the shipped missions/)")
     paper.add_argument("--no-dt-check", action="store_true", help="skip the second pass at dt/2 (faster)")
     paper.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    _add_engine_argument(paper)
     paper.set_defaults(run=_cmd_paper)
 
     sweep = sub.add_parser("sweep", help="a grid or random sample over mission keys, on all cores or a Dask cluster",

@@ -188,10 +188,12 @@ def run_study(
     seeds: int = 20,
     dt_check: bool = True,
     progress_factory: Callable[[int, str], Progress] | None = None,
+    engine: str = "auto",
 ) -> dict:
     """Fly the whole study, write figures and tables to ``out_dir``, return results.json's data.
 
-    ``progress_factory(total_steps, label)`` returns a callback for one phase's progress.
+    ``progress_factory(total_steps, label)`` returns a callback for one phase's progress;
+    ``engine`` is :func:`sitl.simulator.simulate`'s.
     """
     from gcs import plots  # matplotlib is imported only when figures are drawn
 
@@ -203,7 +205,7 @@ def run_study(
 
     def run(missions: list[Mission], label: str, record: bool) -> list[MissionResult]:
         callback = progress_factory(work_units(missions), label) if progress_factory else None
-        return simulate(missions, record=record, progress=callback)
+        return simulate(missions, record=record, progress=callback, engine=engine)
 
     keys = list(base)
     paper_runs = dict(zip(keys, run([base[k] for k in keys], "paper-like runs", record=True)))

@@ -393,8 +393,9 @@ def outcome(result: MissionResult) -> dict[str, float | int]:
 
 
 def fly_batch(missions: Sequence[Mission]) -> list[dict[str, float | int]]:
-    """A Dask task: fly one batch in-process, no trajectories; one :func:`outcome` per mission."""
-    return [outcome(result) for result in simulate(missions, record=False)]
+    """A Dask task: fly one batch in-process, no trajectories; one :func:`outcome` per mission.
+    One thread: the cluster already runs a worker per core."""
+    return [outcome(result) for result in simulate(missions, record=False, threads=1)]
 
 
 # --------------------------------------------------------------------------------------------

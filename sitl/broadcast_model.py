@@ -43,6 +43,11 @@ class NeighbourTables:
     #: evaluated once per broadcast (M, N) instead of once per control tick (M, N, N).
     direction: NDArray[np.complex128]
 
+    def as_tuple(self) -> tuple:
+        """``(position_m, heading_rad, direction, turn_rate_rad_s, stamp_s)``, as the compiled
+        engine (:mod:`sitl.simulator_kernel`) takes them."""
+        return (self.position_m, self.heading_rad, self.direction, self.turn_rate_rad_s, self.stamp_s)
+
 
 class DelayedBroadcast:
     """Periodic, delayed, lossy all-to-all broadcast for M missions of N vehicles."""
@@ -65,7 +70,7 @@ class DelayedBroadcast:
         m, n = position_m.shape
         self.mission_count, self.vehicle_count = m, n
         self._rngs = [np.random.default_rng([seed, 1]) for seed in seeds]
-        self._random = (self.jitter_s > 0.0) | (self.loss > 0.0)
+        self.has_draws = (self.jitter_s > 0.0) | (self.loss > 0.0)
 
         in_flight = [
             math.ceil((d + j) / p) + 2 if p > 0 else 1
@@ -73,13 +78,13 @@ class DelayedBroadcast:
         ]
         self.slots = max(in_flight)
         s = self.slots
-        self._arrival_s = np.full((m, s, n, n), np.inf)
-        self._sent_position = np.zeros((m, s, n), dtype=complex)
-        self._sent_heading = np.zeros((m, s, n))
-        self._sent_direction = np.zeros((m, s, n), dtype=complex)
-        self._sent_turn_rate = np.zeros((m, s, n))
-        self._sent_stamp = np.full((m, s, n), -np.inf)
-        self._broadcasts = np.zeros(m, dtype=np.int64)
+        self.arrival_s = np.full((m, s, n, n), np.inf)
+        self.sent_position = np.zeros((m, s, n), dtype=complex)
+        self.sent_heading = np.zeros((m, s, n))
+        self.sent_direction = np.zeros((m, s, n), dtype=complex)
+        self.sent_turn_rate = np.zeros((m, s, n))
+        self.sent_stamp_s = np.full((m, s, n), -np.inf)
+        self.broadcasts = np.zeros(m, dtype=np.int64)
         self._next_arrival_s = np.inf
         #: The earliest next broadcast over the batch (s): :meth:`broadcast` is a scalar test
         #: on the steps between broadcasts.
@@ -102,7 +107,7 @@ class DelayedBroadcast:
 
     def _earliest_broadcast_s(self) -> float:
         """The earliest next broadcast over the batch (s); inf if every mission is continuous."""
-        return float(np.min(np.where(self.continuous, np.inf, self._broadcasts * self.period_s)))
+        return float(np.min(np.where(self.continuous, np.inf, self.broadcasts * self.period_s)))
 
     def broadcast(
         self,
@@ -114,22 +119,22 @@ class DelayedBroadcast:
         """Send every vehicle's true state (M, N) if its mission broadcasts at ``time_s``."""
         if time_s + EPS_S < self._next_broadcast_s:
             return
-        due = ~self.continuous & (time_s + EPS_S >= self._broadcasts * self.period_s)
+        due = ~self.continuous & (time_s + EPS_S >= self.broadcasts * self.period_s)
         missions = np.nonzero(due)[0]
-        slot = self._broadcasts[missions] % self.slots
+        slot = self.broadcasts[missions] % self.slots
         n = self.vehicle_count
-        if np.isfinite(self._arrival_s[missions, slot]).any():
+        if np.isfinite(self.arrival_s[missions, slot]).any():
             raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
-        self._sent_position[missions, slot] = position_m[missions]
-        self._sent_heading[missions, slot] = heading_rad[missions]
-        self._sent_direction[missions, slot] = np.exp(1j * heading_rad[missions])
-        self._sent_turn_rate[missions, slot] = turn_rate_rad_s[missions]
-        self._sent_stamp[missions, slot] = time_s
+        self.sent_position[missions, slot] = position_m[missions]
+        self.sent_heading[missions, slot] = heading_rad[missions]
+        self.sent_direction[missions, slot] = np.exp(1j * heading_rad[missions])
+        self.sent_turn_rate[missions, slot] = turn_rate_rad_s[missions]
+        self.sent_stamp_s[missions, slot] = time_s
         arrival = np.broadcast_to(
             (time_s + self.delay_s[missions])[:, None, None], (len(missions), n, n)
         ).copy()
         for row, m in enumerate(missions):
-            if self._random[m]:
+            if self.has_draws[m]:
                 rng = self._rngs[m]
                 arrival[row] += rng.uniform(0.0, self.jitter_s[m], size=(n, n))
                 lost = rng.uniform(size=(n, n)) < self.loss[m]
@@ -137,30 +142,43 @@ class DelayedBroadcast:
                 arrival[row][lost] = np.inf
                 self.lost[m] += int(lost.sum())
         arrival[:, ~self._not_self] = np.inf
-        self._arrival_s[missions, slot] = arrival
+        self.arrival_s[missions, slot] = arrival
         self.sent[missions] += n * (n - 1)
-        self._broadcasts[missions] += 1
+        self.broadcasts[missions] += 1
         self._next_broadcast_s = self._earliest_broadcast_s()
         self._next_arrival_s = min(self._next_arrival_s, float(arrival.min()))
+
+    def draws_for(self, broadcasts: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The random numbers of each mission's next ``broadcasts[m]`` broadcasts, taken from its
+        stream in :meth:`broadcast`'s order: (M, B, 2, N, N) with B = the largest count, where
+        ``[m, b, 0]`` are broadcast b's jitter draws in [0, 1) (times ``jitter_s``) and
+        ``[m, b, 1]`` its loss draws.  Only missions with jitter or loss draw; the rest are 0.
+        For the compiled engine (:mod:`sitl.simulator_kernel`), which makes the same broadcasts."""
+        n = self.vehicle_count
+        counts = np.where(self.has_draws, broadcasts, 0)
+        draws = np.zeros((self.mission_count, int(counts.max(initial=0)), 2, n, n))
+        for m in np.nonzero(counts)[0]:
+            draws[m, : counts[m]] = self._rngs[m].random((counts[m], 2, n, n))
+        return draws
 
     def deliver(self, time_s: float) -> None:
         """Hand every copy due by ``time_s`` to its receiver's table (newest stamp wins)."""
         if time_s + EPS_S < self._next_arrival_s:
             return
-        due = self._arrival_s <= time_s + EPS_S
+        due = self.arrival_s <= time_s + EPS_S
         tables = self.tables
         for s in range(self.slots):
             arrived = due[:, s]
             if not arrived.any():
                 continue
-            stamp = np.broadcast_to(self._sent_stamp[:, s, None, :], arrived.shape)
+            stamp = np.broadcast_to(self.sent_stamp_s[:, s, None, :], arrived.shape)
             fresh = arrived & (stamp >= tables.stamp_s)
             self.delivered += fresh.sum(axis=(1, 2))
             self.stale += (arrived & ~fresh).sum(axis=(1, 2))
-            self._overwrite(fresh, self._sent_position[:, s, None, :], self._sent_heading[:, s, None, :],
-                            self._sent_direction[:, s, None, :], self._sent_turn_rate[:, s, None, :], stamp)
-        self._arrival_s[due] = np.inf
-        self._next_arrival_s = float(self._arrival_s.min())
+            self._overwrite(fresh, self.sent_position[:, s, None, :], self.sent_heading[:, s, None, :],
+                            self.sent_direction[:, s, None, :], self.sent_turn_rate[:, s, None, :], stamp)
+        self.arrival_s[due] = np.inf
+        self._next_arrival_s = float(self.arrival_s.min())
 
     def know_continuously(
         self,

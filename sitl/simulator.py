@@ -17,6 +17,9 @@ Within one step at time t the order is: broadcasts at t, deliveries due by t, se
 control, cost sample, integration to t + dt.  Missions with the same ``dt_s``,
 ``duration_s`` and team size run as one vectorised group; the rest of the mission (law, gains,
 delays, lags, periods, seeds, estimator) may differ freely across the batch.
+
+Two engines fly a group: numpy, one vectorised operation per step over the group, and numba
+(:mod:`sitl.simulator_kernel`, the optional ``fast`` extra), the same operations compiled.
 """
 
 from __future__ import annotations
@@ -28,12 +31,13 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl import simulator_kernel
 from sitl.broadcast_model import EPS_S, DelayedBroadcast
 from sitl.cost import RunningCost
 from sitl.dynamics import LagCoefficients, step
 from sitl.target import TargetTrajectory
 from vehicle_agent.kinematics import propagate_arc
-from vehicle_agent.laws import turn_rate_command
+from vehicle_agent.laws import ZERO_DISTANCE, turn_rate_command
 from vehicle_agent.mission import Mission
 
 ProgressCallback = Callable[[int], None]
@@ -99,21 +103,55 @@ def batch_key(mission: Mission) -> tuple[float, int, int]:
     return (mission.dt_s, _step_count(mission), mission.vehicle_count)
 
 
+ENGINES = ("auto", "numpy", "numba")
+
+
+def resolve_engine(engine: str) -> str:
+    """``"auto"`` -> ``"numba"`` where the optional package is installed, else ``"numpy"``;
+    ``"numba"`` without it raises ``RuntimeError`` with the install command."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown simulator engine {engine!r}; expected one of {', '.join(ENGINES)}")
+    if engine == "auto":
+        return "numba" if simulator_kernel.AVAILABLE else "numpy"
+    if engine == "numba" and not simulator_kernel.AVAILABLE:
+        raise RuntimeError("the numba engine needs the optional numba package: pip install 'swarmtrack[fast]'")
+    return engine
+
+
 def simulate(
     missions: Sequence[Mission],
     *,
     record: bool = True,
     record_period_s: float = 0.1,
     progress: ProgressCallback | None = None,
+    engine: str = "auto",
+    threads: int | None = None,
 ) -> list[MissionResult]:
-    """Fly a batch of missions; results come back in the order given."""
+    """Fly a batch of missions; results come back in the order given.
+
+    ``engine``: ``"numpy"`` (one vectorised numpy operation per step over each group),
+    ``"numba"`` (:mod:`sitl.simulator_kernel`: the same floating-point operations compiled,
+    so the same results, bit for bit on the machines CI runs on) or ``"auto"`` (numba when
+    installed).
+    ``threads``: how many threads the numba engine flies missions on (default: numba's, one
+    per core); the numpy engine uses one.
+    """
+    if resolve_engine(engine) == "numba":
+        return simulator_kernel.with_threads(threads, _simulate, missions, record, record_period_s, progress,
+                                             _fly_group_compiled)
+    return _simulate(missions, record, record_period_s, progress, _fly_group_numpy)
+
+
+def _simulate(missions: Sequence[Mission], record: bool, record_period_s: float,
+              progress: ProgressCallback | None, fly_group: Callable) -> list[MissionResult]:
     groups: dict[tuple, list[int]] = defaultdict(list)
     for i, m in enumerate(missions):
         groups[batch_key(m)].append(i)
     results: list[MissionResult | None] = [None] * len(missions)
     for indices in groups.values():
-        group = [missions[i] for i in indices]
-        for i, result in zip(indices, _simulate_group(group, record, record_period_s, progress)):
+        group = _Group([missions[i] for i in indices])
+        fly_group(group, record, record_period_s, progress)
+        for i, result in zip(indices, group.results(record)):
             results[i] = result
     return results  # type: ignore[return-value]
 
@@ -122,52 +160,103 @@ def _per_mission(missions: Sequence[Mission], get: Callable[[Mission], float]) -
     return np.array([get(m) for m in missions], dtype=float)
 
 
-def _simulate_group(
-    missions: Sequence[Mission],
-    record: bool,
-    record_period_s: float,
-    progress: ProgressCallback | None,
-) -> list[MissionResult]:
-    dt = missions[0].dt_s
-    steps = _step_count(missions[0])
-    m_count, n = len(missions), missions[0].vehicle_count
+class _Group:
+    """One vectorised group of missions (equal ``batch_key``) and its state, shared by the
+    engines: M missions of N vehicles, arrays (M,) per mission and (M, N) per vehicle."""
 
-    speed = _per_mission(missions, lambda m: m.vehicles.speed_m_s)[:, None]
-    gains = {
-        name: _per_mission(missions, lambda m, name=name: getattr(m.control, name))[:, None]
-        for name in ("K", "alpha", "omega0", "Ks")
-    }
-    use_klein = np.array([m.control.law == "klein" for m in missions])[:, None]
-    law = np.broadcast_to(use_klein, (m_count, n))
-    predict = np.array([m.control.estimator == "predict" for m in missions])
-    control_period = _per_mission(missions, lambda m: 1.0 / m.control.rate_hz if m.control.rate_hz > 0 else 0.0)
-    sensor_period = _per_mission(missions, lambda m: m.target.sensor_period_s)
-    lag = LagCoefficients(_per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
+    def __init__(self, missions: Sequence[Mission]) -> None:
+        self.missions = missions
+        self.dt_s = dt = missions[0].dt_s
+        self.steps = _step_count(missions[0])
+        self.mission_count = m_count = len(missions)
+        self.vehicle_count = n = missions[0].vehicle_count
+
+        self.speed_m_s = _per_mission(missions, lambda m: m.vehicles.speed_m_s)[:, None]  # (M, 1)
+        self.gains = {
+            name: _per_mission(missions, lambda m, name=name: getattr(m.control, name))[:, None]
+            for name in ("K", "alpha", "omega0", "Ks")
+        }  # each (M, 1)
+        self.use_klein = np.array([m.control.law == "klein" for m in missions])[:, None]  # (M, 1)
+        self.predict = np.array([m.control.estimator == "predict" for m in missions])  # (M,)
+        self.control_period_s = _per_mission(
+            missions, lambda m: 1.0 / m.control.rate_hz if m.control.rate_hz > 0 else 0.0
+        )
+        self.sensor_period_s = _per_mission(missions, lambda m: m.target.sensor_period_s)
+        self.lag = LagCoefficients(_per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
+
+        initial = [m.initial_states() for m in missions]
+        self.position_m = np.array([p for p, _ in initial])  # (M, N) complex
+        self.heading_rad = np.array([h for _, h in initial])
+        self.turn_rate_rad_s = np.zeros((m_count, n))
+        self.command_rad_s = np.zeros((m_count, n))
+
+        self.network = DelayedBroadcast(
+            period_s=_per_mission(missions, lambda m: m.comms.period_s),
+            delay_s=_per_mission(missions, lambda m: m.comms.delay_s),
+            jitter_s=_per_mission(missions, lambda m: m.comms.jitter_s),
+            loss=_per_mission(missions, lambda m: m.comms.loss),
+            seeds=[m.seed for m in missions],
+            position_m=self.position_m,
+            heading_rad=self.heading_rad,
+        )
+
+        # The target: closed form, evaluated once per distinct target over the whole mission.
+        distinct: dict = {}
+        self.target_index = np.array([distinct.setdefault(m.target, len(distinct)) for m in missions])
+        times = np.arange(self.steps + 1) * dt
+        target_states = [TargetTrajectory(t).state(times) for t in distinct]
+        self.target_position_all = np.stack([s.position_m for s in target_states])  # (U, steps + 1)
+        self.target_velocity_all = np.stack([s.velocity_m_s for s in target_states])
+
+        self.cost = RunningCost(_per_mission(missions, lambda m: m.cost.rho_t0_m), n)
+        #: Recorded trajectories, (R, M[, N]) each once flown with ``record``.
+        self.recorded: dict[str, NDArray] = {}
+
+    def results(self, record: bool) -> list[MissionResult]:
+        """Each mission's :class:`MissionResult`, once flown."""
+        terms = self.cost.terms()
+        network = self.network
+        results = []
+        for i, mission in enumerate(self.missions):
+            per_mission = {}
+            if record:
+                per_mission = {
+                    key: (value if key == "time_s" else np.ascontiguousarray(value[:, i]))
+                    for key, value in self.recorded.items()
+                }
+            results.append(
+                MissionResult(
+                    mission=mission,
+                    J=float(terms.J[i]),
+                    J_centroid=float(terms.J_centroid[i]),
+                    J_vehicles=float(terms.J_vehicles[i]),
+                    messages={
+                        "sent": int(network.sent[i]),
+                        "delivered": int(network.delivered[i]),
+                        "lost": int(network.lost[i]),
+                        "stale": int(network.stale[i]),
+                    },
+                    **per_mission,
+                )
+            )
+        return results
+
+
+def _fly_group_numpy(
+    group: _Group, record: bool, record_period_s: float, progress: ProgressCallback | None
+) -> None:
+    """The numpy engine: each step is a few dozen numpy operations over the whole group."""
+    dt, steps, m_count, n = group.dt_s, group.steps, group.mission_count, group.vehicle_count
+    speed, gains, predict, lag = group.speed_m_s, group.gains, group.predict, group.lag
+    control_period, sensor_period = group.control_period_s, group.sensor_period_s
+    law = np.broadcast_to(group.use_klein, (m_count, n))
     own_index = np.broadcast_to(np.arange(n), (m_count, n))
+    position, heading = group.position_m, group.heading_rad
+    turn_rate, command = group.turn_rate_rad_s, group.command_rad_s
+    network, cost = group.network, group.cost
+    target_index = group.target_index
+    target_position_all, target_velocity_all = group.target_position_all, group.target_velocity_all
 
-    initial = [m.initial_states() for m in missions]
-    position = np.array([p for p, _ in initial])
-    heading = np.array([h for _, h in initial])
-    turn_rate = np.zeros((m_count, n))
-    command = np.zeros((m_count, n))
-
-    network = DelayedBroadcast(
-        period_s=_per_mission(missions, lambda m: m.comms.period_s),
-        delay_s=_per_mission(missions, lambda m: m.comms.delay_s),
-        jitter_s=_per_mission(missions, lambda m: m.comms.jitter_s),
-        loss=_per_mission(missions, lambda m: m.comms.loss),
-        seeds=[m.seed for m in missions],
-        position_m=position,
-        heading_rad=heading,
-    )
-
-    # The target: closed form, evaluated once per distinct target over the whole mission.
-    distinct: dict = {}
-    target_index = np.array([distinct.setdefault(m.target, len(distinct)) for m in missions])
-    times = np.arange(steps + 1) * dt
-    target_states = [TargetTrajectory(t).state(times) for t in distinct]
-    target_position_all = np.stack([s.position_m for s in target_states])  # (U, steps+1)
-    target_velocity_all = np.stack([s.velocity_m_s for s in target_states])
     sensed_position = np.zeros(m_count, dtype=complex)
     sensed_velocity = np.zeros(m_count, dtype=complex)
     sensed_stamp = np.zeros(m_count)
@@ -175,7 +264,6 @@ def _simulate_group(
     control_ticks = np.zeros(m_count, dtype=np.int64)
     next_sensor_s = next_tick_s = 0.0  # the earliest due time over the batch (s)
 
-    cost = RunningCost(_per_mission(missions, lambda m: m.cost.rho_t0_m), n)
     record_every = max(1, int(round(record_period_s / dt)))
     recorded: dict[str, list] = defaultdict(list)
     progress_every = max(1, steps // 100)
@@ -259,29 +347,91 @@ def _simulate_group(
             progress(m_count * (k - reported))
             reported = k
 
-    terms = cost.terms()
-    arrays = {key: np.asarray(value) for key, value in recorded.items()}
-    results = []
-    for i, mission in enumerate(missions):
-        per_mission = {}
-        if record:
-            per_mission = {
-                key: (value if key == "time_s" else np.ascontiguousarray(value[:, i]))
-                for key, value in arrays.items()
-            }
-        results.append(
-            MissionResult(
-                mission=mission,
-                J=float(terms.J[i]),
-                J_centroid=float(terms.J_centroid[i]),
-                J_vehicles=float(terms.J_vehicles[i]),
-                messages={
-                    "sent": int(network.sent[i]),
-                    "delivered": int(network.delivered[i]),
-                    "lost": int(network.lost[i]),
-                    "stale": int(network.stale[i]),
-                },
-                **per_mission,
-            )
+    if record:
+        group.recorded = {key: np.asarray(value) for key, value in recorded.items()}
+
+
+def _fly_group_compiled(
+    group: _Group, record: bool, record_period_s: float, progress: ProgressCallback | None
+) -> None:
+    """The numba engine (:func:`sitl.simulator_kernel.advance`), in chunks of about 1 % of the
+    steps: between chunks it reports progress and draws the next chunk's random numbers; at each
+    control tick it evaluates the weight (11) with numpy's ``expm1`` for the whole group."""
+    dt, steps, m_count, n = group.dt_s, group.steps, group.mission_count, group.vehicle_count
+    if group.use_klein.any() and n != 3:
+        raise ValueError(f"Klein's spacing law (28) is defined for exactly 3 vehicles, got N={n}")
+    network, cost, lag, tables = group.network, group.cost, group.lag, group.network.tables
+    record_every = max(1, int(round(record_period_s / dt)))
+    rows = (steps // record_every + 1 + (1 if steps % record_every else 0)) if record else 0
+    recorded = {
+        "time_s": np.zeros(rows),
+        "position_m": np.zeros((rows, m_count, n), dtype=complex),
+        "heading_rad": np.zeros((rows, m_count, n)),
+        "turn_rate_rad_s": np.zeros((rows, m_count, n)),
+        "command_rad_s": np.zeros((rows, m_count, n)),
+        "target_position_m": np.zeros((rows, m_count), dtype=complex),
+        "target_velocity_m_s": np.zeros((rows, m_count), dtype=complex),
+        "centroid_m": np.zeros((rows, m_count), dtype=complex),
+        "running_J": np.zeros((rows, m_count)),
+    }
+
+    def per_mission(values: NDArray) -> NDArray:
+        return np.ascontiguousarray(np.broadcast_to(values, (m_count, 1))[:, 0], dtype=values.dtype)
+
+    alpha = group.gains["alpha"]
+    vehicles = (group.position_m, group.heading_rad, group.turn_rate_rad_s, group.command_rad_s)
+    params = (
+        per_mission(group.speed_m_s), *(per_mission(group.gains[name]) for name in ("K", "alpha", "omega0", "Ks")),
+        per_mission(group.use_klein), group.predict,
+        per_mission(lag.decay), per_mission(lag.heading_gain_s), per_mission(lag.curvature_s2), cost.rho_t0_m,
+    )
+    radio_params = (network.period_s, network.delay_s, network.jitter_s, network.loss, network.continuous,
+                    network.has_draws)
+    draw_cursor = np.zeros(m_count, dtype=np.int64)
+    next_arrival_s = np.full(m_count, np.inf)
+    target = (group.target_index, group.target_position_all, group.target_velocity_all)
+    loop = (
+        np.zeros(m_count, dtype=complex), np.zeros(m_count, dtype=complex), np.zeros(m_count),  # the sensed target
+        np.zeros(m_count, dtype=np.int64), group.sensor_period_s, np.zeros(m_count, dtype=np.int64),
+        group.control_period_s,
+    )
+    scratch = (
+        np.zeros((m_count, n), dtype=complex), np.zeros((m_count, n)), np.zeros((m_count, n), dtype=complex),
+        np.zeros((m_count, n)), np.zeros(m_count, dtype=complex), np.zeros((m_count, n), dtype=complex),
+        # each believer's table as it acts on it (propagated with ``predict``), per mission
+        np.zeros((m_count, n, n), dtype=complex), np.zeros((m_count, n, n)), np.zeros((m_count, n, n), dtype=complex),
+    )
+    distance = scratch[1]
+    sums = (cost.centroid_sum, cost.vehicle_sum)
+    rec = tuple(recorded.values())
+    w = np.zeros((m_count, n))
+
+    k = np.zeros(m_count, dtype=np.int64)  # each mission's next step
+    pending = np.zeros(m_count, dtype=bool)  # whose control tick at step k waits for its weight (11)
+    overran = np.zeros(m_count, dtype=bool)
+    chunk = max(1, (steps + 1) // 100)
+    for k_start in range(0, steps + 1, chunk):
+        k_limit = min(steps + 1, k_start + chunk)
+        draws = network.draws_for(
+            simulator_kernel.broadcasts_due(network.broadcasts, network.period_s, network.continuous, k_start,
+                                            k_limit, dt, EPS_S)
         )
-    return results
+        draw_cursor[:] = 0
+        radio = (network.broadcasts, network.arrival_s, network.sent_position, network.sent_heading,
+                 network.sent_direction, network.sent_turn_rate, network.sent_stamp_s, next_arrival_s,
+                 network.sent, network.delivered, network.lost, network.stale, draws, draw_cursor)
+        while True:
+            simulator_kernel.advance(k, k_limit, pending, overran, w, steps, dt, EPS_S, ZERO_DISTANCE, vehicles, params,
+                                     radio_params, radio, tables.as_tuple(), target, loop, scratch, sums, record,
+                                     record_every, rec)
+            if overran.any():
+                raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
+            if not pending.any():
+                break
+            w = -np.expm1(-alpha * distance)  # (11), by numpy itself: see sitl.simulator_kernel
+        if progress is not None:
+            progress(m_count * (k_limit - k_start - (1 if k_start == 0 else 0)))
+    cost.samples = steps + 1
+    if record:
+        group.recorded = recorded
+

@@ -1,0 +1,385 @@
+"""The in-process simulator's step loop compiled with numba: the same missions, several times faster.
+
+:func:`sitl.simulator.simulate` flies a batch either with numpy, one vectorised operation per
+step over the whole batch (``engine="numpy"``, always available), or with this module's kernel
+(``engine="numba"``, needs the optional ``numba`` package: ``pip install 'swarmtrack[fast]'``).
+The numpy path pays about 65 µs of interpreter overhead per step whatever the batch; the kernel
+loops over missions, vehicles and steps in compiled code and returns to Python once per control
+tick, for one numpy call.
+
+**Same numbers, not just close ones.**  Some of the study's missions are chaotic: in the Fig. 8
+grid, Klein's law with a delay turns a difference in the last bit of one step into J values 30 %
+apart after 300 s.  So the kernel does not approximate the numpy path, it repeats its floating-
+point operations one by one, as numpy performs them on this machine:
+
+* a complex product is ``(fma(a.re, b.re, -(a.im b.im)), fma(a.re, b.im, a.im b.re))`` and
+  ``|z|`` is ``larger sqrt(fma(r, r, 1))`` with ``r = smaller / larger`` (numpy's SIMD loops on
+  CPUs with FMA; :func:`_multiply`, :func:`_absolute`);
+* a complex divided by a real is multiplied by its reciprocal, a mean is a sum times ``1/N``;
+* sums over a team of 3 are left to right (numpy's reduction order for N > 3 is not
+  reproduced: larger teams agree to rounding only);
+* ``expm1`` in the weight (11) is numpy's own (SIMD) one: the kernel stops at each control tick
+  and Python evaluates it for the whole batch; ``sin``, ``cos`` and ``exp(i x)`` are the C
+  library's in both.
+
+``tests/sitl/test_simulator_kernel.py`` checks the primitives bit for bit against numpy and
+every mission of the Fig. 8 grid, plus missions with jitter, loss, the ``predict`` estimator and
+continuous knowledge, to 1e-9 relative in J.
+
+Random draws are made in Python from each mission's own ``default_rng([seed, 1])``, in the
+numpy path's order (for every broadcast of a mission with jitter or loss: an (N, N) block of
+jitter draws, then one of loss draws), chunk by chunk, so a mission's outcome still does not
+depend on its batch and a long batch never holds all its draws at once.
+
+Shapes: M missions, N vehicles, S in-flight broadcast slots; positions complex metres in the
+mission frame, headings rad, turn rates rad/s, times s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    import numba
+    from numba import types
+    from numba.extending import intrinsic
+except ImportError:  # the optional extra is not installed: simulate() falls back to numpy
+    numba = None
+
+#: Whether the compiled engine can run here.
+AVAILABLE = numba is not None
+
+
+def _jit(function):
+    """``numba.njit`` with an on-disk cache (compiling the kernel takes seconds; loading it, ms)."""
+    return numba.njit(cache=True, nogil=True)(function) if AVAILABLE else function
+
+
+if AVAILABLE:
+
+    @intrinsic
+    def _fma(typingctx, a, b, c):
+        """``a b + c`` rounded once (LLVM's ``llvm.fma.f64``), as numpy's SIMD complex loops do."""
+        signature = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context, builder, sig, args):
+            return builder.fma(*args)
+
+        return signature, codegen
+
+else:
+
+    def _fma(a, b, c):
+        raise RuntimeError("numba is not installed")
+
+
+def with_threads(threads, function, *args):
+    """``function(*args)`` with numba's thread count set to ``threads`` (None: leave it), restored after."""
+    if threads is None:
+        return function(*args)
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return function(*args)
+    finally:
+        numba.set_num_threads(before)
+
+
+@_jit
+def _multiply(a, b):
+    """``a b`` for complex a, b as numpy computes it (FMA)."""
+    return complex(_fma(a.real, b.real, -(a.imag * b.imag)), _fma(a.real, b.imag, a.imag * b.real))
+
+
+@_jit
+def _scale(z, factor):
+    """``z * factor`` for real ``factor`` (numpy: both parts times it)."""
+    return complex(z.real * factor, z.imag * factor)
+
+
+@_jit
+def _absolute(z):
+    """``|z|`` as numpy's SIMD loop computes it."""
+    x = abs(z.real)
+    y = abs(z.imag)
+    if x == np.inf or y == np.inf:
+        return np.inf
+    if x != x or y != y:
+        return np.nan
+    larger = max(x, y)
+    if larger == 0.0:
+        return 0.0
+    ratio = min(x, y) / larger
+    return larger * math.sqrt(_fma(ratio, ratio, 1.0))
+
+
+@_jit
+def _sin_ratio(x):
+    """``sin(x)/x``, 1 at 0 (:func:`vehicle_agent.kinematics.sin_ratio`)."""
+    if abs(x) < 1e-4:
+        return 1.0 - x * x / 6.0
+    return math.sin(x) / x
+
+
+@_jit
+def _unit(angle_rad):
+    """``exp(1j * angle_rad)``."""
+    return complex(math.cos(angle_rad), math.sin(angle_rad))
+
+
+@_jit
+def broadcasts_due(broadcasts, period_s, continuous, k_start, k_stop, dt_s, eps_s):
+    """How many broadcasts each mission makes in steps ``k_start..k_stop - 1``: (M,) int64.
+
+    The same test as the kernel's (at most one broadcast per mission per step), so Python can
+    draw exactly the random numbers those broadcasts use.
+    """
+    m_count = broadcasts.shape[0]
+    counts = np.zeros(m_count, dtype=np.int64)
+    for m in range(m_count):
+        if continuous[m]:
+            continue
+        b = broadcasts[m]
+        for k in range(k_start, k_stop):
+            if k * dt_s + eps_s >= b * period_s[m]:
+                b += 1
+        counts[m] = b - broadcasts[m]
+    return counts
+
+
+def _advance(k, k_limit, pending, overran, w, steps, dt_s, eps_s, zero_distance, vehicles, params, radio_params,
+             radio, tables, target, loop, scratch, cost, record, record_every, rec):
+    """Fly every mission of the batch from its step ``k[m]`` (M,) towards ``k_limit``.
+
+    Within a step the order is :func:`sitl.simulator.simulate`'s: broadcasts at t, deliveries
+    due by t, sensor sample, control, cost sample, integration to t + dt.  A mission stops in
+    the middle of a step whose control tick is due, once the tick's parts before the weight
+    (11) are done, with ``pending[m]`` set: the caller then evaluates ``w = -expm1(-alpha
+    distance)`` (M, N) with numpy and calls again, which finishes that step.  Missions are
+    independent (each has its own step ``k[m]``), so they run in parallel (numba's ``prange``);
+    the call returns when every mission is pending or at ``k_limit``.  A broadcast that finds
+    its slot still in flight (a bug, not input) sets ``overran[m]`` and stops the mission.
+
+    The tuples, unpacked once here (inside the loops every unpacking would reference-count each
+    array): ``vehicles`` (position, heading, turn rate, command), each (M, N); ``params`` per
+    mission (speed, K, alpha, omega0, Ks, use_klein, predict, and the lag's decay, heading gain
+    and curvature of :class:`sitl.dynamics.LagCoefficients`, rho_t0); ``radio_params`` (period,
+    delay, jitter, loss, continuous, has_draws) and ``radio`` (the broadcast model's counters,
+    slots and this chunk's draws); ``tables`` the neighbour tables (M, N, N); ``target`` (index
+    per mission, its closed-form positions and velocities per step); ``loop`` (the sensed
+    target, sensor and control counters and periods); ``scratch`` the control tick's
+    intermediates and each believer's table as it acts on it; ``cost`` the sums of (29);
+    ``rec`` the recorded samples (R, M[, N]).
+    """
+    position, heading, turn_rate, command = vehicles
+    speed, K, alpha, omega0, Ks, use_klein, predict, decay, heading_gain_s, curvature_s2, rho_t0_m = params
+    period_s, delay_s, jitter_s, loss, continuous, has_draws = radio_params
+    (broadcasts, arrival_s, sent_position, sent_heading, sent_direction, sent_turn_rate, sent_stamp_s,
+     next_arrival_s, sent, delivered, lost, stale, draws, draw_cursor) = radio
+    table_position, table_heading, table_direction, table_turn_rate, table_stamp = tables
+    target_index, target_position_all, target_velocity_all = target
+    (sensed_position, sensed_velocity, sensed_stamp, sensor_samples, sensor_period_s, control_ticks,
+     control_period_s) = loop
+    (offset, distance, mean_direction, spacing, target_velocity_n, own_direction, believed_position,
+     believed_heading, believed_direction) = scratch
+    centroid_sum, vehicle_sum = cost
+    (rec_time, rec_position, rec_heading, rec_turn_rate, rec_command, rec_target_position, rec_target_velocity,
+     rec_centroid, rec_J) = rec
+    m_count, n = position.shape
+    slots = arrival_s.shape[1]
+
+    for m in numba.prange(m_count):
+        v = speed[m]
+        while k[m] < k_limit and not overran[m]:
+            if pending[m]:
+                # -- the control tick, after the weight (11): eq. (2) with the centroid velocity
+                #    error (13) against the reference velocity (10)
+                for i in range(n):
+                    weight = w[m, i]
+                    if distance[m, i] > zero_distance:
+                        toward = _scale(offset[m, i], 1.0 / distance[m, i])
+                    else:
+                        toward = 0j
+                    error = mean_direction[m, i] - _scale(target_velocity_n[m], 1.0 - weight) - _scale(toward, weight)
+                    command[m, i] = -K[m] * _multiply(error, own_direction[m, i].conjugate()).imag + spacing[m, i]
+                control_ticks[m] += 1
+                pending[m] = False
+            else:
+                kk = k[m]
+                t = kk * dt_s
+                # -- DelayedBroadcast.broadcast
+                if not continuous[m] and t + eps_s >= broadcasts[m] * period_s[m]:
+                    slot = broadcasts[m] % slots
+                    for i in range(n):
+                        for j in range(n):
+                            if arrival_s[m, slot, i, j] < np.inf:
+                                overran[m] = True
+                    if overran[m]:
+                        break
+                    for j in range(n):
+                        sent_position[m, slot, j] = position[m, j]
+                        sent_heading[m, slot, j] = heading[m, j]
+                        sent_direction[m, slot, j] = _unit(heading[m, j])
+                        sent_turn_rate[m, slot, j] = turn_rate[m, j]
+                        sent_stamp_s[m, slot, j] = t
+                    b = draw_cursor[m]
+                    for i in range(n):
+                        for j in range(n):
+                            arrival = t + delay_s[m]
+                            if has_draws[m]:
+                                arrival = arrival + jitter_s[m] * draws[m, b, 0, i, j]
+                                if i != j and draws[m, b, 1, i, j] < loss[m]:
+                                    arrival = np.inf
+                                    lost[m] += 1
+                            if i == j:
+                                arrival = np.inf
+                            arrival_s[m, slot, i, j] = arrival
+                            if arrival < next_arrival_s[m]:
+                                next_arrival_s[m] = arrival
+                    if has_draws[m]:
+                        draw_cursor[m] += 1
+                    sent[m] += n * (n - 1)
+                    broadcasts[m] += 1
+
+                # -- DelayedBroadcast.deliver: newest stamp wins, older copies are stale
+                if t + eps_s >= next_arrival_s[m]:
+                    earliest = np.inf
+                    for s in range(slots):
+                        for i in range(n):
+                            for j in range(n):
+                                arrival = arrival_s[m, s, i, j]
+                                if arrival <= t + eps_s:
+                                    stamp = sent_stamp_s[m, s, j]
+                                    if stamp >= table_stamp[m, i, j]:
+                                        table_position[m, i, j] = sent_position[m, s, j]
+                                        table_heading[m, i, j] = sent_heading[m, s, j]
+                                        table_direction[m, i, j] = sent_direction[m, s, j]
+                                        table_turn_rate[m, i, j] = sent_turn_rate[m, s, j]
+                                        table_stamp[m, i, j] = stamp
+                                        delivered[m] += 1
+                                    else:
+                                        stale[m] += 1
+                                    arrival_s[m, s, i, j] = np.inf
+                                elif arrival < earliest:
+                                    earliest = arrival
+                    next_arrival_s[m] = earliest
+
+                # -- the target sensor
+                if t + eps_s >= sensor_samples[m] * sensor_period_s[m]:
+                    sensed_position[m] = target_position_all[target_index[m], kk]
+                    sensed_velocity[m] = target_velocity_all[target_index[m], kk]
+                    sensed_stamp[m] = t
+                    sensor_samples[m] += 1
+
+                # -- the control tick, up to the weight (11)
+                if t + eps_s >= control_ticks[m] * control_period_s[m]:
+                    if continuous[m]:  # DelayedBroadcast.know_continuously
+                        for i in range(n):
+                            for j in range(n):
+                                table_position[m, i, j] = position[m, j]
+                                table_heading[m, i, j] = heading[m, j]
+                                table_direction[m, i, j] = _unit(heading[m, j])
+                                table_turn_rate[m, i, j] = turn_rate[m, j]
+                                table_stamp[m, i, j] = t
+                    for i in range(n):  # DelayedBroadcast.know_own_states
+                        table_position[m, i, i] = position[m, i]
+                        table_heading[m, i, i] = heading[m, i]
+                        table_turn_rate[m, i, i] = turn_rate[m, i]
+                        table_stamp[m, i, i] = t
+                        own_direction[m, i] = _unit(heading[m, i])
+                        table_direction[m, i, i] = own_direction[m, i]
+
+                    target_now = sensed_position[m]
+                    if predict[m]:  # vehicle_agent.kinematics.propagate_arc on every entry and the target
+                        for i in range(n):
+                            for j in range(n):
+                                age = t - table_stamp[m, i, j]
+                                start = table_heading[m, i, j]
+                                end = start + table_turn_rate[m, i, j] * age
+                                half_turn = 0.5 * (end - start)
+                                chord = _scale(_scale(_unit(start + half_turn), age), _sin_ratio(half_turn))
+                                believed_position[m, i, j] = table_position[m, i, j] + _scale(chord, v)
+                                believed_heading[m, i, j] = end
+                                believed_direction[m, i, j] = _unit(end)
+                        target_now = sensed_position[m] + _scale(sensed_velocity[m], t - sensed_stamp[m])
+                    else:
+                        for i in range(n):
+                            for j in range(n):
+                                believed_position[m, i, j] = table_position[m, i, j]
+                                believed_heading[m, i, j] = table_heading[m, i, j]
+                                believed_direction[m, i, j] = table_direction[m, i, j]
+
+                    # vehicle_agent.laws.turn_rate_command, operation for operation
+                    reciprocal_speed = 1.0 / v
+                    target_position = _scale(target_now, reciprocal_speed)
+                    target_velocity_n[m] = _scale(sensed_velocity[m], reciprocal_speed)
+                    reciprocal_team = 1.0 / (n * v)
+                    for i in range(n):
+                        position_sum = believed_position[m, i, 0]
+                        direction_sum = believed_direction[m, i, 0]
+                        for j in range(1, n):  # left to right: numpy's order for N = 3
+                            position_sum = position_sum + believed_position[m, i, j]
+                            direction_sum = direction_sum + believed_direction[m, i, j]
+                        offset[m, i] = target_position - _scale(position_sum, reciprocal_team)
+                        distance[m, i] = _absolute(offset[m, i])
+                        mean_direction[m, i] = _scale(direction_sum, 1.0 / n)
+                        if use_klein[m]:  # (28)
+                            if i == 0:
+                                spacing[m, i] = math.sin(believed_heading[m, i, 2] - believed_heading[m, i, 1])
+                            elif i == 1:
+                                spacing[m, i] = math.sin(believed_heading[m, i, 0] - believed_heading[m, i, 2])
+                            else:
+                                spacing[m, i] = math.sin(believed_heading[m, i, 1] - believed_heading[m, i, 0])
+                        else:  # (34)
+                            own_offset = _scale(position[m, i], reciprocal_speed) - target_position
+                            spacing[m, i] = -omega0[m] - omega0[m] * Ks[m] * _multiply(
+                                own_offset, own_direction[m, i].conjugate()
+                            ).real
+                    pending[m] = True
+                    break
+
+            # -- the cost sample (29), (30), the recorded sample, and (31) over dt
+            kk = k[m]
+            target_now = target_position_all[target_index[m], kk]
+            centroid = position[m, 0]
+            for i in range(1, n):
+                centroid = centroid + position[m, i]
+            centroid = _scale(centroid, 1.0 / n)
+            centroid_distance = _absolute(centroid - target_now)
+            centroid_sum[m] += centroid_distance * centroid_distance
+            for i in range(n):
+                excess = max(_absolute(position[m, i] - target_now) - rho_t0_m[m], 0.0)
+                vehicle_sum[m, i] += excess * excess
+
+            if record and (kk % record_every == 0 or kk == steps):
+                r = kk // record_every if kk % record_every == 0 else kk // record_every + 1
+                vehicles_J = 0.0
+                for i in range(n):
+                    vehicles_J += math.sqrt(vehicle_sum[m, i] / (kk + 1))
+                    rec_position[r, m, i] = position[m, i]
+                    rec_heading[r, m, i] = heading[m, i]
+                    rec_turn_rate[r, m, i] = turn_rate[m, i]
+                    rec_command[r, m, i] = command[m, i]
+                rec_time[r] = kk * dt_s
+                rec_target_position[r, m] = target_now
+                rec_target_velocity[r, m] = target_velocity_all[target_index[m], kk]
+                rec_centroid[r, m] = centroid
+                rec_J[r, m] = math.sqrt(centroid_sum[m] / (kk + 1)) + vehicles_J
+
+            if kk < steps:  # sitl.dynamics.step, with the command held
+                for i in range(n):
+                    u = command[m, i]
+                    error = turn_rate[m, i] - u
+                    heading_end = heading[m, i] + u * dt_s + error * heading_gain_s[m]
+                    half_turn = 0.5 * (heading_end - heading[m, i])
+                    chord = _multiply(_unit(heading[m, i] + half_turn),
+                                      complex(dt_s * _sin_ratio(half_turn), error * curvature_s2[m]))
+                    position[m, i] = position[m, i] + _scale(chord, v)
+                    heading[m, i] = heading_end
+                    turn_rate[m, i] = u + error * decay[m]
+            k[m] = kk + 1
+
+
+advance = numba.njit(cache=True, nogil=True, parallel=True)(_advance) if AVAILABLE else _advance
