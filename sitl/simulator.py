@@ -355,8 +355,7 @@ def _fly_group_compiled(
     group: _Group, record: bool, record_period_s: float, progress: ProgressCallback | None
 ) -> None:
     """The numba engine (:func:`sitl.simulator_kernel.advance`), in chunks of about 1 % of the
-    steps: between chunks it reports progress and draws the next chunk's random numbers; at each
-    control tick it evaluates the weight (11) with numpy's ``expm1`` for the whole group."""
+    steps: between chunks it reports progress and draws the next chunk's random numbers."""
     dt, steps, m_count, n = group.dt_s, group.steps, group.mission_count, group.vehicle_count
     if group.use_klein.any() and n != 3:
         raise ValueError(f"Klein's spacing law (28) is defined for exactly 3 vehicles, got N={n}")
@@ -378,7 +377,6 @@ def _fly_group_compiled(
     def per_mission(values: NDArray) -> NDArray:
         return np.ascontiguousarray(np.broadcast_to(values, (m_count, 1))[:, 0], dtype=values.dtype)
 
-    alpha = group.gains["alpha"]
     vehicles = (group.position_m, group.heading_rad, group.turn_rate_rad_s, group.command_rad_s)
     params = (
         per_mission(group.speed_m_s), *(per_mission(group.gains[name]) for name in ("K", "alpha", "omega0", "Ks")),
@@ -401,14 +399,21 @@ def _fly_group_compiled(
         # each believer's table as it acts on it (propagated with ``predict``), per mission
         np.zeros((m_count, n, n), dtype=complex), np.zeros((m_count, n, n)), np.zeros((m_count, n, n), dtype=complex),
     )
-    distance = scratch[1]
     sums = (cost.centroid_sum, cost.vehicle_sum)
     rec = tuple(recorded.values())
-    w = np.zeros((m_count, n))
 
-    k = np.zeros(m_count, dtype=np.int64)  # each mission's next step
-    pending = np.zeros(m_count, dtype=bool)  # whose control tick at step k waits for its weight (11)
     overran = np.zeros(m_count, dtype=bool)
+    # numpy's own expm1 loop for the weight (11), with one call's buffers per mission:
+    # in (-alpha distance) and out (expm1 of it), N each; see sitl.simulator_kernel.
+    loop_function, loop_data = simulator_kernel.numpy_expm1_loop()
+    minus_alpha_distance, weight = np.zeros((m_count, n)), np.zeros((m_count, n))
+    loop_args = np.stack([minus_alpha_distance.ctypes.data + 8 * n * np.arange(m_count),
+                          weight.ctypes.data + 8 * n * np.arange(m_count)], axis=1).astype(np.intp)
+    loop_dimensions = np.full(m_count, n, dtype=np.intp)
+    loop_steps = np.array([8, 8], dtype=np.intp)
+    expm1 = (loop_function, loop_data, loop_args.ctypes.data, loop_dimensions.ctypes.data, loop_steps.ctypes.data,
+             minus_alpha_distance, weight)
+
     chunk = max(1, (steps + 1) // 100)
     for k_start in range(0, steps + 1, chunk):
         k_limit = min(steps + 1, k_start + chunk)
@@ -420,15 +425,11 @@ def _fly_group_compiled(
         radio = (network.broadcasts, network.arrival_s, network.sent_position, network.sent_heading,
                  network.sent_direction, network.sent_turn_rate, network.sent_stamp_s, next_arrival_s,
                  network.sent, network.delivered, network.lost, network.stale, draws, draw_cursor)
-        while True:
-            simulator_kernel.advance(k, k_limit, pending, overran, w, steps, dt, EPS_S, ZERO_DISTANCE, vehicles, params,
-                                     radio_params, radio, tables.as_tuple(), target, loop, scratch, sums, record,
-                                     record_every, rec)
-            if overran.any():
-                raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
-            if not pending.any():
-                break
-            w = -np.expm1(-alpha * distance)  # (11), by numpy itself: see sitl.simulator_kernel
+        simulator_kernel.advance(k_start, k_limit, overran, steps, dt, EPS_S, ZERO_DISTANCE, expm1, vehicles, params,
+                                 radio_params, radio, tables.as_tuple(), target, loop, scratch, sums, record,
+                                 record_every, rec)
+        if overran.any():
+            raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
         if progress is not None:
             progress(m_count * (k_limit - k_start - (1 if k_start == 0 else 0)))
     cost.samples = steps + 1

@@ -18,9 +18,11 @@ point operations one by one, as numpy performs them on this machine:
 * a complex divided by a real is multiplied by its reciprocal, a mean is a sum times ``1/N``;
 * sums over a team of 3 are left to right (numpy's reduction order for N > 3 is not
   reproduced: larger teams agree to rounding only);
-* ``expm1`` in the weight (11) is numpy's own (SIMD) one: the kernel stops at each control tick
-  and Python evaluates it for the whole batch; ``sin``, ``cos`` and ``exp(i x)`` are the C
-  library's in both.
+* ``expm1`` in the weight (11) is numpy's own float64 loop (its SIMD one where the CPU has
+  it), called by address from the compiled code: :func:`numpy_expm1_loop` finds it in the
+  ufunc's table of loops (numpy's public ``PyUFuncObject``) and checks it against
+  ``np.expm1`` before the engine is used; ``sin``, ``cos`` and ``exp(i x)`` are the C library's
+  in both.
 
 ``tests/sitl/test_simulator_kernel.py`` checks the primitives bit for bit against numpy and
 every mission of the Fig. 8 grid, plus missions with jitter, loss, the ``predict`` estimator and
@@ -37,12 +39,14 @@ mission frame, headings rad, turn rates rad/s, times s.
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
 
 try:
     import numba
+    from llvmlite import ir
     from numba import types
     from numba.extending import intrinsic
 except ImportError:  # the optional extra is not installed: simulate() falls back to numpy
@@ -73,6 +77,63 @@ else:
 
     def _fma(a, b, c):
         raise RuntimeError("numba is not installed")
+
+
+if AVAILABLE:
+
+    @intrinsic
+    def _call_ufunc_loop(typingctx, function_address, args_address, dimensions_address, steps_address,
+                         data_address):
+        """Call a numpy ufunc inner loop, ``void loop(char **args, npy_intp const *dimensions,
+        npy_intp const *steps, void *data)``, given every pointer as an integer address."""
+        signature = types.void(types.intp, types.intp, types.intp, types.intp, types.intp)
+
+        def codegen(context, builder, sig, args):
+            byte_pointer = ir.IntType(8).as_pointer()
+            intp_pointer = ir.IntType(64).as_pointer()
+            function_type = ir.FunctionType(ir.VoidType(), [byte_pointer.as_pointer(), intp_pointer, intp_pointer,
+                                                            byte_pointer])
+            function, buffers, dimensions, steps, data = args
+            builder.call(builder.inttoptr(function, function_type.as_pointer()),
+                         [builder.inttoptr(buffers, byte_pointer.as_pointer()),
+                          builder.inttoptr(dimensions, intp_pointer), builder.inttoptr(steps, intp_pointer),
+                          builder.inttoptr(data, byte_pointer)])
+            return context.get_dummy_value()
+
+        return signature, codegen
+
+
+class _UfuncHead(ctypes.Structure):
+    """The head of numpy's ``PyUFuncObject`` (``numpy/ufuncobject.h``, part of its C API)."""
+
+    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
+                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+                ("functions", ctypes.POINTER(ctypes.c_void_p)), ("data", ctypes.POINTER(ctypes.c_void_p)),
+                ("ntypes", ctypes.c_int)]
+
+
+_UFUNC_LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_ssize_t),
+                               ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
+
+
+def numpy_expm1_loop() -> tuple[int, int]:
+    """``(function, data)`` addresses of the float64 loop ``np.expm1`` runs on this machine.
+
+    Raises ``RuntimeError`` if the loop found does not give ``np.expm1``'s results bit for bit
+    on a test vector (a numpy whose ufunc layout differs): the numba engine then refuses to run.
+    """
+    head = _UfuncHead.from_address(id(np.expm1))
+    index = np.expm1.types.index("d->d")
+    if head.nin != 1 or head.nout != 1 or head.ntypes != len(np.expm1.types):
+        raise RuntimeError("numpy's expm1 ufunc does not have the layout the numba engine expects")
+    function, data = head.functions[index], head.data[index] or 0
+    probe = -np.linspace(0.0, 30.0, 1001) ** 1.5
+    out = np.empty_like(probe)
+    buffers = (ctypes.c_void_p * 2)(probe.ctypes.data, out.ctypes.data)
+    _UFUNC_LOOP(function)(buffers, (ctypes.c_ssize_t * 1)(probe.size), (ctypes.c_ssize_t * 2)(8, 8), data)
+    if not np.array_equal(out, np.expm1(probe)):
+        raise RuntimeError("numpy's expm1 loop, called directly, does not give np.expm1's results")
+    return function, data
 
 
 def with_threads(threads, function, *args):
@@ -149,30 +210,29 @@ def broadcasts_due(broadcasts, period_s, continuous, k_start, k_stop, dt_s, eps_
     return counts
 
 
-def _advance(k, k_limit, pending, overran, w, steps, dt_s, eps_s, zero_distance, vehicles, params, radio_params,
+def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1, vehicles, params, radio_params,
              radio, tables, target, loop, scratch, cost, record, record_every, rec):
-    """Fly every mission of the batch from its step ``k[m]`` (M,) towards ``k_limit``.
+    """Fly steps ``k_start..k_limit - 1`` of every mission of the batch.
 
     Within a step the order is :func:`sitl.simulator.simulate`'s: broadcasts at t, deliveries
-    due by t, sensor sample, control, cost sample, integration to t + dt.  A mission stops in
-    the middle of a step whose control tick is due, once the tick's parts before the weight
-    (11) are done, with ``pending[m]`` set: the caller then evaluates ``w = -expm1(-alpha
-    distance)`` (M, N) with numpy and calls again, which finishes that step.  Missions are
-    independent (each has its own step ``k[m]``), so they run in parallel (numba's ``prange``);
-    the call returns when every mission is pending or at ``k_limit``.  A broadcast that finds
-    its slot still in flight (a bug, not input) sets ``overran[m]`` and stops the mission.
+    due by t, sensor sample, control, cost sample, integration to t + dt.  Missions are
+    independent, so they run in parallel (numba's ``prange``).  A broadcast that finds its slot
+    still in flight (a bug, not input) sets ``overran[m]`` and stops that mission.
 
-    The tuples, unpacked once here (inside the loops every unpacking would reference-count each
-    array): ``vehicles`` (position, heading, turn rate, command), each (M, N); ``params`` per
-    mission (speed, K, alpha, omega0, Ks, use_klein, predict, and the lag's decay, heading gain
-    and curvature of :class:`sitl.dynamics.LagCoefficients`, rho_t0); ``radio_params`` (period,
-    delay, jitter, loss, continuous, has_draws) and ``radio`` (the broadcast model's counters,
-    slots and this chunk's draws); ``tables`` the neighbour tables (M, N, N); ``target`` (index
-    per mission, its closed-form positions and velocities per step); ``loop`` (the sensed
-    target, sensor and control counters and periods); ``scratch`` the control tick's
-    intermediates and each believer's table as it acts on it; ``cost`` the sums of (29);
-    ``rec`` the recorded samples (R, M[, N]).
+    ``expm1``: numpy's own float64 ``expm1`` loop, as :func:`numpy_expm1_loop` finds it, with
+    the addresses of its argument buffers (:func:`expm1_buffers`).  The tuples, unpacked once
+    here (inside the loops every unpacking would reference-count each array): ``vehicles``
+    (position, heading, turn rate, command), each (M, N); ``params`` per mission (speed, K,
+    alpha, omega0, Ks, use_klein, predict, and the lag's decay, heading gain and curvature of
+    :class:`sitl.dynamics.LagCoefficients`, rho_t0); ``radio_params`` (period, delay, jitter,
+    loss, continuous, has_draws) and ``radio`` (the broadcast model's counters, slots and this
+    chunk's draws); ``tables`` the neighbour tables (M, N, N); ``target`` (index per mission,
+    its closed-form positions and velocities per step); ``loop`` (the sensed target, sensor and
+    control counters and periods); ``scratch`` the control tick's intermediates and each
+    believer's table as it acts on it; ``cost`` the sums of (29); ``rec`` the recorded samples
+    (R, M[, N]).
     """
+    loop_function, loop_data, loop_args, loop_dimensions, loop_steps, minus_alpha_distance, weight = expm1
     position, heading, turn_rate, command = vehicles
     speed, K, alpha, omega0, Ks, use_klein, predict, decay, heading_gain_s, curvature_s2, rho_t0_m = params
     period_s, delay_s, jitter_s, loss, continuous, has_draws = radio_params
@@ -192,156 +252,155 @@ def _advance(k, k_limit, pending, overran, w, steps, dt_s, eps_s, zero_distance,
 
     for m in numba.prange(m_count):
         v = speed[m]
-        while k[m] < k_limit and not overran[m]:
-            if pending[m]:
-                # -- the control tick, after the weight (11): eq. (2) with the centroid velocity
-                #    error (13) against the reference velocity (10)
+        for kk in range(k_start, k_limit):
+            if overran[m]:
+                break
+            t = kk * dt_s
+            # -- DelayedBroadcast.broadcast
+            if not continuous[m] and t + eps_s >= broadcasts[m] * period_s[m]:
+                slot = broadcasts[m] % slots
                 for i in range(n):
-                    weight = w[m, i]
+                    for j in range(n):
+                        if arrival_s[m, slot, i, j] < np.inf:
+                            overran[m] = True
+                if overran[m]:
+                    break
+                for j in range(n):
+                    sent_position[m, slot, j] = position[m, j]
+                    sent_heading[m, slot, j] = heading[m, j]
+                    sent_direction[m, slot, j] = _unit(heading[m, j])
+                    sent_turn_rate[m, slot, j] = turn_rate[m, j]
+                    sent_stamp_s[m, slot, j] = t
+                b = draw_cursor[m]
+                for i in range(n):
+                    for j in range(n):
+                        arrival = t + delay_s[m]
+                        if has_draws[m]:
+                            arrival = arrival + jitter_s[m] * draws[m, b, 0, i, j]
+                            if i != j and draws[m, b, 1, i, j] < loss[m]:
+                                arrival = np.inf
+                                lost[m] += 1
+                        if i == j:
+                            arrival = np.inf
+                        arrival_s[m, slot, i, j] = arrival
+                        if arrival < next_arrival_s[m]:
+                            next_arrival_s[m] = arrival
+                if has_draws[m]:
+                    draw_cursor[m] += 1
+                sent[m] += n * (n - 1)
+                broadcasts[m] += 1
+
+            # -- DelayedBroadcast.deliver: newest stamp wins, older copies are stale
+            if t + eps_s >= next_arrival_s[m]:
+                earliest = np.inf
+                for s in range(slots):
+                    for i in range(n):
+                        for j in range(n):
+                            arrival = arrival_s[m, s, i, j]
+                            if arrival <= t + eps_s:
+                                stamp = sent_stamp_s[m, s, j]
+                                if stamp >= table_stamp[m, i, j]:
+                                    table_position[m, i, j] = sent_position[m, s, j]
+                                    table_heading[m, i, j] = sent_heading[m, s, j]
+                                    table_direction[m, i, j] = sent_direction[m, s, j]
+                                    table_turn_rate[m, i, j] = sent_turn_rate[m, s, j]
+                                    table_stamp[m, i, j] = stamp
+                                    delivered[m] += 1
+                                else:
+                                    stale[m] += 1
+                                arrival_s[m, s, i, j] = np.inf
+                            elif arrival < earliest:
+                                earliest = arrival
+                next_arrival_s[m] = earliest
+
+            # -- the target sensor
+            if t + eps_s >= sensor_samples[m] * sensor_period_s[m]:
+                sensed_position[m] = target_position_all[target_index[m], kk]
+                sensed_velocity[m] = target_velocity_all[target_index[m], kk]
+                sensed_stamp[m] = t
+                sensor_samples[m] += 1
+
+            # -- the control tick, up to the weight (11)
+            if t + eps_s >= control_ticks[m] * control_period_s[m]:
+                if continuous[m]:  # DelayedBroadcast.know_continuously
+                    for i in range(n):
+                        for j in range(n):
+                            table_position[m, i, j] = position[m, j]
+                            table_heading[m, i, j] = heading[m, j]
+                            table_direction[m, i, j] = _unit(heading[m, j])
+                            table_turn_rate[m, i, j] = turn_rate[m, j]
+                            table_stamp[m, i, j] = t
+                for i in range(n):  # DelayedBroadcast.know_own_states
+                    table_position[m, i, i] = position[m, i]
+                    table_heading[m, i, i] = heading[m, i]
+                    table_turn_rate[m, i, i] = turn_rate[m, i]
+                    table_stamp[m, i, i] = t
+                    own_direction[m, i] = _unit(heading[m, i])
+                    table_direction[m, i, i] = own_direction[m, i]
+
+                target_now = sensed_position[m]
+                if predict[m]:  # vehicle_agent.kinematics.propagate_arc on every entry and the target
+                    for i in range(n):
+                        for j in range(n):
+                            age = t - table_stamp[m, i, j]
+                            start = table_heading[m, i, j]
+                            end = start + table_turn_rate[m, i, j] * age
+                            half_turn = 0.5 * (end - start)
+                            chord = _scale(_scale(_unit(start + half_turn), age), _sin_ratio(half_turn))
+                            believed_position[m, i, j] = table_position[m, i, j] + _scale(chord, v)
+                            believed_heading[m, i, j] = end
+                            believed_direction[m, i, j] = _unit(end)
+                    target_now = sensed_position[m] + _scale(sensed_velocity[m], t - sensed_stamp[m])
+                else:
+                    for i in range(n):
+                        for j in range(n):
+                            believed_position[m, i, j] = table_position[m, i, j]
+                            believed_heading[m, i, j] = table_heading[m, i, j]
+                            believed_direction[m, i, j] = table_direction[m, i, j]
+
+                # vehicle_agent.laws.turn_rate_command, operation for operation
+                reciprocal_speed = 1.0 / v
+                target_position = _scale(target_now, reciprocal_speed)
+                target_velocity_n[m] = _scale(sensed_velocity[m], reciprocal_speed)
+                reciprocal_team = 1.0 / (n * v)
+                for i in range(n):
+                    position_sum = believed_position[m, i, 0]
+                    direction_sum = believed_direction[m, i, 0]
+                    for j in range(1, n):  # left to right: numpy's order for N = 3
+                        position_sum = position_sum + believed_position[m, i, j]
+                        direction_sum = direction_sum + believed_direction[m, i, j]
+                    offset[m, i] = target_position - _scale(position_sum, reciprocal_team)
+                    distance[m, i] = _absolute(offset[m, i])
+                    mean_direction[m, i] = _scale(direction_sum, 1.0 / n)
+                    if use_klein[m]:  # (28)
+                        if i == 0:
+                            spacing[m, i] = math.sin(believed_heading[m, i, 2] - believed_heading[m, i, 1])
+                        elif i == 1:
+                            spacing[m, i] = math.sin(believed_heading[m, i, 0] - believed_heading[m, i, 2])
+                        else:
+                            spacing[m, i] = math.sin(believed_heading[m, i, 1] - believed_heading[m, i, 0])
+                    else:  # (34)
+                        own_offset = _scale(position[m, i], reciprocal_speed) - target_position
+                        spacing[m, i] = -omega0[m] - omega0[m] * Ks[m] * _multiply(
+                            own_offset, own_direction[m, i].conjugate()
+                        ).real
+
+                # (11): w = -expm1(-alpha |r_bar - r_t|) by numpy's own expm1 loop, then (13), (10), (2)
+                for i in range(n):
+                    minus_alpha_distance[m, i] = -alpha[m] * distance[m, i]
+                _call_ufunc_loop(loop_function, loop_args + 16 * m, loop_dimensions + 8 * m, loop_steps,
+                                 loop_data)
+                for i in range(n):
+                    w = -weight[m, i]
                     if distance[m, i] > zero_distance:
                         toward = _scale(offset[m, i], 1.0 / distance[m, i])
                     else:
                         toward = 0j
-                    error = mean_direction[m, i] - _scale(target_velocity_n[m], 1.0 - weight) - _scale(toward, weight)
+                    error = mean_direction[m, i] - _scale(target_velocity_n[m], 1.0 - w) - _scale(toward, w)
                     command[m, i] = -K[m] * _multiply(error, own_direction[m, i].conjugate()).imag + spacing[m, i]
                 control_ticks[m] += 1
-                pending[m] = False
-            else:
-                kk = k[m]
-                t = kk * dt_s
-                # -- DelayedBroadcast.broadcast
-                if not continuous[m] and t + eps_s >= broadcasts[m] * period_s[m]:
-                    slot = broadcasts[m] % slots
-                    for i in range(n):
-                        for j in range(n):
-                            if arrival_s[m, slot, i, j] < np.inf:
-                                overran[m] = True
-                    if overran[m]:
-                        break
-                    for j in range(n):
-                        sent_position[m, slot, j] = position[m, j]
-                        sent_heading[m, slot, j] = heading[m, j]
-                        sent_direction[m, slot, j] = _unit(heading[m, j])
-                        sent_turn_rate[m, slot, j] = turn_rate[m, j]
-                        sent_stamp_s[m, slot, j] = t
-                    b = draw_cursor[m]
-                    for i in range(n):
-                        for j in range(n):
-                            arrival = t + delay_s[m]
-                            if has_draws[m]:
-                                arrival = arrival + jitter_s[m] * draws[m, b, 0, i, j]
-                                if i != j and draws[m, b, 1, i, j] < loss[m]:
-                                    arrival = np.inf
-                                    lost[m] += 1
-                            if i == j:
-                                arrival = np.inf
-                            arrival_s[m, slot, i, j] = arrival
-                            if arrival < next_arrival_s[m]:
-                                next_arrival_s[m] = arrival
-                    if has_draws[m]:
-                        draw_cursor[m] += 1
-                    sent[m] += n * (n - 1)
-                    broadcasts[m] += 1
-
-                # -- DelayedBroadcast.deliver: newest stamp wins, older copies are stale
-                if t + eps_s >= next_arrival_s[m]:
-                    earliest = np.inf
-                    for s in range(slots):
-                        for i in range(n):
-                            for j in range(n):
-                                arrival = arrival_s[m, s, i, j]
-                                if arrival <= t + eps_s:
-                                    stamp = sent_stamp_s[m, s, j]
-                                    if stamp >= table_stamp[m, i, j]:
-                                        table_position[m, i, j] = sent_position[m, s, j]
-                                        table_heading[m, i, j] = sent_heading[m, s, j]
-                                        table_direction[m, i, j] = sent_direction[m, s, j]
-                                        table_turn_rate[m, i, j] = sent_turn_rate[m, s, j]
-                                        table_stamp[m, i, j] = stamp
-                                        delivered[m] += 1
-                                    else:
-                                        stale[m] += 1
-                                    arrival_s[m, s, i, j] = np.inf
-                                elif arrival < earliest:
-                                    earliest = arrival
-                    next_arrival_s[m] = earliest
-
-                # -- the target sensor
-                if t + eps_s >= sensor_samples[m] * sensor_period_s[m]:
-                    sensed_position[m] = target_position_all[target_index[m], kk]
-                    sensed_velocity[m] = target_velocity_all[target_index[m], kk]
-                    sensed_stamp[m] = t
-                    sensor_samples[m] += 1
-
-                # -- the control tick, up to the weight (11)
-                if t + eps_s >= control_ticks[m] * control_period_s[m]:
-                    if continuous[m]:  # DelayedBroadcast.know_continuously
-                        for i in range(n):
-                            for j in range(n):
-                                table_position[m, i, j] = position[m, j]
-                                table_heading[m, i, j] = heading[m, j]
-                                table_direction[m, i, j] = _unit(heading[m, j])
-                                table_turn_rate[m, i, j] = turn_rate[m, j]
-                                table_stamp[m, i, j] = t
-                    for i in range(n):  # DelayedBroadcast.know_own_states
-                        table_position[m, i, i] = position[m, i]
-                        table_heading[m, i, i] = heading[m, i]
-                        table_turn_rate[m, i, i] = turn_rate[m, i]
-                        table_stamp[m, i, i] = t
-                        own_direction[m, i] = _unit(heading[m, i])
-                        table_direction[m, i, i] = own_direction[m, i]
-
-                    target_now = sensed_position[m]
-                    if predict[m]:  # vehicle_agent.kinematics.propagate_arc on every entry and the target
-                        for i in range(n):
-                            for j in range(n):
-                                age = t - table_stamp[m, i, j]
-                                start = table_heading[m, i, j]
-                                end = start + table_turn_rate[m, i, j] * age
-                                half_turn = 0.5 * (end - start)
-                                chord = _scale(_scale(_unit(start + half_turn), age), _sin_ratio(half_turn))
-                                believed_position[m, i, j] = table_position[m, i, j] + _scale(chord, v)
-                                believed_heading[m, i, j] = end
-                                believed_direction[m, i, j] = _unit(end)
-                        target_now = sensed_position[m] + _scale(sensed_velocity[m], t - sensed_stamp[m])
-                    else:
-                        for i in range(n):
-                            for j in range(n):
-                                believed_position[m, i, j] = table_position[m, i, j]
-                                believed_heading[m, i, j] = table_heading[m, i, j]
-                                believed_direction[m, i, j] = table_direction[m, i, j]
-
-                    # vehicle_agent.laws.turn_rate_command, operation for operation
-                    reciprocal_speed = 1.0 / v
-                    target_position = _scale(target_now, reciprocal_speed)
-                    target_velocity_n[m] = _scale(sensed_velocity[m], reciprocal_speed)
-                    reciprocal_team = 1.0 / (n * v)
-                    for i in range(n):
-                        position_sum = believed_position[m, i, 0]
-                        direction_sum = believed_direction[m, i, 0]
-                        for j in range(1, n):  # left to right: numpy's order for N = 3
-                            position_sum = position_sum + believed_position[m, i, j]
-                            direction_sum = direction_sum + believed_direction[m, i, j]
-                        offset[m, i] = target_position - _scale(position_sum, reciprocal_team)
-                        distance[m, i] = _absolute(offset[m, i])
-                        mean_direction[m, i] = _scale(direction_sum, 1.0 / n)
-                        if use_klein[m]:  # (28)
-                            if i == 0:
-                                spacing[m, i] = math.sin(believed_heading[m, i, 2] - believed_heading[m, i, 1])
-                            elif i == 1:
-                                spacing[m, i] = math.sin(believed_heading[m, i, 0] - believed_heading[m, i, 2])
-                            else:
-                                spacing[m, i] = math.sin(believed_heading[m, i, 1] - believed_heading[m, i, 0])
-                        else:  # (34)
-                            own_offset = _scale(position[m, i], reciprocal_speed) - target_position
-                            spacing[m, i] = -omega0[m] - omega0[m] * Ks[m] * _multiply(
-                                own_offset, own_direction[m, i].conjugate()
-                            ).real
-                    pending[m] = True
-                    break
 
             # -- the cost sample (29), (30), the recorded sample, and (31) over dt
-            kk = k[m]
             target_now = target_position_all[target_index[m], kk]
             centroid = position[m, 0]
             for i in range(1, n):
@@ -379,7 +438,6 @@ def _advance(k, k_limit, pending, overran, w, steps, dt_s, eps_s, zero_distance,
                     position[m, i] = position[m, i] + _scale(chord, v)
                     heading[m, i] = heading_end
                     turn_rate[m, i] = u + error * decay[m]
-            k[m] = kk + 1
 
 
 advance = numba.njit(cache=True, nogil=True, parallel=True)(_advance) if AVAILABLE else _advance
