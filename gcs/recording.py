@@ -16,7 +16,9 @@ Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
   ``FOLLOW_TARGET``); every ``FOLLOW_TARGET`` is also drawn as what the agents' sensor saw;
 * agent k (sysid k, compid 191): ``ODOMETRY`` (the state it broadcast) and ``NAMED_VALUE_FLOAT``
   ``cmd_rate`` (its commanded turn rate, rad/s, mission frame), ``msg_delay`` (s) and
-  ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``.
+  ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``;
+  ``DEBUG_FLOAT_ARRAY`` ``nbr_age`` (:data:`NEIGHBOUR_AGES`): every peer's age in one frame,
+  ``data[i]`` for peer ``58 array_id + i + 1`` (NaN: none), recorded as ``nbr_age_<j>`` is.
 
 Times.  Truth is stamped with the *source's* time, not its reception: every SITL vehicle and the
 target emulator send ``SYSTEM_TIME`` (``time_unix_usec`` = epoch + mission time on the mission
@@ -43,7 +45,10 @@ on a busy machine; so map entities (points, arrows, trails' ``recent``, the rho_
 throttled to ``MAP_RATE_HZ`` (5 Hz of mission time per entity; a trail's ``history`` keeps every
 point), per-message scalar series to ``SERIES_RATE_HZ`` (10 Hz per entity), and the newest row an
 entity's throttle held back is logged at close.  Scalar rows (the cost series at every sample)
-are buffered and sent with ``rr.send_columns`` about once per mission second.
+are buffered and sent with ``rr.send_columns`` about once per mission second, or less often when
+there are many series (the neighbour ages of a team of N are N (N - 1) series, and each
+``send_columns`` costs ~0.2 ms whatever its length): at most ``SERIES_FLUSHES_PER_S`` entity
+chunks per mission second, e.g. every 4.6 s at N = 20, every 18 s at N = 40.
 
 Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``)::
 
@@ -134,8 +139,14 @@ SOURCE_LAG_S = 600.0
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
 SERIES_RATE_HZ = 10.0
-#: Scalar series are buffered and sent as columns (``rr.send_columns``) every this much mission time.
+#: Scalar series are buffered and sent as columns (``rr.send_columns``) every this much mission time,
 SERIES_FLUSH_S = 1.0
+#: or less often, so that at most this many entity chunks go out per mission second on average.
+SERIES_FLUSHES_PER_S = 100.0
+#: DEBUG_FLOAT_ARRAY.name of an agent's neighbour ages (data[i]: peer 58 array_id + i + 1, s).
+NEIGHBOUR_AGES = "nbr_age"
+#: Peers per DEBUG_FLOAT_ARRAY frame (the length of its ``data``).
+NEIGHBOUR_AGES_PER_FRAME = 58
 FILE_FLUSH_TICK_S = 1.0
 CLOSE_FLUSH_TIMEOUT_S = 5.0
 DEFAULT_VIEWER_PORT = 9876
@@ -583,7 +594,7 @@ class MissionRecording:
         handler(msg, msg.get_srcSystem(), msg.get_srcComponent(), mission_time_s)
         if mission_time_s >= self._next_series_flush_s:
             self._flush_series()
-            self._next_series_flush_s = mission_time_s + SERIES_FLUSH_S
+            self._next_series_flush_s = mission_time_s + max(SERIES_FLUSH_S, len(self._series) / SERIES_FLUSHES_PER_S)
 
     def _is_vehicle(self, sysid: int) -> bool:
         return 1 <= sysid <= self.vehicle_count and sysid != self.target_sysid
@@ -741,9 +752,25 @@ class MissionRecording:
                 return self._scalar(f"comms/msg_delay/{who}", value, color, f"delay at UAV {sysid}", at_s)
             peer = name[len("nbr_age_"):] if name.startswith("nbr_age_") else ""
             if peer.isdigit():
-                return self._scalar(f"comms/nbr_age/{who}/peer_{int(peer)}", value, vehicle_color(int(peer)),
-                                    f"UAV {sysid}: age of {int(peer)}", at_s)
+                return self._neighbour_age(sysid, int(peer), value, at_s)
         self._scalar(f"named_values/{who}/{_ENTITY_UNSAFE.sub('_', name)}", value, (200, 200, 200), name, at_s)
+
+    def _neighbour_age(self, sysid: int, peer: int, age_s: float, at_s: float) -> None:
+        self._scalar(f"comms/nbr_age/{self.who(sysid)}/peer_{peer}", age_s, vehicle_color(peer),
+                     f"UAV {sysid}: age of {peer}", at_s)
+
+    def _on_debug_float_array(self, msg, sysid: int, compid: int, t: float) -> None:
+        name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
+        if name.split("\x00", 1)[0].strip() != NEIGHBOUR_AGES or not self._is_vehicle(sysid):
+            return
+        at_s = self._source_time(sysid, compid, (msg.time_usec // 1000) & 0xFFFFFFFF, t)
+        first_peer = NEIGHBOUR_AGES_PER_FRAME * msg.array_id + 1
+        for index, value in enumerate(msg.data):
+            peer = first_peer + index
+            if peer > self.vehicle_count:
+                break
+            if peer != sysid and math.isfinite(value):
+                self._neighbour_age(sysid, peer, float(value), at_s)
 
     def _on_odometry(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid):

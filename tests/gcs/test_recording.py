@@ -347,3 +347,65 @@ def test_a_recording_cut_short_covers_part_of_the_mission_only(tmp_path):
     summary = recording.close()
     assert summary.expected_samples == 51 and summary.samples < 51 and not summary.complete
     assert summary.gaps()[0].startswith(f"J covers {summary.samples} of the 51 cost samples of the mission")
+
+
+def test_neighbour_ages_in_one_array_frame_record_as_the_named_values_do(tmp_path):
+    """An agent's neighbour ages as one DEBUG_FLOAT_ARRAY ``nbr_age`` frame (data[i]: peer i + 1,
+    NaN for itself) give the same series as one NAMED_VALUE_FLOAT ``nbr_age_<j>`` per peer; the
+    entries past the team and the sender's own are ignored."""
+    mission = make_mission(count=4, duration_s=10.0)
+    paths = {"array": tmp_path / "array.rrd", "named": tmp_path / "named.rrd"}
+    ages = [[0.1 + i, math.nan, 0.3 + i, 0.4 + i] for i in range(5)]  # agent 2's view of peers 1..4
+    for form, path in paths.items():
+        recording = MissionRecording(mission, path, epoch_unix_s=EPOCH_S)
+        for i, row in enumerate(ages):
+            t, stamp_ms = 0.1 * i + 0.05, 100 * i
+            if form == "array":
+                data = row + [7.0] + [0.0] * 53  # index 4 is peer 5: not in the team
+                recording.handle(decoded(mavlink2.MAVLink_debug_float_array_message(
+                    stamp_ms * 1000, b"nbr_age", 0, data), 2, 191), t)
+            else:
+                for peer, age in enumerate(row, start=1):
+                    if math.isfinite(age):
+                        recording.handle(decoded(mavlink2.MAVLink_named_value_float_message(
+                            stamp_ms, f"nbr_age_{peer}".encode(), age), 2, 191), t)
+        recording.close()
+    array, named = read_recording(paths["array"]), read_recording(paths["named"])
+    age_paths = sorted(p for p in named if p.startswith("/comms/nbr_age/"))
+    assert age_paths == ["/comms/nbr_age/vehicle_2/peer_1", "/comms/nbr_age/vehicle_2/peer_3",
+                         "/comms/nbr_age/vehicle_2/peer_4"]
+    assert sorted(p for p in array if p.startswith("/comms/nbr_age/")) == age_paths
+    for path in age_paths:
+        np.testing.assert_array_equal(array[path].scalars(), named[path].scalars())
+        np.testing.assert_array_equal(array[path].times_s, named[path].times_s)
+    np.testing.assert_allclose(array["/comms/nbr_age/vehicle_2/peer_4"].scalars(), [0.4 + i for i in range(5)],
+                               atol=1e-6)
+
+
+def test_many_series_are_flushed_less_often_but_none_is_lost(tmp_path):
+    """N (N - 1) neighbour-age series: the chunks sent per mission second stay within the budget
+    (SERIES_FLUSHES_PER_S), and every row still reaches the file."""
+    from gcs import recording as recording_module
+
+    count, seconds = 12, 6
+    mission = make_mission(count=count, duration_s=10.0)
+    path = tmp_path / "mission.rrd"
+    recording = MissionRecording(mission, path, epoch_unix_s=EPOCH_S)
+    sent = []
+    real_flush = recording._flush_series
+    recording._flush_series = lambda: (sent.append(sum(bool(rows) for rows in recording._series.values())),
+                                       real_flush())[-1]
+    for step in range(seconds * 10):
+        t = 0.1 * step
+        for sysid in range(1, count + 1):
+            data = [0.05 * step if peer != sysid else math.nan for peer in range(1, count + 1)]
+            recording.handle(decoded(mavlink2.MAVLink_debug_float_array_message(
+                int(t * 1e6), b"nbr_age", 0, data + [0.0] * (58 - count)), sysid, 191), t)
+    during_flight = sum(sent)
+    recording.close()
+    series = count * (count - 1)
+    assert during_flight <= recording_module.SERIES_FLUSHES_PER_S * seconds + series  # + the first flush
+    data = read_recording(path)
+    rows = [len(data[f"/comms/nbr_age/vehicle_{s}/peer_{p}"].scalars())
+            for s in range(1, count + 1) for p in range(1, count + 1) if p != s]
+    assert rows == [seconds * 10] * series
