@@ -164,7 +164,9 @@ def test_map_positions_trails_centroid_and_the_rho_t0_circle(flown):
     assert len(buckets) <= len(positions) <= len(buckets) + 1 < len(v1)
     assert positions[-1][0] == pytest.approx([v1[-1][2].real, v1[-1][2].imag], abs=1e-5)
     assert data["/map/vehicles/1/position"].times_s[0] == pytest.approx(-0.3 + 0.013)
-    assert data["/map/vehicles/1/position"].last("Points2D:labels") == ["UAV 1"]
+    # the style (label, colour, radius) is logged once, static; each row carries the position only
+    assert data["/map/vehicles/1/position"].static["Points2D:labels"] == ["UAV 1"]
+    assert data["/map/vehicles/1/position"].last("Points2D:labels") is None
     assert data["/map/vehicles/2/velocity"].last("Arrows2D:vectors")[0] == pytest.approx([0.0, 2.0])  # east, north
     # the final trail is the whole path (points at least 5 cm apart), ending where the vehicle is
     trail = np.array(data["/map/vehicles/1/trail/history"].last("LineStrips2D:strips")[0])
