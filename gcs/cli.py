@@ -123,7 +123,7 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
                                   keep_going=args.keep_going, restart_after_s=args.restart_after_s,
-                                  autopilot=args.autopilot)
+                                  autopilot=args.autopilot, sitl=args.sitl)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -288,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--restart-after-s", type=arguments.non_negative, default=None, metavar="S",
                      help="implies --keep-going: start a dead child again S mission seconds after its death, with "
                      "its command line (at most 3 times; a SITL vehicle where it last was); never the logger")
+    run.add_argument("--sitl", choices=("processes", "fleet"), default="processes",
+                     help="our SITL vehicles: one process each, or all in one `sitl fleet` process, each still on "
+                          "its own links and sysid (less CPU for large teams) (default: %(default)s)")
     run.add_argument("--autopilot", choices=list(AUTOPILOT_CHOICES), default="kinematic",
                      help="what flies the vehicles: kinematic (our SITL, default), or real autopilot SITL: "
                      "ardupilot-copter, ardupilot-plane (SWARMTRACK_ARDUPILOT_DIR), px4-copter, px4-plane "

@@ -88,6 +88,8 @@ LOGGER_STOP_GRACE_S = 65.0  # the logger first logs what is queued for it (up to
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
 RELAY_RT_PRIORITY = 10
+#: How our SITL vehicles run: one ``sitl vehicle`` process each, or all in one ``sitl fleet``.
+SITL_LAYOUTS = ("processes", "fleet")
 PROCESS_RT_PRIORITY = 5  # SITL vehicles
 #: Agents and the target emulator preempt the vehicles: a control tick (or a target sample) then
 #: waits for no vehicle's loop, and a vehicle's lateness costs nothing (it takes each setpoint at
@@ -280,6 +282,7 @@ class MissionPlan:
     epoch_file: Path | None = None  # where the children wait for their epoch
     startup: dict = field(default_factory=dict)  # launch, all loaded and the lead, wall s
     autopilot: str = "kinematic"  # what flies the vehicles (AUTOPILOTS)
+    sitl: str = "processes"  # our SITL vehicles: one process each, or one ``sitl fleet`` (SITL_LAYOUTS)
 
     def mission_time_s(self) -> float:
         """The mission clock now (as every child reads it)."""
@@ -326,7 +329,7 @@ def real_homes(mission: Mission, alt_m: float = 0.0):
 
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
                  startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable,
-                 autopilot: str = "kinematic") -> MissionPlan:
+                 autopilot: str = "kinematic", sitl: str = "processes") -> MissionPlan:
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
     ports = free_udp_ports(2 + 2 * n)
@@ -338,7 +341,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
                        ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
-                       epoch_file=epoch_file, autopilot=autopilot)
+                       epoch_file=epoch_file, autopilot=autopilot, sitl=sitl)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v",
@@ -384,7 +387,13 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                 "--swarm", f"udpout:127.0.0.1:{relay_port}",
                                 "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
                                 "--log", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file(f"agent{k}"), "-v"]))
-    for k in range(1, n + 1 if real is None else 1):
+    if real is None and sitl == "fleet":
+        add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,
+                            "--agent-ports", ",".join(str(p) for p in autopilot_ports),
+                            "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
+                            "--alt-m", "40", "--alt-step-m", "5", "--stats-dir", str(out_dir / "processes"),
+                            "--rt-priority", str(PROCESS_RT_PRIORITY), *clock, "-v"]))
+    for k in range(1, n + 1 if real is None and sitl == "processes" else 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
                                   "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
@@ -465,7 +474,7 @@ class MissionRun:
             if pending:
                 time.sleep(poll_s)
         ready = time.time()
-        vehicles = sum(child.name.startswith("vehicle") for child in plan.children)
+        vehicles = sum(child.name.startswith("agent") for child in plan.children)  # one agent per vehicle
         plan.epoch_unix_s = max(launched + min_lead_s, ready + PREFLIGHT_WALL_S + PREFLIGHT_PER_VEHICLE_WALL_S * vehicles)
         release_epoch(plan.epoch_file, plan.epoch_unix_s)
         self.epoch_released = True
@@ -530,7 +539,7 @@ class MissionRun:
     def stop(self) -> None:
         """SIGTERM everyone (agents first, then the world, the logger last), then SIGKILL stragglers."""
         order = ([c for c in self.plan.children if c.name.startswith("agent")]
-                 + [c for c in self.plan.children if c.name.startswith(("vehicle", "target", "relay", "tap"))]
+                 + [c for c in self.plan.children if c.name.startswith(("vehicle", "fleet", "target", "relay", "tap"))]
                  + [c for c in self.plan.children if c.name == "logger"])
         for group, grace_s in ((order[:-1], STOP_GRACE_S), (order[-1:], LOGGER_STOP_GRACE_S)):
             for child in group:
@@ -567,16 +576,24 @@ def _read_json(path: Path) -> dict:
 
 def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float = 1.0,
                 progress: bool = True, startup_wall_s: float | None = None, keep_going: bool = False,
-                restart_after_s: float | None = None, autopilot: str = "kinematic") -> tuple[dict, int]:
+                restart_after_s: float | None = None, autopilot: str = "kinematic",
+                sitl: str = "processes") -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
-    ``restart_after_s``: see :class:`MissionRun`.  A mission it cannot run raises
+    ``restart_after_s``: see :class:`MissionRun`.  ``sitl``: ``processes`` (one ``sitl vehicle``
+    per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  A mission it cannot run raises
     :class:`MissionError` before any child starts."""
     check_runnable(mission, out_dir, autopilot, speedup)
+    if sitl not in SITL_LAYOUTS:
+        raise MissionError("--sitl", "", f"expected one of {', '.join(SITL_LAYOUTS)}, got {sitl!r}")
+    if sitl == "fleet" and autopilot != "kinematic":
+        raise MissionError("--sitl", "", f"a fleet flies our kinematic SITL; --autopilot {autopilot} starts its own")
+    if sitl == "fleet" and restart_after_s is not None:
+        raise MissionError("--restart-after-s", "", "restarts one vehicle's process: not with --sitl fleet")
     if startup_wall_s is None:
         startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
-    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot)
+    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot, sitl=sitl)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)

@@ -1,4 +1,4 @@
-"""Command line of the SITL processes: ``swarmtrack sitl vehicle|target`` and ``python -m sitl``.
+"""Command line of the SITL processes: ``swarmtrack sitl vehicle|fleet|target`` and ``python -m sitl``.
 
 Bad flags, connection strings or mission files print one line and exit with status 2.
 """
@@ -25,7 +25,7 @@ from vehicle_agent.mission import MissionError, load_mission
 
 
 def add_sitl_commands(sub) -> None:
-    """Add ``vehicle`` and ``target`` to a subparsers object."""
+    """Add ``vehicle``, ``fleet`` and ``target`` to a subparsers object."""
     vehicle = sub.add_parser(
         "vehicle", help="one simulated aircraft (kinematic autopilot emulator speaking MAVLink 2)",
         description="One simulated constant-speed aircraft: unicycle with a first-order steering lag, "
@@ -57,6 +57,33 @@ def add_sitl_commands(sub) -> None:
     add_stats_file_flag(vehicle)
     add_rt_priority_flag(vehicle, "its physics steps and telemetry")
     vehicle.set_defaults(run=_cmd_vehicle)
+
+    fleet = sub.add_parser(
+        "fleet", help="many simulated aircraft in one process, each on its own links and sysid",
+        description="Fly vehicles of a mission as `sitl vehicle` does, all in this one process: each on its own "
+        "links, sysid, MAVLink sessions and stats file (to every client the same aircraft as in a process of its "
+        "own), sharing one wake-up. Vehicle k sends to its agent's port (--agent-ports, in order; default "
+        "udpout:127.0.0.1:14540+k-1) and to every --out (default udpout:127.0.0.1:14550, a ground station).",
+    )
+    fleet.add_argument("--mission", metavar="FILE", required=True, help="mission file: speed, lag, home and starts")
+    fleet.add_argument("--vehicles", type=_vehicle_range, default=None, metavar="K-L",
+                       help="which vehicles of the mission (1-based, e.g. 1-40 or 3; default: all)")
+    fleet.add_argument("--agent-ports", type=_ports, default=None, metavar="P1,P2,...",
+                       help="each vehicle's first link, udpout:127.0.0.1:P (one port per vehicle, in order)")
+    fleet.add_argument("--out", action="append", type=arguments.connection, metavar="CONNECTION",
+                       help="a link every vehicle also sends to; repeatable (default: udpout:127.0.0.1:14550)")
+    fleet.add_argument("--alt-m", type=arguments.non_negative, default=40.0,
+                       help="vehicle k flies at ALT + STEP k metres above home (default: %(default)s)")
+    fleet.add_argument("--alt-step-m", type=arguments.non_negative, default=5.0, help="(default: %(default)s)")
+    fleet.add_argument("--turn-max-rad-s", type=arguments.positive, default=3.0, help="turn-rate limit (default: 3.0)")
+    fleet.add_argument("--setpoint-timeout-s", type=arguments.positive, default=3.0,
+                       help="setpoint silence before falling back to loiter (default: 3.0)")
+    fleet.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
+    fleet.add_argument("--stats-dir", metavar="DIR", default=None,
+                       help="keep each vehicle's counters in DIR/vehicle<k>.json (as `sitl vehicle --stats-file`)")
+    add_clock_flags(fleet)
+    add_rt_priority_flag(fleet, "its physics steps and telemetry")
+    fleet.set_defaults(run=_cmd_fleet)
 
     target = sub.add_parser(
         "target", help="the mission's ground target: FOLLOW_TARGET sensor feed and its position",
@@ -130,6 +157,61 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
     stop.install()
     run_vehicle(config, args.out or default_outs(config.sysid), clock,
                 duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
+    return 0
+
+
+def _vehicle_range(text: str) -> tuple[int, int]:
+    """``K-L`` or ``K``: a range of vehicles, 1-based, inclusive."""
+    first, sep, last = text.partition("-")
+    try:
+        low, high = int(first), int(last) if sep else int(first)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K-L or K (vehicle numbers), got {text!r}") from None
+    if not 1 <= low <= high:
+        raise argparse.ArgumentTypeError(f"expected 1 <= K <= L, got {text!r}")
+    return low, high
+
+
+def _ports(text: str) -> list[int]:
+    """``P1,P2,...``: UDP ports."""
+    try:
+        ports = [int(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ports, got {text!r}") from None
+    if not all(0 < p < 65536 for p in ports):
+        raise argparse.ArgumentTypeError(f"ports must be 1-65535, got {text!r}")
+    return ports
+
+
+def _cmd_fleet(args: argparse.Namespace) -> int:
+    from sitl.vehicle_process import OFFBOARD_BASE_PORT, GCS_PORT, run_fleet
+    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
+
+    clock = mission_clock(args)
+    configure_logging(args.verbose)
+    mission = load_mission(args.mission)
+    low, high = args.vehicles or (1, mission.vehicle_count)
+    if high > mission.vehicle_count:
+        raise MissionError("--vehicles", "", f"must be within 1-{mission.vehicle_count} for {args.mission}, "
+                           f"got {low}-{high}")
+    numbers = list(range(low, high + 1))
+    if args.agent_ports is not None and len(args.agent_ports) != len(numbers):
+        raise MissionError("--agent-ports", "", f"one port per vehicle: {len(numbers)} vehicles, "
+                           f"{len(args.agent_ports)} ports")
+    ports = args.agent_ports or [OFFBOARD_BASE_PORT + k - 1 for k in numbers]
+    shared = args.out or [f"udpout:127.0.0.1:{GCS_PORT}"]
+    members = []
+    for k, port in zip(numbers, ports):
+        one = argparse.Namespace(**vars(args))
+        one.vehicle, one.sysid, one.speed_m_s, one.tau_s, one.home, one.start = k, None, None, None, None, None
+        one.alt_m = args.alt_m + args.alt_step_m * k
+        stats = None if args.stats_dir is None else f"{args.stats_dir}/vehicle{k}.json"
+        members.append((vehicle_config_from_args(one), [f"udpout:127.0.0.1:{port}", *shared], stats))
+    if args.rt_priority:
+        set_realtime_priority(args.rt_priority, f"sitl fleet {low}-{high}")
+    stop = StopFlag()
+    stop.install()
+    run_fleet(members, clock, duration_s=args.duration_s, stop=stop)
     return 0
 
 

@@ -1,4 +1,5 @@
-"""``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets.
+"""``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets
+(``swarmtrack sitl fleet``: many, each still on its own links and sysid, in one process).
 
 The process runs :class:`sitl.autopilot.KinematicAutopilot` against the mission clock: every
 loop it reads a bounded batch of the datagrams waiting on each link (``vehicle_agent.links``: a
@@ -82,64 +83,120 @@ def vehicle_counters(autopilot: KinematicAutopilot, channels: list[VehicleChanne
     }
 
 
+class SitlVehicle:
+    """One simulated aircraft with its links: the loop body of ``swarmtrack sitl vehicle``, and
+    of each member of ``swarmtrack sitl fleet`` (:func:`run_fleet`)."""
+
+    def __init__(self, config: VehicleConfig, outs: list[str], clock: MissionClock,
+                 stats_file: str | None = None) -> None:
+        self.config = config
+        self.clock = clock
+        links = [open_link(text) for text in outs]
+        for link in links:
+            if isinstance(link, UdpLink):
+                link.enable_kernel_stamps()
+        self.channels = [VehicleChannel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
+        self.autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
+        self.stats_out = StatsFile(stats_file, log=log)
+        try:
+            self.stats_out.first_write(self.counters(clock.now_s()))
+        except ValueError:
+            self.close()
+            raise
+        log.info("sitl vehicle %d: %s, speed %.2f m/s, tau %.2f s, start (%.1f, %.1f) m heading %.2f rad, speedup %g",
+                 config.sysid, ", ".join(str(link.endpoint) for link in links), config.speed_m_s, config.tau_s,
+                 config.start_position_m.real, config.start_position_m.imag, config.start_heading_rad, clock.speedup)
+
+    def fds(self) -> list[int]:
+        return [channel.link.fileno() for channel in self.channels]
+
+    def counters(self, now_s: float) -> dict:
+        return vehicle_counters(self.autopilot, self.channels, now_s)
+
+    def step(self, now_s: float) -> None:
+        """Handle what its links received (each message at its arrival), fly to ``now_s``, send
+        the telemetry each link is due, and rewrite its stats file when due."""
+        autopilot = self.autopilot
+        received = sorted((arrival for channel in self.channels for arrival in channel.receive(self.clock)),
+                          key=lambda a: a[0])
+        for arrival_s, channel, message in received:
+            # Each message at its arrival (never before the physics' present, nor after now):
+            # a setpoint steers from the instant it came, however late this loop woke.
+            at_s = min(max(arrival_s, autopilot.time_s), now_s)
+            autopilot.advance_to(at_s)
+            replies, verdict = autopilot.handle_counted(message, channel.session, at_s)
+            channel.link.stats.count(verdict)
+            channel.send(replies)
+        autopilot.advance_to(now_s)
+        texts = autopilot.take_statustexts()
+        for channel in self.channels:
+            channel.send(texts + autopilot.telemetry(channel.session, now_s))
+        for text in texts:
+            log.info("sitl vehicle %d: %s", self.config.sysid, text.text)
+        if self.stats_out.due():
+            self.stats_out.write(self.counters(now_s))
+
+    def next_event_s(self) -> float:
+        """Mission time of its next due telemetry (inf: none)."""
+        return min(channel.session.next_event_s() for channel in self.channels)
+
+    def close(self) -> None:
+        for channel in self.channels:
+            channel.link.close()
+
+    def finish(self) -> dict:
+        """Close its links, write its final stats and log its exit line; returns the counters."""
+        self.close()
+        counters = self.counters(self.clock.now_s())
+        self.stats_out.final_write(counters)
+        log.info("sitl vehicle %d stopped: %s", self.config.sysid, json.dumps(counters))
+        return counters
+
+
 def run_vehicle(config: VehicleConfig, outs: list[str], clock: MissionClock, duration_s: float | None = None,
                 stop: StopFlag | None = None, stats_file: str | None = None) -> dict:
     """Fly until ``stop`` is set (or mission time passes ``duration_s``); returns the counters."""
+    return run_fleet([(config, outs, stats_file)], clock, duration_s=duration_s, stop=stop)[0]
+
+
+def run_fleet(members: list[tuple[VehicleConfig, list[str], str | None]], clock: MissionClock,
+              duration_s: float | None = None, stop: StopFlag | None = None) -> list[dict]:
+    """Fly every ``(config, outs, stats file)`` in this one process until ``stop`` is set (or
+    mission time passes ``duration_s``); returns each vehicle's counters.
+
+    Each vehicle keeps its own links, sysid, session and stats file, so to every MAVLink client
+    it is the same aircraft as in a process of its own; what they share is the wake-up: one
+    ``select`` over every link, after which only the vehicles with input or due telemetry run.
+    """
     stop = stop or StopFlag()
-    links = [open_link(text) for text in outs]
-    for link in links:
-        if isinstance(link, UdpLink):
-            link.enable_kernel_stamps()
-    channels = [VehicleChannel(link, LinkSession(), MavlinkEncoder(config.sysid, 1)) for link in links]
-    autopilot = KinematicAutopilot(config, boot_time_s=clock.now_s(), epoch_unix_s=clock.epoch_unix_s)
-    stats_out = StatsFile(stats_file, log=log)
+    vehicles: list[SitlVehicle] = []
     try:
-        stats_out.first_write(vehicle_counters(autopilot, channels, clock.now_s()))
-    except ValueError:
-        for link in links:
-            link.close()
+        for config, outs, stats_file in members:
+            vehicles.append(SitlVehicle(config, outs, clock, stats_file))
+    except BaseException:
+        for vehicle in vehicles:
+            vehicle.close()
         raise
-    log.info("sitl vehicle %d: %s, speed %.2f m/s, tau %.2f s, start (%.1f, %.1f) m heading %.2f rad, speedup %g",
-             config.sysid, ", ".join(str(link.endpoint) for link in links), config.speed_m_s, config.tau_s,
-             config.start_position_m.real, config.start_position_m.imag, config.start_heading_rad, clock.speedup)
-    by_fd = {channel.link.fileno(): channel for channel in channels}
+    by_fd = {fd: vehicle for vehicle in vehicles for fd in vehicle.fds()}
+    due_s = [-math.inf] * len(vehicles)  # each vehicle's next due telemetry, mission s
+    readable: list[int] = list(by_fd)  # the first pass runs every vehicle
     reduce_timer_slack()
-    last_mode = autopilot.mode_name
     try:
         while not stop.stopped:
-            received = sorted((arrival for channel in channels for arrival in channel.receive(clock)), key=lambda a: a[0])
             now = clock.now_s()
             if duration_s is not None and now >= duration_s:
                 break
-            for arrival_s, channel, message in received:
-                # Each message at its arrival (never before the physics' present, nor after now):
-                # a setpoint steers from the instant it came, however late this loop woke.
-                at_s = min(max(arrival_s, autopilot.time_s), now)
-                autopilot.advance_to(at_s)
-                replies, verdict = autopilot.handle_counted(message, channel.session, at_s)
-                channel.link.stats.count(verdict)
-                channel.send(replies)
-            autopilot.advance_to(now)
-            texts = autopilot.take_statustexts()
-            for channel in channels:
-                channel.send(texts + autopilot.telemetry(channel.session, now))
-            for text in texts:
-                log.info("sitl vehicle %d: %s", config.sysid, text.text)
-            if autopilot.mode_name != last_mode:
-                last_mode = autopilot.mode_name
-            if stats_out.due():
-                stats_out.write(vehicle_counters(autopilot, channels, now))
+            woken = {id(by_fd[fd]) for fd in readable}
+            for i, vehicle in enumerate(vehicles):
+                if id(vehicle) in woken or due_s[i] <= now:
+                    vehicle.step(now)
+                    due_s[i] = vehicle.next_event_s()
             # Only messages wake it: the physics is integrated exactly up to each wake-up
             # (``advance_to``), so stepping it on its own would only cost CPU.
-            next_event = min(channel.session.next_event_s() for channel in channels)
-            wait_s = min(max(clock.wall_delay_s(next_event - clock.now_s()), 0.0), 0.05)
+            wait_s = min(max(clock.wall_delay_s(min(due_s) - clock.now_s()), 0.0), 0.05)
             if not math.isfinite(wait_s):
                 wait_s = 0.05
-            select.select(list(by_fd), [], [], wait_s)
+            readable = select.select(list(by_fd), [], [], wait_s)[0]
     finally:
-        for link in links:
-            link.close()
-    counters = vehicle_counters(autopilot, channels, clock.now_s())
-    stats_out.final_write(counters)
-    log.info("sitl vehicle %d stopped: %s", config.sysid, json.dumps(counters))
+        counters = [vehicle.finish() for vehicle in vehicles]
     return counters
