@@ -20,10 +20,11 @@ per cent of one core during the flight) and peak RSS (VmHWM), sampled from ``/pr
 ``--max-wait-s`` in all) for the 1-minute load average to fall below ``--quiet-load``: the
 machine may be shared, and every figure is printed with the load before and after.
 
-``--profile agent1,vehicle1`` runs those processes under cProfile and prints their top functions
+``--sitl fleet`` flies the SITL vehicles in one ``sitl fleet`` process; the SITL line gives its CPU
+per vehicle either way.  ``--profile agent1,vehicle1`` runs those processes under cProfile and prints their top functions
 (own time; give a long ``--lead-s``, such as 30: imports under cProfile are slow).
 
-    python bench/realtime_scale.py [--vehicles 3,10,20,40] [--duration-s 60] [--speedup 1] [--profile NAMES]
+    python bench/realtime_scale.py [--vehicles 3,10,20,40] [--duration-s 60] [--speedup 1] [--sitl fleet] [--profile NAMES]
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ RELAY_P99_LIMIT_MS = 1.0
 SAMPLE_PERIOD_S = 0.5
 QUIET_LOAD = 1.5
 LOAD_POLL_S = 10.0
-PROCESS_KINDS = ("agent", "vehicle", "relay", "target", "logger")
+PROCESS_KINDS = ("agent", "vehicle", "fleet", "relay", "target", "logger")
 
 
 # -- the machine ---------------------------------------------------------------------------------
@@ -91,7 +92,7 @@ def process_kind(argv: list[str]) -> str | None:
         return None
     module, rest = argv[argv.index("-m") + 1], argv[argv.index("-m") + 2:]
     if module == "sitl" and rest:
-        return rest[0] if rest[0] in ("vehicle", "target") else None
+        return rest[0] if rest[0] in ("vehicle", "fleet", "target") else None
     return {"vehicle_agent": "agent", "sitl.relay_cli": "relay", "gcs.logger_process": "logger"}.get(module)
 
 
@@ -276,7 +277,7 @@ def profile_top(path: Path, lines: int = 15) -> str:
 
 
 def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, profile: tuple[str, ...] = (),
-            lead_s: float | None = None) -> dict:
+            lead_s: float | None = None, sitl: str = "processes") -> dict:
     """Fly one team size and collect its figures."""
     mission = scale_mission(vehicles, duration_s)
     (sim,) = simulate([mission], record=False)
@@ -287,7 +288,8 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
         mission_runner.plan_mission = profiled(original_plan, profile)
     sampler.start()
     try:
-        summary, status = fly(mission, speedup, out_dir, **({} if lead_s is None else {"startup_wall_s": lead_s}))
+        summary, status = fly(mission, speedup, out_dir, sitl=sitl,
+                              **({} if lead_s is None else {"startup_wall_s": lead_s}))
     finally:
         sampler.stop()
         mission_runner.plan_mission = original_plan
@@ -296,7 +298,7 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
     agents = agent_stats(out_dir, vehicles)
     inputs = [entry.get("input") or {} for entry in summary["processes"].values()]
     figures = {
-        "vehicles": vehicles, "duration_s": duration_s, "speedup": speedup, "status": status,
+        "vehicles": vehicles, "duration_s": duration_s, "speedup": speedup, "status": status, "sitl": sitl,
         "completed": bool(summary.get("completed")), "wall_s": summary.get("wall_time_s"),
         "J_stack": summary.get("J"), "J_sim": sim.J,
         "ticks": tick_figures(agents), "relay_p99_ms": relay_p99_ms(summary),
@@ -342,6 +344,10 @@ def print_figures(f: dict) -> None:
                        if not math.isnan(p["flight_cpu_percent_mean"]))
     total_rss = sum(p["peak_rss_mib_mean"] * p["count"] for p in f["processes"].values()
                     if not math.isnan(p["peak_rss_mib_mean"]))
+    sitl = f["processes"].get("fleet") or f["processes"].get("vehicle")
+    if sitl is not None:
+        share = sitl["flight_cpu_percent_mean"] * sitl["count"] / f["vehicles"]
+        print(f"  SITL ({f.get('sitl', 'processes')}): {_f(share, '.2f')} % of a core per vehicle")
     print(f"  all processes: flight CPU {total_flight:.0f} % of one core ({os.cpu_count()} cores), "
           f"peak RSS {total_rss:.0f} MiB in all")
     for name, top in f["profiles"].items():
@@ -350,17 +356,17 @@ def print_figures(f: dict) -> None:
 
 def run(team_sizes: tuple[int, ...] = TEAM_SIZES, duration_s: float = 60.0, speedup: float = 1.0,
         quiet_load: float = QUIET_LOAD, max_wait_s: float = 600.0, profile: tuple[str, ...] = (),
-        keep: Path | None = None, lead_s: float | None = None) -> list[dict]:
+        keep: Path | None = None, lead_s: float | None = None, sitl: str = "processes") -> list[dict]:
     waiter = QuietWaiter(quiet_load, max_wait_s)
     print(f"real-time scale: beacon, delay 0.5 s, period 1 s, tau 1 s, random starts in 5 m, {duration_s:g} s "
-          f"of mission time at speedup {speedup:g}; holds = missed ticks < {MISSED_LIMIT_PERCENT:g} % (worst agent) "
+          f"of mission time at speedup {speedup:g}, SITL as {sitl}; holds = missed ticks < {MISSED_LIMIT_PERCENT:g} % (worst agent) "
           f"and relay p99 delay error <= {RELAY_P99_LIMIT_MS:g} ms", flush=True)
     rows = []
     for vehicles in team_sizes:
         waiter.wait()
         with tempfile.TemporaryDirectory(prefix=f"realtime-{vehicles}-") as tmp:
             out_dir = (keep / f"n{vehicles}") if keep else Path(tmp) / "run"
-            rows.append(run_one(vehicles, duration_s, speedup, out_dir, profile, lead_s))
+            rows.append(run_one(vehicles, duration_s, speedup, out_dir, profile, lead_s, sitl))
         print_figures(rows[-1])
         sys.stdout.flush()
     holding = [r["vehicles"] for r in rows if r["holds"]]
@@ -388,10 +394,12 @@ if __name__ == "__main__":
     parser.add_argument("--lead-s", type=float, default=None,
                         help="wall seconds from launch to mission time 0 (default: the runner's)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--sitl", choices=("processes", "fleet"), default="processes",
+                        help="one SITL vehicle process each, or one fleet process (default: %(default)s)")
     args = parser.parse_args()
     if not args.duration_s > 0 or not args.speedup > 0:
         parser.error("need --duration-s > 0 and --speedup > 0")
     figures = run(args.vehicles, args.duration_s, args.speedup, args.quiet_load, args.max_wait_s, args.profile,
-                  args.keep, args.lead_s)
+                  args.keep, args.lead_s, args.sitl)
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=str))

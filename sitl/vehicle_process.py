@@ -113,12 +113,14 @@ class SitlVehicle:
     def counters(self, now_s: float) -> dict:
         return vehicle_counters(self.autopilot, self.channels, now_s)
 
-    def step(self, now_s: float) -> None:
-        """Handle what its links received (each message at its arrival), fly to ``now_s``, send
-        the telemetry each link is due, and rewrite its stats file when due."""
+    def step(self, now_s: float, readable: set[int] | None = None) -> None:
+        """Handle what its links received (each message at its arrival; only the links in
+        ``readable`` are read, all if None), fly to ``now_s``, send the telemetry each link is
+        due, and rewrite its stats file when due."""
         autopilot = self.autopilot
-        received = sorted((arrival for channel in self.channels for arrival in channel.receive(self.clock)),
-                          key=lambda a: a[0])
+        received = sorted((arrival for channel in self.channels
+                           if readable is None or channel.link.fileno() in readable
+                           for arrival in channel.receive(self.clock)), key=lambda a: a[0])
         for arrival_s, channel, message in received:
             # Each message at its arrival (never before the physics' present, nor after now):
             # a setpoint steers from the instant it came, however late this loop woke.
@@ -178,25 +180,26 @@ def run_fleet(members: list[tuple[VehicleConfig, list[str], str | None]], clock:
             vehicle.close()
         raise
     by_fd = {fd: vehicle for vehicle in vehicles for fd in vehicle.fds()}
+    fds = list(by_fd)
     due_s = [-math.inf] * len(vehicles)  # each vehicle's next due telemetry, mission s
-    readable: list[int] = list(by_fd)  # the first pass runs every vehicle
+    readable: set[int] | None = None  # the first pass reads every link
     reduce_timer_slack()
     try:
         while not stop.stopped:
             now = clock.now_s()
             if duration_s is not None and now >= duration_s:
                 break
-            woken = {id(by_fd[fd]) for fd in readable}
+            woken = None if readable is None else {id(by_fd[fd]) for fd in readable}
             for i, vehicle in enumerate(vehicles):
-                if id(vehicle) in woken or due_s[i] <= now:
-                    vehicle.step(now)
+                if woken is None or id(vehicle) in woken or due_s[i] <= now:
+                    vehicle.step(now, readable)
                     due_s[i] = vehicle.next_event_s()
             # Only messages wake it: the physics is integrated exactly up to each wake-up
             # (``advance_to``), so stepping it on its own would only cost CPU.
             wait_s = min(max(clock.wall_delay_s(min(due_s) - clock.now_s()), 0.0), 0.05)
             if not math.isfinite(wait_s):
                 wait_s = 0.05
-            readable = select.select(list(by_fd), [], [], wait_s)[0]
+            readable = set(select.select(fds, [], [], wait_s)[0])
     finally:
         counters = [vehicle.finish() for vehicle in vehicles]
     return counters
