@@ -17,7 +17,7 @@ Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
 * agent k (sysid k, compid 191): ``ODOMETRY`` (the state it broadcast) and ``NAMED_VALUE_FLOAT``
   ``cmd_rate`` (its commanded turn rate, rad/s, mission frame), ``msg_delay`` (s) and
   ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``;
-  ``DEBUG_FLOAT_ARRAY`` ``nbr_age`` (:data:`NEIGHBOUR_AGES`): every peer's age in one frame,
+  ``DEBUG_FLOAT_ARRAY`` ``nbr_age`` (``vehicle_agent.state_codec.encode_neighbour_ages``): every peer's age in one frame,
   ``data[i]`` for peer ``58 array_id + i + 1`` (NaN: none), recorded as ``nbr_age_<j>`` is.
 
 Times.  Truth is stamped with the *source's* time, not its reception: every SITL vehicle and the
@@ -99,7 +99,7 @@ from sitl.cost import RunningCost
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
 from vehicle_agent.mission import Mission
-from vehicle_agent.state_codec import decode_follow_target, decode_odometry
+from vehicle_agent.state_codec import decode_follow_target, decode_neighbour_ages, decode_odometry
 
 TIMELINE = "mission_time"
 TARGET_SYSID = 200
@@ -143,10 +143,6 @@ SERIES_RATE_HZ = 10.0
 SERIES_FLUSH_S = 1.0
 #: or less often, so that at most this many entity chunks go out per mission second on average.
 SERIES_FLUSHES_PER_S = 100.0
-#: DEBUG_FLOAT_ARRAY.name of an agent's neighbour ages (data[i]: peer 58 array_id + i + 1, s).
-NEIGHBOUR_AGES = "nbr_age"
-#: Peers per DEBUG_FLOAT_ARRAY frame (the length of its ``data``).
-NEIGHBOUR_AGES_PER_FRAME = 58
 FILE_FLUSH_TICK_S = 1.0
 CLOSE_FLUSH_TIMEOUT_S = 5.0
 DEFAULT_VIEWER_PORT = 9876
@@ -771,17 +767,13 @@ class MissionRecording:
                      f"UAV {sysid}: age of {peer}", at_s)
 
     def _on_debug_float_array(self, msg, sysid: int, compid: int, t: float) -> None:
-        name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
-        if name.split("\x00", 1)[0].strip() != NEIGHBOUR_AGES or not self._is_vehicle(sysid):
+        ages = decode_neighbour_ages(msg, self.vehicle_count) if self._is_vehicle(sysid) else None
+        if not ages:
             return
         at_s = self._source_time(sysid, compid, (msg.time_usec // 1000) & 0xFFFFFFFF, t)
-        first_peer = NEIGHBOUR_AGES_PER_FRAME * msg.array_id + 1
-        for index, value in enumerate(msg.data):
-            peer = first_peer + index
-            if peer > self.vehicle_count:
-                break
-            if peer != sysid and math.isfinite(value):
-                self._neighbour_age(sysid, peer, float(value), at_s)
+        for peer, age_s in ages.items():
+            if peer != sysid:
+                self._neighbour_age(sysid, peer, age_s, at_s)
 
     def _on_odometry(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid):

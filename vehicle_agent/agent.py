@@ -5,8 +5,10 @@ Links (pymavlink connection strings, ``vehicle_agent.links``):
 * ``--autopilot``: its autopilot (our SITL, or ArduPilot/PX4 over UDP or serial);
 * ``--swarm``: the radio network (in SITL, the relay), carrying every agent's ODOMETRY;
 * ``--target``: the onboard target sensor feed (FOLLOW_TARGET);
-* ``--log`` (optional): the mission logger, which gets NAMED_VALUE_FLOAT ``cmd_rate``,
-  ``nbr_age_<k>`` and ``msg_delay`` (stamped in mission ms) and SYSTEM_TIME once a second.
+* ``--log`` (optional): the mission logger, which gets NAMED_VALUE_FLOAT ``cmd_rate`` and
+  ``msg_delay`` (stamped in mission ms), every neighbour's age in one DEBUG_FLOAT_ARRAY
+  ``nbr_age`` (``state_codec.encode_neighbour_ages``), all in one datagram at 10 Hz, and
+  SYSTEM_TIME once a second.
 
 What it does, on the mission clock (``vehicle_agent.clock``):
 
@@ -93,6 +95,7 @@ from vehicle_agent.profiles import Profile, TurnRateRatio
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import FLYING, PILOT, GLOBAL_POSITION_RATE_HZ, Startup
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
+    encode_neighbour_ages, \
     check_position, check_stamp, check_turn_rate, encode_odometry, read_follow_target, read_odometry
 from vehicle_agent.timing import TickAccounting
 
@@ -113,6 +116,8 @@ CLOCK_LAG_TOLERANCE_WALL_S = 1.0
 
 
 @dataclass
+
+
 class AgentConfig:
     sysid: int
     mission: Mission
@@ -569,11 +574,13 @@ class Agent:
                 int(self.clock.unix_time_s(now_s) * 1e6), int(now_s * 1000) & 0xFFFFFFFF))
             self._next_log_clock_s = now_s + self.clock.speedup * 1.0
         values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
-        values += [(f"nbr_age_{s}", now_s - e.state.stamp_s) for s, e in self.table.entries.items()]
         stamp_ms = int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF
-        frames = (self.encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
-                  for name, value in values if math.isfinite(value))
-        send_frames(self.log_link, frames)  # 2 + N values: one datagram, not 2 + N
+        frames = [self.encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
+                  for name, value in values if math.isfinite(value)]
+        frames += [self.encoder.pack(message) for message in encode_neighbour_ages(
+            {sysid: now_s - entry.state.stamp_s for sysid, entry in self.table.entries.items()},
+            self.mission.vehicle_count, int(max(now_s, 0.0) * 1e6))]
+        send_frames(self.log_link, frames)  # one datagram
 
     def wake_fds(self) -> list[int]:
         """The links whose input wakes the loop: every link until flying; then all but the

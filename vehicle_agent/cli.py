@@ -114,7 +114,7 @@ def add_agent_command(sub) -> None:
     agent.add_argument("--target", type=arguments.connection, required=True, metavar="CONNECTION",
                        help="the target sensor feed (FOLLOW_TARGET), e.g. udpin:127.0.0.1:14800")
     agent.add_argument("--log", type=arguments.connection, default=None, metavar="CONNECTION",
-                       help="optional: the mission logger (NAMED_VALUE_FLOAT cmd_rate, msg_delay, nbr_age_k)")
+                       help="optional: the mission logger (NAMED_VALUE_FLOAT cmd_rate, msg_delay; DEBUG_FLOAT_ARRAY nbr_age)")
     agent.add_argument("--profile", default="kinematic", choices=list(PROFILES),
                        help="how to command the autopilot (default: %(default)s, our SITL; px4 is px4-copter); "
                        "docs/autopilots.md says what each start-up waits for")

@@ -83,6 +83,41 @@ class TargetSample:
     stamp_s: float  # mission time of the sample
 
 
+#: DEBUG_FLOAT_ARRAY.name of an agent's report of its neighbour ages, to the logger.
+NEIGHBOUR_AGES = "nbr_age"
+#: Peers per DEBUG_FLOAT_ARRAY frame (the length of its ``data``).
+NEIGHBOUR_AGES_PER_FRAME = 58
+
+
+def encode_neighbour_ages(ages_s: dict[int, float], team_size: int, stamp_us: int) -> list:
+    """An agent's neighbour ages (s, by peer sysid 1..``team_size``) as DEBUG_FLOAT_ARRAY
+    ``nbr_age`` messages: ``data[i]`` is peer ``58 array_id + i + 1``, NaN where it holds none;
+    the entries past the team are 0, which MAVLink 2 trims off the wire.  One frame for a team
+    of up to 58 (one NAMED_VALUE_FLOAT per peer made that N - 1 frames a report, N (N - 1) at
+    the logger).  ``stamp_us``: the mission time of the ages, microseconds."""
+    frames = []
+    for first in range(1, team_size + 1, NEIGHBOUR_AGES_PER_FRAME):
+        last = min(first + NEIGHBOUR_AGES_PER_FRAME, team_size + 1)
+        if not any(s in ages_s for s in range(first, last)):
+            continue
+        data = [float(ages_s.get(s, math.nan)) for s in range(first, last)]
+        data += [0.0] * (NEIGHBOUR_AGES_PER_FRAME - len(data))
+        frames.append(mavlink2.MAVLink_debug_float_array_message(
+            stamp_us, NEIGHBOUR_AGES.encode(), (first - 1) // NEIGHBOUR_AGES_PER_FRAME, data))
+    return frames
+
+
+def decode_neighbour_ages(msg, team_size: int) -> dict[int, float] | None:
+    """The ages (s, by peer sysid 1..``team_size``) a DEBUG_FLOAT_ARRAY ``nbr_age`` carries
+    (entries that are not finite left out); None for any other DEBUG_FLOAT_ARRAY."""
+    name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
+    if name.split("\x00", 1)[0].strip() != NEIGHBOUR_AGES:
+        return None
+    first = NEIGHBOUR_AGES_PER_FRAME * msg.array_id + 1
+    return {first + i: float(value) for i, value in enumerate(msg.data)
+            if first + i <= team_size and math.isfinite(value)}
+
+
 def encode_odometry(state: PeerState, epoch_unix_s: float, altitude_m: float = 0.0):
     """ODOMETRY for ``state`` (the sysid is the encoder's, not a field)."""
     north, east = frames.mission_to_ned(state.position_m)

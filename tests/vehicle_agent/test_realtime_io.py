@@ -14,6 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tests.vehicle_agent.test_agent_process import in_process_agent
+from vehicle_agent.state_codec import decode_neighbour_ages
 from gcs.mission_runner import free_udp_ports
 from sitl.autopilot import LinkSession
 from sitl.vehicle_process import VehicleChannel
@@ -79,7 +80,9 @@ def test_an_agent_report_is_one_datagram_and_a_flying_agent_does_not_wake_for_te
         logger.recv(65535)  # SYSTEM_TIME first (once a second), then the values:
         messages = mavlink2.MAVLink(None).parse_buffer(logger.recv(65535))
         names = [m.name for m in messages]
-        assert "cmd_rate" in names and sum(n.startswith("nbr_age_") for n in names) == 2  # peers 2 and 3
+        assert names == ["cmd_rate", "nbr_age"]  # the neighbour ages in one DEBUG_FLOAT_ARRAY
+        ages = decode_neighbour_ages(messages[1], 3)
+        assert sorted(ages) == [2, 3] and all(age >= 0.0 for age in ages.values())  # peers 2 and 3
         assert agent.autopilot.fileno() in agent.wake_fds()
         agent.status.phase = "flying"
         assert agent.autopilot.fileno() not in agent.wake_fds() and agent.swarm.fileno() in agent.wake_fds()

@@ -299,3 +299,36 @@ def test_the_pieces_of_a_fix_are_checked_the_same_way():
                                 (check_turn_rate, (math.inf, LIMITS), "turn_rate")):
         with pytest.raises(Rejected, match=reason):
             check(*args)
+
+
+def _through_the_wire(messages):
+    from pymavlink.dialects.v20 import common as wire
+
+    packed = b"".join(m.pack(wire.MAVLink(None, srcSystem=2, srcComponent=191)) for m in messages)
+    return packed, wire.MAVLink(None).parse_buffer(packed)
+
+
+def test_neighbour_ages_round_trip_in_one_trimmed_frame_per_58_peers():
+    from vehicle_agent.state_codec import decode_neighbour_ages, encode_neighbour_ages
+
+    ages = {1: 0.25, 3: 1.5, 30: 0.0}  # agent 2 of a team of 40 holds these three
+    messages = encode_neighbour_ages(ages, team_size=40, stamp_us=12_340_000)
+    packed, received = _through_the_wire(messages)
+    assert len(received) == 1 and received[0].time_usec == 12_340_000
+    assert len(packed) == 10 + (8 + 2 + 10 + 4 * 40) + 2  # header, payload, CRC: the zeros past the team trimmed
+    assert decode_neighbour_ages(received[0], team_size=40) == ages  # NaN for those it does not hold
+    # sysids past 58 go in a second frame (array_id 1); a block without any, no frame
+    far = encode_neighbour_ages({2: 0.5, 130: 2.0}, team_size=130, stamp_us=0)
+    assert [m.array_id for m in far] == [0, 2]
+    decoded = [decode_neighbour_ages(m, 130) for m in _through_the_wire(far)[1]]
+    assert decoded == [{2: 0.5}, {130: 2.0}]
+    assert encode_neighbour_ages({}, team_size=3, stamp_us=0) == []
+
+
+def test_other_debug_arrays_are_not_neighbour_ages():
+    from pymavlink.dialects.v20 import common as wire
+
+    from vehicle_agent.state_codec import decode_neighbour_ages
+
+    other = wire.MAVLink_debug_float_array_message(0, b"battery", 0, [1.0] * 58)
+    assert decode_neighbour_ages(_through_the_wire([other])[1][0], team_size=3) is None
