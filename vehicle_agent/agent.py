@@ -83,8 +83,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock, wait_for_input_or
-from vehicle_agent.kinematics import propagate_arc
-from vehicle_agent.laws import turn_rate_command
+from vehicle_agent.kinematics import propagate_arc_one
+from vehicle_agent.laws import turn_rate_command_one
 from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
@@ -186,7 +186,7 @@ class Agent:
         self.table.seed([PeerState(k + 1, complex(p), float(h), 0.0, self.speed_m_s, 0.0)
                          for k, (p, h) in enumerate(zip(positions, headings))])
         start = self.mission.target
-        self.target_sample = TargetSample(complex(*start.start_m), start.speed_m_s * np.exp(1j * start.heading_rad), 0.0)
+        self.target_sample = TargetSample(complex(*start.start_m), complex(start.speed_m_s * np.exp(1j * start.heading_rad)), 0.0)
         self.command_rad_s = 0.0
         self.control_period_s = 1.0 / self.control.rate_hz if self.control.rate_hz > 0 else 0.02
         self.next_tick_s = math.ceil(clock.now_s() / self.control_period_s) * self.control_period_s
@@ -379,11 +379,12 @@ class Agent:
         # The aircraft moves only when armed and at mission time >= 0 (it holds still before);
         # carry the fix over the moving part of [stamp, at_s], backwards too if the fix is newer.
         age = (max(at_s, 0.0) - max(fix.stamp_s, 0.0)) if self.status.armed else 0.0
-        position, heading = propagate_arc(fix.position_m, fix.heading_rad, fix.turn_rate_rad_s, self.speed_m_s, age)
-        return PeerState(self.config.sysid, complex(position), float(heading), fix.turn_rate_rad_s, self.speed_m_s, at_s)
+        position, heading = propagate_arc_one(fix.position_m, fix.heading_rad, fix.turn_rate_rad_s, self.speed_m_s, age)
+        return PeerState(self.config.sysid, position, heading, fix.turn_rate_rad_s, self.speed_m_s, at_s)
 
     def compute_command(self, now_s: float, own: PeerState) -> float:
-        positions, headings, own_index, sysids = self.table.believed(now_s, own, self.control.estimator)
+        position_sum, direction_sum, sysids, own_index, headings = self.table.believed_sums(now_s, own,
+                                                                                           self.control.estimator)
         peers = set(sysids) - {self.config.sysid}
         for gone in sorted(self.active_peers - peers):
             self.status.counters["peers_dropped"] += 1
@@ -399,9 +400,10 @@ class Agent:
         if law == "klein" and len(sysids) != 3:
             law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
         target = estimate_target(self.target_sample, now_s, self.control.estimator)
-        return float(turn_rate_command(law, own_index, own.position_m, own.heading_rad, positions, headings, target,
-                                       self.target_sample.velocity_m_s, self.speed_m_s, self.control.K,
-                                       self.control.alpha, self.control.omega0, self.control.Ks))
+        control = self.control
+        return turn_rate_command_one(law, own_index, own.position_m, own.heading_rad, position_sum, direction_sum,
+                                     len(sysids), headings, target, self.target_sample.velocity_m_s, self.speed_m_s,
+                                     control.K, control.alpha, control.omega0, control.Ks)
 
     def _peer_event(self, sysid: int, event: str, now_s: float) -> None:
         self.peer_events.append({"peer": sysid, "event": event, "mission_s": round(now_s, 3)})

@@ -8,6 +8,8 @@ counter-clockwise from east in radians.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -57,3 +59,18 @@ def propagate_arc(
         heading, heading_end, duration_s
     )
     return position, heading_end
+
+
+def propagate_arc_one(position_m: complex, heading_rad: float, turn_rate_rad_s: float, speed_m_s: float,
+                      duration_s: float) -> tuple[complex, float]:
+    """:func:`propagate_arc` for one vehicle, in plain Python floats (no numpy: a scalar call of
+    the vectorised form costs an agent's control tick ~25 us hot and several times that after a
+    sleep).  Same formula, the chord ``T exp(i theta_mid) sinc(dtheta / 2)``; equal to
+    :func:`propagate_arc` to rounding (the tests check 1e-12).  Returns ``(position_m complex
+    metres, heading_rad)``."""
+    heading_end = heading_rad + turn_rate_rad_s * duration_s
+    half_turn = 0.5 * (heading_end - heading_rad)
+    middle = heading_rad + half_turn
+    ratio = 1.0 - half_turn * half_turn / 6.0 if abs(half_turn) < 1e-4 else math.sin(half_turn) / half_turn
+    scale = speed_m_s * duration_s * ratio
+    return position_m + complex(scale * math.cos(middle), scale * math.sin(middle)), heading_end

@@ -20,6 +20,9 @@ function ever sees the global truth of the other vehicles: only the believer's t
 
 from __future__ import annotations
 
+import math
+from typing import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -255,3 +258,56 @@ def turn_rate_command(
     if use_klein.any():
         return u + np.where(use_klein, klein_spacing(headings, own_index), beacon)
     return u + beacon
+
+
+def turn_rate_command_one(
+    law: str,
+    own_index: int,
+    own_position_m: complex,
+    own_heading_rad: float,
+    believed_position_sum_m: complex,
+    believed_direction_sum: complex,
+    believed_count: int,
+    believed_heading_rad: Sequence[float],
+    target_position_m: complex,
+    target_velocity_m_s: complex,
+    speed_m_s: float,
+    K: float,
+    alpha: float,
+    omega0: float,
+    Ks: float,
+) -> float:
+    """Eq. (2), ``u = u_match + u_track + u_space`` (rad/s), for one believer in plain Python
+    floats: :func:`turn_rate_command` with batch shape ``()``, from the sums its table needs
+    rather than the table itself.  An agent runs this every control tick; numpy's per-call
+    overhead on scalars was most of the law's cost there, and after the loop's sleep numpy's
+    code runs ~10x slower than hot (``docs/performance.md``).
+
+    ``believed_position_sum_m`` (complex metres): the sum of the N believed positions (own entry
+    included), whose mean is the centroid of (13); ``believed_direction_sum``: the sum of the N
+    unit velocities ``exp(i theta_j)`` of (3); ``believed_count``: N; ``believed_heading_rad``
+    (N,) in table order, read only by Klein's term (28) (``own_index`` is the believer's entry
+    there); the beacon term (34) uses the own state and the target estimate only.  Target
+    estimate (complex metres, m/s), ``speed_m_s`` for the normalisation, gains as in
+    :func:`turn_rate_command`, whose result this equals to rounding (the tests check 1e-12).
+    """
+    if law not in LAWS:
+        raise ValueError(f"unknown control law {law!r}; expected one of {', '.join(LAWS)}")
+    own_conj_direction = complex(math.cos(own_heading_rad), -math.sin(own_heading_rad))
+    target_position = target_position_m / speed_m_s
+    target_velocity = target_velocity_m_s / speed_m_s
+    offset = target_position - believed_position_sum_m / (believed_count * speed_m_s)
+    distance = abs(offset)
+    w = -math.expm1(-alpha * distance)  # (11)
+    toward = offset / distance if distance > ZERO_DISTANCE else 0j  # (12) at zero distance
+    # (13): the centroid velocity error against the reference velocity (10).
+    error = believed_direction_sum / believed_count - (1.0 - w) * target_velocity - w * toward
+    u = -K * (error * own_conj_direction).imag
+    if law == "klein":  # (28): believer k's term is sin(theta_{k+2} - theta_{k+1}), indices mod 3
+        if len(believed_heading_rad) != 3 or believed_count != 3 or own_index not in (0, 1, 2):
+            klein_spacing(np.asarray(believed_heading_rad), own_index)  # (raises, with its message)
+            raise ValueError("Klein's spacing law (28) needs the three believed headings and N = 3")
+        h = believed_heading_rad
+        return u + math.sin(h[(own_index + 2) % 3] - h[(own_index + 1) % 3])
+    own_offset = own_position_m / speed_m_s - target_position
+    return u - omega0 - omega0 * Ks * (own_offset * own_conj_direction).real

@@ -283,16 +283,120 @@ def receive_metadata(ancillary) -> tuple[float | None, int | None]:
     return stamp_s, drops
 
 
+#: MAVLink 2 framing: magic, header (10 bytes with the magic), checksum (2 bytes).
+_V2_HEADER_BYTES = 10
+_V2_CHECKSUM_BYTES = 2
+_V2_MIN_FRAME_BYTES = _V2_HEADER_BYTES + _V2_CHECKSUM_BYTES
+#: CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``(data, initial crc)``: fastcrc's C function,
+#: which pymavlink uses when it is installed, else pymavlink's own (slow, pure Python) one.
+_mcrf4xx = mavlink2.mcrf4xx if mavlink2.mcrf4xx is not None else \
+    (lambda data, crc: _x25crc_from(data, crc))
+
+
+def _x25crc_from(data, crc: int) -> int:
+    accumulator = mavlink2.x25crc()
+    accumulator.crc = crc
+    accumulator.accumulate(bytes(data))
+    return accumulator.crc
+
+
+@dataclass(frozen=True)
+class _PayloadLayout:
+    """How pymavlink lays out one message type's payload: its class, ``crc_extra`` (as one
+    byte), its unpacker and, per constructor argument in order, ``(index into the unpacked
+    tuple, element count)`` (count 1: a scalar or a char array, unpacked as one bytes item)."""
+
+    message_class: type
+    crc_extra: bytes
+    unpacker: struct.Struct
+    fields: tuple[tuple[int, int], ...]
+
+
+_LAYOUTS: dict[int, _PayloadLayout | None] = {}
+
+
+def _layout(msgid: int) -> _PayloadLayout | None:
+    """The payload layout of ``msgid`` (cached; None: not in the dialect)."""
+    try:
+        return _LAYOUTS[msgid]
+    except KeyError:
+        pass
+    message_class = mavlink2.mavlink_map.get(msgid)
+    layout = None
+    if message_class is not None:
+        lengths = message_class.lengths
+        fields = tuple((sum(lengths[:order]), lengths[order]) for order in message_class.orders)
+        layout = _PayloadLayout(message_class, bytes([message_class.crc_extra]), message_class.unpacker, fields)
+    _LAYOUTS[msgid] = layout
+    return layout
+
+
+def decode_plain_v2(data: bytes) -> list | None:
+    """The messages of a datagram made only of unsigned MAVLink 2 frames of message ids in the
+    dialect, each whole and with a valid checksum, decoded as pymavlink's ``MAVLink.decode``
+    decodes them (same message objects, fields, header, ``_msgbuf`` and ``_crc``); None for any
+    other datagram (a MAVLink 1 or signed frame, an unknown id, a bad checksum, stray bytes),
+    which only pymavlink's parser may judge and count.
+
+    Why: pymavlink's parser goes through a frame byte-run by byte-run in Python and builds
+    several objects per frame; after a 20 ms sleep (an agent between control ticks) the code it
+    touches runs ~10x slower than hot, and the agent decodes two or three telemetry frames
+    every tick (``docs/performance.md``).  This walks the frames with one checksum call each."""
+    messages = []
+    view = memoryview(data)
+    offset = 0
+    size = len(data)
+    while offset < size:
+        if size - offset < _V2_MIN_FRAME_BYTES or data[offset] != mavlink2.PROTOCOL_MARKER_V2 or data[offset + 2] != 0:
+            return None  # (incompat_flags 0: no signature, nothing pymavlink would refuse)
+        payload_bytes = data[offset + 1]
+        end = offset + _V2_MIN_FRAME_BYTES + payload_bytes
+        if end > size:
+            return None
+        msgid = data[offset + 7] | data[offset + 8] << 8 | data[offset + 9] << 16
+        layout = _LAYOUTS.get(msgid) or _layout(msgid)
+        if layout is None:
+            return None
+        crc = data[end - 2] | data[end - 1] << 8
+        if _mcrf4xx(layout.crc_extra, _mcrf4xx(view[offset + 1:end - 2], 0xFFFF)) != crc:
+            return None
+        payload = data[offset + _V2_HEADER_BYTES:end - 2]
+        missing = layout.unpacker.size - payload_bytes
+        if missing > 0:  # MAVLink 2 drops a payload's trailing zeros
+            payload += bytes(missing)
+        values = layout.unpacker.unpack_from(payload)
+        arguments = []
+        for index, count in layout.fields:
+            value = values[index]
+            if count == 1 or isinstance(value, bytes):
+                arguments.append(value.rstrip(b"\x00") if isinstance(value, bytes) else value)
+            else:
+                arguments.append(list(values[index:index + count]))
+        message = layout.message_class(*arguments)
+        message._signed = False
+        message._msgbuf = msgbuf = bytearray(view[offset:end])
+        message._payload = msgbuf[6:-2]
+        message._crc = crc
+        message._header = mavlink2.MAVLink_header(msgid, 0, data[offset + 3], payload_bytes, data[offset + 4],
+                                                  data[offset + 5], data[offset + 6])
+        messages.append(message)
+        offset = end
+    return messages
+
+
 class FrameDecoder:
     """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on.
     Unknown message ids are bad frames unless ``keep_unknown_ids`` (then ``UNKNOWN_<id>``).
     With a ``signing`` key only correctly signed, fresh frames come out; the others are counted
-    as rejected messages (``unsigned``, ``bad_signature``, ``replay``)."""
+    as rejected messages (``unsigned``, ``bad_signature``, ``replay``).  Without one, a datagram
+    of well-formed unsigned MAVLink 2 frames is decoded by :func:`decode_plain_v2` (the same
+    messages, a tenth of the CPU); every other datagram goes to pymavlink's parser."""
 
     def __init__(self, keep_unknown_ids: bool = False, signing: SigningKey | None = None) -> None:
         self._mav = mavlink2.MAVLink(None) if signing is None else SigningMAVLink(signing)
         self._mav.robust_parsing = True
         self.keep_unknown_ids = keep_unknown_ids
+        self._plain = signing is None
 
     def decode(self, data: bytes, stats: LinkStats) -> list:
         """Decode bytes from a stream; partial frames wait for the next call."""
@@ -326,6 +430,15 @@ class FrameDecoder:
             stats.oversized += 1
             stats.datagrams_unusable += 1
             return []
+        if self._plain:
+            messages = decode_plain_v2(data)
+            if messages:
+                stats.messages_in += len(messages)
+                by_type = stats.by_type_in
+                for msg in messages:
+                    name = msg._type
+                    by_type[name] = by_type.get(name, 0) + 1
+                return messages
         messages = self.decode(data, stats)
         if self._mav.buf_len() > 0:
             stats.bad("truncated")

@@ -16,11 +16,12 @@ Mission-frame positions are complex metres; times are mission seconds.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from vehicle_agent.kinematics import propagate_arc
+from vehicle_agent.kinematics import propagate_arc, propagate_arc_one
 from vehicle_agent.state_codec import PeerState, TargetSample
 
 
@@ -28,6 +29,12 @@ from vehicle_agent.state_codec import PeerState, TargetSample
 class PeerEntry:
     state: PeerState
     heard_s: float  # mission time the newest state arrived
+    #: ``exp(i heading)`` of the state, the peer's unit velocity in (3): computed once per state
+    #: heard rather than every control tick.
+    direction: complex = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.direction = complex(math.cos(self.state.heading_rad), math.sin(self.state.heading_rad))
 
 
 @dataclass
@@ -82,6 +89,39 @@ class NeighbourTable:
             else:
                 positions[i], headings[i] = state.position_m, state.heading_rad
         return positions, headings, sysids.index(self.own_sysid), sysids
+
+    def believed_sums(self, now_s: float, own: PeerState, estimator: str) -> tuple[complex, complex, list[int], int,
+                                                                                   list[float]]:
+        """What ``vehicle_agent.laws.turn_rate_command_one`` takes of :meth:`believed`, in plain
+        Python: ``(sum of the positions (complex m), sum of exp(i heading), sysids, own_index,
+        headings (rad))`` over the same entries (the active peers and this vehicle, in sysid
+        order) with the same estimator.  One pass over the table, no arrays: with ``hold`` each
+        peer's unit velocity is the one kept since its state came (``PeerEntry.direction``)."""
+        timeout_s = self.silence_timeout_s
+        own_sysid = self.own_sysid
+        entries = self.entries
+        sysids = sorted([sysid for sysid, entry in entries.items() if now_s - entry.heard_s <= timeout_s] + [own_sysid])
+        predict = estimator == "predict"
+        position_sum = 0j
+        direction_sum = 0j
+        headings = []
+        for sysid in sysids:
+            if sysid == own_sysid:
+                position, heading = own.position_m, own.heading_rad
+                direction = complex(math.cos(heading), math.sin(heading))
+            else:
+                entry = entries[sysid]
+                state = entry.state
+                if predict:
+                    position, heading = propagate_arc_one(state.position_m, state.heading_rad, state.turn_rate_rad_s,
+                                                          state.speed_m_s, now_s - state.stamp_s)
+                    direction = complex(math.cos(heading), math.sin(heading))
+                else:
+                    position, heading, direction = state.position_m, state.heading_rad, entry.direction
+            position_sum += position
+            direction_sum += direction
+            headings.append(heading)
+        return position_sum, direction_sum, sysids, sysids.index(own_sysid), headings
 
 
 def estimate_target(sample: TargetSample, now_s: float, estimator: str) -> complex:

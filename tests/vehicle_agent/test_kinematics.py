@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_agent.kinematics import arc_chord, propagate_arc, sin_ratio
+from vehicle_agent.kinematics import arc_chord, propagate_arc, propagate_arc_one, sin_ratio
 
 
 def _naive_closed_form_chord(theta0: float, w: float, T: float) -> complex:
@@ -118,3 +118,18 @@ def test_propagate_arc_is_a_flow():
     pc, hc = propagate_arc(r0, theta0, w, V, 7.5)
     assert abs(complex(pb) - complex(pc)) < 1e-13
     assert float(hb) == pytest.approx(float(hc), abs=1e-14)
+
+
+def test_propagate_arc_one_equals_the_vectorised_arc():
+    # The agent's scalar path: the same chord of (1), T exp(i theta_mid) sinc(dtheta / 2), in
+    # plain floats; straight flight, the series branch (|dtheta / 2| < 1e-4) and sharp turns.
+    rng = np.random.default_rng(7)
+    cases = [(0.0, 3.0), (1e-6, 2.0), (-3e-5, 5.0), (2.0, 4.0), (-1.2, 0.01), (0.3, -0.5)]
+    cases += [(float(w), float(t)) for w, t in zip(rng.normal(scale=0.5, size=50), rng.uniform(-2.0, 5.0, size=50))]
+    for turn_rate, duration in cases:
+        position, heading, speed = complex(*rng.normal(scale=100.0, size=2)), float(rng.uniform(-4, 4)), 12.0
+        expected_position, expected_heading = propagate_arc(position, heading, turn_rate, speed, duration)
+        got_position, got_heading = propagate_arc_one(position, heading, turn_rate, speed, duration)
+        assert type(got_position) is complex and type(got_heading) is float
+        assert abs(got_position - complex(expected_position)) <= 1e-12 * max(1.0, abs(position))
+        assert got_heading == float(expected_heading)

@@ -523,3 +523,39 @@ def test_turn_rate_command_single_believer_scalar_shapes():
         assert np.ndim(got) == 0
         expected = _expected_command(np.full((1, 3), law == "klein"), a)[0, k]
         assert float(got) == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize("law, n", [("beacon", 1), ("beacon", 3), ("beacon", 40), ("klein", 3)])
+def test_turn_rate_command_one_equals_the_vectorised_law_eq2(law, n):
+    # The agent's scalar path: eq. (2) (the centroid error (13) against the reference velocity
+    # (10) with the weight (11), plus the spacing term (28) or (34)) from the table's sums must be
+    # the vectorised law's command for one believer, to rounding.
+    rng = _rng(60 + n + (law == "klein"))
+    for _ in range(50):
+        a = _team_inputs(rng, 1, n)
+        own_index = int(rng.integers(0, n))
+        positions = a["believed_position_m"][0, 0]
+        headings = a["believed_heading_rad"][0, 0]
+        own_position, own_heading = positions[own_index], headings[own_index]
+        scalars = {key: float(np.asarray(a[key]).flat[0]) for key in ("speed_m_s", "K", "alpha", "omega0", "Ks")}
+        target_p, target_v = complex(a["target_position_m"][0, 0]), complex(a["target_velocity_m_s"][0, 0])
+        expected = float(laws.turn_rate_command(law, own_index, own_position, own_heading, positions, headings,
+                                                target_p, target_v, **scalars))
+        got = laws.turn_rate_command_one(law, own_index, complex(own_position), float(own_heading),
+                                         complex(sum(positions.tolist())),
+                                         sum(complex(math.cos(h), math.sin(h)) for h in headings.tolist()), n,
+                                         headings.tolist(), target_p, target_v, **scalars)
+        assert type(got) is float
+        assert got == pytest.approx(expected, rel=1e-12, abs=1e-12)
+
+
+def test_turn_rate_command_one_at_the_target_and_bad_arguments():
+    # (12): the centroid on the target gives no direction term, and the command stays finite.
+    got = laws.turn_rate_command_one("beacon", 0, 2 + 0j, 0.3, 2 + 0j, complex(math.cos(0.3), math.sin(0.3)), 1, [0.3],
+                                     2 + 0j, 0.5 + 0j, 1.0, 1.0, 1.0, 0.2, 1.0)
+    assert got == pytest.approx(float(laws.turn_rate_command("beacon", 0, 2 + 0j, 0.3, [2 + 0j], [0.3], 2 + 0j, 0.5,
+                                                             1.0, 1.0, 1.0, 0.2, 1.0)), abs=1e-12)
+    with pytest.raises(ValueError):
+        laws.turn_rate_command_one("klein", 0, 0j, 0.0, 0j, 4 + 0j, 4, [0.0] * 4, 1j, 0j, 1.0, 1.0, 1.0, 0.2, 1.0)
+    with pytest.raises(ValueError):
+        laws.turn_rate_command_one("spiral", 0, 0j, 0.0, 0j, 1 + 0j, 1, [0.0], 1j, 0j, 1.0, 1.0, 1.0, 0.2, 1.0)

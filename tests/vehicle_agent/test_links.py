@@ -16,6 +16,7 @@ from vehicle_agent import links
 from vehicle_agent.links import (MAX_PARSED_DATAGRAM_BYTES, USED, ConnectionStringError, Endpoint, FrameDecoder,
                                  LinkStats, MavlinkEncoder, SerialLink, TcpLink, UdpLink, ignored, input_summary,
                                  open_link, parse_connection, rejected)
+from vehicle_agent.signing import SigningKey, SigningMAVLink
 
 
 def _heartbeat(sysid: int = 1, mavlink1: bool = False) -> bytes:
@@ -339,3 +340,56 @@ def test_serial_device_that_vanishes_is_counted_and_retried_without_raising():
         link.close()
         if master is not None:
             os.close(master)
+
+
+def _telemetry_and_more() -> list:
+    """Messages of every shape an agent hears: scalars, arrays (ODOMETRY, FOLLOW_TARGET), char
+    arrays (STATUSTEXT, NAMED_VALUE_FLOAT), a payload MAVLink 2 truncates (zero trailing fields)."""
+    return [mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3),
+            mavlink2.MAVLink_attitude_message(1234, 0.01, -0.02, 1.5, 0.0, 0.1, -0.25),
+            mavlink2.MAVLink_local_position_ned_message(1234, 10.5, -20.25, -50.0, 12.0, 0.0, 0.0),
+            mavlink2.MAVLink_global_position_int_message(1234, 473977420, 85455940, 600000, 50000, 0, 0, 0, 0),
+            mavlink2.MAVLink_system_time_message(1_766_000_000_000_000, 1234),
+            mavlink2.MAVLink_statustext_message(4, b"autopilot says hi", 0, 0),
+            mavlink2.MAVLink_named_value_float_message(99, b"cmd_rate", -0.125),
+            mavlink2.MAVLink_odometry_message(5_000_000, 1, 8, 1.0, 2.0, -3.0, [1.0, 0.0, 0.0, 0.5], 12.0, 0.5, 0.0,
+                                              0.0, 0.0, 0.2, [float("nan")] * 21, [0.0] * 21, 3, 0, 100),
+            mavlink2.MAVLink_follow_target_message(77, 0, 473977420, 85455940, 0.0, [1.0, 2.0, 0.0], [0.0] * 3,
+                                                   [1.0, 0.0, 0.0, 0.0], [0.0] * 3, [0.0] * 3, 0),
+            mavlink2.MAVLink_command_ack_message(400, 0, 0, 0, 0, 0)]
+
+
+def _fields(message) -> dict:
+    return {name: repr(getattr(message, name)) for name in message.get_fieldnames()}  # (repr: NaN == NaN)
+
+
+def test_plain_mavlink2_datagrams_decode_as_pymavlink_decodes_them():
+    # The lean path (links.decode_plain_v2) must hand over what pymavlink's parser would: the
+    # same message types, fields, header, frame bytes and checksum, and count them alike.
+    frames = [MavlinkEncoder(3, 7).pack(message) for message in _telemetry_and_more()]
+    for datagram in [b"".join(frames), *frames]:
+        lean_stats, parsed_stats = LinkStats(), LinkStats()
+        lean = FrameDecoder().decode_datagram(datagram, lean_stats)
+        reference = FrameDecoder()
+        reference._plain = False  # (pymavlink's parser only)
+        parsed = reference.decode_datagram(datagram, parsed_stats)
+        assert links.decode_plain_v2(datagram) is not None and len(lean) == len(parsed) >= 1
+        for got, expected in zip(lean, parsed):
+            assert type(got) is type(expected) and _fields(got) == _fields(expected)
+            assert vars(got._header) == vars(expected._header) and got.get_msgbuf() == expected.get_msgbuf()
+            assert got._crc == expected._crc and got._payload == expected._payload and got._signed is False
+            assert (got.get_srcSystem(), got.get_srcComponent(), got.get_seq()) == (3, 7, 0)
+        assert vars(lean_stats) == vars(parsed_stats)
+
+
+def test_anything_but_plain_mavlink2_goes_to_pymavlink():
+    # A bad checksum, stray bytes after a good frame, MAVLink 1, an unknown id, a signed frame:
+    # not the lean path's to judge (and the undecodable ones still counted by reason, above).
+    good = MavlinkEncoder(1, 1).pack(_telemetry_and_more()[1])
+    bad_crc = good[:-1] + bytes([good[-1] ^ 0x01])
+    signed = SigningMAVLink(SigningKey(b"k" * 32), srcSystem=1, srcComponent=1)
+    for datagram in (bad_crc, good + b"\x00", good + good[:5], _heartbeat(mavlink1=True), _unknown_id_frame(),
+                     bytes(_telemetry_and_more()[1].pack(signed))):
+        assert links.decode_plain_v2(datagram) is None
+    stats = LinkStats()
+    assert len(FrameDecoder().decode_datagram(good + good[:5], stats)) == 1 and stats.bad_by_reason == {"truncated": 1}

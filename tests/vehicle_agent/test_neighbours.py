@@ -141,3 +141,21 @@ def test_estimate_target_hold_vs_predict():
     predicted = estimate_target(sample, 14.5, "predict")
     assert predicted == pytest.approx(5 + 5j + 2.5 * 0.3 * np.exp(1j * 0.5), abs=1e-12)
     assert estimate_target(sample, 12.0, "predict") == pytest.approx(5 + 5j)
+
+
+@pytest.mark.parametrize("estimator", ["hold", "predict"])
+def test_believed_sums_are_the_sums_of_believed(estimator):
+    # What the agent's law takes each tick (the sums behind the centroid (13) and the centroid
+    # velocity (3)) over the same entries as ``believed``: active peers and own state, sysid order.
+    rng = np.random.default_rng(11)
+    table = NeighbourTable(own_sysid=4, silence_timeout_s=5.0)
+    for sysid in (9, 2, 7, 1, 5, 3):
+        table.update(_state(sysid, complex(*rng.normal(scale=50.0, size=2)), float(rng.uniform(-3, 3)),
+                            float(rng.normal(scale=0.2)), 12.0, stamp=10.0), now_s=10.0 if sysid != 7 else 1.0)
+    own = _state(4, 3 - 2j, 0.7, 0.1, 12.0, stamp=11.0)
+    positions, headings, own_index, sysids = table.believed(11.0, own, estimator)
+    position_sum, direction_sum, sum_sysids, sum_own_index, sum_headings = table.believed_sums(11.0, own, estimator)
+    assert sum_sysids == sysids == [1, 2, 3, 4, 5, 9] and sum_own_index == own_index == 3  # (7: silent)
+    assert position_sum == pytest.approx(complex(positions.sum()), abs=1e-12 * 50 * len(sysids))
+    assert direction_sum == pytest.approx(complex(np.exp(1j * headings).sum()), abs=1e-12)
+    np.testing.assert_allclose(sum_headings, headings, rtol=0, atol=1e-15)
