@@ -201,6 +201,7 @@ class Agent:
         self.input_guard_s = min(config.input_guard_wall_s * clock.speedup, 0.25 * self.control_period_s)
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
+        self._believed_sysids: list[int] | None = None  # (the table's sysids at the last command)
         self.turn_ratio = TurnRateRatio() if config.profile.adapt_turn_ratio else None
         self._phase_before_loss = self.status.phase
         self._last_law_setpoint_s = -math.inf
@@ -276,9 +277,9 @@ class Agent:
                         raise Rejected("non_finite")
                     yaw_rate = (msg.pitchspeed * math.sin(msg.roll) + msg.yawspeed * math.cos(msg.roll)) / \
                         max(math.cos(msg.pitch), 0.1)
-                turn_rate = float(frames.yaw_rate_to_turn_rate(yaw_rate))
+                turn_rate = frames.yaw_rate_to_turn_rate_one(yaw_rate)
                 check_turn_rate(turn_rate, self.limits)
-                fix.heading_rad, fix.turn_rate_rad_s = float(frames.yaw_to_heading(msg.yaw)), turn_rate
+                fix.heading_rad, fix.turn_rate_rad_s = frames.yaw_to_heading_one(msg.yaw), turn_rate
             elif kind == "LOCAL_POSITION_NED":
                 if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
                     raise Rejected("non_finite")
@@ -286,7 +287,7 @@ class Agent:
                 fix.local_ned_m = (msg.x, msg.y)
                 if fix.origin_m is None:
                     return ignored("no_origin_yet")
-                position = fix.origin_m + complex(frames.ned_to_mission([msg.x, msg.y]))
+                position = fix.origin_m + frames.ned_to_mission_one(msg.x, msg.y)
                 check_position(position, self.limits)
                 stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
                 check_stamp(stamp, now_s, self.limits)
@@ -385,7 +386,20 @@ class Agent:
     def compute_command(self, now_s: float, own: PeerState) -> float:
         position_sum, direction_sum, sysids, own_index, headings = self.table.believed_sums(now_s, own,
                                                                                            self.control.estimator)
-        peers = set(sysids) - {self.config.sysid}
+        if sysids is not self._believed_sysids:  # (the same list: the same peers as at the last command)
+            self._believed_sysids = sysids
+            self._peers_changed(set(sysids) - {self.config.sysid}, now_s)
+        law = self.control.law
+        if law == "klein" and len(sysids) != 3:
+            law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
+        target = estimate_target(self.target_sample, now_s, self.control.estimator)
+        control = self.control
+        return turn_rate_command_one(law, own_index, own.position_m, own.heading_rad, position_sum, direction_sum,
+                                     len(sysids), headings, target, self.target_sample.velocity_m_s, self.speed_m_s,
+                                     control.K, control.alpha, control.omega0, control.Ks)
+
+    def _peers_changed(self, peers: set[int], now_s: float) -> None:
+        """The peers in the centroid are now ``peers``: count and log who dropped out and who rejoined."""
         for gone in sorted(self.active_peers - peers):
             self.status.counters["peers_dropped"] += 1
             self._peer_event(gone, "dropped", now_s)
@@ -396,14 +410,6 @@ class Agent:
             self._peer_event(back, "rejoined", now_s)
             log.warning("agent %d: peer %d heard again, back in the centroid", self.config.sysid, back)
         self.active_peers = peers
-        law = self.control.law
-        if law == "klein" and len(sysids) != 3:
-            law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
-        target = estimate_target(self.target_sample, now_s, self.control.estimator)
-        control = self.control
-        return turn_rate_command_one(law, own_index, own.position_m, own.heading_rad, position_sum, direction_sum,
-                                     len(sysids), headings, target, self.target_sample.velocity_m_s, self.speed_m_s,
-                                     control.K, control.alpha, control.omega0, control.Ks)
 
     def _peer_event(self, sysid: int, event: str, now_s: float) -> None:
         self.peer_events.append({"peer": sysid, "event": event, "mission_s": round(now_s, 3)})
@@ -455,13 +461,20 @@ class Agent:
             self.config.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
             0, 0, 0, 0, 0, 0))
 
-    def step(self) -> float:
-        """Do everything due now; return the mission time of the next thing to do."""
+    def step(self, readable_fds: list[int] | None = None) -> float:
+        """Do everything due now; return the mission time of the next thing to do.
+        ``readable_fds``: the links' descriptors the wait found readable (``wake_fds``, of which
+        the swarm and target links are read only if there; None: read every link).  The
+        autopilot's is read every step (its telemetry does not wake a flying agent)."""
         cpu_started_s = time.thread_time()  # (a tick's cost: reading its inputs to sending its setpoint)
         now = self.clock.now_s()
         self._read_autopilot(now)
         self._check_autopilot_link(now)
-        fresh_inputs = self._read_swarm(now) + self._read_target(now)
+        fresh_inputs = 0
+        if readable_fds is None or self.swarm.fileno() in readable_fds:
+            fresh_inputs += self._read_swarm(now)
+        if readable_fds is None or self.target_link.fileno() in readable_fds:
+            fresh_inputs += self._read_target(now)
         if self.status.phase not in ("waiting for autopilot", FLYING, LINK_LOST, PILOT):
             self.startup.advance(now)
             if self.status.phase == FLYING and self.flying_since_s is None:
@@ -630,17 +643,18 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
              config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
              config.target, agent.control.law, agent.control.estimator, config.profile.name)
     reduce_timer_slack()
+    readable_fds = None  # (the first step reads every link)
     try:
         while not stop.stopped:
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
-            next_s = agent.step()
+            next_s = agent.step(readable_fds)
             if stats_out.due():
                 stats_out.write(agent.counters())
             # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
             # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
             on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
-            wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
+            readable_fds = wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
     finally:
         counters = agent.close()
         stats_out.final_write(counters)

@@ -114,17 +114,19 @@ class ManualClock:
         return self.epoch_unix_s + mission_s
 
 
-def wait_for_input_or(clock: Clock, due_s: float, fds: Sequence[int], on_time: bool = False) -> None:
+def wait_for_input_or(clock: Clock, due_s: float, fds: Sequence[int], on_time: bool = False) -> list[int]:
     """Return when one of ``fds`` is readable or mission time reaches ``due_s`` (or after
-    :data:`MAX_SLEEP_WALL_S`).  With ``on_time``, sleep only until :data:`SPIN_WALL_S` before the
-    deadline and poll from there, so that the caller acts within tens of microseconds of it:
-    for scheduled transmissions (a broadcast at k P, a sensor sample), whose lateness would
-    otherwise add to the network's delay."""
+    :data:`MAX_SLEEP_WALL_S`): the ``fds`` found readable (empty: the time came).  With
+    ``on_time``, sleep only until :data:`SPIN_WALL_S` before the deadline and poll from there, so
+    that the caller acts within tens of microseconds of it: for scheduled transmissions (a
+    broadcast at k P, a sensor sample), whose lateness would otherwise add to the network's
+    delay."""
     wait_s = clock.wall_delay_s(due_s - clock.now_s())
     if not on_time or wait_s > SPIN_WALL_S:
         sleep_s = wait_s - SPIN_WALL_S if on_time else wait_s
-        select.select(fds, [], [], min(max(sleep_s, 0.0), MAX_SLEEP_WALL_S))
-        return
+        return select.select(fds, [], [], min(max(sleep_s, 0.0), MAX_SLEEP_WALL_S))[0]
     while clock.now_s() < due_s:
-        if select.select(fds, [], [], 0.0)[0]:
-            return
+        readable = select.select(fds, [], [], 0.0)[0]
+        if readable:
+            return readable
+    return []

@@ -15,6 +15,8 @@ the distance.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -45,6 +47,41 @@ def turn_rate_to_yaw_rate(turn_rate_rad_s: ArrayLike) -> NDArray[np.float64]:
 def yaw_rate_to_turn_rate(yaw_rate_rad_s: ArrayLike) -> NDArray[np.float64]:
     """MAVLink yaw rate (right positive) -> mission turn rate (left positive)."""
     return -np.asarray(yaw_rate_rad_s, dtype=float)
+
+
+# One value in plain Python floats (same formulas, the same results bit for bit; the tests check):
+# what an agent converts every control tick, where a scalar call of the numpy forms above costs
+# several microseconds hot and tens after the loop's sleep.
+
+
+def wrap_pi_one(angle_rad: float) -> float:
+    """:func:`wrap_pi` of one float."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def heading_to_yaw_one(heading_rad: float) -> float:
+    """:func:`heading_to_yaw` of one float."""
+    return wrap_pi_one(math.pi / 2.0 - heading_rad)
+
+
+def yaw_to_heading_one(yaw_rad: float) -> float:
+    """:func:`yaw_to_heading` of one float."""
+    return wrap_pi_one(math.pi / 2.0 - yaw_rad)
+
+
+def turn_rate_to_yaw_rate_one(turn_rate_rad_s: float) -> float:
+    """:func:`turn_rate_to_yaw_rate` of one float."""
+    return -float(turn_rate_rad_s)
+
+
+def yaw_rate_to_turn_rate_one(yaw_rate_rad_s: float) -> float:
+    """:func:`yaw_rate_to_turn_rate` of one float."""
+    return -float(yaw_rate_rad_s)
+
+
+def ned_to_mission_one(north_m: float, east_m: float) -> complex:
+    """:func:`ned_to_mission` of one ``(north, east)`` pair (metres): ``east + i north``."""
+    return complex(east_m, north_m)
 
 
 def mission_to_ned(position_m: ArrayLike) -> NDArray[np.float64]:

@@ -304,12 +304,17 @@ def _x25crc_from(data, crc: int) -> int:
 class _PayloadLayout:
     """How pymavlink lays out one message type's payload: its class, ``crc_extra`` (as one
     byte), its unpacker and, per constructor argument in order, ``(index into the unpacked
-    tuple, element count)`` (count 1: a scalar or a char array, unpacked as one bytes item)."""
+    tuple, element count)`` (count 1: a scalar or a char array, unpacked as one bytes item).
+    For a type without char arrays, whose constructor only stores its arguments, ``names`` (the
+    arguments') and ``constants`` (what ``MAVLink_message.__init__`` and the class's constructor
+    set besides them) let the decoder fill the message's attributes in one go; None otherwise."""
 
     message_class: type
     crc_extra: bytes
     unpacker: struct.Struct
     fields: tuple[tuple[int, int], ...]
+    names: tuple[str, ...] | None
+    constants: dict | None
 
 
 _LAYOUTS: dict[int, _PayloadLayout | None] = {}
@@ -326,7 +331,12 @@ def _layout(msgid: int) -> _PayloadLayout | None:
     if message_class is not None:
         lengths = message_class.lengths
         fields = tuple((sum(lengths[:order]), lengths[order]) for order in message_class.orders)
-        layout = _PayloadLayout(message_class, bytes([message_class.crc_extra]), message_class.unpacker, fields)
+        plain = "s" not in message_class.unpacker.format
+        constants = {"_fieldnames": message_class.fieldnames, "_type": message_class.msgname, "_signed": False,
+                     "_link_id": None, "_instances": None, "_instance_field": message_class.instance_field,
+                     "_instance_offset": message_class.instance_offset} if plain else None
+        layout = _PayloadLayout(message_class, bytes([message_class.crc_extra]), message_class.unpacker, fields,
+                                tuple(message_class.fieldnames) if plain else None, constants)
     _LAYOUTS[msgid] = layout
     return layout
 
@@ -372,13 +382,19 @@ def decode_plain_v2(data: bytes) -> list | None:
                 arguments.append(value.rstrip(b"\x00") if isinstance(value, bytes) else value)
             else:
                 arguments.append(list(values[index:index + count]))
-        message = layout.message_class(*arguments)
-        message._signed = False
-        message._msgbuf = msgbuf = bytearray(view[offset:end])
-        message._payload = msgbuf[6:-2]
-        message._crc = crc
-        message._header = mavlink2.MAVLink_header(msgid, 0, data[offset + 3], payload_bytes, data[offset + 4],
-                                                  data[offset + 5], data[offset + 6])
+        msgbuf = bytearray(view[offset:end])
+        header = mavlink2.MAVLink_header(msgid, 0, data[offset + 3], payload_bytes, data[offset + 4],
+                                         data[offset + 5], data[offset + 6])
+        if layout.names is None:
+            message = layout.message_class(*arguments)
+            message._signed = False
+            message._msgbuf, message._payload, message._crc, message._header = msgbuf, msgbuf[6:-2], crc, header
+        else:  # (what the constructor would set, without running it)
+            message = object.__new__(layout.message_class)
+            attributes = dict(zip(layout.names, arguments))
+            attributes.update(layout.constants)
+            attributes.update(_msgbuf=msgbuf, _payload=msgbuf[6:-2], _crc=crc, _header=header)
+            message.__dict__ = attributes
         messages.append(message)
         offset = end
     return messages
@@ -833,4 +849,41 @@ class MavlinkEncoder:
     def pack(self, message) -> bytes:
         if self.signed:
             self._mav.stamp_now()
-        return message.pack(self._mav)
+            return message.pack(self._mav)
+        return pack_plain_v2(message, self._mav.seq, self.system_id, self.component_id) or message.pack(self._mav)
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CHECKSUM = struct.Struct("<H")
+#: Per message class without char arrays: its fields in wire order, each ``(name, array length)``
+#: (0: a scalar).  None: a class with char arrays (pymavlink packs their raw bytes, not the field).
+_WIRE_FIELDS: dict[type, tuple[tuple[str, int], ...] | None] = {}
+
+
+def pack_plain_v2(message, seq: int, system_id: int, component_id: int) -> bytes | None:
+    """The unsigned MAVLink 2 frame pymavlink's ``message.pack`` makes, byte for byte (payload
+    in wire order, trailing zeros dropped, checksum with the type's ``crc_extra``), with one
+    checksum call instead of pymavlink's per-frame object building; None for a message type with
+    char arrays (then pack it with pymavlink).  Unlike pymavlink it leaves ``message`` as it was
+    (pymavlink stores the frame's header, payload and checksum in it)."""
+    cls = type(message)
+    try:
+        wire = _WIRE_FIELDS[cls]
+    except KeyError:
+        wire = _WIRE_FIELDS[cls] = None if "s" in cls.unpacker.format else \
+            tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+    if wire is None:
+        return None
+    values = []
+    for name, length in wire:
+        if length:
+            values.extend(getattr(message, name)[:length])
+        else:
+            values.append(getattr(message, name))
+    payload = cls.unpacker.pack(*values)
+    payload = payload.rstrip(b"\x00") or payload[:1]  # (MAVLink 2 drops trailing zeros, keeps one byte)
+    msgid = cls.id
+    header = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq, system_id, component_id,
+                             msgid & 0xFFFF, msgid >> 16)
+    crc = _mcrf4xx(bytes([cls.crc_extra]), _mcrf4xx(header[1:] + payload, 0xFFFF))
+    return header + payload + _CHECKSUM.pack(crc)

@@ -56,33 +56,33 @@ def _body_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_
                             altitude_m: float = 0.0, **_):
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
-        0.0, 0.0, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
+        0.0, 0.0, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
 
 def _local_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
                              altitude_m: float = 0.0, **_):
-    yaw = float(frames.heading_to_yaw(heading_rad))
+    yaw = frames.heading_to_yaw_one(heading_rad)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
         0.0, 0.0, 0.0, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
-        float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
+        frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
 
 def bank_angle_rad(turn_rate_rad_s: float, speed_m_s: float) -> float:
     """Coordinated-turn bank for a mission-frame turn rate: phi = atan(V * yaw_rate / g),
     positive (right wing down) for a right turn."""
-    return math.atan(speed_m_s * float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)) / GRAVITY_M_S2)
+    return math.atan(speed_m_s * frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s) / GRAVITY_M_S2)
 
 
 def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float,
                                       target_system: int, altitude_m: float = 0.0, **_):
     """LOCAL_NED velocity V along the heading, yaw rate, and the altitude as position z = -altitude_m
     (PX4's local frame: z down from its origin, on the ground at home)."""
-    yaw = float(frames.heading_to_yaw(heading_rad))
+    yaw = frames.heading_to_yaw_one(heading_rad)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_ALTITUDE_YAW_RATE_MASK,
         0.0, 0.0, -altitude_m, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
-        float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s)))
+        frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
 
 def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int,
@@ -97,7 +97,7 @@ def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, POSITION_YAW_MASK,
         float(north_m), float(east_m), -altitude_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-        float(frames.heading_to_yaw(heading_rad)), 0.0)
+        frames.heading_to_yaw_one(heading_rad), 0.0)
 
 
 def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,

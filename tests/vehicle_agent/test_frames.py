@@ -179,3 +179,17 @@ def test_one_degree_of_latitude_at_equator_is_about_111_km():
     east = frames.global_to_local(0.0, 1.0, 0.0, 0.0).real
     # Equatorial degree of longitude = a * pi / 180.
     assert east == pytest.approx(6378137.0 * math.pi / 180, rel=1e-12)
+
+
+def test_one_value_conversions_equal_the_array_forms_bit_for_bit():
+    # The agent's per-tick conversions in plain floats must be the numpy forms' results exactly.
+    rng = np.random.default_rng(5)
+    values = [0.0, -0.0, math.pi, -math.pi, math.pi / 2, 3 * math.pi, -7.5, 1e-17, 2 * math.pi]
+    values += rng.uniform(-20.0, 20.0, size=200).tolist()
+    for x in values:
+        assert frames.wrap_pi_one(x) == float(frames.wrap_pi(x))
+        assert frames.heading_to_yaw_one(x) == float(frames.heading_to_yaw(x))
+        assert frames.yaw_to_heading_one(x) == float(frames.yaw_to_heading(x))
+        assert frames.turn_rate_to_yaw_rate_one(x) == float(frames.turn_rate_to_yaw_rate(x))
+        assert frames.yaw_rate_to_turn_rate_one(x) == float(frames.yaw_rate_to_turn_rate(x))
+        assert frames.ned_to_mission_one(x, 2.0 * x) == complex(frames.ned_to_mission([x, 2.0 * x]))

@@ -378,6 +378,10 @@ def test_plain_mavlink2_datagrams_decode_as_pymavlink_decodes_them():
             assert type(got) is type(expected) and _fields(got) == _fields(expected)
             assert vars(got._header) == vars(expected._header) and got.get_msgbuf() == expected.get_msgbuf()
             assert got._crc == expected._crc and got._payload == expected._payload and got._signed is False
+            # every attribute the constructor and pymavlink's decoder set, and nothing else
+            assert {k: repr(v) for k, v in vars(got).items() if k != "_header"} == \
+                {k: repr(v) for k, v in vars(expected).items() if k != "_header"}
+            assert got.to_dict().keys() == expected.to_dict().keys()
             assert (got.get_srcSystem(), got.get_srcComponent(), got.get_seq()) == (3, 7, 0)
         assert vars(lean_stats) == vars(parsed_stats)
 
@@ -393,3 +397,26 @@ def test_anything_but_plain_mavlink2_goes_to_pymavlink():
         assert links.decode_plain_v2(datagram) is None
     stats = LinkStats()
     assert len(FrameDecoder().decode_datagram(good + good[:5], stats)) == 1 and stats.bad_by_reason == {"truncated": 1}
+
+
+def test_the_encoder_packs_the_frames_pymavlink_packs():
+    # links.pack_plain_v2 (an unsigned encoder's path) must put pymavlink's bytes on the wire:
+    # every kind of message the agent, the SITL and the ground station send, every setpoint.
+    from vehicle_agent.profiles import PROFILES
+    from vehicle_agent.state_codec import PeerState, encode_odometry
+
+    messages = _telemetry_and_more() + [
+        mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
+        mavlink2.MAVLink_set_mode_message(1, 1, 6 << 16),
+        encode_odometry(PeerState(4, 10 - 3j, 0.4, -0.02, 12.0, 31.5), 1_766_000_000.0, 50.0),
+        mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)]  # (all zero: one payload byte kept)
+    for profile in PROFILES.values():
+        messages.append(profile.setpoint(0.15, 1.2, 12.0, 2, altitude_m=50.0, measured_altitude_m=48.0))
+        if profile.hold_setpoint is not None:
+            messages.append(profile.hold_setpoint(1.2, 50.0, 2, speed_m_s=12.0, measured_altitude_m=48.0,
+                                                  hold_ned_m=(3.0, -4.0)))
+    for message in messages:
+        expected = bytes(message.pack(mavlink2.MAVLink(None, srcSystem=9, srcComponent=191)))
+        assert MavlinkEncoder(9, 191).pack(message) == expected, message.get_type()
+    assert links.pack_plain_v2(mavlink2.MAVLink_statustext_message(4, b"hi"), 0, 9, 191) is None  # (char arrays)

@@ -159,3 +159,28 @@ def test_believed_sums_are_the_sums_of_believed(estimator):
     assert position_sum == pytest.approx(complex(positions.sum()), abs=1e-12 * 50 * len(sysids))
     assert direction_sum == pytest.approx(complex(np.exp(1j * headings).sum()), abs=1e-12)
     np.testing.assert_allclose(sum_headings, headings, rtol=0, atol=1e-15)
+
+
+def test_believed_sums_kept_between_ticks_follow_every_change():
+    # hold's peer sums are reused between ticks: they must follow a new state, a peer falling
+    # silent (exactly at the timeout, as ``active_peers`` judges it), a repeat that brings it back.
+    table = NeighbourTable(own_sysid=1, silence_timeout_s=5.0)
+    table.update(_state(2, 10 + 0j, 0.5, stamp=0.0), now_s=0.0)
+    table.update(_state(3, -4j, -1.0, stamp=0.0), now_s=2.0)
+    own = _state(1, 1 + 1j, 0.1)
+
+    def check(now_s):
+        positions, headings, own_index, sysids = table.believed(now_s, own, "hold")
+        position_sum, direction_sum, sum_sysids, sum_own_index, sum_headings = table.believed_sums(now_s, own, "hold")
+        assert (sum_sysids, sum_own_index, sum_headings) == (sysids, own_index, list(headings))
+        assert position_sum == pytest.approx(complex(positions.sum()), abs=1e-12)
+        assert direction_sum == pytest.approx(complex(np.exp(1j * headings).sum()), abs=1e-12)
+        return sysids
+
+    assert check(1.0) == check(5.0) == [1, 2, 3]
+    assert check(5.0 + 1e-9) == [1, 3]  # peer 2 heard at 0: silent for more than 5 s
+    table.update(_state(3, 7 - 4j, -1.2, stamp=6.0), now_s=6.5)  # a newer state
+    assert check(6.5) == [1, 3]
+    table.update(_state(2, 10 + 0j, 0.5, stamp=0.0), now_s=7.0)  # a repeat: heard again, back
+    assert check(7.0) == [1, 2, 3]
+    assert check(20.0) == [1]
