@@ -85,13 +85,13 @@ class TargetSample:
 
 def encode_odometry(state: PeerState, epoch_unix_s: float, altitude_m: float = 0.0):
     """ODOMETRY for ``state`` (the sysid is the encoder's, not a field)."""
-    north, east = frames.mission_to_ned(state.position_m)
-    yaw = float(frames.heading_to_yaw(state.heading_rad))
+    north, east = state.position_m.imag, state.position_m.real  # (frames.mission_to_ned of one position)
+    yaw = frames.heading_to_yaw_one(state.heading_rad)
     q = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
     return mavlink2.MAVLink_odometry_message(
         int(round((epoch_unix_s + state.stamp_s) * 1e6)), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
         float(north), float(east), -altitude_m, q, state.speed_m_s, 0.0, 0.0, 0.0, 0.0,
-        float(frames.turn_rate_to_yaw_rate(state.turn_rate_rad_s)), NAN_COVARIANCE, NAN_COVARIANCE, 0,
+        frames.turn_rate_to_yaw_rate_one(state.turn_rate_rad_s), NAN_COVARIANCE, NAN_COVARIANCE, 0,
         mavlink2.MAV_ESTIMATOR_TYPE_GPS, 100)
 
 
@@ -170,9 +170,9 @@ def _odometry_state(msg, epoch_unix_s: float) -> PeerState:
     yaw = 2.0 * math.atan2(z, w)
     return PeerState(
         sysid=msg.get_srcSystem(),
-        position_m=complex(frames.ned_to_mission([msg.x, msg.y])),
-        heading_rad=float(frames.yaw_to_heading(yaw)),
-        turn_rate_rad_s=float(frames.yaw_rate_to_turn_rate(msg.yawspeed)),
+        position_m=frames.ned_to_mission_one(msg.x, msg.y),
+        heading_rad=frames.yaw_to_heading_one(yaw),
+        turn_rate_rad_s=frames.yaw_rate_to_turn_rate_one(msg.yawspeed),
         speed_m_s=float(msg.vx),
         stamp_s=msg.time_usec / 1e6 - epoch_unix_s,
     )
@@ -186,5 +186,5 @@ def _follow_target_sample(msg, home_lat_deg: float, home_lon_deg: float) -> Targ
     if not (-90e7 <= msg.lat <= 90e7 and -180e7 <= msg.lon <= 180e7):
         raise Rejected("out_of_range")
     position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7, home_lat_deg, home_lon_deg))
-    return TargetSample(position_m=position, velocity_m_s=complex(frames.ned_to_mission([msg.vel[0], msg.vel[1]])),
+    return TargetSample(position_m=position, velocity_m_s=frames.ned_to_mission_one(msg.vel[0], msg.vel[1]),
                         stamp_s=msg.timestamp / 1000.0)

@@ -46,21 +46,23 @@ class LatenessHistogram:
         if error_s > self.max_s:
             self.max_s = error_s
 
-    def quantile_s(self, q: float) -> float:
-        """The q-quantile (0..1), to the bin's centre (never above the exact max)."""
+    def quantile_s(self, q: float, cumulative: np.ndarray | None = None) -> float:
+        """The q-quantile (0..1), to the bin's centre (never above the exact max).
+        ``cumulative``: ``np.cumsum(self.counts)`` if the caller has it (several quantiles)."""
         if self.count == 0:
             return math.nan
         rank = max(1, math.ceil(q * self.count))
-        index = int(np.searchsorted(np.cumsum(self.counts), rank))
+        index = int(np.searchsorted(np.cumsum(self.counts) if cumulative is None else cumulative, rank))
         return self.max_s if index >= self.bins else min((index + 0.5) * self.bin_s, self.max_s)
 
     def summary_ms(self) -> dict:
         """``{"count", "median", "p99", "max", "mean", "early"}``, times in milliseconds."""
         if self.count == 0:
             return {"count": 0, "median": None, "p99": None, "max": None, "mean": None, "early": 0}
+        cumulative = np.cumsum(self.counts)  # (once for both quantiles: the stats file has it every second)
         return {"count": self.count,
-                "median": round(self.quantile_s(0.5) * 1e3, 4),
-                "p99": round(self.quantile_s(0.99) * 1e3, 4),
+                "median": round(self.quantile_s(0.5, cumulative) * 1e3, 4),
+                "p99": round(self.quantile_s(0.99, cumulative) * 1e3, 4),
                 "max": round(self.max_s * 1e3, 4),
                 "mean": round(self.sum_s / self.count * 1e3, 4),
                 "early": self.early}
