@@ -384,12 +384,12 @@ class Agent:
         return PeerState(self.config.sysid, position, heading, fix.turn_rate_rad_s, self.speed_m_s, at_s)
 
     def compute_command(self, now_s: float, own: PeerState) -> float:
-        position_sum, direction_sum, sysids, own_index, headings = self.table.believed_sums(now_s, own,
-                                                                                           self.control.estimator)
+        law = self.control.law
+        position_sum, direction_sum, sysids, own_index, headings = self.table.believed_sums(
+            now_s, own, self.control.estimator, with_headings=law == "klein")
         if sysids is not self._believed_sysids:  # (the same list: the same peers as at the last command)
             self._believed_sysids = sysids
             self._peers_changed(set(sysids) - {self.config.sysid}, now_s)
-        law = self.control.law
         if law == "klein" and len(sysids) != 3:
             law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
         target = estimate_target(self.target_sample, now_s, self.control.estimator)

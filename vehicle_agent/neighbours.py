@@ -97,23 +97,25 @@ class NeighbourTable:
                 positions[i], headings[i] = state.position_m, state.heading_rad
         return positions, headings, sysids.index(self.own_sysid), sysids
 
-    def believed_sums(self, now_s: float, own: PeerState, estimator: str) -> tuple[complex, complex, list[int], int,
-                                                                                   list[float]]:
+    def believed_sums(self, now_s: float, own: PeerState, estimator: str,
+                      with_headings: bool = True) -> tuple[complex, complex, list[int], int, list[float]]:
         """What ``vehicle_agent.laws.turn_rate_command_one`` takes of :meth:`believed`, in plain
         Python: ``(sum of the positions (complex m), sum of exp(i heading), sysids, own_index,
         headings (rad))`` over the same entries (the active peers and this vehicle, in sysid
-        order) with the same estimator.  With ``hold`` the peers' part is kept between calls
+        order) with the same estimator; ``headings`` is empty unless ``with_headings`` (only
+        Klein's term reads them).  With ``hold`` the peers' part is kept between calls
         while no entry changed and no active peer fell silent (each peer's unit velocity is
         computed once per state, ``PeerEntry.direction``), so a control tick adds only its own
         state; the same ``sysids`` list comes back then, which tells the caller nothing changed."""
         if estimator == "predict":
-            return self._predicted_sums(now_s, own)
+            sums = self._predicted_sums(now_s, own)
+            return sums if with_headings else (*sums[:4], [])
         sums = self._peer_sums
         if sums is None or sums.changes != self._changes or now_s < sums.computed_s or \
                 now_s - sums.earliest_heard_s > self.silence_timeout_s:
             sums = self._peer_sums = self._hold_peer_sums(now_s)
         heading = own.heading_rad
-        headings = sums.headings[:sums.own_index] + [heading] + sums.headings[sums.own_index:]
+        headings = sums.headings[:sums.own_index] + [heading] + sums.headings[sums.own_index:] if with_headings else []
         return (sums.position_sum_m + own.position_m, sums.direction_sum + complex(math.cos(heading), math.sin(heading)),
                 sums.sysids, sums.own_index, headings)
 

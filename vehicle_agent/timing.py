@@ -7,6 +7,7 @@ operations, no allocation per event (the bins are allocated once).
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -29,7 +30,9 @@ class LatenessHistogram:
     def __init__(self, bin_s: float = HISTOGRAM_BIN_S, range_s: float = HISTOGRAM_RANGE_S) -> None:
         self.bin_s = bin_s
         self.bins = int(round(range_s / bin_s))
-        self.counts = np.zeros(self.bins + 1, dtype=np.int64)  # last bin: overflow
+        # (an array.array, not numpy: ``add`` runs every control tick, where indexing a numpy array
+        # costs tens of microseconds after the loop's sleep; numpy reads it in place for quantiles)
+        self.counts = array.array("q", bytes(8 * (self.bins + 1)))  # int64 per bin; last bin: overflow
         self.count = 0
         self.sum_s = 0.0
         self.max_s = 0.0
@@ -46,20 +49,25 @@ class LatenessHistogram:
         if error_s > self.max_s:
             self.max_s = error_s
 
+    def cumulative_counts(self) -> np.ndarray:
+        """(bins + 1,) int64: how many values fell in each bin or an earlier one."""
+        return np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
+
     def quantile_s(self, q: float, cumulative: np.ndarray | None = None) -> float:
         """The q-quantile (0..1), to the bin's centre (never above the exact max).
-        ``cumulative``: ``np.cumsum(self.counts)`` if the caller has it (several quantiles)."""
+        ``cumulative``: the bins' cumulative counts (:meth:`cumulative_counts`) if the caller has
+        them (several quantiles)."""
         if self.count == 0:
             return math.nan
         rank = max(1, math.ceil(q * self.count))
-        index = int(np.searchsorted(np.cumsum(self.counts) if cumulative is None else cumulative, rank))
+        index = int(np.searchsorted(self.cumulative_counts() if cumulative is None else cumulative, rank))
         return self.max_s if index >= self.bins else min((index + 0.5) * self.bin_s, self.max_s)
 
     def summary_ms(self) -> dict:
         """``{"count", "median", "p99", "max", "mean", "early"}``, times in milliseconds."""
         if self.count == 0:
             return {"count": 0, "median": None, "p99": None, "max": None, "mean": None, "early": 0}
-        cumulative = np.cumsum(self.counts)  # (once for both quantiles: the stats file has it every second)
+        cumulative = self.cumulative_counts()  # (once for both quantiles: the stats file has it every second)
         return {"count": self.count,
                 "median": round(self.quantile_s(0.5, cumulative) * 1e3, 4),
                 "p99": round(self.quantile_s(0.99, cumulative) * 1e3, 4),

@@ -184,3 +184,13 @@ def test_believed_sums_kept_between_ticks_follow_every_change():
     table.update(_state(2, 10 + 0j, 0.5, stamp=0.0), now_s=7.0)  # a repeat: heard again, back
     assert check(7.0) == [1, 2, 3]
     assert check(20.0) == [1]
+
+
+def test_believed_sums_leave_the_headings_out_unless_asked():
+    table = NeighbourTable(own_sysid=1, silence_timeout_s=5.0)
+    table.update(_state(2, 1j, 0.5, stamp=0.0), now_s=0.0)
+    own = _state(1, 1 + 1j, 0.1)
+    for estimator in ("hold", "predict"):
+        with_headings = table.believed_sums(1.0, own, estimator)
+        without = table.believed_sums(1.0, own, estimator, with_headings=False)
+        assert with_headings[4] == [0.1, 0.5] and without[4] == [] and without[:4] == with_headings[:4]
