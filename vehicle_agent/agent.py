@@ -202,6 +202,7 @@ class Agent:
         self.broadcasts = 0
         self.active_peers: set[int] = set(self.table.active_peers(clock.now_s()))  # (a restart mid-mission: none)
         self._believed_sysids: list[int] | None = None  # (the table's sysids at the last command)
+        self._wake_fds: dict[bool, list[int]] = {}  # (``wake_fds``: flying or not)
         self.turn_ratio = TurnRateRatio() if config.profile.adapt_turn_ratio else None
         self._phase_before_loss = self.status.phase
         self._last_law_setpoint_s = -math.inf
@@ -593,8 +594,15 @@ class Agent:
     def wake_fds(self) -> list[int]:
         """The links whose input wakes the loop: every link until flying; then all but the
         autopilot's, whose telemetry (stamped with the instant it describes) is read at the next
-        control tick, when it is used: that halves the wake-ups of a flying agent."""
-        return [link.fileno() for link in self.links() if link is not self.autopilot or self.status.phase != FLYING]
+        control tick, when it is used: that halves the wake-ups of a flying agent.  (Two lists,
+        made once: every link keeps its descriptor number, ``vehicle_agent.links``; do not change
+        them.)"""
+        flying = self.status.phase == FLYING
+        fds = self._wake_fds.get(flying)
+        if fds is None:
+            fds = self._wake_fds[flying] = [link.fileno() for link in self.links()
+                                            if link is not self.autopilot or not flying]
+        return fds
 
     def links(self) -> list:
         return [link for link in (self.autopilot, self.swarm, self.target_link, self.log_link) if link is not None]

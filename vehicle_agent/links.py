@@ -45,6 +45,7 @@ key signs every frame it packs.
 from __future__ import annotations
 
 import errno
+import operator
 import os
 import re
 import select
@@ -315,6 +316,9 @@ class _PayloadLayout:
     fields: tuple[tuple[int, int], ...]
     names: tuple[str, ...] | None
     constants: dict | None
+    #: A type of scalars only (no arrays, no chars): its fields in wire order, which is the order
+    #: of the unpacked values (then no per-field work at all); None otherwise.
+    wire_names: tuple[str, ...] | None
 
 
 _LAYOUTS: dict[int, _PayloadLayout | None] = {}
@@ -335,8 +339,10 @@ def _layout(msgid: int) -> _PayloadLayout | None:
         constants = {"_fieldnames": message_class.fieldnames, "_type": message_class.msgname, "_signed": False,
                      "_link_id": None, "_instances": None, "_instance_field": message_class.instance_field,
                      "_instance_offset": message_class.instance_offset} if plain else None
+        scalars = plain and not any(message_class.array_lengths)
         layout = _PayloadLayout(message_class, bytes([message_class.crc_extra]), message_class.unpacker, fields,
-                                tuple(message_class.fieldnames) if plain else None, constants)
+                                tuple(message_class.fieldnames) if plain else None, constants,
+                                tuple(message_class.ordered_fieldnames) if scalars else None)
     _LAYOUTS[msgid] = layout
     return layout
 
@@ -375,23 +381,26 @@ def decode_plain_v2(data: bytes) -> list | None:
         if missing > 0:  # MAVLink 2 drops a payload's trailing zeros
             payload += bytes(missing)
         values = layout.unpacker.unpack_from(payload)
-        arguments = []
-        for index, count in layout.fields:
-            value = values[index]
-            if count == 1 or isinstance(value, bytes):
-                arguments.append(value.rstrip(b"\x00") if isinstance(value, bytes) else value)
-            else:
-                arguments.append(list(values[index:index + count]))
         msgbuf = bytearray(view[offset:end])
         header = mavlink2.MAVLink_header(msgid, 0, data[offset + 3], payload_bytes, data[offset + 4],
                                          data[offset + 5], data[offset + 6])
-        if layout.names is None:
+        if layout.wire_names is not None:  # (scalars: the values are the fields, in wire order)
+            attributes = dict(zip(layout.wire_names, values))
+        else:
+            arguments = []
+            for index, count in layout.fields:
+                value = values[index]
+                if count == 1 or isinstance(value, bytes):
+                    arguments.append(value.rstrip(b"\x00") if isinstance(value, bytes) else value)
+                else:
+                    arguments.append(list(values[index:index + count]))
+            attributes = dict(zip(layout.names, arguments)) if layout.names is not None else None
+        if attributes is None:
             message = layout.message_class(*arguments)
             message._signed = False
             message._msgbuf, message._payload, message._crc, message._header = msgbuf, msgbuf[6:-2], crc, header
         else:  # (what the constructor would set, without running it)
             message = object.__new__(layout.message_class)
-            attributes = dict(zip(layout.names, arguments))
             attributes.update(layout.constants)
             attributes.update(_msgbuf=msgbuf, _payload=msgbuf[6:-2], _crc=crc, _header=header)
             message.__dict__ = attributes
@@ -856,8 +865,19 @@ class MavlinkEncoder:
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
 _CHECKSUM = struct.Struct("<H")
 #: Per message class without char arrays: its fields in wire order, each ``(name, array length)``
-#: (0: a scalar).  None: a class with char arrays (pymavlink packs their raw bytes, not the field).
-_WIRE_FIELDS: dict[type, tuple[tuple[str, int], ...] | None] = {}
+#: (0: a scalar), or for a class of scalars only an ``attrgetter`` of them in wire order.  None: a
+#: class with char arrays (pymavlink packs their raw bytes, not the field).
+_WIRE_FIELDS: dict[type, tuple[tuple[str, int], ...] | operator.attrgetter | None] = {}
+
+
+def _wire_fields(cls: type) -> tuple[tuple[str, int], ...] | operator.attrgetter | None:
+    """``_WIRE_FIELDS`` of ``cls``; for a type of scalars only, one getter of them all."""
+    if "s" in cls.unpacker.format:
+        return None
+    if not any(cls.array_lengths):
+        return operator.attrgetter(*cls.ordered_fieldnames) if len(cls.ordered_fieldnames) > 1 else \
+            tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+    return tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
 
 
 def pack_plain_v2(message, seq: int, system_id: int, component_id: int) -> bytes | None:
@@ -870,16 +890,18 @@ def pack_plain_v2(message, seq: int, system_id: int, component_id: int) -> bytes
     try:
         wire = _WIRE_FIELDS[cls]
     except KeyError:
-        wire = _WIRE_FIELDS[cls] = None if "s" in cls.unpacker.format else \
-            tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+        wire = _WIRE_FIELDS[cls] = _wire_fields(cls)
     if wire is None:
         return None
-    values = []
-    for name, length in wire:
-        if length:
-            values.extend(getattr(message, name)[:length])
-        else:
-            values.append(getattr(message, name))
+    if type(wire) is operator.attrgetter:
+        values = wire(message)
+    else:
+        values = []
+        for name, length in wire:
+            if length:
+                values.extend(getattr(message, name)[:length])
+            else:
+                values.append(getattr(message, name))
     payload = cls.unpacker.pack(*values)
     payload = payload.rstrip(b"\x00") or payload[:1]  # (MAVLink 2 drops trailing zeros, keeps one byte)
     msgid = cls.id
