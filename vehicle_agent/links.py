@@ -534,6 +534,10 @@ class UdpLink:
         self.endpoint = endpoint
         self.stats = LinkStats()
         self._decoder = FrameDecoder(signing=signing)
+        #: One receive buffer for the link's life (``recvmsg`` would allocate 64 KiB a call, and
+        #: once more for the call that finds the queue empty).
+        self._buffer = memoryview(bytearray(MAX_DATAGRAM))
+        self._into = [self._buffer]
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         try:  # a deep receive queue rides out a busy receiver; FORCE needs CAP_NET_ADMIN
@@ -596,11 +600,12 @@ class UdpLink:
         deadline_s = time.monotonic() + budget_s
         for _ in range(max_datagrams):
             try:
-                data, ancillary, _, sender = self._sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
+                size, ancillary, _, sender = self._sock.recvmsg_into(self._into, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable from an earlier send
+            data = self._buffer[:size].tobytes()
             stamp_s, drops = receive_metadata(ancillary)
             if drops is not None:
                 self.stats.kernel_drops = drops
