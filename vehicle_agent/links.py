@@ -9,8 +9,11 @@ Connection strings are pymavlink's:
     /dev/ttyACM0[,BAUD] or serial:/dev/ttyACM0[:BAUD]   a serial device (default 57600 baud),
                        raw 8N1; reopened if it goes away (a USB autopilot rebooting)
 
-What goes over the wire is MAVLink 2 (pymavlink's ``v20.common`` dialect does the framing and
-the CRCs; MAVLink 1 frames are decoded too, and counted).  UDP datagrams are decoded one by one:
+What goes over the wire is MAVLink 2 (pymavlink's ``v20.common`` dialect defines the messages,
+their layouts and CRCs; MAVLink 1 frames are decoded too, and counted).  Unsigned MAVLink 2 frames
+are packed, and datagrams made only of them decoded, by lean paths that give pymavlink's bytes
+and message objects (:func:`pack_plain_v2`, :func:`decode_plain_v2`); every other frame, and
+every datagram with anything else in it, goes through pymavlink's own packer and parser.  UDP datagrams are decoded one by one:
 a corrupt or truncated datagram is counted (``stats.bad_frames``, by reason) and dropped, and
 never desynchronises the next one.  Frames of message ids outside the dialect are bad frames
 too (``unknown_id``: their CRC cannot be checked, so random bytes would pass as frames), except
@@ -356,8 +359,11 @@ def decode_plain_v2(data: bytes) -> list | None:
 
     Why: pymavlink's parser goes through a frame byte-run by byte-run in Python and builds
     several objects per frame; after a 20 ms sleep (an agent between control ticks) the code it
-    touches runs ~10x slower than hot, and the agent decodes two or three telemetry frames
-    every tick (``docs/performance.md``).  This walks the frames with one checksum call each."""
+    touches runs ~7x slower than hot (ATTITUDE + LOCAL_POSITION_NED: 29 us hot, ~200 us after
+    the sleep), and the agent decodes two telemetry frames every tick (``docs/performance.md``).
+    This walks the frames with two checksum calls each (the frame, then ``crc_extra``) and fills
+    each message in one go.  (pymavlink's parser also keeps packet counters and sequence-loss
+    statistics on its ``MAVLink`` object; nothing here reads them, and this does not keep them.)"""
     messages = []
     view = memoryview(data)
     offset = 0
@@ -415,7 +421,7 @@ class FrameDecoder:
     With a ``signing`` key only correctly signed, fresh frames come out; the others are counted
     as rejected messages (``unsigned``, ``bad_signature``, ``replay``).  Without one, a datagram
     of well-formed unsigned MAVLink 2 frames is decoded by :func:`decode_plain_v2` (the same
-    messages, a tenth of the CPU); every other datagram goes to pymavlink's parser."""
+    messages, about half the CPU); every other datagram goes to pymavlink's parser."""
 
     def __init__(self, keep_unknown_ids: bool = False, signing: SigningKey | None = None) -> None:
         self._mav = mavlink2.MAVLink(None) if signing is None else SigningMAVLink(signing)
