@@ -9,8 +9,11 @@ Connection strings are pymavlink's:
     /dev/ttyACM0[,BAUD] or serial:/dev/ttyACM0[:BAUD]   a serial device (default 57600 baud),
                        raw 8N1; reopened if it goes away (a USB autopilot rebooting)
 
-What goes over the wire is MAVLink 2 (pymavlink's ``v20.common`` dialect does the framing and
-the CRCs; MAVLink 1 frames are decoded too, and counted).  UDP datagrams are decoded one by one:
+What goes over the wire is MAVLink 2 (pymavlink's ``v20.common`` dialect defines the messages,
+their layouts and CRCs; MAVLink 1 frames are decoded too, and counted).  Unsigned MAVLink 2 frames
+are packed, and datagrams made only of them decoded, by lean paths that give pymavlink's bytes
+and message objects (:func:`pack_plain_v2`, :func:`decode_plain_v2`); every other frame, and
+every datagram with anything else in it, goes through pymavlink's own packer and parser.  UDP datagrams are decoded one by one:
 a corrupt or truncated datagram is counted (``stats.bad_frames``, by reason) and dropped, and
 never desynchronises the next one.  Frames of message ids outside the dialect are bad frames
 too (``unknown_id``: their CRC cannot be checked, so random bytes would pass as frames), except
@@ -45,6 +48,7 @@ key signs every frame it packs.
 from __future__ import annotations
 
 import errno
+import operator
 import os
 import re
 import select
@@ -283,16 +287,147 @@ def receive_metadata(ancillary) -> tuple[float | None, int | None]:
     return stamp_s, drops
 
 
+#: MAVLink 2 framing: magic, header (10 bytes with the magic), checksum (2 bytes).
+_V2_HEADER_BYTES = 10
+_V2_CHECKSUM_BYTES = 2
+_V2_MIN_FRAME_BYTES = _V2_HEADER_BYTES + _V2_CHECKSUM_BYTES
+#: CRC-16/MCRF4XX (MAVLink's X.25 checksum) of ``(data, initial crc)``: fastcrc's C function,
+#: which pymavlink uses when it is installed, else pymavlink's own (slow, pure Python) one.
+_mcrf4xx = mavlink2.mcrf4xx if mavlink2.mcrf4xx is not None else \
+    (lambda data, crc: _x25crc_from(data, crc))
+
+
+def _x25crc_from(data, crc: int) -> int:
+    accumulator = mavlink2.x25crc()
+    accumulator.crc = crc
+    accumulator.accumulate(bytes(data))
+    return accumulator.crc
+
+
+@dataclass(frozen=True)
+class _PayloadLayout:
+    """How pymavlink lays out one message type's payload: its class, ``crc_extra`` (as one
+    byte), its unpacker and, per constructor argument in order, ``(index into the unpacked
+    tuple, element count)`` (count 1: a scalar or a char array, unpacked as one bytes item).
+    For a type without char arrays, whose constructor only stores its arguments, ``names`` (the
+    arguments') and ``constants`` (what ``MAVLink_message.__init__`` and the class's constructor
+    set besides them) let the decoder fill the message's attributes in one go; None otherwise."""
+
+    message_class: type
+    crc_extra: bytes
+    unpacker: struct.Struct
+    fields: tuple[tuple[int, int], ...]
+    names: tuple[str, ...] | None
+    constants: dict | None
+    #: A type of scalars only (no arrays, no chars): its fields in wire order, which is the order
+    #: of the unpacked values (then no per-field work at all); None otherwise.
+    wire_names: tuple[str, ...] | None
+
+
+_LAYOUTS: dict[int, _PayloadLayout | None] = {}
+
+
+def _layout(msgid: int) -> _PayloadLayout | None:
+    """The payload layout of ``msgid`` (cached; None: not in the dialect)."""
+    try:
+        return _LAYOUTS[msgid]
+    except KeyError:
+        pass
+    message_class = mavlink2.mavlink_map.get(msgid)
+    layout = None
+    if message_class is not None:
+        lengths = message_class.lengths
+        fields = tuple((sum(lengths[:order]), lengths[order]) for order in message_class.orders)
+        plain = "s" not in message_class.unpacker.format
+        constants = {"_fieldnames": message_class.fieldnames, "_type": message_class.msgname, "_signed": False,
+                     "_link_id": None, "_instances": None, "_instance_field": message_class.instance_field,
+                     "_instance_offset": message_class.instance_offset} if plain else None
+        scalars = plain and not any(message_class.array_lengths)
+        layout = _PayloadLayout(message_class, bytes([message_class.crc_extra]), message_class.unpacker, fields,
+                                tuple(message_class.fieldnames) if plain else None, constants,
+                                tuple(message_class.ordered_fieldnames) if scalars else None)
+    _LAYOUTS[msgid] = layout
+    return layout
+
+
+def decode_plain_v2(data: bytes) -> list | None:
+    """The messages of a datagram made only of unsigned MAVLink 2 frames of message ids in the
+    dialect, each whole and with a valid checksum, decoded as pymavlink's ``MAVLink.decode``
+    decodes them (same message objects, fields, header, ``_msgbuf`` and ``_crc``); None for any
+    other datagram (a MAVLink 1 or signed frame, an unknown id, a bad checksum, stray bytes),
+    which only pymavlink's parser may judge and count.
+
+    Why: pymavlink's parser goes through a frame byte-run by byte-run in Python and builds
+    several objects per frame; after a 20 ms sleep (an agent between control ticks) the code it
+    touches runs ~7x slower than hot (ATTITUDE + LOCAL_POSITION_NED: 29 us hot, ~200 us after
+    the sleep), and the agent decodes two telemetry frames every tick (``docs/performance.md``).
+    This walks the frames with two checksum calls each (the frame, then ``crc_extra``) and fills
+    each message in one go.  (pymavlink's parser also keeps packet counters and sequence-loss
+    statistics on its ``MAVLink`` object; nothing here reads them, and this does not keep them.)"""
+    messages = []
+    view = memoryview(data)
+    offset = 0
+    size = len(data)
+    while offset < size:
+        if size - offset < _V2_MIN_FRAME_BYTES or data[offset] != mavlink2.PROTOCOL_MARKER_V2 or data[offset + 2] != 0:
+            return None  # (incompat_flags 0: no signature, nothing pymavlink would refuse)
+        payload_bytes = data[offset + 1]
+        end = offset + _V2_MIN_FRAME_BYTES + payload_bytes
+        if end > size:
+            return None
+        msgid = data[offset + 7] | data[offset + 8] << 8 | data[offset + 9] << 16
+        layout = _LAYOUTS.get(msgid) or _layout(msgid)
+        if layout is None:
+            return None
+        crc = data[end - 2] | data[end - 1] << 8
+        if _mcrf4xx(layout.crc_extra, _mcrf4xx(view[offset + 1:end - 2], 0xFFFF)) != crc:
+            return None
+        payload = data[offset + _V2_HEADER_BYTES:end - 2]
+        missing = layout.unpacker.size - payload_bytes
+        if missing > 0:  # MAVLink 2 drops a payload's trailing zeros
+            payload += bytes(missing)
+        values = layout.unpacker.unpack_from(payload)
+        msgbuf = bytearray(view[offset:end])
+        header = mavlink2.MAVLink_header(msgid, 0, data[offset + 3], payload_bytes, data[offset + 4],
+                                         data[offset + 5], data[offset + 6])
+        if layout.wire_names is not None:  # (scalars: the values are the fields, in wire order)
+            attributes = dict(zip(layout.wire_names, values))
+        else:
+            arguments = []
+            for index, count in layout.fields:
+                value = values[index]
+                if count == 1 or isinstance(value, bytes):
+                    arguments.append(value.rstrip(b"\x00") if isinstance(value, bytes) else value)
+                else:
+                    arguments.append(list(values[index:index + count]))
+            attributes = dict(zip(layout.names, arguments)) if layout.names is not None else None
+        if attributes is None:
+            message = layout.message_class(*arguments)
+            message._signed = False
+            message._msgbuf, message._payload, message._crc, message._header = msgbuf, msgbuf[6:-2], crc, header
+        else:  # (what the constructor would set, without running it)
+            message = object.__new__(layout.message_class)
+            attributes.update(layout.constants)
+            attributes.update(_msgbuf=msgbuf, _payload=msgbuf[6:-2], _crc=crc, _header=header)
+            message.__dict__ = attributes
+        messages.append(message)
+        offset = end
+    return messages
+
+
 class FrameDecoder:
     """MAVLink 2 (and 1) frame decoder around pymavlink's parser, with robust parsing on.
     Unknown message ids are bad frames unless ``keep_unknown_ids`` (then ``UNKNOWN_<id>``).
     With a ``signing`` key only correctly signed, fresh frames come out; the others are counted
-    as rejected messages (``unsigned``, ``bad_signature``, ``replay``)."""
+    as rejected messages (``unsigned``, ``bad_signature``, ``replay``).  Without one, a datagram
+    of well-formed unsigned MAVLink 2 frames is decoded by :func:`decode_plain_v2` (the same
+    messages, about half the CPU); every other datagram goes to pymavlink's parser."""
 
     def __init__(self, keep_unknown_ids: bool = False, signing: SigningKey | None = None) -> None:
         self._mav = mavlink2.MAVLink(None) if signing is None else SigningMAVLink(signing)
         self._mav.robust_parsing = True
         self.keep_unknown_ids = keep_unknown_ids
+        self._plain = signing is None
 
     def decode(self, data: bytes, stats: LinkStats) -> list:
         """Decode bytes from a stream; partial frames wait for the next call."""
@@ -326,6 +461,15 @@ class FrameDecoder:
             stats.oversized += 1
             stats.datagrams_unusable += 1
             return []
+        if self._plain:
+            messages = decode_plain_v2(data)
+            if messages:
+                stats.messages_in += len(messages)
+                by_type = stats.by_type_in
+                for msg in messages:
+                    name = msg._type
+                    by_type[name] = by_type.get(name, 0) + 1
+                return messages
         messages = self.decode(data, stats)
         if self._mav.buf_len() > 0:
             stats.bad("truncated")
@@ -396,6 +540,10 @@ class UdpLink:
         self.endpoint = endpoint
         self.stats = LinkStats()
         self._decoder = FrameDecoder(signing=signing)
+        #: One receive buffer for the link's life (``recvmsg`` would allocate 64 KiB a call, and
+        #: once more for the call that finds the queue empty).
+        self._buffer = memoryview(bytearray(MAX_DATAGRAM))
+        self._into = [self._buffer]
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         try:  # a deep receive queue rides out a busy receiver; FORCE needs CAP_NET_ADMIN
@@ -458,11 +606,12 @@ class UdpLink:
         deadline_s = time.monotonic() + budget_s
         for _ in range(max_datagrams):
             try:
-                data, ancillary, _, sender = self._sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
+                size, ancillary, _, sender = self._sock.recvmsg_into(self._into, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable from an earlier send
+            data = self._buffer[:size].tobytes()
             stamp_s, drops = receive_metadata(ancillary)
             if drops is not None:
                 self.stats.kernel_drops = drops
@@ -720,4 +869,54 @@ class MavlinkEncoder:
     def pack(self, message) -> bytes:
         if self.signed:
             self._mav.stamp_now()
-        return message.pack(self._mav)
+            return message.pack(self._mav)
+        return pack_plain_v2(message, self._mav.seq, self.system_id, self.component_id) or message.pack(self._mav)
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CHECKSUM = struct.Struct("<H")
+#: Per message class without char arrays: its fields in wire order, each ``(name, array length)``
+#: (0: a scalar), or for a class of scalars only an ``attrgetter`` of them in wire order.  None: a
+#: class with char arrays (pymavlink packs their raw bytes, not the field).
+_WIRE_FIELDS: dict[type, tuple[tuple[str, int], ...] | operator.attrgetter | None] = {}
+
+
+def _wire_fields(cls: type) -> tuple[tuple[str, int], ...] | operator.attrgetter | None:
+    """``_WIRE_FIELDS`` of ``cls``; for a type of scalars only, one getter of them all."""
+    if "s" in cls.unpacker.format:
+        return None
+    if not any(cls.array_lengths):
+        return operator.attrgetter(*cls.ordered_fieldnames) if len(cls.ordered_fieldnames) > 1 else \
+            tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+    return tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+
+
+def pack_plain_v2(message, seq: int, system_id: int, component_id: int) -> bytes | None:
+    """The unsigned MAVLink 2 frame pymavlink's ``message.pack`` makes, byte for byte (payload
+    in wire order, trailing zeros dropped, checksum with the type's ``crc_extra``), with one
+    checksum call instead of pymavlink's per-frame object building; None for a message type with
+    char arrays (then pack it with pymavlink).  Unlike pymavlink it leaves ``message`` as it was
+    (pymavlink stores the frame's header, payload and checksum in it)."""
+    cls = type(message)
+    try:
+        wire = _WIRE_FIELDS[cls]
+    except KeyError:
+        wire = _WIRE_FIELDS[cls] = _wire_fields(cls)
+    if wire is None:
+        return None
+    if type(wire) is operator.attrgetter:
+        values = wire(message)
+    else:
+        values = []
+        for name, length in wire:
+            if length:
+                values.extend(getattr(message, name)[:length])
+            else:
+                values.append(getattr(message, name))
+    payload = cls.unpacker.pack(*values)
+    payload = payload.rstrip(b"\x00") or payload[:1]  # (MAVLink 2 drops trailing zeros, keeps one byte)
+    msgid = cls.id
+    header = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq, system_id, component_id,
+                             msgid & 0xFFFF, msgid >> 16)
+    crc = _mcrf4xx(bytes([cls.crc_extra]), _mcrf4xx(header[1:] + payload, 0xFFFF))
+    return header + payload + _CHECKSUM.pack(crc)

@@ -141,3 +141,56 @@ def test_estimate_target_hold_vs_predict():
     predicted = estimate_target(sample, 14.5, "predict")
     assert predicted == pytest.approx(5 + 5j + 2.5 * 0.3 * np.exp(1j * 0.5), abs=1e-12)
     assert estimate_target(sample, 12.0, "predict") == pytest.approx(5 + 5j)
+
+
+@pytest.mark.parametrize("estimator", ["hold", "predict"])
+def test_believed_sums_are_the_sums_of_believed(estimator):
+    # What the agent's law takes each tick (the sums behind the centroid (13) and the centroid
+    # velocity (3)) over the same entries as ``believed``: active peers and own state, sysid order.
+    rng = np.random.default_rng(11)
+    table = NeighbourTable(own_sysid=4, silence_timeout_s=5.0)
+    for sysid in (9, 2, 7, 1, 5, 3):
+        table.update(_state(sysid, complex(*rng.normal(scale=50.0, size=2)), float(rng.uniform(-3, 3)),
+                            float(rng.normal(scale=0.2)), 12.0, stamp=10.0), now_s=10.0 if sysid != 7 else 1.0)
+    own = _state(4, 3 - 2j, 0.7, 0.1, 12.0, stamp=11.0)
+    positions, headings, own_index, sysids = table.believed(11.0, own, estimator)
+    position_sum, direction_sum, sum_sysids, sum_own_index, sum_headings = table.believed_sums(11.0, own, estimator)
+    assert sum_sysids == sysids == [1, 2, 3, 4, 5, 9] and sum_own_index == own_index == 3  # (7: silent)
+    assert position_sum == pytest.approx(complex(positions.sum()), abs=1e-12 * 50 * len(sysids))
+    assert direction_sum == pytest.approx(complex(np.exp(1j * headings).sum()), abs=1e-12)
+    np.testing.assert_allclose(sum_headings, headings, rtol=0, atol=1e-15)
+
+
+def test_believed_sums_kept_between_ticks_follow_every_change():
+    # hold's peer sums are reused between ticks: they must follow a new state, a peer falling
+    # silent (exactly at the timeout, as ``active_peers`` judges it), a repeat that brings it back.
+    table = NeighbourTable(own_sysid=1, silence_timeout_s=5.0)
+    table.update(_state(2, 10 + 0j, 0.5, stamp=0.0), now_s=0.0)
+    table.update(_state(3, -4j, -1.0, stamp=0.0), now_s=2.0)
+    own = _state(1, 1 + 1j, 0.1)
+
+    def check(now_s):
+        positions, headings, own_index, sysids = table.believed(now_s, own, "hold")
+        position_sum, direction_sum, sum_sysids, sum_own_index, sum_headings = table.believed_sums(now_s, own, "hold")
+        assert (sum_sysids, sum_own_index, sum_headings) == (sysids, own_index, list(headings))
+        assert position_sum == pytest.approx(complex(positions.sum()), abs=1e-12)
+        assert direction_sum == pytest.approx(complex(np.exp(1j * headings).sum()), abs=1e-12)
+        return sysids
+
+    assert check(1.0) == check(5.0) == [1, 2, 3]
+    assert check(5.0 + 1e-9) == [1, 3]  # peer 2 heard at 0: silent for more than 5 s
+    table.update(_state(3, 7 - 4j, -1.2, stamp=6.0), now_s=6.5)  # a newer state
+    assert check(6.5) == [1, 3]
+    table.update(_state(2, 10 + 0j, 0.5, stamp=0.0), now_s=7.0)  # a repeat: heard again, back
+    assert check(7.0) == [1, 2, 3]
+    assert check(20.0) == [1]
+
+
+def test_believed_sums_leave_the_headings_out_unless_asked():
+    table = NeighbourTable(own_sysid=1, silence_timeout_s=5.0)
+    table.update(_state(2, 1j, 0.5, stamp=0.0), now_s=0.0)
+    own = _state(1, 1 + 1j, 0.1)
+    for estimator in ("hold", "predict"):
+        with_headings = table.believed_sums(1.0, own, estimator)
+        without = table.believed_sums(1.0, own, estimator, with_headings=False)
+        assert with_headings[4] == [0.1, 0.5] and without[4] == [] and without[:4] == with_headings[:4]
