@@ -61,6 +61,11 @@ STATS_NAME = "cost.json"
 TLOG_FLUSH_PERIOD_S = 0.5
 STATS_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
+#: After a wake-up, wait this long (wall s) before reading, so that one read takes everything a
+#: moment brings: each datagram keeps its own kernel arrival stamp, so a late read changes nothing
+#: in the log, while a wake-up per datagram costs ~0.1 ms of CPU on these machines (a team of 20
+#: sends ~260 datagrams a second).  At most this long behind a live viewer.
+BATCH_WAIT_S = 0.03
 #: On stop, datagrams already queued are still logged, for at most this long (wall s).
 DRAIN_BUDGET_S = 60.0
 #: Datagrams read (and stamped) at most per batch before they are handled.
@@ -229,7 +234,8 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
         while not stop.stopped:
             if duration_s is not None and clock.now_s() >= duration_s:
                 break
-            select.select([link.fileno()], [], [], IDLE_WAIT_S)
+            if select.select([link.fileno()], [], [], IDLE_WAIT_S)[0]:
+                time.sleep(BATCH_WAIT_S)
             take(reader.read())
             tlog.maybe_flush()
             if monotonic() >= next_stats:
