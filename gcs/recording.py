@@ -902,9 +902,11 @@ class MissionRecording:
     # ------------------------------------------------------------------ output
 
     def flush(self) -> None:
-        """Push what is batched towards the sinks (non-blocking)."""
+        """Push what rerun has batched towards the sinks (non-blocking).  The buffered scalar
+        series keep their own schedule (at most ``SERIES_FLUSHES_PER_S`` chunks a mission
+        second, :meth:`handle`): flushing them all here too, once a wall second, sent a team of
+        20's 400-odd series every second, 4.5 times the budget (measured)."""
         if not self.closed:
-            self._flush_series()
             self.rec.flush(timeout_sec=0.0)
 
     def close(self) -> CostSummary:
