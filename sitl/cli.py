@@ -24,6 +24,14 @@ from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
 
+def _add_airframe_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags of the emulated autopilot itself, for ``vehicle`` and ``fleet`` alike."""
+    parser.add_argument("--turn-max-rad-s", type=arguments.positive, default=3.0, help="turn-rate limit (default: 3.0)")
+    parser.add_argument("--setpoint-timeout-s", type=arguments.positive, default=3.0,
+                        help="setpoint silence before falling back to loiter (default: 3.0)")
+    parser.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
+
+
 def add_sitl_commands(sub) -> None:
     """Add ``vehicle``, ``fleet`` and ``target`` to a subparsers object."""
     vehicle = sub.add_parser(
@@ -49,10 +57,7 @@ def add_sitl_commands(sub) -> None:
     vehicle.add_argument("--start", type=arguments.floats(3, "X,Y,HEADING (m, m, rad)"), default=None, metavar="X,Y,HEADING",
                          help="start in the mission frame: x east, y north (m), heading CCW from east (rad)")
     vehicle.add_argument("--alt-m", type=arguments.non_negative, default=50.0, help="flight altitude above home (default: 50)")
-    vehicle.add_argument("--turn-max-rad-s", type=arguments.positive, default=3.0, help="turn-rate limit (default: 3.0)")
-    vehicle.add_argument("--setpoint-timeout-s", type=arguments.positive, default=3.0,
-                         help="setpoint silence before falling back to loiter (default: 3.0)")
-    vehicle.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
+    _add_airframe_flags(vehicle)
     add_clock_flags(vehicle)
     add_stats_file_flag(vehicle)
     add_rt_priority_flag(vehicle, "its physics steps and telemetry")
@@ -75,10 +80,7 @@ def add_sitl_commands(sub) -> None:
     fleet.add_argument("--alt-m", type=arguments.non_negative, default=40.0,
                        help="vehicle k flies at ALT + STEP k metres above home (default: %(default)s)")
     fleet.add_argument("--alt-step-m", type=arguments.non_negative, default=5.0, help="(default: %(default)s)")
-    fleet.add_argument("--turn-max-rad-s", type=arguments.positive, default=3.0, help="turn-rate limit (default: 3.0)")
-    fleet.add_argument("--setpoint-timeout-s", type=arguments.positive, default=3.0,
-                       help="setpoint silence before falling back to loiter (default: 3.0)")
-    fleet.add_argument("--rate-hz", type=float, default=100.0, help="physics rate, Hz of mission time (>= 100)")
+    _add_airframe_flags(fleet)
     fleet.add_argument("--stats-dir", metavar="DIR", default=None,
                        help="keep each vehicle's counters in DIR/vehicle<k>.json (as `sitl vehicle --stats-file`)")
     add_clock_flags(fleet)
