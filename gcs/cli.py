@@ -65,13 +65,24 @@ def _add_engine_argument(parser: argparse.ArgumentParser) -> None:
                              "auto uses numba when installed (default: %(default)s)")
 
 
+def _engine(name: str) -> str:
+    """``--engine``, checked before any work: one line if the numba engine cannot run here."""
+    from sitl.simulator import resolve_engine
+
+    try:
+        return resolve_engine(name)
+    except RuntimeError as error:
+        raise MissionError("--engine", "", str(error)) from None
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sitl.simulator import simulate, work_units
 
+    engine = _engine(args.engine)
     missions = [load_mission(path) for path in args.missions]
     progress = _Phases(enabled=not args.quiet)
     results = simulate(missions, record=False, progress=progress(work_units(missions), "simulating"),
-                       engine=args.engine)
+                       engine=engine)
     progress.close()
     summaries = [r.summary() for r in results]
     if args.json:
@@ -88,10 +99,11 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
     if args.seeds < 2:
         raise MissionError("--seeds", "", f"must be at least 2 for a spread, got {args.seeds}")
+    engine = _engine(args.engine)
     started = time.monotonic()
     progress = _Phases(enabled=not args.quiet)
     results = run_study(Path(args.out), Path(args.missions), seeds=args.seeds, dt_check=not args.no_dt_check,
-                        progress_factory=progress, engine=args.engine)
+                        progress_factory=progress, engine=engine)
     progress.close()
     out = Path(args.out)
     print(f"paper study written to {out}/ in {time.monotonic() - started:.0f} s: fig1.png ... fig8.png, "

@@ -107,14 +107,15 @@ ENGINES = ("auto", "numpy", "numba")
 
 
 def resolve_engine(engine: str) -> str:
-    """``"auto"`` -> ``"numba"`` where the optional package is installed, else ``"numpy"``;
-    ``"numba"`` without it raises ``RuntimeError`` with the install command."""
+    """``"auto"`` -> ``"numba"`` where it can run (:func:`sitl.simulator_kernel.engine_problem`:
+    installed, and reproducing numpy bit for bit on this CPU), else ``"numpy"``; ``"numba"``
+    where it cannot raises ``RuntimeError`` saying why in one line."""
     if engine not in ENGINES:
         raise ValueError(f"unknown simulator engine {engine!r}; expected one of {', '.join(ENGINES)}")
     if engine == "auto":
-        return "numba" if simulator_kernel.AVAILABLE else "numpy"
-    if engine == "numba" and not simulator_kernel.AVAILABLE:
-        raise RuntimeError("the numba engine needs the optional numba package: pip install 'swarmtrack[fast]'")
+        return "numpy" if simulator_kernel.engine_problem() else "numba"
+    if engine == "numba" and (problem := simulator_kernel.engine_problem()):
+        raise RuntimeError(problem)
     return engine
 
 

@@ -40,6 +40,7 @@ mission frame, headings rad, turn rates rad/s, times s.
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 
 import numpy as np
@@ -188,6 +189,39 @@ def _sin_ratio(x):
 def _unit(angle_rad):
     """``exp(1j * angle_rad)``."""
     return complex(math.cos(angle_rad), math.sin(angle_rad))
+
+
+@_jit
+def _probe(a, b):
+    """``a b`` and ``|a|`` elementwise, as the kernel computes them (for :func:`engine_problem`)."""
+    products = np.empty_like(a)
+    magnitudes = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        products[i] = _multiply(a[i], b[i])
+        magnitudes[i] = _absolute(a[i])
+    return products, magnitudes
+
+
+@functools.lru_cache(maxsize=None)
+def engine_problem() -> str | None:
+    """Why the numba engine cannot run here, in one line; None if it can.
+
+    It runs only where it reproduces numpy bit for bit: numba installed, numpy's ``expm1`` loop
+    found (:func:`numpy_expm1_loop`), and numpy's complex product and ``|z|`` on this CPU the
+    ones the kernel repeats (on a CPU without FMA numpy rounds them differently)."""
+    if not AVAILABLE:
+        return "the numba engine needs the optional numba package: pip install 'swarmtrack[fast]'"
+    try:
+        numpy_expm1_loop()
+    except RuntimeError as error:
+        return f"the numba engine cannot run here: {error}"
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=512) * 10 + 1j * rng.normal(size=512) * 10
+    b = np.exp(1j * rng.uniform(-60.0, 60.0, size=512))
+    products, magnitudes = _probe(a, b)
+    if not (np.array_equal(products, a * b) and np.array_equal(magnitudes, np.abs(a))):
+        return "the numba engine cannot run here: numpy's complex arithmetic on this CPU is not the one it repeats"
+    return None
 
 
 @_jit

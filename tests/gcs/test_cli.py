@@ -104,3 +104,21 @@ def test_paper_study_writes_figures_and_tables(tmp_path):
     # The resolved missions load back and are the shipped scenarios.
     resolved = load_mission(out / "missions" / "paper-beacon-both.yaml")
     assert resolved == load_mission(PAPER / "beacon-both.yaml")
+
+
+def test_sim_and_paper_refuse_an_engine_that_cannot_run_here_in_one_line(monkeypatch, capsys):
+    """Where the numba engine cannot run (not installed, or numpy's arithmetic on this CPU is
+    not the one it repeats: ``engine_problem``), ``--engine numba`` is a one-line error, exit 2,
+    before any work; ``auto`` falls back to numpy.  (In process: the tests have numba installed,
+    so its absence is set here with monkeypatch.)"""
+    from gcs.cli import main
+    from sitl import simulator_kernel
+    from sitl.simulator import resolve_engine
+
+    monkeypatch.setattr(simulator_kernel, "engine_problem", lambda: "the numba engine needs numba")
+    for argv in (["sim", str(REPO / "missions" / "default.yaml"), "--engine", "numba", "-q"],
+                 ["paper", "--engine", "numba", "-q"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--engine: the numba engine needs numba" in err[0]
+    assert resolve_engine("auto") == "numpy"

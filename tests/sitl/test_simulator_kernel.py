@@ -130,6 +130,7 @@ def test_progress_counts_every_step_once_and_threads_do_not_change_results():
 
 
 def test_engine_names_are_checked():
+    assert simulator_kernel.engine_problem() is None  # this CPU's numpy is the one the kernel repeats
     assert resolve_engine("auto") == "numba"
     assert resolve_engine("numpy") == "numpy"
     with pytest.raises(ValueError, match="unknown simulator engine 'fortran'"):
