@@ -132,8 +132,8 @@ def simulate(
 
     ``engine``: ``"numpy"`` (one vectorised numpy operation per step over each group),
     ``"numba"`` (:mod:`sitl.simulator_kernel`: the same floating-point operations compiled,
-    so the same results, bit for bit on the machines CI runs on) or ``"auto"`` (numba when
-    installed).
+    so the same results, bit for bit where :func:`resolve_engine` lets it run) or ``"auto"``
+    (numba where it can run, else numpy).
     ``threads``: how many threads the numba engine flies missions on (default: numba's, one
     per core); the numpy engine uses one.
     """
@@ -394,10 +394,10 @@ def _fly_group_compiled(
         np.zeros(m_count, dtype=np.int64), group.sensor_period_s, np.zeros(m_count, dtype=np.int64),
         group.control_period_s,
     )
-    scratch = (
+    scratch = (  # per believer: the centroid's offset, its distance, mean unit velocity, spacing term, own unit velocity
         np.zeros((m_count, n), dtype=complex), np.zeros((m_count, n)), np.zeros((m_count, n), dtype=complex),
-        np.zeros((m_count, n)), np.zeros(m_count, dtype=complex), np.zeros((m_count, n), dtype=complex),
-        # each believer's table as it acts on it (propagated with ``predict``), per mission
+        np.zeros((m_count, n)), np.zeros((m_count, n), dtype=complex),
+        # with ``predict``, each believer's table propagated to the tick
         np.zeros((m_count, n, n), dtype=complex), np.zeros((m_count, n, n)), np.zeros((m_count, n, n), dtype=complex),
     )
     sums = (cost.centroid_sum, cost.vehicle_sum)

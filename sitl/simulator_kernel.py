@@ -4,8 +4,8 @@
 step over the whole batch (``engine="numpy"``, always available), or with this module's kernel
 (``engine="numba"``, needs the optional ``numba`` package: ``pip install 'swarmtrack[fast]'``).
 The numpy path pays about 65 µs of interpreter overhead per step whatever the batch; the kernel
-loops over missions, vehicles and steps in compiled code and returns to Python once per control
-tick, for one numpy call.
+loops over missions, vehicles and steps in compiled code and returns to Python once per 1 % of
+the mission (for progress and the next random draws).
 
 **Same numbers, not just close ones.**  Some of the study's missions are chaotic: in the Fig. 8
 grid, Klein's law with a delay turns a difference in the last bit of one step into J values 30 %
@@ -117,6 +117,7 @@ _UFUNC_LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_void_p), ctypes.POI
                                ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
 
 
+@functools.lru_cache(maxsize=None)
 def numpy_expm1_loop() -> tuple[int, int]:
     """``(function, data)`` addresses of the float64 loop ``np.expm1`` runs on this machine.
 
@@ -254,7 +255,8 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
     still in flight (a bug, not input) sets ``overran[m]`` and stops that mission.
 
     ``expm1``: numpy's own float64 ``expm1`` loop, as :func:`numpy_expm1_loop` finds it, with
-    the addresses of its argument buffers (:func:`expm1_buffers`).  The tuples, unpacked once
+    the addresses of one call's buffers per mission (``sitl.simulator._fly_group_compiled``
+    sets them up).  The tuples, unpacked once
     here (inside the loops every unpacking would reference-count each array): ``vehicles``
     (position, heading, turn rate, command), each (M, N); ``params`` per mission (speed, K,
     alpha, omega0, Ks, use_klein, predict, and the lag's decay, heading gain and curvature of
@@ -262,8 +264,8 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
     loss, continuous, has_draws) and ``radio`` (the broadcast model's counters, slots and this
     chunk's draws); ``tables`` the neighbour tables (M, N, N); ``target`` (index per mission,
     its closed-form positions and velocities per step); ``loop`` (the sensed target, sensor and
-    control counters and periods); ``scratch`` the control tick's intermediates and each
-    believer's table as it acts on it; ``cost`` the sums of (29); ``rec`` the recorded samples
+    control counters and periods); ``scratch`` the control tick's intermediates and, with
+    ``predict``, each believer's table propagated to the tick; ``cost`` the sums of (29); ``rec`` the recorded samples
     (R, M[, N]).
     """
     loop_function, loop_data, loop_args, loop_dimensions, loop_steps, minus_alpha_distance, weight = expm1
@@ -276,8 +278,8 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
     target_index, target_position_all, target_velocity_all = target
     (sensed_position, sensed_velocity, sensed_stamp, sensor_samples, sensor_period_s, control_ticks,
      control_period_s) = loop
-    (offset, distance, mean_direction, spacing, target_velocity_n, own_direction, believed_position,
-     believed_heading, believed_direction) = scratch
+    (offset, distance, mean_direction, spacing, own_direction, believed_position, believed_heading,
+     believed_direction) = scratch
     centroid_sum, vehicle_sum = cost
     (rec_time, rec_position, rec_heading, rec_turn_rate, rec_command, rec_target_position, rec_target_velocity,
      rec_centroid, rec_J) = rec
@@ -385,34 +387,32 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
                             believed_heading[m, i, j] = end
                             believed_direction[m, i, j] = _unit(end)
                     target_now = sensed_position[m] + _scale(sensed_velocity[m], t - sensed_stamp[m])
-                else:
-                    for i in range(n):
-                        for j in range(n):
-                            believed_position[m, i, j] = table_position[m, i, j]
-                            believed_heading[m, i, j] = table_heading[m, i, j]
-                            believed_direction[m, i, j] = table_direction[m, i, j]
+                    acted_position, acted_heading, acted_direction = believed_position, believed_heading, \
+                        believed_direction
+                else:  # ``hold``: each believer acts on its table as it stands
+                    acted_position, acted_heading, acted_direction = table_position, table_heading, table_direction
 
                 # vehicle_agent.laws.turn_rate_command, operation for operation
                 reciprocal_speed = 1.0 / v
                 target_position = _scale(target_now, reciprocal_speed)
-                target_velocity_n[m] = _scale(sensed_velocity[m], reciprocal_speed)
+                target_velocity_n = _scale(sensed_velocity[m], reciprocal_speed)
                 reciprocal_team = 1.0 / (n * v)
                 for i in range(n):
-                    position_sum = believed_position[m, i, 0]
-                    direction_sum = believed_direction[m, i, 0]
+                    position_sum = acted_position[m, i, 0]
+                    direction_sum = acted_direction[m, i, 0]
                     for j in range(1, n):  # left to right: numpy's order for N = 3
-                        position_sum = position_sum + believed_position[m, i, j]
-                        direction_sum = direction_sum + believed_direction[m, i, j]
+                        position_sum = position_sum + acted_position[m, i, j]
+                        direction_sum = direction_sum + acted_direction[m, i, j]
                     offset[m, i] = target_position - _scale(position_sum, reciprocal_team)
                     distance[m, i] = _absolute(offset[m, i])
                     mean_direction[m, i] = _scale(direction_sum, 1.0 / n)
                     if use_klein[m]:  # (28)
                         if i == 0:
-                            spacing[m, i] = math.sin(believed_heading[m, i, 2] - believed_heading[m, i, 1])
+                            spacing[m, i] = math.sin(acted_heading[m, i, 2] - acted_heading[m, i, 1])
                         elif i == 1:
-                            spacing[m, i] = math.sin(believed_heading[m, i, 0] - believed_heading[m, i, 2])
+                            spacing[m, i] = math.sin(acted_heading[m, i, 0] - acted_heading[m, i, 2])
                         else:
-                            spacing[m, i] = math.sin(believed_heading[m, i, 1] - believed_heading[m, i, 0])
+                            spacing[m, i] = math.sin(acted_heading[m, i, 1] - acted_heading[m, i, 0])
                     else:  # (34)
                         own_offset = _scale(position[m, i], reciprocal_speed) - target_position
                         spacing[m, i] = -omega0[m] - omega0[m] * Ks[m] * _multiply(
@@ -430,7 +430,7 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
                         toward = _scale(offset[m, i], 1.0 / distance[m, i])
                     else:
                         toward = 0j
-                    error = mean_direction[m, i] - _scale(target_velocity_n[m], 1.0 - w) - _scale(toward, w)
+                    error = mean_direction[m, i] - _scale(target_velocity_n, 1.0 - w) - _scale(toward, w)
                     command[m, i] = -K[m] * _multiply(error, own_direction[m, i].conjugate()).imag + spacing[m, i]
                 control_ticks[m] += 1
 
