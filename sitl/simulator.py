@@ -37,7 +37,7 @@ from sitl.cost import RunningCost
 from sitl.dynamics import LagCoefficients, step
 from sitl.target import TargetTrajectory
 from vehicle_agent.kinematics import propagate_arc
-from vehicle_agent.laws import ZERO_DISTANCE, turn_rate_command
+from vehicle_agent.laws import ZERO_DISTANCE, check_klein_team, turn_rate_command
 from vehicle_agent.mission import Mission
 
 ProgressCallback = Callable[[int], None]
@@ -358,8 +358,8 @@ def _fly_group_compiled(
     """The numba engine (:func:`sitl.simulator_kernel.advance`), in chunks of about 1 % of the
     steps: between chunks it reports progress and draws the next chunk's random numbers."""
     dt, steps, m_count, n = group.dt_s, group.steps, group.mission_count, group.vehicle_count
-    if group.use_klein.any() and n != 3:
-        raise ValueError(f"Klein's spacing law (28) is defined for exactly 3 vehicles, got N={n}")
+    if group.use_klein.any():
+        check_klein_team(n)  # the kernel indexes a team of 3 unchecked
     network, cost, lag, tables = group.network, group.cost, group.lag, group.network.tables
     record_every = max(1, int(round(record_period_s / dt)))
     rows = (steps // record_every + 1 + (1 if steps % record_every else 0)) if record else 0

@@ -149,6 +149,15 @@ def position_tracking_sinusoidal(
     )
 
 
+def check_klein_team(vehicle_count: int) -> None:
+    """Klein's spacing law (28) is defined for exactly 3 vehicles: ``ValueError`` for any other N."""
+    if vehicle_count != 3:
+        raise ValueError(
+            f"Klein's spacing law (28) is defined for exactly 3 vehicles, got N={vehicle_count}"
+            " (use the beacon law for any other team size)"
+        )
+
+
 def klein_spacing(believed_heading_rad: ArrayLike, own_index: ArrayLike) -> NDArray[np.float64]:
     """Eq. (28), Klein's spacing term for exactly three vehicles:
     ``u_1 = sin(theta_3 - theta_2)``, ``u_2 = sin(theta_1 - theta_3)``, ``u_3 = sin(theta_2 - theta_1)``.
@@ -157,11 +166,7 @@ def klein_spacing(believed_heading_rad: ArrayLike, own_index: ArrayLike) -> NDAr
     of the table is the believer (0-based).  Any N other than 3 raises ``ValueError``.
     """
     headings = np.asarray(believed_heading_rad, dtype=float)
-    if headings.shape[-1] != 3:
-        raise ValueError(
-            f"Klein's spacing law (28) is defined for exactly 3 vehicles, got N={headings.shape[-1]}"
-            " (use the beacon law for any other team size)"
-        )
+    check_klein_team(headings.shape[-1])
     k = np.asarray(own_index)
     if np.any((k < 0) | (k > 2)):
         raise ValueError("own_index must be 0, 1 or 2 for Klein's spacing law")
