@@ -99,7 +99,7 @@ from sitl.cost import RunningCost
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
 from vehicle_agent.mission import Mission
-from vehicle_agent.state_codec import decode_follow_target, decode_neighbour_ages, decode_odometry
+from vehicle_agent.state_codec import char_field, decode_follow_target, decode_neighbour_ages, decode_odometry
 
 TIMELINE = "mission_time"
 TARGET_SYSID = 200
@@ -510,9 +510,14 @@ class MissionRecording:
                 static=True)
 
     def _style(self, path: str, color: tuple[int, ...], name: str, width: float = 1.5) -> None:
+        self._static_once(path, lambda: rr.SeriesLines(colors=[color], names=[name], widths=[width]))
+
+    def _static_once(self, path: str, style: Callable[[], Any]) -> None:
+        """Log ``style()`` on ``path`` as static, the first time only (a series' or a map entity's
+        look, which no row needs to carry again)."""
         if path not in self._styled:
             self._styled.add(path)
-            self._log(path, rr.SeriesLines(colors=[color], names=[name], widths=[width]), static=True)
+            self._log(path, style(), static=True)
 
     def _scalar(self, path: str, value: float, color: tuple[int, ...], name: str, time_s: float | None = None,
                 throttle: bool = True) -> None:
@@ -571,9 +576,7 @@ class MissionRecording:
         strips, vectors) at the current time; its ``style`` (colors, radii, labels) is logged
         once, static, the first time.  A row costs a third of one carrying its style (measured:
         ~40 against ~140 µs for a point), and it looks the same."""
-        if path not in self._styled:
-            self._styled.add(path)
-            self._log(path, archetype.from_fields(**style), static=True)
+        self._static_once(path, lambda: archetype.from_fields(**style))
         self._log(path, archetype.from_fields(**fields))
 
     def who(self, sysid: int) -> str:
@@ -744,8 +747,7 @@ class MissionRecording:
                          (240, 240, 240), "autopilot setpoint", self._source_time(sysid, compid, msg.time_boot_ms, t))
 
     def _on_named_value_float(self, msg, sysid: int, compid: int, t: float) -> None:
-        name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
-        name = name.split("\x00", 1)[0].strip()
+        name = char_field(msg.name)
         value = float(msg.value)
         if not name or not math.isfinite(value):
             return

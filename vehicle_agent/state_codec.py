@@ -107,11 +107,17 @@ def encode_neighbour_ages(ages_s: dict[int, float], team_size: int, stamp_us: in
     return frames
 
 
+def char_field(value: bytes | str) -> str:
+    """A MAVLink ``char[n]`` field (NAMED_VALUE_FLOAT.name, DEBUG_FLOAT_ARRAY.name) as text: up
+    to its first NUL, stripped (pymavlink gives bytes or str depending on the message)."""
+    text = value.decode("ascii", "replace") if isinstance(value, bytes) else str(value)
+    return text.split("\x00", 1)[0].strip()
+
+
 def decode_neighbour_ages(msg, team_size: int) -> dict[int, float] | None:
     """The ages (s, by peer sysid 1..``team_size``) a DEBUG_FLOAT_ARRAY ``nbr_age`` carries
     (entries that are not finite left out); None for any other DEBUG_FLOAT_ARRAY."""
-    name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else str(msg.name)
-    if name.split("\x00", 1)[0].strip() != NEIGHBOUR_AGES:
+    if char_field(msg.name) != NEIGHBOUR_AGES:
         return None
     first = NEIGHBOUR_AGES_PER_FRAME * msg.array_id + 1
     return {first + i: float(value) for i, value in enumerate(msg.data)
