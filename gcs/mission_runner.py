@@ -75,10 +75,10 @@ from gcs.progress import Progress
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
+from sitl.vehicle_process import GCS_PORT, SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.process import write_stats_file
 
 TARGET_SYSID = 200
-GCS_PORT = 14550
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
 PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost first HEARTBEAT, 1 s of setpoints, acks)
 PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
@@ -391,13 +391,14 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
         add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,
                             "--agent-ports", ",".join(str(p) for p in autopilot_ports),
                             "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                            "--alt-m", "40", "--alt-step-m", "5", "--stats-dir", str(out_dir / "processes"),
+                            "--alt-m", repr(SITL_BASE_ALTITUDE_M), "--alt-step-m", repr(SITL_ALTITUDE_STEP_M),
+                            "--stats-dir", str(out_dir / "processes"),
                             "--rt-priority", str(PROCESS_RT_PRIORITY), *clock, "-v"]))
     for k in range(1, n + 1 if real is None and sitl == "processes" else 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
                                   "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                                  "--alt-m", str(40.0 + 5.0 * k), *clock, *stats_file(f"vehicle{k}"), "-v"]))
+                                  "--alt-m", repr(SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M * k), *clock, *stats_file(f"vehicle{k}"), "-v"]))
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
                          *[a for p in sensor_ports for a in ("--out", f"udpout:127.0.0.1:{p}")],
                          "--out", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file("target"), "-v"]))

@@ -10,6 +10,7 @@ import sys
 from typing import Sequence
 
 from sitl.autopilot import VehicleConfig
+from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent import arguments
 from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-exported)
     EXIT_USAGE,
@@ -73,13 +74,14 @@ def add_sitl_commands(sub) -> None:
     fleet.add_argument("--mission", metavar="FILE", required=True, help="mission file: speed, lag, home and starts")
     fleet.add_argument("--vehicles", type=_vehicle_range, default=None, metavar="K-L",
                        help="which vehicles of the mission (1-based, e.g. 1-40 or 3; default: all)")
-    fleet.add_argument("--agent-ports", type=_ports, default=None, metavar="P1,P2,...",
+    fleet.add_argument("--agent-ports", type=arguments.ports, default=None, metavar="P1,P2,...",
                        help="each vehicle's first link, udpout:127.0.0.1:P (one port per vehicle, in order)")
     fleet.add_argument("--out", action="append", type=arguments.connection, metavar="CONNECTION",
                        help="a link every vehicle also sends to; repeatable (default: udpout:127.0.0.1:14550)")
-    fleet.add_argument("--alt-m", type=arguments.non_negative, default=40.0,
+    fleet.add_argument("--alt-m", type=arguments.non_negative, default=SITL_BASE_ALTITUDE_M,
                        help="vehicle k flies at ALT + STEP k metres above home (default: %(default)s)")
-    fleet.add_argument("--alt-step-m", type=arguments.non_negative, default=5.0, help="(default: %(default)s)")
+    fleet.add_argument("--alt-step-m", type=arguments.non_negative, default=SITL_ALTITUDE_STEP_M,
+                       help="(default: %(default)s)")
     _add_airframe_flags(fleet)
     fleet.add_argument("--stats-dir", metavar="DIR", default=None,
                        help="keep each vehicle's counters in DIR/vehicle<k>.json (as `sitl vehicle --stats-file`)")
@@ -172,17 +174,6 @@ def _vehicle_range(text: str) -> tuple[int, int]:
     if not 1 <= low <= high:
         raise argparse.ArgumentTypeError(f"expected 1 <= K <= L, got {text!r}")
     return low, high
-
-
-def _ports(text: str) -> list[int]:
-    """``P1,P2,...``: UDP ports."""
-    try:
-        ports = [int(p) for p in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated ports, got {text!r}") from None
-    if not all(0 < p < 65536 for p in ports):
-        raise argparse.ArgumentTypeError(f"ports must be 1-65535, got {text!r}")
-    return ports
 
 
 def _cmd_fleet(args: argparse.Namespace) -> int:

@@ -34,6 +34,10 @@ from vehicle_agent.process import StatsFile, StopFlag, configure_logging, reduce
 
 OFFBOARD_BASE_PORT = 14540
 GCS_PORT = 14550
+#: A mission's SITL vehicle k flies at ``SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M k`` above
+#: home: apart, so that a team never collides (``mission run`` and ``sitl fleet``).
+SITL_BASE_ALTITUDE_M = 40.0
+SITL_ALTITUDE_STEP_M = 5.0
 log = logging.getLogger("swarmtrack.sitl.vehicle")
 
 
