@@ -43,26 +43,26 @@ LEAD_S = 3.0  # wall seconds for the logger to start before the first frame is d
 GOAL_PERCENT_N20 = 10.0
 
 
-def datagrams(tlog: Path) -> list[tuple[float, bytes]]:
-    """The tlog's frames as (arrival UNIX µs on the mission clock, datagram): consecutive frames
-    of one source with the same arrival stamp in one datagram."""
+def datagrams(run_dir: Path) -> tuple[list[tuple[float, bytes]], int]:
+    """The run's tlog as (arrival mission time s, datagram), consecutive frames of one source with
+    the same arrival stamp in one datagram; and how many frames in all."""
+    epoch_s = json.loads((run_dir / "cost.json").read_text())["epoch_unix_s"]
     out: list[tuple[float, bytes]] = []
-    last_key = None
-    for record in read_tlog(tlog):
+    last_key, frames = None, 0
+    for record in read_tlog(run_dir / "mission.tlog"):
+        frames += 1
         key = (record.timestamp_us, frame_source(record.frame))
         if key == last_key:
             out[-1] = (out[-1][0], out[-1][1] + record.frame)
         else:
-            out.append((record.timestamp_us, record.frame))
+            out.append((record.timestamp_us / 1e6 - epoch_s, record.frame))
             last_key = key
-    return out
+    return out, frames
 
 
-def replay_once(run_dir: Path, speedup: float, profile: Path | None = None) -> dict:
-    cost = json.loads((run_dir / "cost.json").read_text())
-    old_epoch_s = cost["epoch_unix_s"]
-    sends = datagrams(run_dir / "mission.tlog")
-    sends = [(stamp_us / 1e6 - old_epoch_s, data) for stamp_us, data in sends]
+def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, speedup: float,
+                profile: Path | None = None) -> dict:
+    """One replay of ``sends`` (:func:`datagrams`) into a fresh logger; its figures."""
     first_s, last_s = sends[0][0], sends[-1][0]
     (port,) = free_udp_ports(1)
     with tempfile.TemporaryDirectory(prefix="logger-budget-") as tmp:
@@ -98,7 +98,7 @@ def replay_once(run_dir: Path, speedup: float, profile: Path | None = None) -> d
         "cpu_percent": 100.0 * (cpu_end - cpu_start) / (wall_end - wall_start),
         "mission_s": last_s - first_s,
         "datagrams_sent": len(sends),
-        "frames_sent": sum(1 for _ in read_tlog(run_dir / "mission.tlog")),
+        "frames_sent": frames,
         "frames_logged": stats["frames"],
         "kernel_drops": stats["kernel_drops"],
         "sender_late_p99_ms": 1e3 * late[int(0.99 * (len(late) - 1))] if late else 0.0,
@@ -111,9 +111,10 @@ def replay_once(run_dir: Path, speedup: float, profile: Path | None = None) -> d
 def run(run_dir: Path, speedup: float, repeats: int, profile: bool = False) -> list[dict]:
     cost = json.loads((run_dir / "cost.json").read_text())
     vehicles = cost.get("vehicles")
+    sends, frames = datagrams(run_dir)  # read once for every repeat
     rows = []
     for i in range(repeats):
-        row = replay_once(run_dir, speedup, Path(tempfile.gettempdir()) / "logger_budget.prof" if profile else None)
+        row = replay_once(run_dir, sends, frames, speedup, Path(tempfile.gettempdir()) / "logger_budget.prof" if profile else None)
         rows.append(row)
         print(f"  repeat {i + 1}: logger {row['cpu_percent']:.1f} % of a core over {row['mission_s']:.0f} s of mission "
               f"at speedup {speedup:g}; frames logged {row['frames_logged']} of {row['frames_sent']} sent, kernel drops "
