@@ -116,8 +116,6 @@ CLOCK_LAG_TOLERANCE_WALL_S = 1.0
 
 
 @dataclass
-
-
 class AgentConfig:
     sysid: int
     mission: Mission
