@@ -44,11 +44,14 @@ Cost.  rerun costs ~0.1-0.3 ms per ``log`` call, about what a mission's telemetr
 on a busy machine; so map entities (points, arrows, trails' ``recent``, the rho_t0 circle) are
 throttled to ``MAP_RATE_HZ`` (5 Hz of mission time per entity; a trail's ``history`` keeps every
 point), per-message scalar series to ``SERIES_RATE_HZ`` (10 Hz per entity), and the newest row an
-entity's throttle held back is logged at close.  Scalar rows (the cost series at every sample)
-are buffered and sent with ``rr.send_columns`` about once per mission second, or less often when
-there are many series (the neighbour ages of a team of N are N (N - 1) series, and each
-``send_columns`` costs ~0.2 ms whatever its length): at most ``SERIES_FLUSHES_PER_S`` entity
-chunks per mission second, e.g. every 4.6 s at N = 20, every 18 s at N = 40.
+entity's throttle held back is logged at close.  Rows are not logged one by one: each entity's
+are buffered and sent as one column chunk (``rr.send_columns``, ~0.2 ms whatever its length,
+against ~0.1 ms for one ``log``): map rows every ``MAP_FLUSH_S`` (2 s) of mission time, scalar
+rows (the cost series at every sample) about once per mission second, or less often when there
+are many series (the neighbour ages of a team of N are N (N - 1) series): at most
+``SERIES_FLUSHES_PER_S`` entity chunks per mission second, e.g. every 12 s at N = 20, every 43 s
+at N = 40.  A live viewer gets them sooner (``LIVE_MAP_FLUSH_S``, ``LIVE_SERIES_FLUSHES_PER_S``).
+What a killed logger had not sent is in its tlog (``swarmtrack replay`` records it again).
 
 Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``)::
 
@@ -81,6 +84,7 @@ rates (a tab per vehicle) and delays/ages, with the text log under the map.
 
 from __future__ import annotations
 
+import array
 import bisect
 import math
 import os
@@ -90,7 +94,7 @@ import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import rerun as rr
@@ -146,7 +150,15 @@ SERIES_RATE_HZ = 10.0
 #: Scalar series are buffered and sent as columns (``rr.send_columns``) every this much mission time,
 SERIES_FLUSH_S = 1.0
 #: or less often, so that at most this many entity chunks go out per mission second on average.
-SERIES_FLUSHES_PER_S = 100.0
+#: (To a file only: what is not flushed yet is in the tlog, which ``swarmtrack replay`` turns into
+#: a recording again if the logger is killed; a live viewer gets ``LIVE_SERIES_FLUSHES_PER_S``.)
+SERIES_FLUSHES_PER_S = 40.0
+LIVE_SERIES_FLUSHES_PER_S = 100.0
+#: Map rows are buffered too and sent as one chunk per entity every ``MAP_FLUSH_S`` of mission
+#: time to a file, every ``LIVE_MAP_FLUSH_S`` when a viewer watches live: a chunk of ten rows
+#: costs what two ``log`` calls do.
+MAP_FLUSH_S = 2.0
+LIVE_MAP_FLUSH_S = 0.2
 FILE_FLUSH_TICK_S = 1.0
 CLOSE_FLUSH_TIMEOUT_S = 5.0
 DEFAULT_VIEWER_PORT = 9876
@@ -246,7 +258,7 @@ class _Trail:
 
     def _log_history(self) -> None:
         self.history_count = len(self.points)
-        self.owner._log_styled(f"{self.path}/history", rr.LineStrips2D, self.style, strips=[self.points])
+        self.owner._log_styled(f"{self.path}/history", rr.LineStrips2D, self.style, strips=[list(self.points)])
 
     def finish(self) -> None:
         """Log the complete path as ``history`` and clear ``recent`` (at the current time)."""
@@ -347,6 +359,36 @@ class _Track:
         if i > 0:
             del self.times[:i]
             del self.reports[:i]
+
+
+class _MapRows:
+    """The map rows of one entity not sent yet (:meth:`MissionRecording._flush_map` sends them
+    as one column chunk): their mission times and each field's instances, rows after rows."""
+
+    def __init__(self, archetype: type) -> None:
+        self.archetype = archetype
+        self.times_s: list[float] = []
+        self.fields: dict[str, list] = {}  # field name -> the instances of every row, in order
+        self.lengths: list[int] = []  # instances per row
+
+    def add(self, time_s: float, fields: dict[str, list]) -> None:
+        self.times_s.append(time_s)
+        count = 0
+        for name, instances in fields.items():
+            self.fields.setdefault(name, []).extend(instances)
+            count = len(instances)
+        self.lengths.append(count)
+
+    def send(self, path: str, rec: rr.RecordingStream) -> None:
+        # (as float32 numpy arrays, rerun's own type: its conversion of Python lists is slower)
+        columns = self.archetype.columns(**{
+            name: [np.asarray(strip, dtype=np.float32) for strip in instances] if name == "strips"
+            else np.array(instances, dtype=np.float32) for name, instances in self.fields.items()})
+        if any(count != 1 for count in self.lengths):
+            columns = columns.partition(self.lengths)
+        rr.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=np.array(self.times_s))],
+                        columns=columns, recording=rec)
+        self.times_s, self.fields, self.lengths = [], {}, []
 
 
 class _Throttle:
@@ -464,8 +506,15 @@ class MissionRecording:
         self._pending_series: dict[str, tuple[float, float]] = {}
         #: Per agent sysid: (the mission second being counted, swarm-link bytes in it so far).
         self._swarm_bytes: dict[int, tuple[int, int]] = {}
-        self._series: dict[str, list[tuple[float, float]]] = {}  # buffered scalar rows per entity
+        #: Buffered scalar rows per entity: mission time s, value, time, value, ...
+        self._series: dict[str, array.array] = {}
         self._next_series_flush_s = -math.inf
+        self._map_rows: dict[str, _MapRows] = {}  # buffered map rows per entity
+        self._age_series: dict[tuple[int, int], tuple[str, tuple[int, ...], str]] = {}
+        self._next_map_flush_s = -math.inf
+        live = spawn or connect_url is not None
+        self._map_flush_s = LIVE_MAP_FLUSH_S if live else MAP_FLUSH_S
+        self._series_flushes_per_s = LIVE_SERIES_FLUSHES_PER_S if live else SERIES_FLUSHES_PER_S
         self._styled: set[str] = set()
         self._heartbeat_state: dict[tuple[int, int], tuple] = {}
         self._now_s: float | None = None
@@ -540,15 +589,50 @@ class MissionRecording:
                 return
             self._pending_series.pop(path, None)
         self._style(path, color, name)
-        self._series.setdefault(path, []).append((t, float(value)))
+        rows = self._series.get(path)
+        if rows is None:
+            rows = self._series[path] = array.array("d")
+        rows.append(t)
+        rows.append(value)
+
+    def _scalars_at(self, t: float, rows: Iterable[tuple[tuple[str, tuple[int, ...], str], float]]) -> None:
+        """Several throttled rows at one time ``t``: each ``((path, color, name), value)``, as
+        :meth:`_scalar` logs them one by one (the throttle's bucket worked out once: the
+        neighbour ages of a team of N are N - 1 rows a report)."""
+        bucket = math.floor(t / self._series_throttle.period_s + 1e-9)  # (as _Throttle.due)
+        buckets, pending, styled, series = self._series_throttle.bucket, self._pending_series, self._styled, self._series
+        for (path, color, name), value in rows:
+            last = buckets.get(path)
+            if path not in styled:
+                self._style(path, color, name)
+            if last is not None and bucket <= last:
+                if bucket == last:
+                    pending[path] = (t, float(value))
+                continue
+            buckets[path] = bucket
+            if pending:
+                pending.pop(path, None)
+            column = series.get(path)
+            if column is None:
+                column = series[path] = array.array("d")
+            column.append(t)
+            column.append(value)
 
     def _flush_series(self) -> None:
-        """Send the buffered scalar rows, one column chunk per entity."""
+        """Send the buffered scalar rows, one column chunk per entity (times and values as numpy
+        arrays: rerun converts a list's times one by one in Python, 2.4 times slower)."""
         for path, rows in self._series.items():
             if rows:
-                rr.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=[r[0] for r in rows])],
-                                columns=rr.Scalars.columns(scalars=[r[1] for r in rows]), recording=self.rec)
-                rows.clear()
+                table = np.array(rows).reshape(-1, 2)  # (R, 2): mission time s, value
+                rr.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=table[:, 0])],
+                                columns=rr.Scalars.columns(scalars=table[:, 1]), recording=self.rec)
+                del rows[:]
+
+    def _flush_map(self) -> None:
+        """Send the buffered map rows, one column chunk per entity."""
+        for path, rows in self._map_rows.items():
+            if rows.times_s:
+                rows.send(path, self.rec)
 
     def _throttled(self, key: str, time_s: float, log: Callable[[], None], force: bool = False) -> None:
         """Log a map row (``log()`` at ``time_s``) at most ``MAP_RATE_HZ``; the newest row
@@ -580,11 +664,15 @@ class MissionRecording:
 
     def _log_styled(self, path: str, archetype: type, style: dict[str, Any], **fields: Any) -> None:
         """A map row of ``archetype`` (``rr.Points2D``, ...) with only ``fields`` (positions,
-        strips, vectors) at the current time; its ``style`` (colors, radii, labels) is logged
-        once, static, the first time.  A row costs a third of one carrying its style (measured:
-        ~40 against ~140 µs for a point), and it looks the same."""
+        strips, vectors: lists of instances) at the current time, buffered until the next
+        :meth:`_flush_map`; its ``style`` (colors, radii, labels) is logged once, static, the
+        first time.  A row costs a third of one carrying its style (measured: ~40 against
+        ~140 µs for a point), and it looks the same."""
         self._static_once(path, lambda: archetype.from_fields(**style))
-        self._log(path, archetype.from_fields(**fields))
+        rows = self._map_rows.get(path)
+        if rows is None:
+            rows = self._map_rows[path] = _MapRows(archetype)
+        rows.add(self._now_s, fields)
 
     def who(self, sysid: int) -> str:
         """Entity name of a system: ``vehicle_k``, ``target`` or ``sysid_<s>``."""
@@ -610,9 +698,12 @@ class MissionRecording:
         self.messages += 1
         self._set_time(mission_time_s)
         handler(msg, msg.get_srcSystem(), msg.get_srcComponent(), mission_time_s)
+        if mission_time_s >= self._next_map_flush_s:
+            self._flush_map()
+            self._next_map_flush_s = mission_time_s + self._map_flush_s
         if mission_time_s >= self._next_series_flush_s:
             self._flush_series()
-            self._next_series_flush_s = mission_time_s + max(SERIES_FLUSH_S, len(self._series) / SERIES_FLUSHES_PER_S)
+            self._next_series_flush_s = mission_time_s + max(SERIES_FLUSH_S, len(self._series) / self._series_flushes_per_s)
 
     def _count_swarm_bytes(self, sysid: int, frame_bytes: int, t: float) -> None:
         """Add one swarm-link frame (an agent's state broadcast or HEARTBEAT) to its sender's
@@ -788,18 +879,26 @@ class MissionRecording:
                 return self._neighbour_age(sysid, int(peer), value, at_s)
         self._scalar(f"named_values/{who}/{_ENTITY_UNSAFE.sub('_', name)}", value, (200, 200, 200), name, at_s)
 
+    def _neighbour_age_series(self, sysid: int, peer: int) -> tuple[str, tuple[int, ...], str]:
+        """(path, color, name) of the series of ``sysid``'s age of ``peer`` (made once)."""
+        key = (sysid, peer)
+        series = self._age_series.get(key)
+        if series is None:
+            series = self._age_series[key] = (f"comms/nbr_age/{self.who(sysid)}/peer_{peer}", vehicle_color(peer),
+                                              f"UAV {sysid}: age of {peer}")
+        return series
+
     def _neighbour_age(self, sysid: int, peer: int, age_s: float, at_s: float) -> None:
-        self._scalar(f"comms/nbr_age/{self.who(sysid)}/peer_{peer}", age_s, vehicle_color(peer),
-                     f"UAV {sysid}: age of {peer}", at_s)
+        path, color, name = self._neighbour_age_series(sysid, peer)
+        self._scalar(path, age_s, color, name, at_s)
 
     def _on_debug_float_array(self, msg, sysid: int, compid: int, t: float) -> None:
         ages = decode_neighbour_ages(msg, self.vehicle_count) if self._is_vehicle(sysid) else None
         if not ages:
             return
         at_s = self._source_time(sysid, compid, (msg.time_usec // 1000) & 0xFFFFFFFF, t)
-        for peer, age_s in ages.items():
-            if peer != sysid:
-                self._neighbour_age(sysid, peer, age_s, at_s)
+        self._scalars_at(at_s, [(self._neighbour_age_series(sysid, peer), age_s)
+                                for peer, age_s in ages.items() if peer != sysid])
 
     def _on_odometry(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid):
@@ -950,12 +1049,14 @@ class MissionRecording:
                 log()
             self._pending.clear()
             for path, (time_s, value) in self._pending_series.items():
-                self._series.setdefault(path, []).append((time_s, value))
+                self._series.setdefault(path, array.array("d")).extend((time_s, value))
             self._pending_series.clear()
             self._flush_series()
+            self._flush_map()  # (before the trails' Clear of their recent stretch, at the last time)
             self._set_time(self.last_time_s if self.last_time_s is not None else 0.0)
             for trail in self._trails.values():
                 trail.finish()
+            self._flush_map()
             s = self._summary
             if s.samples:
                 text = (f"final cost J = {s.J:.4f} (centroid {s.J_centroid:.4f} + vehicles {s.J_vehicles:.4f}) "
