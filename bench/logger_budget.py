@@ -60,6 +60,26 @@ def datagrams(run_dir: Path) -> tuple[list[tuple[float, bytes]], int]:
     return out, frames
 
 
+def thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """User + system CPU seconds of each thread of a process by thread name (Linux /proc; the
+    main thread is named after the program, rerun's threads after their jobs), summed over
+    threads of one name; empty elsewhere."""
+    out: dict[str, float] = {}
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    tick = os.sysconf("SC_CLK_TCK")
+    for task in tasks:
+        try:
+            name, rest = task.joinpath("stat").read_text().split("(", 1)[1].rsplit(")", 1)
+        except (OSError, ValueError):
+            continue
+        fields = rest.split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, speedup: float,
                 profile: Path | None = None) -> dict:
     """One replay of ``sends`` (:func:`datagrams`) into a fresh logger; its figures."""
@@ -78,6 +98,7 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
             load_before = os.getloadavg()
             time.sleep(max(0.0, epoch + first_s / speedup - time.time() - 0.5))
             cpu_start, wall_start = cpu_seconds(logger.pid), time.time()
+            threads_start = thread_cpu_seconds(logger.pid)
             for mission_s, data in sends:
                 due = epoch + mission_s / speedup
                 wait = due - time.time()
@@ -87,6 +108,7 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
                     lateness_s.append(-wait)
                 sender.sendto(data, ("127.0.0.1", port))
             cpu_end, wall_end = cpu_seconds(logger.pid), time.time()
+            threads_end = thread_cpu_seconds(logger.pid)
             load_after = os.getloadavg()
             _, err = logger.communicate(timeout=120)
             stats = json.loads((Path(tmp) / "cost.json").read_text())
@@ -96,6 +118,9 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
     late = sorted(lateness_s)
     return {
         "cpu_percent": 100.0 * (cpu_end - cpu_start) / (wall_end - wall_start),
+        "thread_cpu_percent": {name: round(100.0 * (seconds - threads_start.get(name, 0.0)) / (wall_end - wall_start), 2)
+                               for name, seconds in sorted(threads_end.items(), key=lambda kv: -kv[1])
+                               if seconds - threads_start.get(name, 0.0) > 0.0},
         "mission_s": last_s - first_s,
         "datagrams_sent": len(sends),
         "frames_sent": frames,
@@ -120,6 +145,8 @@ def run(run_dir: Path, speedup: float, repeats: int, profile: bool = False) -> l
               f"at speedup {speedup:g}; frames logged {row['frames_logged']} of {row['frames_sent']} sent, kernel drops "
               f"{row['kernel_drops']}; sender late p99 {row['sender_late_p99_ms']:.2f} ms; load "
               f"{row['load'][0][0]:.2f} -> {row['load'][1][0]:.2f}", flush=True)
+        print("    by thread, % of a core: " + ", ".join(f"{name} {percent:.2f}" for name, percent
+                                                       in row["thread_cpu_percent"].items()), flush=True)
     median = statistics.median(r["cpu_percent"] for r in rows)
     print(f"logger, N = {vehicles} at speedup {speedup:g}: median {median:.1f} % of a core of {repeats}; "
           f"kernel drops {sum(r['kernel_drops'] for r in rows)} in all"

@@ -46,10 +46,10 @@ throttled to ``MAP_RATE_HZ`` (5 Hz of mission time per entity; a trail's ``histo
 point), per-message scalar series to ``SERIES_RATE_HZ`` (10 Hz per entity), and the newest row an
 entity's throttle held back is logged at close.  Rows are not logged one by one: each entity's
 are buffered and sent as one column chunk (``rr.send_columns``, ~0.2 ms whatever its length,
-against ~0.1 ms for one ``log``): map rows every ``MAP_FLUSH_S`` (2 s) of mission time, scalar
+against ~0.1 ms for one ``log``): map rows every ``MAP_FLUSH_S`` (4 s) of mission time, scalar
 rows (the cost series at every sample) about once per mission second, or less often when there
 are many series (the neighbour ages of a team of N are N (N - 1) series): at most
-``SERIES_FLUSHES_PER_S`` entity chunks per mission second, e.g. every 12 s at N = 20, every 43 s
+``SERIES_FLUSHES_PER_S`` entity chunks per mission second, e.g. every 19 s at N = 20, every 69 s
 at N = 40.  A live viewer gets them sooner (``LIVE_MAP_FLUSH_S``, ``LIVE_SERIES_FLUSHES_PER_S``).
 What a killed logger had not sent is in its tlog (``swarmtrack replay`` records it again).
 
@@ -152,12 +152,12 @@ SERIES_FLUSH_S = 1.0
 #: or less often, so that at most this many entity chunks go out per mission second on average.
 #: (To a file only: what is not flushed yet is in the tlog, which ``swarmtrack replay`` turns into
 #: a recording again if the logger is killed; a live viewer gets ``LIVE_SERIES_FLUSHES_PER_S``.)
-SERIES_FLUSHES_PER_S = 40.0
+SERIES_FLUSHES_PER_S = 25.0
 LIVE_SERIES_FLUSHES_PER_S = 100.0
 #: Map rows are buffered too and sent as one chunk per entity every ``MAP_FLUSH_S`` of mission
-#: time to a file, every ``LIVE_MAP_FLUSH_S`` when a viewer watches live: a chunk of ten rows
-#: costs what two ``log`` calls do.
-MAP_FLUSH_S = 2.0
+#: time to a file, every ``LIVE_MAP_FLUSH_S`` when a viewer watches live: a chunk of 20 rows
+#: costs what three ``log`` calls do.
+MAP_FLUSH_S = 4.0
 LIVE_MAP_FLUSH_S = 0.2
 FILE_FLUSH_TICK_S = 1.0
 CLOSE_FLUSH_TIMEOUT_S = 5.0
@@ -767,7 +767,7 @@ class MissionRecording:
         home = self.mission.home
         if lat_e7 == 0 and lon_e7 == 0 and (abs(home.lat_deg) > 1.0 or abs(home.lon_deg) > 1.0):
             return None  # (0, 0): an autopilot without a position fix
-        return complex(frames.global_to_local(lat_e7 / 1e7, lon_e7 / 1e7, home.lat_deg, home.lon_deg))
+        return frames.global_to_local_one(lat_e7 / 1e7, lon_e7 / 1e7, home.lat_deg, home.lon_deg)
 
     def _on_global_position_int(self, msg, sysid: int, compid: int, t: float) -> None:
         if sysid == self.target_sysid:
@@ -777,8 +777,8 @@ class MissionRecording:
         position = self._global_position(msg.lat, msg.lon)
         if position is None:
             return
-        velocity = complex(frames.ned_to_mission([msg.vx / 100.0, msg.vy / 100.0]))  # cm/s NED -> m/s mission
-        heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else float(frames.yaw_to_heading(math.radians(msg.hdg / 100.0)))
+        velocity = frames.ned_to_mission_one(msg.vx / 100.0, msg.vy / 100.0)  # cm/s NED -> m/s mission
+        heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else frames.yaw_to_heading_one(math.radians(msg.hdg / 100.0))
         report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
         if sysid == self.target_sysid and not self._target_from_gpi:
             self._target_from_gpi = True
@@ -799,7 +799,9 @@ class MissionRecording:
         if self._next_sample is None:
             track.prune(track.latest.time_s - STALE_S - 1.0)
             self._check_all_seen()
-        if self._next_sample is not None:
+        if self._next_sample is not None and report.time_s >= self._next_sample * self.sample_period_s:
+            # (an older report completes no sample: the next one needs every system at or past
+            # its grid time, or one STALE_S past it)
             self._sample_ready(final=False)
 
     def _map_vehicle(self, sysid: int, report: _Report) -> None:
@@ -851,14 +853,14 @@ class MissionRecording:
 
     def _on_attitude(self, msg, sysid: int, compid: int, t: float) -> None:
         if self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID and math.isfinite(msg.yawspeed):
-            self._scalar(f"turn_rate/vehicle_{sysid}/actual", float(frames.yaw_rate_to_turn_rate(msg.yawspeed)),
+            self._scalar(f"turn_rate/vehicle_{sysid}/actual", frames.yaw_rate_to_turn_rate_one(msg.yawspeed),
                          vehicle_color(sysid), "actual", self._source_time(sysid, compid, msg.time_boot_ms, t))
 
     def _on_position_target_local_ned(self, msg, sysid: int, compid: int, t: float) -> None:
         if not self._is_vehicle(sysid) or msg.type_mask & mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE:
             return
         if math.isfinite(msg.yaw_rate):
-            self._scalar(f"turn_rate/vehicle_{sysid}/setpoint", float(frames.yaw_rate_to_turn_rate(msg.yaw_rate)),
+            self._scalar(f"turn_rate/vehicle_{sysid}/setpoint", frames.yaw_rate_to_turn_rate_one(msg.yaw_rate),
                          (240, 240, 240), "autopilot setpoint", self._source_time(sysid, compid, msg.time_boot_ms, t))
 
     def _on_named_value_float(self, msg, sysid: int, compid: int, t: float) -> None:

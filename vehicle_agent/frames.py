@@ -15,6 +15,7 @@ the distance.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -82,6 +83,23 @@ def yaw_rate_to_turn_rate_one(yaw_rate_rad_s: float) -> float:
 def ned_to_mission_one(north_m: float, east_m: float) -> complex:
     """:func:`ned_to_mission` of one ``(north, east)`` pair (metres): ``east + i north``."""
     return complex(east_m, north_m)
+
+
+@functools.lru_cache(maxsize=16)
+def _home_scales_m(home_lat_deg: float) -> tuple[float, float, float]:
+    """The constants of :func:`global_to_local` at a home latitude, as numpy computes them:
+    (meridional radius, prime-vertical radius, cos(home latitude))."""
+    meridional, prime_vertical = _radii_m(home_lat_deg)
+    return meridional, prime_vertical, float(np.cos(np.radians(home_lat_deg)))
+
+
+def global_to_local_one(lat_deg: float, lon_deg: float, home_lat_deg: float, home_lon_deg: float) -> complex:
+    """:func:`global_to_local` of one fix (the home's constants computed once, by numpy; the
+    rest in the same order of operations)."""
+    meridional, prime_vertical, cos_home = _home_scales_m(home_lat_deg)
+    north = math.radians(lat_deg - home_lat_deg) * meridional
+    east = math.radians(lon_deg - home_lon_deg) * prime_vertical * cos_home
+    return complex(east, north)
 
 
 def mission_to_ned(position_m: ArrayLike) -> NDArray[np.float64]:

@@ -411,3 +411,33 @@ def test_many_series_are_flushed_less_often_but_none_is_lost(tmp_path):
     rows = [len(data[f"/comms/nbr_age/vehicle_{s}/peer_{p}"].scalars())
             for s in range(1, count + 1) for p in range(1, count + 1) if p != s]
     assert rows == [seconds * 10] * series
+
+
+def test_map_rows_go_out_as_a_few_column_chunks_each_row_at_its_time(tmp_path):
+    """A map entity's rows (throttled to MAP_RATE_HZ) are buffered and sent as one chunk every
+    MAP_FLUSH_S of mission time to a file: about duration / MAP_FLUSH_S chunks instead of a
+    chunk per row, and every row reaches the file with its own time and position."""
+    from rerun.chunk import RrdReader
+
+    from gcs import recording as recording_module
+
+    duration_s = 20.0
+    mission = make_mission(duration_s=duration_s)
+    feed = Feed(mission)
+    path = tmp_path / "mission.rrd"
+    with MissionRecording(mission, path, epoch_unix_s=EPOCH_S) as recording:
+        for i in range(int(duration_s * 10) + 1):
+            t = 0.1 * i
+            for sysid in (1, 2, 3, 200):
+                recording.handle(feed.gpi(sysid, complex(sysid + 0.5 * t, 0.0), t, (0.0, 0.5)), t)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        chunks = [chunk for chunk in RrdReader(str(path)).stream()
+                  if chunk.entity_path == "/map/vehicles/1/position" and not chunk.is_static]
+    rows = read_recording(path)["/map/vehicles/1/position"]
+    every_s = 1.0 / recording_module.MAP_RATE_HZ
+    assert len(rows.times_s) == int(duration_s / every_s) + 1  # t = 0, 0.2, ... 20 s
+    np.testing.assert_allclose(rows.times_s, np.arange(len(rows.times_s)) * every_s, atol=1e-9)
+    x_m = np.array([row[0][0] for row in rows.columns["Points2D:positions"]])
+    np.testing.assert_allclose(x_m, 1.0 + 0.5 * rows.times_s, atol=0.02)  # (lat/lon quantisation)
+    assert len(chunks) <= math.ceil(duration_s / recording_module.MAP_FLUSH_S) + 2

@@ -193,3 +193,16 @@ def test_one_value_conversions_equal_the_array_forms_bit_for_bit():
         assert frames.turn_rate_to_yaw_rate_one(x) == float(frames.turn_rate_to_yaw_rate(x))
         assert frames.yaw_rate_to_turn_rate_one(x) == float(frames.yaw_rate_to_turn_rate(x))
         assert frames.ned_to_mission_one(x, 2.0 * x) == complex(frames.ned_to_mission([x, 2.0 * x]))
+
+
+def test_one_fix_to_local_equals_the_array_form_bit_for_bit():
+    # The logger converts every GLOBAL_POSITION_INT (10 Hz a vehicle) with the one-fix form.
+    rng = np.random.default_rng(7)
+    for home_lat, home_lon in [(47.397742, 8.545594), (-35.363261, 149.165230), (0.0, 0.0), (64.1, -21.9)]:
+        lats = home_lat + rng.uniform(-0.02, 0.02, size=300)
+        lons = home_lon + rng.uniform(-0.02, 0.02, size=300)
+        for lat_e7, lon_e7 in zip(np.round(lats * 1e7).astype(int), np.round(lons * 1e7).astype(int)):
+            lat, lon = int(lat_e7) / 1e7, int(lon_e7) / 1e7
+            one = frames.global_to_local_one(lat, lon, home_lat, home_lon)
+            array = complex(frames.global_to_local(lat, lon, home_lat, home_lon))
+            assert (one.real, one.imag) == (array.real, array.imag)
