@@ -209,21 +209,25 @@ def agent_stats(out_dir: Path, vehicles: int) -> list[dict]:
 def tick_figures(agents: list[dict]) -> dict:
     """Control-period figures over the agents: the worst agent's missed ticks (per cent of its
     mission ticks), the worst p50 and p99 tick lateness (wall ms), the largest lateness, and how
-    many agents reported."""
+    many agents reported; and all agents' missed ticks by the tenth of the mission second their
+    instant falls in (``vehicle_agent.timing.TickAccounting``)."""
     missed, p50, p99, late_max = [], [], [], []
+    by_tenth = [0] * 10
     for stats in agents:
         due = stats.get("ticks_due")
         if not due:
             missed.append(math.inf)  # never ticked in the mission: as bad as it gets
             continue
         missed.append(100.0 * stats["ticks_missed"] / due)
+        by_tenth = [a + b for a, b in zip(by_tenth, stats.get("ticks_missed_by_tenth_s", [0] * 10))]
         lateness = stats["tick_late_ms"]
         p50.append(lateness["median"])
         p99.append(lateness["p99"])
         late_max.append(lateness["max"])
     return {"missed_percent_max": max(missed, default=math.nan), "missed_percent_mean": _mean(missed),
             "late_p50_ms_max": max(p50, default=math.nan), "late_p99_ms_max": max(p99, default=math.nan),
-            "late_max_ms": max(late_max, default=math.nan), "agents_reporting": len(p50)}
+            "late_max_ms": max(late_max, default=math.nan), "agents_reporting": len(p50),
+            "missed_by_tenth_s": by_tenth}
 
 
 def logger_figures(cost: dict) -> dict:
@@ -329,6 +333,9 @@ def print_figures(f: dict) -> None:
     print(f"  agents: missed ticks max {_f(t['missed_percent_max'], '.3f')} % (mean {_f(t['missed_percent_mean'], '.3f')} %), "
           f"tick lateness p50 {_f(t['late_p50_ms_max'], '.3f')} ms, p99 {_f(t['late_p99_ms_max'], '.3f')} ms, "
           f"max {_f(t['late_max_ms'], '.1f')} ms (worst agent; {t['agents_reporting']} of {f['vehicles']} reporting)")
+    if sum(t["missed_by_tenth_s"]):
+        print("  agents: missed ticks by tenth of the mission second (all agents, 0.0-0.1 s ... 0.9-1.0 s): "
+              + " ".join(str(count) for count in t["missed_by_tenth_s"]))
     print(f"  relay: p99 delay error {_f(f['relay_p99_ms'], '.3f')} ms; received {f['relay_totals'].get('received')}, "
           f"delivered {f['relay_totals'].get('delivered')}")
     print(f"  logger: {logger['frames']} frames, kernel drops {logger['kernel_drops']}, recording errors "

@@ -99,6 +99,9 @@ class TickAccounting:
         self.served = 0
         self.late = 0
         self.skipped = 0
+        #: Missed ticks by the tenth of the mission second their instant falls in (where in the
+        #: second the loop falls behind: a once-a-second burst shows as one tenth)
+        self.missed_by_tenth_s = [0] * 10
 
     def record(self, tick_s: float, started_s: float, next_tick_s: float) -> None:
         """Tick ``tick_s`` served from ``started_s``; the loop's next tick is ``next_tick_s``
@@ -109,9 +112,16 @@ class TickAccounting:
             self.served += 1
             if late_s > self.period_s:
                 self.late += 1
+                self._missed_at(tick_s)
         first_skipped_s = max(tick_s + self.period_s, self.from_s)
         if next_tick_s > first_skipped_s:
-            self.skipped += round((next_tick_s - first_skipped_s) / self.period_s)
+            skipped = round((next_tick_s - first_skipped_s) / self.period_s)
+            self.skipped += skipped
+            for i in range(skipped):
+                self._missed_at(first_skipped_s + i * self.period_s)
+
+    def _missed_at(self, tick_s: float) -> None:
+        self.missed_by_tenth_s[min(int(tick_s % 1.0 * 10.0 + 1e-9), 9)] += 1  # (1e-9: k P in floats)
 
     def record_cost(self, tick_s: float, cost_s: float) -> None:
         """The CPU seconds the loop spent on tick ``tick_s``, from reading its inputs to sending its
@@ -121,8 +131,11 @@ class TickAccounting:
 
     def counters(self) -> dict:
         """``ticks_due``, ``ticks_missed`` (late + skipped), ``ticks_late``, ``ticks_skipped``,
+        ``ticks_missed_by_tenth_s`` (10 counts: the missed ticks whose instant is in each tenth of
+        a mission second),
         ``tick_late_ms`` (the lateness summary, wall milliseconds) and ``tick_cost_ms`` (the CPU
         cost summary of a tick, milliseconds)."""
         return {"ticks_due": self.served + self.skipped, "ticks_missed": self.late + self.skipped,
-                "ticks_late": self.late, "ticks_skipped": self.skipped, "tick_late_ms": self.lateness.summary_ms(),
+                "ticks_late": self.late, "ticks_skipped": self.skipped,
+                "ticks_missed_by_tenth_s": list(self.missed_by_tenth_s), "tick_late_ms": self.lateness.summary_ms(),
                 "tick_cost_ms": self.cost.summary_ms()}

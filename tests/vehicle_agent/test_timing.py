@@ -27,6 +27,16 @@ def test_a_tick_served_over_a_period_late_and_the_ticks_skipped_are_misses():
     counters = timing.counters()
     assert (counters["ticks_due"], counters["ticks_missed"], counters["ticks_late"], counters["ticks_skipped"]) \
         == (3, 3, 1, 2)
+    assert counters["ticks_missed_by_tenth_s"] == [3] + [0] * 9
+
+
+def test_missed_ticks_are_counted_by_the_tenth_of_the_second_they_fall_in():
+    """Tick 2.56 served 70 ms late skips 2.58, 2.60, 2.62: two misses in the sixth tenth of the
+    second (2.56 and 2.58: 0.5-0.6 s), two in the seventh; on-time ticks count nowhere."""
+    timing = TickAccounting(PERIOD_S, speedup=1.0)
+    timing.record(2.54, 2.5401, 2.56)
+    timing.record(2.56, 2.63, 2.64)
+    assert timing.counters()["ticks_missed_by_tenth_s"] == [0, 0, 0, 0, 0, 2, 2, 0, 0, 0]
 
 
 def test_a_tick_late_by_less_than_a_period_is_served_not_missed():
