@@ -49,9 +49,10 @@ are buffered and sent as one column chunk (``rr.send_columns``, ~0.2 ms whatever
 against ~0.1 ms for one ``log``): map rows every ``MAP_FLUSH_S`` (4 s) of mission time, scalar
 rows (the cost series at every sample) about once per mission second, or less often when there
 are many series (the neighbour ages of a team of N are N (N - 1) series): at most
-``SERIES_FLUSHES_PER_S`` entity chunks per mission second, e.g. every 19 s at N = 20, every 69 s
-at N = 40.  A live viewer gets them sooner (``LIVE_MAP_FLUSH_S``, ``LIVE_SERIES_FLUSHES_PER_S``).
-What a killed logger had not sent is in its tlog (``swarmtrack replay`` records it again).
+``SERIES_FLUSHES_PER_S`` entity chunks per mission second, e.g. every 19 s at N = 20, and at
+least every ``SERIES_MAX_FLUSH_S`` (30 s: N = 40 would otherwise wait 69 s).  A live viewer
+gets them sooner (``LIVE_MAP_FLUSH_S``, ``LIVE_SERIES_FLUSHES_PER_S``).  What a killed logger
+had not sent is in its tlog (``swarmtrack replay`` records it again).
 
 Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``)::
 
@@ -153,6 +154,9 @@ SERIES_FLUSH_S = 1.0
 #: (To a file only: what is not flushed yet is in the tlog, which ``swarmtrack replay`` turns into
 #: a recording again if the logger is killed; a live viewer gets ``LIVE_SERIES_FLUSHES_PER_S``.)
 SERIES_FLUSHES_PER_S = 25.0
+#: ... but at least this often, which bounds the rows held back (N = 100: 9 900 neighbour-age
+#: series, 1.4 MB of rows a mission second).
+SERIES_MAX_FLUSH_S = 30.0
 LIVE_SERIES_FLUSHES_PER_S = 100.0
 #: Map rows are buffered too and sent as one chunk per entity every ``MAP_FLUSH_S`` of mission
 #: time to a file, every ``LIVE_MAP_FLUSH_S`` when a viewer watches live: a chunk of 20 rows
@@ -703,7 +707,8 @@ class MissionRecording:
             self._next_map_flush_s = mission_time_s + self._map_flush_s
         if mission_time_s >= self._next_series_flush_s:
             self._flush_series()
-            self._next_series_flush_s = mission_time_s + max(SERIES_FLUSH_S, len(self._series) / self._series_flushes_per_s)
+            self._next_series_flush_s = mission_time_s + min(
+                max(SERIES_FLUSH_S, len(self._series) / self._series_flushes_per_s), SERIES_MAX_FLUSH_S)
 
     def _count_swarm_bytes(self, sysid: int, frame_bytes: int, t: float) -> None:
         """Add one swarm-link frame (an agent's state broadcast or HEARTBEAT) to its sender's

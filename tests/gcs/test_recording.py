@@ -441,3 +441,26 @@ def test_map_rows_go_out_as_a_few_column_chunks_each_row_at_its_time(tmp_path):
     x_m = np.array([row[0][0] for row in rows.columns["Points2D:positions"]])
     np.testing.assert_allclose(x_m, 1.0 + 0.5 * rows.times_s, atol=0.02)  # (lat/lon quantisation)
     assert len(chunks) <= math.ceil(duration_s / recording_module.MAP_FLUSH_S) + 2
+
+
+def test_many_series_are_still_flushed_at_least_every_series_max_flush_s(tmp_path, monkeypatch):
+    """However many series, a flush at least every SERIES_MAX_FLUSH_S of mission time (what is
+    held back stays bounded): 132 series at 25 chunks a second would wait 5.3 s; with the bound
+    at 2 s they are flushed every 2 s (after the first two flushes, at t = 0 and, the series
+    being few then, 1 s later)."""
+    from gcs import recording as recording_module
+
+    monkeypatch.setattr(recording_module, "SERIES_MAX_FLUSH_S", 2.0)
+    count = 12
+    recording = MissionRecording(make_mission(count=count, duration_s=10.0), tmp_path / "m.rrd", epoch_unix_s=EPOCH_S)
+    flushed_at = []
+    real_flush = recording._flush_series
+    recording._flush_series = lambda: (flushed_at.append(recording.last_time_s), real_flush())[-1]
+    for step in range(60):
+        t = 0.1 * step
+        for sysid in range(1, count + 1):
+            data = [0.05 * step if peer != sysid else math.nan for peer in range(1, count + 1)]
+            recording.handle(decoded(mavlink2.MAVLink_debug_float_array_message(
+                int(t * 1e6), b"nbr_age", 0, data + [0.0] * (58 - count)), sysid, 191), t)
+    recording.close()
+    assert flushed_at[:4] == pytest.approx([0.0, 1.0, 3.0, 5.0], abs=0.11)
