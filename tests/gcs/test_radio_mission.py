@@ -18,6 +18,10 @@ from sitl.simulator import simulate
 from vehicle_agent.mission import load_mission, with_overrides
 
 
+#: Draws of the channel's order the simulator flies for the saturated mission's J distribution.
+DRAWS = 32
+
+
 def _fly(mission_runs, mission, tmp_path, speedup: float) -> tuple[dict, object]:
     """Write ``mission`` and fly it as processes at ``speedup``: (summary, the run's folder)."""
     path = tmp_path / "mission.yaml"
@@ -60,20 +64,22 @@ def test_a_saturated_channel_flown_as_processes_agrees_with_the_simulator(missio
     38) * 8 / 4000 = 114 % of the airtime: the channel is full from the start, waits grow to the
     buffers' depth and the buffers drop frames.  Which frames drop depends on the order frames
     reach the channel, so at saturation J is a random variable even in the simulator (its order
-    is drawn): the stack's J must lie within 3 standard deviations of the simulator's over 8 draws
+    is drawn): the stack's J must lie within 3 standard deviations of the simulator's over 32 draws
     of that order (seeds; the starts are fixed), and the channel's figures, which do not depend on
-    the order, must agree closely."""
+    the order, must agree closely.  (Over 8 draws the reference was too rough: their mean 12.92 ±
+    0.36 against 13.18 ± 0.51 over 64, where 7 draws in 64 are above 14; a stack run at 14.02
+    failed it.)"""
     starts = [{"position_m": [3.0 * math.cos(a), 3.0 * math.sin(a)], "heading_rad": a + 1.5708}
               for a in np.linspace(0.0, 2 * math.pi, 6, endpoint=False)]
     mission = with_overrides(load_mission("missions/default.yaml"), {
         "duration_s": 60.0, "vehicles.initial": starts, "comms.delay_s": 0.1, "comms.state_message": "compact",
         "comms.radio": {"air_rate_bps": 4000.0, "queue_bytes": 300}})
     summary, _ = _fly(mission_runs, mission, tmp_path, 3)
-    draws = simulate([with_overrides(mission, {"seed": seed}) for seed in range(8)], record=False)
+    draws = simulate([with_overrides(mission, {"seed": seed}) for seed in range(DRAWS)], record=False)
     J = np.array([r.J for r in draws])
     radio = draws[0].extra["radio"]
     stack = summary["swarm_link"]["radio"]
-    print(f"J stack {summary['J']:.4f}, simulator {J.mean():.4f} ± {J.std(ddof=1):.4f} over 8 draws; waits "
+    print(f"J stack {summary['J']:.4f}, simulator {J.mean():.4f} ± {J.std(ddof=1):.4f} over {DRAWS} draws; waits "
           f"{stack['max_wait_s']:.2f} / {radio['max_wait_s']:.2f} s; dropped {stack['dropped_queue']}/{stack['frames']}"
           f" / {radio['dropped_queue']}/{radio['frames']}")
     assert summary["J_complete"]
