@@ -33,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from relay_delay import cpu_seconds, stop_process
+from relay_delay import cpu_seconds, stat_cpu_seconds, stop_process
 
 from gcs.tlog import frame_source, read_tlog
 from gcs.mission_runner import free_udp_ports
@@ -69,14 +69,13 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
         tasks = list(Path(f"/proc/{pid}/task").iterdir())
     except OSError:
         return out
-    tick = os.sysconf("SC_CLK_TCK")
     for task in tasks:
         try:
-            name, rest = task.joinpath("stat").read_text().split("(", 1)[1].rsplit(")", 1)
-        except (OSError, ValueError):
+            text = task.joinpath("stat").read_text()
+            name, seconds = text.split("(", 1)[1].rsplit(")", 1)[0], stat_cpu_seconds(text)
+        except (OSError, IndexError, ValueError):
             continue
-        fields = rest.split()
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        out[name] = out.get(name, 0.0) + seconds
     return out
 
 

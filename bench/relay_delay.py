@@ -54,10 +54,16 @@ def odometry_frame(mav, stamp_us: int) -> bytes:
 def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process (Linux /proc), NaN elsewhere."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())
     except (OSError, IndexError, ValueError):
         return math.nan
+
+
+def stat_cpu_seconds(stat_text: str) -> float:
+    """User + system CPU seconds in a ``/proc/.../stat`` line (a process's or a thread's);
+    IndexError or ValueError if it is not one."""
+    fields = stat_text.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def error_summary_ms(values_s: np.ndarray) -> dict:

@@ -403,10 +403,14 @@ class _Throttle:
         self.period_s = period_s
         self.bucket: dict[str, int] = {}
 
+    def bucket_of(self, time_s: float) -> int:
+        """The grid bucket of ``time_s``."""
+        return math.floor(time_s / self.period_s + 1e-9)
+
     def due(self, key: str, time_s: float) -> bool | None:
         """True: log it now; False: the bucket has its row (keep this one pending); None: older
         than the last row (drop it)."""
-        bucket = math.floor(time_s / self.period_s + 1e-9)
+        bucket = self.bucket_of(time_s)
         last = self.bucket.get(key)
         if last is not None and bucket <= last:
             return False if bucket == last else None
@@ -593,6 +597,10 @@ class MissionRecording:
                 return
             self._pending_series.pop(path, None)
         self._style(path, color, name)
+        self._series_row(path, t, value)
+
+    def _series_row(self, path: str, t: float, value: float) -> None:
+        """Buffer one row of ``path``'s scalar series (sent by :meth:`_flush_series`)."""
         rows = self._series.get(path)
         if rows is None:
             rows = self._series[path] = array.array("d")
@@ -603,8 +611,8 @@ class MissionRecording:
         """Several throttled rows at one time ``t``: each ``((path, color, name), value)``, as
         :meth:`_scalar` logs them one by one (the throttle's bucket worked out once: the
         neighbour ages of a team of N are N - 1 rows a report)."""
-        bucket = math.floor(t / self._series_throttle.period_s + 1e-9)  # (as _Throttle.due)
-        buckets, pending, styled, series = self._series_throttle.bucket, self._pending_series, self._styled, self._series
+        bucket = self._series_throttle.bucket_of(t)
+        buckets, pending, styled = self._series_throttle.bucket, self._pending_series, self._styled
         for (path, color, name), value in rows:
             last = buckets.get(path)
             if path not in styled:
@@ -616,11 +624,7 @@ class MissionRecording:
             buckets[path] = bucket
             if pending:
                 pending.pop(path, None)
-            column = series.get(path)
-            if column is None:
-                column = series[path] = array.array("d")
-            column.append(t)
-            column.append(value)
+            self._series_row(path, t, value)
 
     def _flush_series(self) -> None:
         """Send the buffered scalar rows, one column chunk per entity (times and values as numpy
@@ -1056,7 +1060,7 @@ class MissionRecording:
                 log()
             self._pending.clear()
             for path, (time_s, value) in self._pending_series.items():
-                self._series.setdefault(path, array.array("d")).extend((time_s, value))
+                self._series_row(path, time_s, value)
             self._pending_series.clear()
             self._flush_series()
             self._flush_map()  # (before the trails' Clear of their recent stretch, at the last time)
