@@ -250,6 +250,14 @@ def test_target_emulator_drops_a_fuzz_flood_and_keeps_its_sensor_period(processe
 
 RELAY_DELAY_S = 0.1
 JOB_PERIOD_S = 0.02
+#: The relay's flood is paced at half the others' rate (datagrams per wall second), with half the
+#: datagrams (the same 8 s).  The relay does the most per datagram: it forwards every valid
+#: frame to both agents, so 10 000 a second took 48 % of a core here, and a starved CI machine
+#: (the run of ec4c841) got through only about 7 600 a second of them, fell 0.5 s behind and lost
+#: agent 1's states in the kernel.  At 5 000 a second that machine would have been at about two
+#: thirds of what it managed.
+RELAY_FLOOD_RATE_PER_S = 5_000.0
+RELAY_FUZZ_DATAGRAMS = 50_000
 
 
 def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(processes, tmp_path):
@@ -277,7 +285,7 @@ def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(process
         epoch = time.time()
         templates = (vehicle_templates(1) + autopilot_templates(1, *home, epoch) + odometry_templates([1, 2, 3], epoch)
                      + follow_target_templates(*home))
-        corpus = build_corpus(templates, FUZZ_DATAGRAMS, seed=3)
+        corpus = build_corpus(templates, RELAY_FUZZ_DATAGRAMS, seed=3)
         target = FloodTarget(relay_address, corpus)
         sent: dict[bytes, float] = {}  # a1's ODOMETRY -> send time (UNIX s)
         due = {"odometry": 0.0, "heartbeat": 0.0}
@@ -296,7 +304,7 @@ def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(process
             a1.pump()
             a2.pump()
 
-        report = flood(fuzz.sock, [target], service)
+        report = flood(fuzz.sock, [target], service, rate_per_s=RELAY_FLOOD_RATE_PER_S)
 
         def drain() -> None:
             a1.pump()
