@@ -169,6 +169,9 @@ class Peer:
     send_errors: int = 0
     last_heard_mission_s: float = 0.0
     last_heard_wall_s: float = -math.inf
+    #: When the copies of its latest frame are due (wall s, without jitter): a later frame's
+    #: copies are never due sooner (see :meth:`RelayCore._schedule`).
+    last_due_wall_s: float = -math.inf
 
 
 @dataclass
@@ -313,7 +316,13 @@ class RelayCore:
             if radio.range_m is not None:
                 sender_position = self.position_m.get(sysid)
         lossy, jittered = comms.loss > 0.0, comms.jitter_s > 0.0
-        fixed_due = sent_wall_s + self.clock.wall_delay_s(comms.delay_s)  # every copy's, without jitter
+        # Every copy's due time, without jitter; never sooner than the sender's previous frame's.
+        # Arrival times come from kernel stamps carried over to the monotonic timer, and a
+        # relay preempted between its two clock reads gives one datagram an arrival too early
+        # by the preemption: two frames an agent sends microseconds apart (a broadcast and its
+        # HEARTBEAT) would then swap, and a signed receiver refuses the older as a replay.
+        fixed_due = max(sent_wall_s + self.clock.wall_delay_s(comms.delay_s), sender.last_due_wall_s)
+        sender.last_due_wall_s = fixed_due
         heap, push, sender_address = self._heap, heapq.heappush, sender.address
         for address, peer in self.peers.items():
             if address == sender_address:
@@ -473,12 +482,12 @@ class StampedReceiver:
                 return None
             except ConnectionRefusedError:
                 continue  # an ICMP port-unreachable for an earlier send
-            arrival = self.timer()
+            arrival, realtime_s = self.timer(), self.realtime()  # together: a preemption between skews the age
             stamp_s, drops = receive_metadata(ancillary)
             if drops is not None:
                 self.kernel_drops = drops
             if stamp_s is not None and self.kernel_stamps:
-                age_s = self.realtime() - stamp_s
+                age_s = realtime_s - stamp_s
                 if 0.0 <= age_s < MAX_STAMP_AGE_S:
                     arrival -= age_s
                     self.stamped += 1

@@ -27,7 +27,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl import relay as relay_module
 from sitl.relay import DelayErrorHistogram, RelayComms, RelayCore
 from vehicle_agent.clock import ManualClock
-from vehicle_agent.links import MavlinkEncoder
+from vehicle_agent.links import FrameDecoder, LinkStats, MavlinkEncoder
+from vehicle_agent.signing import SigningKey
+from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, encode_odometry
 from tests.processes import free_udp_port
 
 MISSION = "missions/paper/beacon-both.yaml"  # comms: delay 0.5 s, no jitter, no loss, seed 0
@@ -410,6 +412,31 @@ def test_the_core_schedules_per_copy_draws_from_the_seed_stream():
     assert all(d.data == frame and d.sysid == 1 and d.msg_type == "HEARTBEAT" for d in due)
     assert core.stats()["by_sysid"]["1"]["dropped_loss"] == 3 - len(expected)
     assert core.stats()["by_sysid"]["unknown"]["bad_frames"] == 3
+
+
+def test_one_senders_frames_leave_in_the_order_they_came_whatever_their_arrival_stamps():
+    """An agent sends its broadcast and its HEARTBEAT microseconds apart; a relay preempted
+    between its two clock reads gives the second an arrival stamp up to the preemption too early.
+    Without jitter its copies still leave after the first's, so a signed receiver takes both
+    (the older would be a replay); another sender's frames keep their own times."""
+    key = SigningKey(bytes(range(32)), "team.key")
+    core = RelayCore(RelayComms(delay_s=0.1), ManualClock())
+    sender, receiver, other = ("127.0.0.1", 5001), ("127.0.0.1", 5002), ("127.0.0.1", 5003)
+    core.receive(MavlinkEncoder(2, AGENT_COMPONENT_ID).pack(agent_heartbeat()), receiver, 0.0)
+    core.receive(MavlinkEncoder(3, AGENT_COMPONENT_ID).pack(agent_heartbeat()), other, 0.0)
+    core.pop_due(math.inf)
+    encoder = MavlinkEncoder(1, AGENT_COMPONENT_ID, signing=key, link_id=1)
+    broadcast = encoder.pack(encode_odometry(PeerState(1, 3.0 + 4.0j, 0.5, 0.0, 1.0, 10.0), 0.0))
+    heartbeat = encoder.pack(agent_heartbeat())
+    core.receive(broadcast, sender, 10.000)
+    core.receive(heartbeat, sender, 9.995)      # stamped 5 ms early: read after a preemption
+    core.receive(MavlinkEncoder(3, AGENT_COMPONENT_ID).pack(agent_heartbeat()), other, 9.996)
+    to_receiver = [d for d in core.pop_due(math.inf) if d.address == receiver]
+    assert [(d.sysid, d.msg_type) for d in to_receiver] == [(3, "HEARTBEAT"), (1, "ODOMETRY"), (1, "HEARTBEAT")]
+    assert [d.due_wall_s for d in to_receiver] == pytest.approx([10.096, 10.1, 10.1], abs=1e-12)
+    decoder, stats = FrameDecoder(signing=key), LinkStats()
+    decoded = [m.get_type() for d in to_receiver if d.sysid == 1 for m in decoder.decode_datagram(d.data, stats)]
+    assert decoded == ["ODOMETRY", "HEARTBEAT"] and stats.rejected_by_reason == {}
 
 
 def test_a_sysid_seen_from_a_new_address_replaces_the_old_one():
