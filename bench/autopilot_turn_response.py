@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import tempfile
 import time
@@ -63,6 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from arguments import comma_separated  # noqa: E402
 from first_order_fit import Fit, fit_first_order, step_metrics  # noqa: E402
+from relay_delay import cpu_seconds  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
@@ -435,13 +435,6 @@ def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
 
 
 # --- The flight --------------------------------------------------------------------------------
-
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (s), from /proc/PID/stat."""
-    with open(f"/proc/{pid}/stat") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
 
 @dataclass
 class Flight:
