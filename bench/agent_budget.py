@@ -44,6 +44,7 @@ from pathlib import Path
 import yaml
 
 from arguments import comma_separated
+from machine import StealMeter
 from realtime_scale import profile_top
 from relay_delay import cpu_seconds, stop_process
 from sim_scale import large_team_mission
@@ -151,8 +152,10 @@ def fly(vehicles: int, duration_s: float, work: Path, profile: bool = False) -> 
                     break
             if window is None and now_s >= WINDOW_START_S:
                 window = (now_s, cpu_seconds(agent.pid), cpu_seconds(vehicle.pid))
+                steal = StealMeter().start()
             if now_s >= window_end_s:
                 end = (now_s, cpu_seconds(agent.pid), cpu_seconds(vehicle.pid))
+                steal_percent = steal.percent()
                 break
             if k < len(feed.frames_by_k) and now_s >= feed.due_s(k):
                 if agent_address is not None:
@@ -176,7 +179,7 @@ def fly(vehicles: int, duration_s: float, work: Path, profile: bool = False) -> 
             "vehicle_cpu_percent": 100.0 * (end[2] - window[2]) / wall_s,
             "tick_cost_ms": stats["tick_cost_ms"], "ticks_due": stats["ticks_due"], "ticks_missed": stats["ticks_missed"],
             "peer_states": stats["peer_states"], "peer_states_sent": feed.sent, "window_s": wall_s,
-            "load": (load_before[0], load_after[0])}
+            "load": (load_before[0], load_after[0]), "steal_percent": steal_percent}
 
 
 def print_flight(f: dict) -> None:
@@ -184,7 +187,7 @@ def print_flight(f: dict) -> None:
     print(f"  N = {f['vehicles']:3d}: agent {f['agent_cpu_percent']:5.2f} % of a core (vehicle {f['vehicle_cpu_percent']:5.2f} %), "
           f"tick cost median {cost['median']:.3f} ms, p99 {cost['p99']:.3f} ms over {cost['count']} ticks; "
           f"missed {f['ticks_missed']} of {f['ticks_due']}; peer states used {f['peer_states']} of {f['peer_states_sent']} sent; "
-          f"load {f['load'][0]:.2f} -> {f['load'][1]:.2f}", flush=True)
+          f"load {f['load'][0]:.2f} -> {f['load'][1]:.2f}, host steal {f['steal_percent']:.1f} %", flush=True)
 
 
 def run(team_sizes: tuple[int, ...], duration_s: float, repeats: int, profile: bool = False) -> dict:

@@ -33,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import StealMeter
 from relay_delay import cpu_seconds, stat_cpu_seconds, stop_process
 
 from gcs.tlog import frame_source, read_tlog
@@ -98,6 +99,7 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
             time.sleep(max(0.0, epoch + first_s / speedup - time.time() - 0.5))
             cpu_start, wall_start = cpu_seconds(logger.pid), time.time()
             threads_start = thread_cpu_seconds(logger.pid)
+            steal = StealMeter().start()
             for mission_s, data in sends:
                 due = epoch + mission_s / speedup
                 wait = due - time.time()
@@ -108,6 +110,7 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
                 sender.sendto(data, ("127.0.0.1", port))
             cpu_end, wall_end = cpu_seconds(logger.pid), time.time()
             threads_end = thread_cpu_seconds(logger.pid)
+            steal_percent = steal.percent()
             load_after = os.getloadavg()
             _, err = logger.communicate(timeout=120)
             stats = json.loads((Path(tmp) / "cost.json").read_text())
@@ -127,6 +130,7 @@ def replay_once(run_dir: Path, sends: list[tuple[float, bytes]], frames: int, sp
         "kernel_drops": stats["kernel_drops"],
         "sender_late_p99_ms": 1e3 * late[int(0.99 * (len(late) - 1))] if late else 0.0,
         "load": [load_before, load_after],
+        "steal_percent": steal_percent,
         "logger_exit": logger.returncode,
         "logger_stderr_tail": err.strip().splitlines()[-1:] if err else [],
     }
@@ -143,7 +147,7 @@ def run(run_dir: Path, speedup: float, repeats: int, profile: bool = False) -> l
         print(f"  repeat {i + 1}: logger {row['cpu_percent']:.1f} % of a core over {row['mission_s']:.0f} s of mission "
               f"at speedup {speedup:g}; frames logged {row['frames_logged']} of {row['frames_sent']} sent, kernel drops "
               f"{row['kernel_drops']}; sender late p99 {row['sender_late_p99_ms']:.2f} ms; load "
-              f"{row['load'][0][0]:.2f} -> {row['load'][1][0]:.2f}", flush=True)
+              f"{row['load'][0][0]:.2f} -> {row['load'][1][0]:.2f}, host steal {row['steal_percent']:.1f} %", flush=True)
         print("    by thread, % of a core: " + ", ".join(f"{name} {percent:.2f}" for name, percent
                                                        in row["thread_cpu_percent"].items()), flush=True)
     median = statistics.median(r["cpu_percent"] for r in rows)

@@ -45,6 +45,7 @@ from pathlib import Path
 import gcs.mission_runner as mission_runner
 from arguments import comma_separated
 from fidelity import fly
+from machine import StealMeter
 from relay_delay import cpu_seconds
 from sim_scale import large_team_mission
 from sitl.simulator import simulate
@@ -287,6 +288,7 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
     (sim,) = simulate([mission], record=False)
     load_before = os.getloadavg()
     sampler = ProcessSampler()
+    steal = StealMeter().start()
     original_plan = mission_runner.plan_mission
     if profile:
         mission_runner.plan_mission = profiled(original_plan, profile)
@@ -310,6 +312,7 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
         "kernel_drops_other_processes": sum(i.get("kernel_drops", 0) for i in inputs),
         "logger": logger_figures(cost),
         "processes": sampler.by_kind(epoch), "load_before": load_before, "load_after": os.getloadavg(),
+        "steal_percent": steal.percent(),
     }
     figures["holds"] = holds(figures)
     figures["profiles"] = {name: profile_top(out_dir / f"{name}.prof") for name in profile
@@ -328,7 +331,7 @@ def print_figures(f: dict) -> None:
     t, logger = f["ticks"], f["logger"]
     ratio = f["J_stack"] / f["J_sim"] if f["J_stack"] else None
     print(f"N = {f['vehicles']}: {'HOLDS' if f['holds'] else 'does not hold'}  "
-          f"(load {load_text(f['load_before'])} -> {load_text(f['load_after'])}; wall {_f(f['wall_s'], '.1f')} s, "
+          f"(load {load_text(f['load_before'])} -> {load_text(f['load_after'])}, host steal {_f(f.get('steal_percent'), '.1f')} %; wall {_f(f['wall_s'], '.1f')} s, "
           f"exit {f['status']})")
     print(f"  agents: missed ticks max {_f(t['missed_percent_max'], '.3f')} % (mean {_f(t['missed_percent_mean'], '.3f')} %), "
           f"tick lateness p50 {_f(t['late_p50_ms_max'], '.3f')} ms, p99 {_f(t['late_p99_ms_max'], '.3f')} ms, "
