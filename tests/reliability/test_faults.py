@@ -117,8 +117,10 @@ def test_an_agent_killed_is_dropped_after_the_silence_timeout_and_rejoins_when_r
     for observer in ("agent1", "agent3"):
         dropped = death["dropped_by_peers_mission_s"][observer]
         rejoined = death["rejoined_peers_mission_s"][observer]
-        # last heard: the broadcast before the kill (at most a period earlier), half a second later
-        assert SILENCE_TIMEOUT_S - PERIOD_S <= dropped - died <= SILENCE_TIMEOUT_S + PERIOD_S, (observer, dropped)
+        # last heard: the broadcast before the kill (at most a period earlier), half a second
+        # later; from the kill, not from the death's record (up to DEATH_SLACK_S after it)
+        assert SILENCE_TIMEOUT_S - PERIOD_S <= dropped - played["kill_s"] <= SILENCE_TIMEOUT_S + PERIOD_S, \
+            (observer, dropped)
         assert restarted < rejoined <= restarted + RESTART_TO_WORKING_S, (observer, rejoined)
         assert summary["agents"][observer]["peers_dropped"] == summary["agents"][observer]["peers_rejoined"] == 1
     assert _offboard_throughout(records, 1) and _offboard_throughout(records, 3)
@@ -140,19 +142,24 @@ def test_the_relay_killed_the_agents_fly_on_what_they_know_then_resume(mission_r
     (death,) = summary["died"]
     died, restarted = death["died_mission_s"], death["restarted_mission_s"]
     assert death["process"] == "relay" and restarted - died == pytest.approx(8.0, abs=DEATH_SLACK_S)
+    kill_s = played["kill_s"]
+    assert 0.0 <= died - kill_s <= DEATH_SLACK_S
     for k in (1, 2, 3):
         agent = f"agent{k}"
         assert summary["agents"][agent]["setpoints_withheld"] == 0
         assert _offboard_throughout(records, k), agent
         for peer in {1, 2, 3} - {k}:
-            (dropped,) = _events(summary, agent, peer, "dropped", died)
-            (rejoined,) = _events(summary, agent, peer, "rejoined", died)
-            assert SILENCE_TIMEOUT_S - PERIOD_S <= dropped - died <= SILENCE_TIMEOUT_S + PERIOD_S, (agent, peer)
+            (dropped,) = _events(summary, agent, peer, "dropped", kill_s)
+            (rejoined,) = _events(summary, agent, peer, "rejoined", kill_s)
+            # last heard: the copy delivered before the kill (at most a period earlier); from the
+            # kill, not from the death's record: a loaded runner records it up to DEATH_SLACK_S
+            # later (a run with the record 0.54 s after the kill failed 5 - 1 <= 10.505 - 6.537)
+            assert SILENCE_TIMEOUT_S - PERIOD_S <= dropped - kill_s <= SILENCE_TIMEOUT_S + PERIOD_S, (agent, peer)
             assert restarted < rejoined <= restarted + RESTART_TO_WORKING_S, (agent, peer, rejoined)
     first_life = json.loads(Path(death["stats"]).read_text())["totals"]
     second_life = summary["relay"]["totals"]
     assert first_life["delivered"] > 0 and second_life["delivered"] > 0
-    drops = {k: _events(summary, f"agent{k}", 1 + k % 3, "dropped", died) for k in (1, 2, 3)}
+    drops = {k: _events(summary, f"agent{k}", 1 + k % 3, "dropped", kill_s) for k in (1, 2, 3)}
     print(f"\nrelay killed at {played['kill_s']:.2f} s, restarted at {restarted:.2f} s; first life delivered "
           f"{first_life['delivered']}, second {second_life['delivered']}; peer drops {drops}; J = {summary['J']:.3f}")
 
