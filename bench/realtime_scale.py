@@ -331,7 +331,7 @@ def print_figures(f: dict) -> None:
     t, logger = f["ticks"], f["logger"]
     ratio = f["J_stack"] / f["J_sim"] if f["J_stack"] else None
     print(f"N = {f['vehicles']}: {'HOLDS' if f['holds'] else 'does not hold'}  "
-          f"(load {load_text(f['load_before'])} -> {load_text(f['load_after'])}, host steal {_f(f.get('steal_percent'), '.1f')} %; wall {_f(f['wall_s'], '.1f')} s, "
+          f"(load {load_text(f['load_before'])} -> {load_text(f['load_after'])}, host steal {_f(f['steal_percent'], '.1f')} %; wall {_f(f['wall_s'], '.1f')} s, "
           f"exit {f['status']})")
     print(f"  agents: missed ticks max {_f(t['missed_percent_max'], '.3f')} % (mean {_f(t['missed_percent_mean'], '.3f')} %), "
           f"tick lateness p50 {_f(t['late_p50_ms_max'], '.3f')} ms, p99 {_f(t['late_p99_ms_max'], '.3f')} ms, "
