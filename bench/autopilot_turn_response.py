@@ -68,11 +68,11 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from sitl.autopilot_sitl import SitlInstance, SitlNotFound, free_instance, start_ardupilot, start_px4  # noqa: E402
 from vehicle_agent import frames  # noqa: E402
+from vehicle_agent.conventions import AUTOPILOT_COMPID  # noqa: E402
 from vehicle_agent.profiles import bank_angle_rad  # noqa: E402
 
 AIRFRAMES = ("ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
-GCS_SYSID = 250
-AUTOPILOT_COMPID = 1
+GCS_SYSID = 250  # (not a mission's ground station, 255: this bench is another observer)
 ARDUCOPTER_GUIDED, ARDUPLANE_TAKEOFF, ARDUPLANE_GUIDED = 4, 13, 15
 PX4_OFFBOARD_MAIN_MODE = 6
 PX4_AUTO_MAIN_MODE = 4

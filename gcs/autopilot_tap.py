@@ -43,11 +43,10 @@ from vehicle_agent.cli import OneLineParser, add_clock_flags, add_stats_file_fla
     run_command
 from vehicle_agent.links import MavlinkEncoder, input_summary, open_link, send_frames
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging
+from vehicle_agent.conventions import GCS_COMPID, GCS_SYSID
 
 log = logging.getLogger("swarmtrack.tap")
 
-GCS_SYSID = 255
-GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 TRUTH_RATE_HZ = 10.0
 #: Messages asked for, and their rate (Hz).
 REQUESTED_RATES_HZ = {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: TRUTH_RATE_HZ,

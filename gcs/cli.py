@@ -26,11 +26,11 @@ from vehicle_agent import arguments
 from vehicle_agent.cli import add_agent_command, add_keygen_command, add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
+from vehicle_agent.process import enable_stack_dumps
+from vehicle_agent.conventions import EXIT_INTERRUPTED, EXIT_USAGE
 
-EXIT_USAGE = 2
 #: ``mission run --autopilot`` (gcs.mission_runner.AUTOPILOTS, without importing it here).
 AUTOPILOT_CHOICES = ("kinematic", "ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
-EXIT_INTERRUPTED = 130
 
 
 class _Phases:
@@ -411,6 +411,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _delegated(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
+    enable_stack_dumps()  # kill -USR1 PID: where a stuck command is
     try:
         return args.run(args)
     except (MissionError, ConnectionStringError) as error:

@@ -3,7 +3,7 @@
 It listens on one UDP socket (``--listen``, default ``udpin:127.0.0.1:14700``) where everything
 of a mission arrives as raw MAVLink 2 datagrams: the SITL vehicles' telemetry (sysid k, compid
 1), the target emulator (sysid 200), the relay's undelayed tap of the agents' ``ODOMETRY`` and
-the agents' ``NAMED_VALUE_FLOAT`` diagnostics (sysid k, compid 191).  It never sends anything.
+the agents' ``NAMED_VALUE_FLOAT`` diagnostics (sysid k, compid 192).  It never sends anything.
 
 Outputs, in ``--out DIR`` (default ``logs/<mission name>``):
 
@@ -50,11 +50,12 @@ from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, mission_clock, 
 from sitl.vehicle_process import StopFlag, configure_logging
 from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock
-from vehicle_agent.links import ANCILLARY_BYTES, ConnectionStringError, Endpoint, FrameDecoder, UdpLink, \
-    enable_receive_metadata, open_link, parse_connection, receive_metadata
+from vehicle_agent.conventions import LOGGER_PORT
+from vehicle_agent.links import ConnectionStringError, DatagramReader, Endpoint, FrameDecoder, UdpLink, open_link, \
+    parse_connection
 from vehicle_agent.mission import Mission, load_mission
 
-DEFAULT_LISTEN = "udpin:127.0.0.1:14700"
+DEFAULT_LISTEN = f"udpin:127.0.0.1:{LOGGER_PORT}"
 TLOG_NAME = "mission.tlog"
 RRD_NAME = "mission.rrd"
 STATS_NAME = "cost.json"
@@ -70,9 +71,6 @@ BATCH_WAIT_S = 0.03
 DRAIN_BUDGET_S = 60.0
 #: Datagrams read (and stamped) at most per batch before they are handled.
 MAX_BATCH = 2000
-MAX_DATAGRAM = 65535
-#: A kernel stamp older than this (wall s) or in the future is ignored (the read time is used).
-MAX_STAMP_AGE_S = 30.0
 log = logging.getLogger("swarmtrack.gcs.logger")
 
 
@@ -92,44 +90,41 @@ class StampedReader:
     """Reads every waiting datagram of a ``udpin`` link, each with its own arrival on the
     mission clock, and decodes it (counting into ``link.stats`` as ``link.receive()`` does).
 
-    The arrival is the kernel's receive stamp where there is one (SO_TIMESTAMPNS, Linux, as
-    ``sitl.relay`` uses it): its age on the real-time clock (``realtime() - stamp``) times the
-    speed-up is taken off the mission time of the read.  Elsewhere it is the time of the read.
-    It reads through its own duplicate of the link's socket (the same socket, not a second one).
+    The arrival is the kernel's receive stamp where there is one (``vehicle_agent.links.
+    DatagramReader``, on the mission clock at its speed-up), else the time of the read.  It reads
+    through its own duplicate of the link's socket (the same socket, not a second one).
     """
 
     def __init__(self, link: UdpLink, clock: MissionClock, realtime: Callable[[], float] = time.time,
                  kernel_stamps: bool = True) -> None:
         self.link = link
-        self.clock = clock
-        self.realtime = realtime
         self.sock = socket.socket(fileno=os.dup(link.fileno()))
         self.sock.setblocking(False)
         self.decoder = FrameDecoder(keep_unknown_ids=True)  # unknown ids go to the tlog too
         # (the drop count, SO_RXQ_OVFL, is the link socket's own: set on it already, counted here)
-        self.kernel_stamps, _ = enable_receive_metadata(self.sock, kernel_stamps)
-        self.stamped = 0  # datagrams whose arrival came from a kernel stamp
+        self.reader = DatagramReader(self.sock, clock.now_s, realtime, timer_rate=clock.speedup,
+                                     kernel_stamps=kernel_stamps)
+
+    @property
+    def kernel_stamps(self) -> bool:
+        return self.reader.kernel_stamps
+
+    @property
+    def stamped(self) -> int:
+        """Datagrams whose arrival came from a kernel stamp."""
+        return self.reader.stamped
 
     def read(self, limit: int = MAX_BATCH) -> list[tuple[float, list]]:
         """The waiting datagrams (at most ``limit``) as (arrival mission time s, messages)."""
         batch: list[tuple[float, list]] = []
         stats = self.link.stats
+        reader = self.reader
         while len(batch) < limit:
-            try:
-                data, ancillary, _, _ = self.sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
-            except BlockingIOError:
+            datagram = reader.read()
+            if datagram is None:
                 break
-            except ConnectionRefusedError:
-                continue
-            arrival_s = self.clock.now_s()
-            stamp_s, drops = receive_metadata(ancillary)
-            if drops is not None:
-                stats.kernel_drops = drops  # datagrams the kernel dropped on our full queue so far
-            if stamp_s is not None and self.kernel_stamps:
-                age_s = self.realtime() - stamp_s
-                if 0.0 <= age_s < MAX_STAMP_AGE_S:
-                    arrival_s -= age_s * self.clock.speedup
-                    self.stamped += 1
+            data, _, arrival_s = datagram
+            stats.kernel_drops = reader.kernel_drops  # datagrams the kernel dropped on our full queue so far
             messages = self.decoder.decode_datagram(data, stats)  # (counts the datagram too)
             if messages:
                 batch.append((arrival_s, messages))

@@ -75,11 +75,12 @@ from gcs.progress import Progress
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
+from sitl.autopilot_sitl import instance_connections
 from sitl.radio import frames_airtime_s
 from sitl.vehicle_process import GCS_PORT, SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.process import write_stats_file
+from vehicle_agent.conventions import EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE, TARGET_SYSID
 
-TARGET_SYSID = 200
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
 PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost first HEARTBEAT, 1 s of setpoints, acks)
 PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
@@ -97,9 +98,6 @@ PROCESS_RT_PRIORITY = 5  # SITL vehicles
 #: its kernel receive stamp, and stamps its telemetry with the state's time).
 TICK_RT_PRIORITY = 6
 #: Exit statuses of ``mission run`` besides 0 (and 2, a mission it cannot run).
-EXIT_CHILD_DOWN = 1  # a death stopped the mission, or a child was down at its end
-EXIT_J_INCOMPLETE = 3  # the mission flew to its end, but its recording has gaps: J is not the mission's
-EXIT_INTERRUPTED = 130
 #: How often the runner looks at its children (wall seconds).
 POLL_S = 0.1
 #: A child is restarted at most this many times.
@@ -193,7 +191,7 @@ PLANNED_PORT_MIN = 20000
 EPHEMERAL_RANGE_FILE = "/proc/sys/net/ipv4/ip_local_port_range"
 
 
-def _ephemeral_port_min() -> int | None:
+def ephemeral_port_min() -> int | None:
     """The lowest port the kernel hands out for ``bind(port 0)`` (Linux), or None."""
     try:
         with open(EPHEMERAL_RANGE_FILE, encoding="ascii") as f:
@@ -205,26 +203,45 @@ def _ephemeral_port_min() -> int | None:
 def free_udp_ports(count: int, rng: random.Random | None = None) -> list[int]:
     """``count`` distinct free UDP ports on 127.0.0.1 (held open together, then released).
 
-    They are picked below the kernel's ephemeral range where there is room (Linux): every
-    ``udpout`` link of the mission binds an ephemeral port as its children start, and one that
-    took a port planned for a listener not yet started would make that listener fail (Address
-    already in use).  Elsewhere the kernel picks them."""
+    They are picked below the kernel's ephemeral range (Linux), drawn at random from
+    ``PLANNED_PORT_MIN`` up (sparse, so that two missions planned at once seldom pick the same),
+    then, if draws keep hitting ports in use, taken in order: every ``udpout`` link of the mission
+    binds an ephemeral port as its children start, and one that took a port planned for a
+    listener not yet started would make that listener fail (Address already in use).  Only
+    where there is no such range, or it is too small for ``count``, does the kernel pick them.
+    (This used to hand the choice to the kernel from 128 ports on, inside the ephemeral range, and
+    a team of 100 did not start: an agent's planned port was taken by another's udpout link.)"""
     rng = rng or random.Random()
-    top = _ephemeral_port_min()
+    top = ephemeral_port_min()
     sockets: list[socket.socket] = []
+
+    def take(port: int) -> bool:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:  # in use (or already ours)
+            s.close()
+            return False
+        sockets.append(s)
+        return True
+
     try:
-        tries = 0
-        while len(sockets) < count:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sockets.append(s)
-            if top is None or top - PLANNED_PORT_MIN < 100 * count or tries > 1000:
-                s.bind(("127.0.0.1", 0))
-                continue
-            tries += 1
-            try:
-                s.bind(("127.0.0.1", rng.randrange(PLANNED_PORT_MIN, top)))
-            except OSError:  # in use (or already ours): draw again
-                sockets.pop().close()
+        if top is None or top - PLANNED_PORT_MIN < 2 * count:
+            while len(sockets) < count:
+                take(0)
+        else:
+            draws = 0
+            while len(sockets) < count and draws < 20 * count:
+                draws += 1
+                take(rng.randrange(PLANNED_PORT_MIN, top))
+            port = rng.randrange(PLANNED_PORT_MIN, top)
+            for _ in range(top - PLANNED_PORT_MIN):  # (the rest in order, wrapping round)
+                if len(sockets) >= count:
+                    break
+                take(port)
+                port = PLANNED_PORT_MIN if port + 1 >= top else port + 1
+            if len(sockets) < count:
+                raise OSError(f"fewer than {count} free UDP ports below {top} on 127.0.0.1")
         return [s.getsockname()[1] for s in sockets]
     finally:
         for s in sockets:
@@ -372,11 +389,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                       "--sysid", str(k), "--run-dir", str(run_dir),
                                       "--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r},{home.heading_deg!r}"],
                       epoch_aware=False))
-            if kind == "ardupilot":
-                base = 5760 + 10 * instance
-                agent_links[k - 1], observer = f"tcp:127.0.0.1:{base}", f"tcp:127.0.0.1:{base + 2}"
-            else:
-                agent_links[k - 1], observer = f"udpin:127.0.0.1:{14540 + instance}", f"udpout:127.0.0.1:{18570 + instance}"
+            agent_links[k - 1], (observer, *_) = instance_connections(kind, instance)
             add(Child(f"tap{k}", [python, "-m", "gcs.autopilot_tap", "--from", observer, "--to",
                                   f"udpout:127.0.0.1:{log_port}", *clock, "--stats-file", str(stats_path(out_dir, f"tap{k}")),
                                   "-v"]))
@@ -647,9 +660,16 @@ def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:
     return {"dropped_by_peers_mission_s": dropped, "rejoined_peers_mission_s": rejoined}
 
 
+def j_complete(cost: dict) -> bool:
+    """Whether J is the mission's (the logger's ``cost.json``): the recording holds all of it
+    (``gcs.recording.CostSummary``), and the logger recorded every message it logged to the tlog."""
+    return bool(cost.get("complete")) and not cost.get("recording_errors")
+
+
 def data_warnings(cost: dict) -> list[str]:
     """What is missing from the recording that J and the plots come from (the logger's
-    ``cost.json``): cost samples not taken or taken across gaps, and datagrams lost in the kernel."""
+    ``cost.json``): cost samples not taken or taken across gaps, datagrams lost in the kernel, and
+    messages the recording failed on."""
     if not cost:
         return ["the logger wrote no cost.json: no J"]
     warnings = list(cost.get("gaps") or [])
@@ -658,6 +678,10 @@ def data_warnings(cost: dict) -> list[str]:
     drops = cost.get("kernel_drops") or 0
     if drops:
         warnings.append(f"the logger lost {drops} datagrams in the kernel (it fell behind): the recording has gaps")
+    errors = cost.get("recording_errors") or 0
+    if errors:
+        warnings.append(f"the recording failed on {errors} messages (the logger's log says on what; they are in "
+                        "the tlog, which `swarmtrack replay` reads): J and the plots may miss them")
     return warnings
 
 
@@ -792,8 +816,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "died": deaths,
         "down_at_end": run.down(),
         "J": cost.get("J"),
-        # J is the mission's only when the recording holds all of it (gcs.recording.CostSummary)
-        "J_complete": bool(cost.get("complete")),
+        "J_complete": j_complete(cost),
         "warnings": data_warnings(cost) + late_flyers(agents),
         "autopilot": plan.autopilot,
         "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),

@@ -42,6 +42,7 @@ FIG8_DELAYS_S = (0.0, 0.125, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
 FIG8_TAUS_S = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 RANDOM_WITHIN_M = 5.0
 SPLAY_COUNTS = (3, 5, 8)
+SPLAY_WINDOW_S = 100.0  # the stationary-target missions are measured over their last 100 s
 
 DEFAULT_MISSIONS_DIR = Path(__file__).resolve().parent.parent / "missions"
 
@@ -146,7 +147,7 @@ class SplayMeasure:
         return dict(self.__dict__)
 
 
-def measure_splay(result: MissionResult, window_s: float = 100.0) -> SplayMeasure:
+def measure_splay(result: MissionResult, window_s: float = SPLAY_WINDOW_S) -> SplayMeasure:
     """Centroid error, spread of radii and phase gaps of a stationary-target mission."""
     keep = result.time_s >= result.time_s[-1] - window_s
     offset = result.position_m[keep] - result.target_position_m[keep, None]
@@ -256,8 +257,10 @@ def run_study(
     splay_runs = run(splay, "stationary target, N = 3, 5, 8", record=True)
     splay_results = [{"seed": m.seed, **measure_splay(r).as_dict()} for m, r in zip(splay, splay_runs)]
 
+    flown = flown_facts(base, splay)
     results = {
-        "delay_s_note": "the paper does not state its delay; configurations 2 and 4 use 0.5 s",
+        "delay_s_note": f"the paper does not state its delay; configurations 2 and 4 use {_values(flown['delays_s'])} s",
+        "flown": flown,
         "seeds": seed_list,
         "random_within_m": RANDOM_WITHIN_M,
         "configurations": {},
@@ -290,14 +293,38 @@ def run_study(
     return results
 
 
+def flown_facts(base: dict[tuple[str, str], Mission], splay: Sequence[Mission],
+                splay_window_s: float = SPLAY_WINDOW_S) -> dict:
+    """What the study's missions are, read from them (for ``results.md``'s text): the distinct
+    step, durations and control rates of the ten scenarios, the delays of configurations 2 and 4,
+    and the stationary-target missions' duration, window and splay radius ``V / omega0`` (m)."""
+    scenarios = list(base.values())
+    return {
+        "dt_s": sorted({m.dt_s for m in scenarios}),
+        "duration_s": sorted({m.duration_s for m in scenarios}),
+        "control_rate_hz": sorted({m.control.rate_hz for m in scenarios}),
+        "delays_s": sorted({m.comms.delay_s for (_, config), m in base.items() if config in ("delay", "both")}),
+        "splay_duration_s": sorted({m.duration_s for m in splay}),
+        "splay_window_s": splay_window_s,
+        "splay_radius_m": sorted({m.vehicles.speed_m_s / m.control.omega0 for m in splay}),
+    }
+
+
+def _values(values: Sequence[float]) -> str:
+    """``0.5`` or ``0.5 / 1`` (the distinct values of a fact, as the missions hold it)."""
+    return " / ".join(f"{v:g}" for v in values)
+
+
 def results_markdown(results: dict) -> str:
-    """The tables of ``results.md`` from ``results.json``'s data."""
+    """The tables of ``results.md`` from ``results.json``'s data (its text from the missions flown)."""
     seeds = len(results["seeds"])
+    flown = results["flown"]
     lines = [
         "# Paper study: results",
         "",
-        "Produced by `swarmtrack paper`.  In-process simulator, dt = 0.01 s, 300 s missions, control at 50 Hz.",
-        f"Configuration 2 and 4 delay: 0.5 s ({results['delay_s_note']}).",
+        f"Produced by `swarmtrack paper`.  In-process simulator, dt = {_values(flown['dt_s'])} s, "
+        f"{_values(flown['duration_s'])} s missions, control at {_values(flown['control_rate_hz'])} Hz.",
+        f"Configuration 2 and 4 delay: {_values(flown['delays_s'])} s ({results['delay_s_note']}).",
         f"Random starts: {seeds} seeds, uniform in a {results['random_within_m']:g} m disc, uniform headings.",
         "",
         "## J per configuration and law",
@@ -329,7 +356,8 @@ def results_markdown(results: dict) -> str:
         "",
         "## Stationary target, beacon law, ideal communication: what the team converges to",
         "",
-        "Last 100 s of 600 s missions.  The paper claims the splay state (one circle of radius 1/omega0 = 5 m, "
+        f"Last {flown['splay_window_s']:g} s of {_values(flown['splay_duration_s'])} s missions.  The paper claims "
+        f"the splay state (one circle of radius V/omega0 = {_values(flown['splay_radius_m'])} m, "
         "equal phase gaps 2 pi / N).",
         "",
         "| N | seed | centroid error (m) | mean radius (m) | spread of radii (m) | radius wobble (m) | worst phase-gap error (rad) | clockwise |",

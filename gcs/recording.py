@@ -14,7 +14,8 @@ Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
   ``POSITION_TARGET_LOCAL_NED.yaw_rate`` -> the autopilot's active turn-rate setpoint;
 * the target (``target_sysid``, default 200): ``GLOBAL_POSITION_INT`` (or, until one arrives,
   ``FOLLOW_TARGET``); every ``FOLLOW_TARGET`` is also drawn as what the agents' sensor saw;
-* agent k (sysid k, compid 191): ``ODOMETRY`` or ``SWARM_STATE`` (the state it broadcast) and ``NAMED_VALUE_FLOAT``
+* agent k (sysid k; compid 191 on the swarm link, 192 for its reports, 191 in tlogs before the
+  reports had their own): ``ODOMETRY`` or ``SWARM_STATE`` (the state it broadcast) and ``NAMED_VALUE_FLOAT``
   ``cmd_rate`` (its commanded turn rate, rad/s, mission frame), ``msg_delay`` (s) and
   ``nbr_age_<j>`` (age of its latest state of peer j, s); other names go to ``named_values/``;
   ``DEBUG_FLOAT_ARRAY`` ``nbr_age`` (``vehicle_agent.state_codec.encode_neighbour_ages``): every peer's age in one frame,
@@ -109,11 +110,10 @@ from vehicle_agent import frames
 from vehicle_agent.mission import Mission
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, STATE_TYPES, char_field, decode_follow_target, \
     decode_neighbour_ages, decode_odometry
+from vehicle_agent.conventions import AUTOPILOT_COMPID, TARGET_SYSID
 
 TIMELINE = "mission_time"
-TARGET_SYSID = 200
 DEFAULT_COST_RATE_HZ = 10.0
-AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 #: Vehicle colours (RGB), the paper's blue, green, cyan first.
 PALETTE = [(31, 119, 180), (44, 160, 44), (23, 190, 207), (255, 127, 14), (148, 103, 189),
            (140, 86, 75), (227, 119, 194), (188, 189, 34), (127, 127, 127), (174, 199, 232)]

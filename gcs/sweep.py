@@ -429,6 +429,17 @@ def _quiet_dask_logs() -> None:
     logging.getLogger("distributed").setLevel(logging.ERROR)
 
 
+def _quiet_interrupted_logs() -> None:
+    """After Ctrl-C: Dask's errors only, and none of the event loops' tracebacks of callbacks
+    that fail as the cluster closes under cancelled tasks (tornado's "Exception in callback",
+    asyncio's): the user asked for that stop.  One fresh-clone run of the suite (issue 25) printed
+    such a traceback from tornado's IOLoop._run_callback after the sweep's Ctrl-C; 27 tries since
+    did not bring it back."""
+    _quiet_dask_logs()
+    for name in ("tornado.application", "tornado.general", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
 @contextmanager
 def _sigint_ignored() -> Iterator[None]:
     """SIGINT ignored meanwhile (main thread only): processes started here keep ignoring it."""
@@ -490,9 +501,10 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
         run.run_s = time.perf_counter() - submitted
         if run.interrupted or run.error:
             # Tasks cancelled and busy local workers killed at close: what was asked, not news.
+            quiet = _quiet_interrupted_logs if run.interrupted else _quiet_dask_logs
             if not scheduler:
-                client.run(_quiet_dask_logs)
-            _quiet_dask_logs()
+                client.run(quiet)
+            quiet()
             client.cancel(list(futures))
     return run
 

@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from sitl.cli import OneLineParser
+from vehicle_agent.conventions import EXIT_USAGE
 
-EXIT_USAGE = 2
 EXIT_VIEWER_FAILED = 1
 TIMELINE = "mission_time"
 DEFAULT_LOAD_TIMEOUT_S = 60.0

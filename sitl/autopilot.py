@@ -74,8 +74,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl.dynamics import LagCoefficients, step
 from vehicle_agent import frames
 from vehicle_agent.links import USED, Verdict, ignored, rejected
+from vehicle_agent.conventions import GRAVITY_M_S2
 
-GRAVITY_M_S2 = 9.80665
 
 PX4_MAIN_AUTO = 4
 PX4_SUB_AUTO_LOITER = 3

@@ -67,13 +67,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vehicle_agent.conventions import OFFBOARD_BASE_PORT
+
 ARDUPILOT_DIR_VARIABLE = "SWARMTRACK_ARDUPILOT_DIR"
 PX4_DIR_VARIABLE = "SWARMTRACK_PX4_DIR"
 SHIM = "bindlo.so"
 
 ARDUPILOT_SERIAL0_BASE_PORT = 5760
 ARDUPILOT_INSTANCE_PORT_STEP = 10
-PX4_OFFBOARD_BASE_PORT = 14540
+PX4_OFFBOARD_BASE_PORT = OFFBOARD_BASE_PORT  # (PX4's own convention, which our SITL vehicles follow)
 PX4_GCS_BASE_PORT = 18570
 PX4_SIH_TRUTH_BASE_PORT = 19410
 
@@ -374,9 +376,19 @@ def start_ardupilot(vehicle: str, instance: int = 0, home: Home = DEFAULT_HOME, 
     process = _spawn(argv, where, env, log_path)
     base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
     _wait_until(lambda: base in listening_tcp_ports(), process, log_path, f"{binary} -I {instance}", LISTEN_TIMEOUT_S)
-    return SitlInstance("ardupilot", vehicle, instance, sysid, home, f"tcp:127.0.0.1:{base}",
-                        [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"], None, where, log_path, process,
-                        started)
+    return SitlInstance("ardupilot", vehicle, instance, sysid, home, *instance_connections("ardupilot", instance), None,
+                        where, log_path, process, started)
+
+
+def instance_connections(kind: str, instance: int) -> tuple[str, list[str]]:
+    """Where instance ``instance`` of ``kind`` (``ardupilot`` or ``px4``) takes its agent, and its
+    observers' links (the table at the top of this module): ``(agent, [observer, ...])``."""
+    if kind == "ardupilot":
+        base = ARDUPILOT_SERIAL0_BASE_PORT + ARDUPILOT_INSTANCE_PORT_STEP * instance
+        return f"tcp:127.0.0.1:{base}", [f"tcp:127.0.0.1:{base + 2}", f"tcp:127.0.0.1:{base + 3}"]
+    if kind == "px4":
+        return f"udpin:127.0.0.1:{PX4_OFFBOARD_BASE_PORT + instance}", [f"udpout:127.0.0.1:{PX4_GCS_BASE_PORT + instance}"]
+    raise ValueError(f"unknown autopilot kind {kind!r}; expected ardupilot or px4")
 
 
 def px4_command(model: str, instance: int, home: Home, run_dir: Path,
@@ -422,9 +434,7 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
     process = _spawn(argv, where, env, log_path)
     offboard_local = PX4_OFFBOARD_BASE_PORT + 40 + instance  # the offboard link's own port (14580+I)
     _wait_until(lambda: offboard_local in _bound_udp_ports(), process, log_path, f"px4 -i {instance}", LISTEN_TIMEOUT_S)
-    return SitlInstance("px4", model, instance, instance + 1, home,
-                        f"udpin:127.0.0.1:{PX4_OFFBOARD_BASE_PORT + instance}",
-                        [f"udpout:127.0.0.1:{PX4_GCS_BASE_PORT + instance}"],
+    return SitlInstance("px4", model, instance, instance + 1, home, *instance_connections("px4", instance),
                         f"udpin:127.0.0.1:{PX4_SIH_TRUTH_BASE_PORT + instance}", where, log_path, process, started)
 
 

@@ -3,14 +3,21 @@
 On the wire.  The relay listens on one UDP socket (``--listen udpin:HOST:PORT``, default
 ``udpin:127.0.0.1:14600``); each agent sends its MAVLink 2 traffic there (``--swarm
 udpout:127.0.0.1:14600``) and receives the other agents' traffic back on the same socket pair.
-Every datagram is framed with pymavlink's ``v20.common`` parser (robust parsing; one datagram
-may carry several frames; MAVLink 1 frames are accepted too, and counted).  Bytes that are not a
-valid frame (bad prefix, bad CRC, truncated, unknown message id) are counted as bad frames, by
-reason, and dropped; a datagram too long to be MAVLink (``vehicle_agent.links``:
+Every datagram is split into frames by ``vehicle_agent.links.codec.FrameDecoder.split`` (the
+semantics of pymavlink's robust ``v20.common`` parser, at C speed for unsigned MAVLink 2: one
+datagram may carry several frames; MAVLink 1 and signed frames go through pymavlink's own parser
+and are accepted too, and counted).  Bytes that are not a valid frame (bad prefix, bad CRC,
+truncated, unknown message id) are counted as bad frames, by reason, and dropped; a datagram too long to be MAVLink (``vehicle_agent.links``:
 ``MAX_PARSED_DATAGRAM_BYTES``) is counted ``oversized`` and dropped unparsed.  A valid frame is
 forwarded as its **original bytes**, one frame per datagram, never re-encoded: sequence numbers,
 truncated payloads and MAVLink 2 signatures pass through byte-identical.  The relay does not
 judge values (an ODOMETRY full of NaN is a valid frame): that is each receiver's job.
+
+Only the team is carried.  The relay plays the *team's* link, and knows the team from the
+mission file (``Mission.vehicle_sysids``): a valid frame whose sender sysid is not a vehicle of
+the mission (a ground station on the wrong port, a babbling radio, another team) is counted per
+sysid (``foreign_by_sysid``; ``totals.foreign_frames``) and ignored (``not_in_team``), never
+forwarded.  A real radio would carry such frames; docs/radio.md says why this one does not.
 
 Peers.  Any address (ip, port) that sends a datagram becomes a peer from that instant; the
 sysids of the frames it sends label it (a peer that has sent no valid frame yet is an
@@ -74,28 +81,25 @@ import math
 import os
 import select
 import socket
-import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Collection
 
 import numpy as np
 
 from vehicle_agent.clock import Clock
+from vehicle_agent.conventions import RELAY_PORT
 from vehicle_agent.links import (
-    ANCILLARY_BYTES,
-    MAX_DATAGRAM,
-    USED,
     ConnectionStringError,
+    DatagramReader,
     Endpoint,
     FrameDecoder,
     LinkStats,
     UdpLink,
-    enable_receive_metadata,
+    ignored,
     input_summary,
     open_link,
     parse_connection,
-    receive_metadata,
 )
 from sitl.radio import RadioChannel, airtime_s, range_loss_probability_one
 from vehicle_agent.mission import Comms, Mission, Radio
@@ -103,7 +107,7 @@ from vehicle_agent.state_codec import STATE_TYPES, decode_odometry
 from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, set_realtime_priority, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
 from vehicle_agent.timing import LatenessHistogram
 
-DEFAULT_LISTEN = "udpin:127.0.0.1:14600"
+DEFAULT_LISTEN = f"udpin:127.0.0.1:{RELAY_PORT}"
 RNG_STREAM = 2                   # default_rng([seed, 2]): the relay's stream of the mission seed
 SPIN_S = 0.001                   # poll instead of sleeping for the last 1 ms before a delivery ...
 SPIN_BUSY_S = 0.0002             # ... or only the last 0.2 ms while the loop is busy:
@@ -116,9 +120,9 @@ MAX_WAIT_S = 0.05                # longest sleep: bounds the reaction time to a 
 STATS_QUIET_S = 0.005            # rewrite only when no delivery is due within 5 ms ...
 STATS_MAX_DEFER_S = 2.0          # ... unless it has been deferred this long
 SOCKET_BUFFER_BYTES = 1 << 20
-MAX_STAMP_AGE_S = 1.0            # a kernel receive stamp older than this (or in the future) is ignored
 MAX_READS_PER_ROUND = 256        # datagrams read before the loop looks at its clock, stop flag and stats again
 SYSID_MOVE_SILENCE_S = 2.0       # a sysid moves to a new address only once its old one is this silent (wall s)
+NOT_IN_TEAM = ignored("not_in_team")  # a valid frame of a system outside the mission's team: not carried
 
 Address = tuple[str, int]
 log = logging.getLogger("swarmtrack.sitl.relay")
@@ -217,14 +221,20 @@ class RelayCore:
     joined and were last heard (mission seconds) for the stats.
     """
 
-    def __init__(self, comms: RelayComms, clock: Clock, rng: np.random.Generator | None = None) -> None:
+    def __init__(self, comms: RelayComms, clock: Clock, rng: np.random.Generator | None = None,
+                 team_sysids: Collection[int] | None = None) -> None:
         self.comms = comms
+        #: The systems whose frames the relay carries (the mission's vehicles); None: every system.
+        self.team_sysids = None if team_sysids is None else frozenset(team_sysids)
         self.clock = clock
         self.rng = rng if rng is not None else np.random.default_rng([comms.seed, RNG_STREAM])
         self.peers: dict[Address, Peer] = {}
         self.address_of: dict[int, Address] = {}
         self.by_sysid: dict[str, Counters] = {}
         self.by_type: dict[str, Counters] = {}
+        self._sysid_counters: dict[int, Counters] = {}  # by_sysid's entries by int sysid (the hot path's)
+        #: Valid frames of systems outside the team, by sysid (``received`` only: none is carried).
+        self.foreign_by_sysid: dict[str, Counters] = {}
         self.datagrams = 0
         self.send_errors = 0
         self.sysid_conflicts = 0
@@ -232,7 +242,9 @@ class RelayCore:
         self._heap: list[tuple[float, int, Delivery]] = []
         self._seq = 0
         self._decoder = FrameDecoder()
-        self.input = LinkStats()  # datagrams, frames, bad frames by reason; each valid frame "used"
+        #: Datagrams, frames, bad frames by reason; each valid frame ``used`` (carried) or, from a
+        #: system outside the team, ``ignored`` (``not_in_team``).
+        self.input = LinkStats()
         #: The radio channel (wall seconds), None without ``comms.radio``.
         self.channel = RadioChannel(comms.radio.queue_bytes) if comms.radio is not None else None
         #: Where each sysid's latest state broadcast placed it (mission frame, m): for range loss.
@@ -252,27 +264,35 @@ class RelayCore:
             log.info("relay: peer %s:%d joined", *sender)
         peer.datagrams += 1
         peer.last_heard_mission_s = now_s
-        bad_before = self.input.bad_frames
-        messages = self._decoder.decode_datagram(data, self.input)
-        bad = self.input.bad_frames - bad_before
-        frames: list[bytes] = []
-        for message in messages:
-            sysid = message.get_srcSystem()
+        stats = self.input
+        bad_before = stats.bad_frames
+        team = self.team_sysids
+        forwarded: list[bytes] = []
+        for frame in self._decoder.split(data, stats):
+            sysid = frame.sysid
+            if team is not None and sysid not in team:
+                stats.count(NOT_IN_TEAM)
+                foreign = self._counters(self.foreign_by_sysid, str(sysid))
+                foreign.received += 1
+                foreign.bytes += len(frame.data)
+                continue
             if sysid not in peer.sysids:
                 self._learn(peer, sysid, wall_s)
-            self.input.count(USED)
-            frame = bytes(message.get_msgbuf())
-            msg_type = message.get_type()
-            if self.channel is not None and msg_type in STATE_TYPES and (state := decode_odometry(message, 0.0)):
-                self.position_m[sysid] = state.position_m
-            frames.append(frame)
-            self._schedule(frame, peer, sysid, msg_type, wall_s, now_s >= 0.0)
+            stats.used += 1  # (the USED verdict, counted inline: this is the relay's hot path)
+            msg_type = frame.msg_type
+            if self.channel is not None and msg_type in STATE_TYPES:
+                message = self._decoder.decode_frame(frame)
+                if message is not None and (state := decode_odometry(message, 0.0)):
+                    self.position_m[sysid] = state.position_m
+            forwarded.append(frame.data)
+            self._schedule(frame.data, peer, sysid, msg_type, wall_s, now_s >= 0.0)
+        bad = stats.bad_frames - bad_before
         if bad:
             peer.bad_frames += bad
             label = str(next(iter(peer.sysids))) if len(peer.sysids) == 1 else "unknown"
             self._counters(self.by_sysid, label).bad_frames += bad
         peer.last_heard_wall_s = wall_s
-        return frames
+        return forwarded
 
     def _learn(self, peer: Peer, sysid: int, wall_s: float) -> None:
         previous = self.address_of.get(sysid)
@@ -293,8 +313,10 @@ class RelayCore:
     def _schedule(self, frame: bytes, sender: Peer, sysid: int, msg_type: str, wall_s: float,
                   in_mission: bool) -> None:
         comms = self.comms
-        by_sysid = self._counters(self.by_sysid, str(sysid))
-        by_type = self._counters(self.by_type, msg_type)
+        by_sysid = self._sysid_counters.get(sysid)
+        if by_sysid is None:
+            by_sysid = self._sysid_counters[sysid] = self._counters(self.by_sysid, str(sysid))
+        by_type = self.by_type.get(msg_type) or self._counters(self.by_type, msg_type)
         by_sysid.received += 1
         by_type.received += 1
         by_sysid.bytes += len(frame)
@@ -409,7 +431,11 @@ class RelayCore:
                 "airtime_s": round(self.channel.total.airtime_s * self.clock.speedup, 6),
                 "max_wait_s": round(self.channel.max_wait_s * self.clock.speedup, 6)},
             "totals": {"datagrams": self.datagrams, **vars(totals), "send_errors": self.send_errors,
-                       "pending": self.pending, "sysid_conflicts": self.sysid_conflicts},
+                       "pending": self.pending, "sysid_conflicts": self.sysid_conflicts,
+                       "foreign_frames": sum(c.received for c in self.foreign_by_sysid.values())},
+            "team_sysids": None if self.team_sysids is None else sorted(self.team_sysids),
+            "foreign_by_sysid": {key: {"received": c.received, "bytes": c.bytes}
+                                 for key, c in sorted(self.foreign_by_sysid.items(), key=_sysid_order)},
             "input": input_summary([self.input]),
             "by_sysid": {key: vars(c).copy() for key, c in sorted(self.by_sysid.items(), key=_sysid_order)},
             "by_type": {key: {k: v for k, v in vars(c).items() if k != "bad_frames"}
@@ -454,57 +480,18 @@ def _bind(endpoint: Endpoint) -> socket.socket:
     return sock
 
 
-class StampedReceiver:
-    """Non-blocking reads of the listen socket, each datagram with its arrival time on ``timer``.
-
-    With kernel stamps (SO_TIMESTAMPNS, Linux) the arrival time is the kernel's, carried over
-    to the monotonic ``timer`` by its age on the real-time clock (``realtime() - stamp``), so a
-    relay that wakes up late, or is busy sending, still schedules from the true arrival.
-    Elsewhere (or with ``kernel_stamps=False``) it is the time the datagram was read.  The
-    kernel's count of datagrams dropped on a full receive queue is kept in ``kernel_drops``.
-    """
-
-    def __init__(self, sock: socket.socket, timer: Callable[[], float], realtime: Callable[[], float] = time.time,
-                 kernel_stamps: bool = True) -> None:
-        self.sock = sock
-        self.timer = timer
-        self.realtime = realtime
-        self.kernel_stamps, _ = enable_receive_metadata(sock, kernel_stamps)
-        self.stamped = 0  # datagrams whose arrival came from a kernel stamp
-        self.kernel_drops = 0
-
-    def read(self) -> tuple[bytes, Address, float] | None:
-        """The next waiting datagram as (data, sender, arrival on ``timer``), or None."""
-        while True:
-            try:
-                data, ancillary, _, sender = self.sock.recvmsg(MAX_DATAGRAM, ANCILLARY_BYTES)
-            except BlockingIOError:
-                return None
-            except ConnectionRefusedError:
-                continue  # an ICMP port-unreachable for an earlier send
-            arrival, realtime_s = self.timer(), self.realtime()  # together: a preemption between skews the age
-            stamp_s, drops = receive_metadata(ancillary)
-            if drops is not None:
-                self.kernel_drops = drops
-            if stamp_s is not None and self.kernel_stamps:
-                age_s = realtime_s - stamp_s
-                if 0.0 <= age_s < MAX_STAMP_AGE_S:
-                    arrival -= age_s
-                    self.stamped += 1
-            return data, sender, arrival
-
-
 def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, taps: list[str] | None = None,
               stats_file: str | None = None, duration_s: float | None = None, stop: StopFlag | None = None,
               timer: Callable[[], float] = time.monotonic, realtime: Callable[[], float] = time.time,
               spin_s: float = SPIN_S, kernel_stamps: bool = True, rt_priority: int = 0,
-              spin_busy_s: float = SPIN_BUSY_S) -> dict:
+              spin_busy_s: float = SPIN_BUSY_S, team_sysids: Collection[int] | None = None) -> dict:
     """Relay until ``stop.stopped`` (or mission time passes ``duration_s``); return the stats.
 
     ``timer`` is the monotonic wall timer (seconds) that deliveries are scheduled on, and
-    ``realtime`` the clock of the kernel's receive stamps (see :class:`StampedReceiver`);
+    ``realtime`` the clock of the kernel's receive stamps (``vehicle_agent.links.DatagramReader``);
     ``clock`` converts mission delays to wall delays and stamps mission times.  ``rt_priority``
-    > 0 asks for SCHED_FIFO at that priority (:func:`set_realtime_priority`).  Raises
+    > 0 asks for SCHED_FIFO at that priority (:func:`set_realtime_priority`); ``team_sysids``
+    the systems it carries (:class:`RelayCore`).  Raises
     :class:`ConnectionStringError` for a bad ``listen``/``taps`` string or a busy port and
     :class:`MissionError` for an unwritable ``stats_file``.
     """
@@ -524,8 +511,8 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     except ConnectionStringError:
         close_all()
         raise
-    core = RelayCore(comms, clock)
-    receiver = StampedReceiver(sock, timer, realtime, kernel_stamps)
+    core = RelayCore(comms, clock, team_sysids=team_sysids)
+    receiver = DatagramReader(sock, timer, realtime, kernel_stamps=kernel_stamps)
     realtime_priority = rt_priority if rt_priority > 0 and set_realtime_priority(rt_priority, "relay") else 0
     start_wall_s = timer()
 

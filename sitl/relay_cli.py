@@ -24,7 +24,7 @@ from vehicle_agent.process import StopFlag, configure_logging
 DESCRIPTION = (
     "Play the radio network between vehicle agents: a UDP relay that learns each agent's address from "
     "its traffic (agents send to it with --swarm udpout:HOST:PORT), frames every datagram as MAVLink, and "
-    "delivers each frame's original bytes to every other agent after delay_s + U(0, jitter_s) mission "
+    "delivers each frame of a team vehicle (the mission's sysids; other systems' frames are counted, not carried) as its original bytes to every other agent after delay_s + U(0, jitter_s) mission "
     "seconds, or drops it with probability loss per receiver (the mission's comms section; flags override). "
     "Taps get an undelayed copy of every valid frame. Counters (per sysid, per message type) and the "
     "achieved delay error go to --stats-file about once a second and, as one JSON line, to stderr at exit "
@@ -88,7 +88,8 @@ def _cmd_relay(args: argparse.Namespace) -> int:
     stop = StopFlag()
     stop.install()
     stats = run_relay(comms, clock, listen=args.listen, taps=args.tap,
-                      stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, rt_priority=args.rt_priority)
+                      stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, rt_priority=args.rt_priority,
+                      team_sysids=mission.vehicle_sysids)
     print(json.dumps(stats), file=sys.stderr, flush=True)
     return 0
 

@@ -33,8 +33,8 @@ from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.links import MavlinkEncoder, ignored, input_summary, open_link
 from vehicle_agent.mission import Mission
 from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack
+from vehicle_agent.conventions import TARGET_SYSID
 
-TARGET_SYSID = 200
 CONTINUOUS_SENSOR_PERIOD_S = 0.02
 HEARTBEAT_PERIOD_S = 1.0
 POSITION_PERIOD_S = 0.2

@@ -31,9 +31,8 @@ from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link, send_frames
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging, reduce_timer_slack  # noqa: F401 (re-exported for the CLIs)
+from vehicle_agent.conventions import GCS_PORT, OFFBOARD_BASE_PORT
 
-OFFBOARD_BASE_PORT = 14540
-GCS_PORT = 14550
 #: A mission's SITL vehicle k flies at ``SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M k`` above
 #: home: apart, so that a team never collides (``mission run`` and ``sitl fleet``).
 SITL_BASE_ALTITUDE_M = 40.0

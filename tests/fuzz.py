@@ -36,7 +36,8 @@ from typing import Iterable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from vehicle_agent.links import MAX_PARSED_DATAGRAM_BYTES
+from vehicle_agent.links.stats import LinkStats
+from vehicle_agent.links.codec import MAX_PARSED_DATAGRAM_BYTES, FrameDecoder
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, NAN_COVARIANCE
 
 #: Values no state or command may hold.
@@ -268,3 +269,29 @@ def follow_target_templates(home_lat_deg: float, home_lon_deg: float, target_sys
     variants += [sample(vel=(value, 0.0, 0.0)) for value in ABSURD]
     return [Template(m, target_sysid, 1) for m in variants] + foreign_templates()
 
+
+# -- the reference receiver ----------------------------------------------------------------------
+
+
+class PymavlinkDatagrams(FrameDecoder):
+    """The reference receiver: each datagram through pymavlink's own parser (``parse_buffer``,
+    robust parsing, a fresh buffer each: the stream path, ``FrameDecoder.decode``), counted as the
+    project counts: what every process did before ``vehicle_agent.links.codec``'s framer, which
+    must give the same (``tests/vehicle_agent/test_mavlink_codec.py``; ``bench/relay_flood.py``
+    times both)."""
+
+    def decode_datagram(self, data: bytes, stats: LinkStats) -> list:
+        stats.datagrams_in += 1
+        stats.bytes_in += len(data)
+        if len(data) > MAX_PARSED_DATAGRAM_BYTES:
+            stats.oversized += 1
+            stats.datagrams_unusable += 1
+            return []
+        messages = self.decode(data, stats)
+        parser = self._mav
+        if parser.buf_len() > 0:
+            stats.bad("truncated")
+        if not messages:
+            stats.datagrams_unusable += 1
+        parser.buf, parser.buf_index, parser.expected_length = bytearray(), 0, mavlink2.HEADER_LEN_V1 + 2
+        return messages

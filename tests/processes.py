@@ -13,6 +13,29 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+STACKS_WAIT_S = 2.0  # after SIGUSR1, for a stuck child to print its stacks (vehicle_agent.process)
+
+
+def as_from_a_terminal() -> None:
+    """``preexec_fn`` of the children whose Ctrl-C a test plays: SIGINT as a terminal leaves it
+    (the default action), whatever this test process inherited.  A shell's background job (``cmd
+    &`` without job control) runs with SIGINT ignored, its children inherit that, and a Python
+    program started so never turns SIGINT into KeyboardInterrupt: two fresh-clone runs of the suite
+    started that way saw ``mission run`` and ``sweep`` ignore the tests' SIGINT (issue 25)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def kill_with_stacks(process: subprocess.Popen) -> tuple[str, str]:
+    """SIGKILL a child that did not stop in time, having first asked it for every thread's stack
+    (SIGUSR1: our programs print them to stderr), so that the test's failure says where it hung;
+    its stdout and stderr."""
+    try:
+        os.kill(process.pid, signal.SIGUSR1)
+        time.sleep(STACKS_WAIT_S)
+        process.kill()
+    except ProcessLookupError:
+        pass
+    return process.communicate()
 
 
 def free_udp_port() -> int:
@@ -32,7 +55,7 @@ class ChildProcesses:
     def start(self, module: str, *args: str, env: dict | None = None) -> subprocess.Popen:
         child = subprocess.Popen(
             [sys.executable, "-m", module, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, env={**os.environ, **(env or {})},
+            text=True, env={**os.environ, **(env or {})}, preexec_fn=as_from_a_terminal,
         )
         self.children.append(child)
         return child
@@ -43,8 +66,7 @@ class ChildProcesses:
         try:
             out, err = child.communicate(timeout=grace_s)
         except subprocess.TimeoutExpired:
-            os.kill(child.pid, signal.SIGKILL)
-            out, err = child.communicate()
+            out, err = kill_with_stacks(child)
         return out, err
 
     def stop_all(self) -> None:
@@ -104,7 +126,7 @@ class MissionRunner:
         self.pids: set[int] = set()
         self.process = subprocess.Popen([sys.executable, "-m", "gcs", "mission", "run", str(mission), "--out", str(out),
                                          "-q", *flags], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        text=True)
+                                        text=True, preexec_fn=as_from_a_terminal)
 
     def children(self, timeout_s: float = 30.0) -> dict:
         """``processes.json`` (waiting for it): ``{"epoch_unix_s", "speedup", "children": {...}}``."""
@@ -119,6 +141,13 @@ class MissionRunner:
                 if time.monotonic() > deadline or self.process.poll() is not None:
                     raise AssertionError(f"no {path} (runner exit {self.process.poll()})") from None
                 time.sleep(0.1)
+
+    def _listed(self) -> dict:
+        """The children ``processes.json`` lists now ({} without one)."""
+        try:
+            return json.loads((self.out / "processes.json").read_text())["children"]
+        except (OSError, ValueError, KeyError):
+            return {}
 
     def pid_of(self, name: str) -> int:
         return self.children()["children"][name]["pid"]
@@ -153,8 +182,9 @@ class MissionRunner:
         try:
             return self.process.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.process.kill()
-            return self.process.communicate()
+            out, err = kill_with_stacks(self.process)
+            alive_children = [name for name, c in self._listed().items() if c.get("pid") and alive(c["pid"])]
+            return out, f"{err}\n(runner killed after {timeout_s:g} s; children still alive: {alive_children})"
 
     @property
     def returncode(self) -> int | None:

@@ -95,6 +95,7 @@ from vehicle_agent.process import StatsFile, reduce_timer_slack
 from vehicle_agent.profiles import Profile, TurnRateRatio
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import FLYING, PILOT, GLOBAL_POSITION_RATE_HZ, Startup
+from vehicle_agent.conventions import AGENT_REPORT_COMPID
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     encode_neighbour_ages, \
     STATE_TYPES, SWARM_HEARTBEAT_PERIOD_S, check_position, check_stamp, check_turn_rate, encode_state, read_follow_target, read_odometry, \
@@ -179,15 +180,20 @@ class Agent:
         self.swarm = open_link(config.swarm, signing=config.signing_key)
         self.target_link = open_link(config.target)
         self.log_link = open_link(config.log_link) if config.log_link else None
-        self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)
+        # One encoder a link: each link numbers its own frames (sequence numbers).
+        self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)  # the autopilot link
+        self.log_encoder = MavlinkEncoder(config.sysid, AGENT_REPORT_COMPID)
         self.swarm_encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID, signing=config.signing_key,
                                             link_id=config.sysid)
         self.status = AgentStatus()
         self.fix = OwnFix()
         self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
-        self.limits = StateLimits(sysids=frozenset(range(1, self.mission.vehicle_count + 1)))
+        self.limits = StateLimits(sysids=self.mission.vehicle_sysids)
         self.clock_limits = StateLimits(max_age_s=CLOCK_LAG_TOLERANCE_WALL_S * clock.speedup)
         positions, headings = self.mission.initial_states()
+        #: The mission file's start heading of this vehicle (mission frame, rad): what a hold
+        #: before mission time 0 faces, so that the team starts as the file says.
+        self.start_heading_rad = float(np.atleast_1d(headings)[config.sysid - 1])
         self.table.seed([PeerState(k + 1, complex(p), float(h), 0.0, self.speed_m_s, 0.0)
                          for k, (p, h) in enumerate(zip(positions, headings))])
         start = self.mission.target
@@ -228,7 +234,7 @@ class Agent:
     # ------------------------------------------------------------ links
 
     def _send(self, link, message) -> None:
-        encoder = self.swarm_encoder if link is self.swarm else self.encoder
+        encoder = self.swarm_encoder if link is self.swarm else self.log_encoder if link is self.log_link else self.encoder
         link.send_bytes(encoder.pack(message))
 
     def _read_autopilot(self, now_s: float) -> None:
@@ -540,7 +546,10 @@ class Agent:
         if stream != "hold":
             self._hold_anchor = None
         elif self._hold_anchor is None and self.fix.local_ned_m is not None:
-            self._hold_anchor = (self.fix.local_ned_m, heading)  # (it waits over where the hold began)
+            # It waits over where the hold began; before mission time 0 facing the file's start
+            # heading (PX4 SIH spawns every quad facing north: its team started at 1.56 rad
+            # whatever the file said), after it the way it faces.
+            self._hold_anchor = (self.fix.local_ned_m, self.start_heading_rad if now_s < 0.0 else heading)
         if stream == "law":
             requested = self.command_rad_s
             if self.turn_ratio is not None:
@@ -593,9 +602,9 @@ class Agent:
             self._next_log_clock_s = now_s + self.clock.speedup * 1.0
         values = [("cmd_rate", self.command_rad_s), ("msg_delay", self._last_delay_s)]
         stamp_ms = int(max(now_s, 0.0) * 1000) & 0xFFFFFFFF
-        frames = [self.encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
+        frames = [self.log_encoder.pack(mavlink2.MAVLink_named_value_float_message(stamp_ms, name.encode()[:10], float(value)))
                   for name, value in values if math.isfinite(value)]
-        frames += [self.encoder.pack(message) for message in encode_neighbour_ages(
+        frames += [self.log_encoder.pack(message) for message in encode_neighbour_ages(
             {sysid: now_s - entry.state.stamp_s for sysid, entry in self.table.entries.items()},
             self.mission.vehicle_count, int(max(now_s, 0.0) * 1e6))]
         send_frames(self.log_link, frames)  # one datagram

@@ -17,10 +17,11 @@ from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock, wait_for_epoch
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError
+from vehicle_agent.process import enable_stack_dumps
 from vehicle_agent.profiles import PROFILES
 from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
+from vehicle_agent.conventions import EXIT_USAGE
 
-EXIT_USAGE = 2
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -88,7 +89,9 @@ def add_stats_file_flag(parser: argparse.ArgumentParser) -> None:
 
 
 def run_command(args: argparse.Namespace, prog: str) -> int:
-    """Run a parsed command with the project's error conventions."""
+    """Run a parsed command with the project's error conventions (and its stacks on
+    ``kill -USR1``, ``vehicle_agent.process.enable_stack_dumps``)."""
+    enable_stack_dumps()
     try:
         return args.run(args)
     except (MissionError, ConnectionStringError, ValueError) as error:

@@ -357,6 +357,11 @@ class Mission:
         initial = self.vehicles.initial
         return initial.count if isinstance(initial, RandomInitial) else len(initial)
 
+    @property
+    def vehicle_sysids(self) -> frozenset[int]:
+        """The team's MAVLink system ids: vehicle k (1-based) flies, and its agent speaks, as sysid k."""
+        return frozenset(range(1, self.vehicle_count + 1))
+
     def initial_states(self) -> tuple[np.ndarray, np.ndarray]:
         """Initial ``(position_m, heading_rad)``: (N,) complex and (N,) float.
 

@@ -1,9 +1,11 @@
 """What every swarmtrack process needs to run as a process: a stop flag set by SIGINT/SIGTERM,
-logging to stderr, a fine timer slack for on-time wake-ups, and its ``--stats-file`` (installed by
+logging to stderr, a fine timer slack for on-time wake-ups, its ``--stats-file``, and its stacks
+on demand (``kill -USR1 PID`` prints where every thread of it is, to its stderr) (installed by
 each program's ``main``, never at import)."""
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
 import os
@@ -31,6 +33,20 @@ class StopFlag:
 
     def _stop(self, signum, frame) -> None:
         self.stopped = True
+
+
+#: ``kill -USR1 PID``: the process prints every thread's stack to its stderr and carries on.
+STACKS_SIGNAL = signal.SIGUSR1
+
+
+def enable_stack_dumps() -> None:
+    """Print every thread's stack to stderr on ``STACKS_SIGNAL`` (Python's faulthandler, which
+    works even when the process is stuck in a system call or holds a lock): what a hung
+    process was doing, without a debugger.  Best effort (no-op where the signal is missing)."""
+    try:
+        faulthandler.register(STACKS_SIGNAL, file=sys.stderr, all_threads=True, chain=False)
+    except (AttributeError, ValueError, RuntimeError, OSError):
+        pass
 
 
 def configure_logging(verbose: bool) -> None:

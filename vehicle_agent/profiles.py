@@ -39,8 +39,8 @@ from typing import Callable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
+from vehicle_agent.conventions import AUTOPILOT_COMPID, GRAVITY_M_S2
 
-GRAVITY_M_S2 = 9.80665
 VELOCITY_YAW_RATE_MASK = 1479  # use vx, vy, vz and yaw_rate; ignore position, acceleration, yaw
 #: use z, vx, vy, vz (0: feed-forward) and yaw_rate; ignore x, y, acceleration, yaw
 VELOCITY_ALTITUDE_YAW_RATE_MASK = 1475
@@ -49,13 +49,12 @@ POSITION_YAW_MASK = 2552
 #: SET_ATTITUDE_TARGET type_mask 198 = 0b11000110: ArduPlane takes the quaternion's roll alone
 #: (pitch, yaw and throttle stay the autopilot's); see ``_bank_attitude``.
 ARDUPLANE_ROLL_ONLY_MASK = 198
-AUTOPILOT_COMPONENT_ID = 1
 
 
 def _body_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
                             altitude_m: float = 0.0, **_):
     return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
+        0, target_system, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
         0.0, 0.0, 0.0, speed_m_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
 
@@ -63,7 +62,7 @@ def _local_velocity_yaw_rate(turn_rate_rad_s: float, heading_rad: float, speed_m
                              altitude_m: float = 0.0, **_):
     yaw = frames.heading_to_yaw_one(heading_rad)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
+        0, target_system, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
         0.0, 0.0, 0.0, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
         frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
@@ -80,7 +79,7 @@ def _local_velocity_altitude_yaw_rate(turn_rate_rad_s: float, heading_rad: float
     (PX4's local frame: z down from its origin, on the ground at home)."""
     yaw = frames.heading_to_yaw_one(heading_rad)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_ALTITUDE_YAW_RATE_MASK,
+        0, target_system, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, VELOCITY_ALTITUDE_YAW_RATE_MASK,
         0.0, 0.0, -altitude_m, speed_m_s * math.cos(yaw), speed_m_s * math.sin(yaw), 0.0, 0.0, 0.0, 0.0, 0.0,
         frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s))
 
@@ -95,7 +94,7 @@ def _hover_at_altitude(heading_rad: float, altitude_m: float, target_system: int
         return _local_velocity_altitude_yaw_rate(0.0, heading_rad, 0.0, target_system, altitude_m)
     north_m, east_m = hold_ned_m
     return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_FRAME_LOCAL_NED, POSITION_YAW_MASK,
+        0, target_system, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, POSITION_YAW_MASK,
         float(north_m), float(east_m), -altitude_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
         frames.heading_to_yaw_one(heading_rad), 0.0)
 
@@ -107,7 +106,7 @@ def _bank_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: float,
     throttle ignored), so pitch, throttle, altitude and airspeed stay with the autopilot's TECS."""
     roll = bank_angle_rad(turn_rate_rad_s, speed_m_s)
     q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
-    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPONENT_ID,
+    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPID,
                                                         ARDUPLANE_ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0)
 
 
@@ -163,7 +162,7 @@ def _px4_plane_attitude(turn_rate_rad_s: float, heading_rad: float, speed_m_s: f
     pitch = max(-PX4_PLANE_PITCH_MAX_RAD, min(PX4_PLANE_PITCH_MAX_RAD, PX4_PLANE_PITCH_PER_M * error_m))
     cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
     q = [cr * cp, sr * cp, cr * sp, -sr * sp]  # roll, then pitch, yaw 0 (ZYX Euler)
-    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPONENT_ID, 0b111, q,
+    return mavlink2.MAVLink_set_attitude_target_message(0, target_system, AUTOPILOT_COMPID, 0b111, q,
                                                         0.0, 0.0, 0.0, PX4_PLANE_THRUST)
 
 

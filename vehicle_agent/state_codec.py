@@ -41,8 +41,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import dialect, frames
+from vehicle_agent.conventions import AGENT_COMPONENT_ID
 
-AGENT_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 NAN_COVARIANCE = [math.nan] + [0.0] * 20
 
 

@@ -2,20 +2,33 @@
 
 They read only the environment variables ``SWARMTRACK_ARDUPILOT_DIR`` and ``SWARMTRACK_PX4_DIR``
 (CI's ``.ci/run`` sets them when the binaries are there); without them every test here is skipped,
-with the reason saying how to get the binaries."""
+with the reason saying how to get the binaries.  A variable that is set but names a folder without
+the binaries fails the tests instead: a broken build must not read as "not installed"."""
 
 from __future__ import annotations
+
+import os
 
 import pytest
 
 from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlInstance, SitlNotFound, sitl_directory
 
+
 def require_sitl(variable: str, needs: tuple[str, ...] = ()):
-    """The folder the variable names, or skip the test saying how to get one."""
+    """The folder the variable names; skip the test if the variable is not set, fail it if the
+    folder lacks what the test needs (each message names the variable and how to get the build)."""
     try:
         return sitl_directory(variable, needs=needs)
     except SitlNotFound as missing:
-        pytest.skip(str(missing))  # (it names the variable and how to build the binaries)
+        skip_or_fail(variable, missing)
+
+
+def skip_or_fail(variable: str, missing: SitlNotFound | str):
+    """Skip the test for a build that is not asked for (``variable`` unset); fail it for one
+    that is asked for and broken (``missing`` says what is wrong)."""
+    if os.environ.get(variable):
+        pytest.fail(f"{missing} (set, so the build is expected there: unset it to skip these tests)")
+    pytest.skip(str(missing))
 
 
 @pytest.fixture

@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, free_instance, \
     sitl_directory, start_ardupilot, start_px4
+from tests.autopilots.conftest import skip_or_fail
 from tests.autopilots.flight import AgentFlight, heading_rate_rad_s, interpolate
 from vehicle_agent.startup import PILOT
 
@@ -54,7 +55,7 @@ PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
 @pytest.fixture(scope="module")
 def copters(tmp_path_factory):
     """Every available autopilot (ArduCopter, PX4 quadcopter, ArduPlane) started at once with its
-    agent: ``{profile: AgentFlight or skip reason}``; all stopped by pid at the end of this module
+    agent: ``{profile: AgentFlight or (variable, why it is missing)}``; all stopped by pid at the end of this module
     (not of the session: the next module's team mission needs the cores)."""
     started, flights = [], {}
     folder = tmp_path_factory.mktemp("copters")
@@ -72,7 +73,7 @@ def copters(tmp_path_factory):
             try:
                 directory = sitl_directory(variable)
             except SitlNotFound as missing:
-                flights[profile] = str(missing)
+                flights[profile] = (variable, missing)
                 continue
             sitl = start(directory)
             started.append(sitl)
@@ -90,8 +91,8 @@ def copters(tmp_path_factory):
 
 def _flight(copters, profile: str) -> AgentFlight:
     flight = copters[profile]
-    if isinstance(flight, str):
-        pytest.skip(flight)
+    if isinstance(flight, tuple):
+        skip_or_fail(*flight)
     return flight
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from gcs.tlog import mission_time_s, read_tlog
+from vehicle_agent.conventions import AGENT_REPORT_COMPID
 
 REPO = Path(__file__).resolve().parents[2]
 DURATION_S = 25.0
@@ -45,9 +46,13 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
         assert agent["pilot_takeovers"] == 0
     flown = summary["as_flown"]
     assert flown["first_sample_s"] == pytest.approx(0.0, abs=0.11)
-    starts = {1: (0.0, 0.0), 2: (6.0, 0.0)}
-    for k, (x, y) in starts.items():
-        px, py = flown["start_states"][f"vehicle_{k}"]["position_m"]
+    starts = {1: (0.0, 0.0, 0.0), 2: (6.0, 0.0, 1.5708)}
+    for k, (x, y, heading) in starts.items():
+        start = flown["start_states"][f"vehicle_{k}"]
+        px, py = start["position_m"]
+        # facing the file's heading: the pre-start hold yaws to it (PX4 SIH spawns facing north,
+        # and both quads of a team started at 1.56-1.57 rad before it did)
+        assert abs(math.remainder(start["heading_rad"] - heading, math.tau)) < 0.15, (k, start)
         # hovering over its take-off point on the hold setpoint (a position setpoint where the hold
         # began): 0.21 and 0.27 m from the file's start here, 0.1-0.9 m in two 3-vehicle missions
         # (a zero-velocity hold without the point drifted 1-4.4 m in the 20-40 s before t = 0, once
@@ -97,7 +102,7 @@ def test_a_px4_instance_killed_and_restarted_the_agent_says_so_and_flies_it_agai
     epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
     records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
     said = [(t, m.text) for t, m in records if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2
-            and m.get_srcComponent() == 191]
+            and m.get_srcComponent() == AGENT_REPORT_COMPID]  # (what agent 2 says to the ground station)
     assert any("autopilot link lost" in text and t > kill_s for t, text in said), said
     restarted = death["restarted_mission_s"]
     back = [m for t, m in records if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2

@@ -101,10 +101,30 @@ def test_paper_study_writes_figures_and_tables(tmp_path):
     assert len(results["fig8"]["J"]["klein"]) == 8 and len(results["fig8"]["J"]["klein"][0]) == 8
     table = (out / "results.md").read_text()
     assert "| klein | 4: delay and lag |" in table
+    assert "dt = 0.01 s, 300 s missions, control at 50 Hz" in table and "delay: 0.5 s" in table
     assert len(list((out / "missions").glob("*.yaml"))) == 10
     # The resolved missions load back and are the shipped scenarios.
     resolved = load_mission(out / "missions" / "paper-beacon-both.yaml")
     assert resolved == load_mission(PAPER / "beacon-both.yaml")
+
+
+def test_the_study_tables_text_is_read_from_the_missions_flown():
+    # results.md used to say "dt = 0.01 s, 300 s missions, control at 50 Hz", "0.5 s" and "5 m" as
+    # fixed text, whatever the missions were (issue 22).
+    from gcs.paper import flown_facts, paper_missions, results_markdown, splay_missions
+    from vehicle_agent.mission import with_overrides
+
+    base = {key: with_overrides(m, {"dt_s": 0.005, "duration_s": 120.0, "control.rate_hz": 40.0,
+                                    **({"comms.delay_s": 0.75} if key[1] in ("delay", "both") else {})})
+            for key, m in paper_missions().items()}
+    splay = splay_missions(with_overrides(base[("beacon", "ideal")], {"control.omega0": 0.25}), counts=(3,),
+                           seeds=(0,), duration_s=300.0)
+    flown = flown_facts(base, splay)
+    text = results_markdown({"seeds": [0], "flown": flown, "delay_s_note": "note", "configurations": {},
+                             "random_within_m": 5.0, "fig8": {"J": {}, "taus_s": [], "delays_s": [], "base": ""},
+                             "splay": []})
+    assert "dt = 0.005 s, 120 s missions, control at 40 Hz" in text and "delay: 0.75 s (note)" in text
+    assert "Last 100 s of 300 s missions" in text and "radius V/omega0 = 4 m" in text
 
 
 def test_sim_and_paper_refuse_an_engine_that_cannot_run_here_in_one_line(monkeypatch, capsys):

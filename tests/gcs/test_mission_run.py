@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import time
 from pathlib import Path
 
 import pytest
+
+from pymavlink import mavutil
 
 from gcs.recording import read_recording
 from gcs.tlog import read_tlog
@@ -70,6 +73,21 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     assert any(path.startswith("/map/vehicles/1") for path in recording)
     final_J = recording["/cost/J"]
     assert final_J.times_s[-1] > 35.0  # the running cost reaches the end of the mission
+
+    # Read the way the ecosystem reads it, pymavlink's own parser and loss counter (what MAVProxy
+    # shows): every sender numbers its frames without a gap.  Before, every frame had sequence
+    # number 0 and the counter said 99 % of the mission was lost.  (Through pymavlink's streaming
+    # tlog reader: its mmap reader, which mavlink_connection hands out for a .tlog, first reads one
+    # message of each type out of order to index the file, and counts those as gaps too.)
+    log = mavutil.mavlogfile(str(out / "mission.tlog"))
+    senders: dict[tuple[int, int], int] = {}
+    while (message := log.recv_match()) is not None:
+        if message.get_msgId() >= 0:  # (pymavlink counts loss on known messages only)
+            key = (message.get_srcSystem(), message.get_srcComponent())
+            senders[key] = senders.get(key, 0) + 1
+    assert {(k, c) for k in (1, 2, 3) for c in (1, 191, 192)} | {(200, 1)} <= set(senders), senders
+    assert log.mav_count == sum(senders.values()) and min(senders.values()) > 40, senders  # (a second's worth each)
+    assert log.mav_loss == 0, (log.mav_loss, log.mav_count)
 
 
 def test_ctrl_c_stops_every_process_and_keeps_a_readable_log(mission_file, mission_runs, tmp_path):
@@ -144,3 +162,50 @@ def test_a_signed_mission_flies_verifies_every_peer_frame_and_never_writes_the_k
     for path in files:
         data = path.read_bytes()
         assert key.secret not in data and key.secret.hex().encode() not in data.lower(), path
+
+
+def test_a_recording_that_failed_on_messages_is_not_the_missions_j():
+    # The logger keeps logging to the tlog when the recording fails on a message, and counts it
+    # (cost.json's recording_errors); the summary must then not call J the mission's, and say why.
+    from gcs.mission_runner import data_warnings, j_complete
+
+    clean = {"complete": True, "samples": 300, "gaps": [], "kernel_drops": 0, "recording_errors": 0}
+    assert j_complete(clean) and data_warnings(clean) == []
+    failed = {**clean, "recording_errors": 3}
+    assert not j_complete(failed)
+    (warning,) = data_warnings(failed)
+    assert "failed on 3 messages" in warning and "replay" in warning
+    assert not j_complete({**clean, "complete": False}) and not j_complete({})
+
+
+def test_the_ports_of_a_team_of_100_and_beyond_are_planned_below_the_ephemeral_range():
+    # A mission of N vehicles plans 2 N + 2 listening ports; every udpout link binds an ephemeral
+    # one as the children start, so a planned port inside the ephemeral range can be taken before
+    # its listener binds it.  Past 127 ports the planner used to let the kernel pick them there,
+    # and a team of 100 stopped at start-up: "agent6 died (exit 2) ... Address already in use".
+    import random
+
+    from gcs.mission_runner import PLANNED_PORT_MIN, ephemeral_port_min, free_udp_ports
+
+    top = ephemeral_port_min()
+    if top is None:
+        pytest.skip("no ephemeral port range to plan below (not Linux)")
+    for vehicles in (3, 100, 199):
+        ports = free_udp_ports(2 + 2 * vehicles, random.Random(vehicles))
+        assert len(set(ports)) == len(ports) == 2 + 2 * vehicles
+        assert all(PLANNED_PORT_MIN <= port < top for port in ports), (vehicles, min(ports), max(ports))
+    # With ports in use among the draws, it still finds free ones (300 held, 300 asked: under a 1 024-file limit).
+    held = []
+    try:
+        for port in range(PLANNED_PORT_MIN, min(top, PLANNED_PORT_MIN + 300)):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind(("127.0.0.1", port))
+                held.append(sock)
+            except OSError:
+                sock.close()
+        ports = free_udp_ports(300, random.Random(1))
+        assert len(set(ports)) == 300 and all(PLANNED_PORT_MIN + 300 <= port < top for port in ports)
+    finally:
+        for sock in held:
+            sock.close()

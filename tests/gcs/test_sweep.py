@@ -19,6 +19,7 @@ import yaml
 from gcs.sweep import SweepSpec, expand, load_spec, plan_batches
 from sitl.simulator import batch_key, simulate
 from tests.gcs.test_cli import REPO, swarmtrack
+from tests.processes import as_from_a_terminal
 from vehicle_agent.mission import RandomInitial, load_mission, read_yaml
 
 BASE = REPO / "missions" / "paper" / "beacon-periodic.yaml"
@@ -226,20 +227,24 @@ def test_sweep_on_a_cluster_matches_simulate(tmp_path, cluster):
 
 def test_ctrl_c_writes_what_finished_and_exits_130(tmp_path):
     """On the default local cluster: Ctrl-C (SIGINT to the whole process group, as a terminal
-    sends it) once a mission has finished; every child process is gone afterwards."""
+    sends it) once a mission has finished; every child process is gone afterwards.  The sweep
+    outlasts the test's reaction with room to spare: 24 of these missions take 1.5 s with the
+    compiled engine, 240 about 15 s.  (The sweep runs with SIGINT as a terminal leaves it,
+    ``tests.processes.as_from_a_terminal``: started from a shell's background job, it ignored the
+    SIGINT, finished and exited 0.)"""
     path = write_spec(tmp_path, {"overrides": {"N": 3}, "grid": {"comms.delay_s": [0.0, 0.5, 1.0, 1.5]},
-                                 "seeds": 6, "batch_missions": 1}, duration_s=300.0)
+                                 "seeds": 60, "batch_missions": 1}, duration_s=300.0)
     out = tmp_path / "out"
     child = subprocess.Popen([sys.executable, "-m", "gcs", "sweep", str(path), "--out", str(out), "--workers", "2"],
                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             start_new_session=True)
+                             start_new_session=True, preexec_fn=as_from_a_terminal)
     stderr: list[str] = []
     first_done = threading.Event()
 
     def read_stderr() -> None:
         while text := child.stderr.read(1):
             stderr.append(text)
-            if re.search(r"\b[1-9]\d* ?/ ?24\b", "".join(stderr[-200:])):
+            if re.search(r"\b[1-9]\d* ?/ ?240\b", "".join(stderr[-200:])):
                 first_done.set()
 
     reader = threading.Thread(target=read_stderr, daemon=True)
@@ -256,10 +261,11 @@ def test_ctrl_c_writes_what_finished_and_exits_130(tmp_path):
             os.killpg(child.pid, signal.SIGKILL)
             child.wait()
     reader.join(timeout=10)
-    assert "".join(stderr).strip().endswith("swarmtrack: interrupted")
-    assert "Traceback" not in "".join(stderr)
+    text = "".join(stderr)
+    assert text.strip().endswith("swarmtrack: interrupted"), text[-3000:]
+    assert "Traceback" not in text, text[-6000:]  # (all of it: the repr pytest prints is cut short)
     rows = read_rows(out / "results.csv")
-    assert 1 <= len(rows) < 24
+    assert 1 <= len(rows) < 240
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["finished"] == len(rows) and not summary["completed"]
     assert f"{len(rows)} finished" in stdout

@@ -24,7 +24,7 @@ from gcs.mission_runner import EXIT_J_INCOMPLETE, POLL_S
 from gcs.tlog import mission_time_s, read_tlog
 from sitl.autopilot import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER
 from tests.processes import write_team_mission
-from vehicle_agent.state_codec import AGENT_COMPONENT_ID
+from vehicle_agent.conventions import AGENT_REPORT_COMPID
 
 SPEEDUP = 3.0
 SILENCE_TIMEOUT_S = 5.0  # the agents' default --silence-timeout-s (mission s)
@@ -178,7 +178,7 @@ def test_the_autopilot_link_lost_the_agent_stops_says_so_and_starts_again_when_i
     agent3 = summary["agents"]["agent3"]
     assert agent3["autopilot_link_losses"] == agent3["autopilot_link_recoveries"] == 1
     assert agent3["setpoints_withheld"] > 0 and agent3["phase"] == "flying"
-    said = _texts(records, 3, AGENT_COMPONENT_ID)
+    said = _texts(records, 3, AGENT_REPORT_COMPID)  # (what it says to the ground station)
     lost_s = _first(said, "autopilot link lost")
     back_s = _first(said, "autopilot link back")
     # the last HEARTBEAT came at most 1 s (its period) before the kill

@@ -1,5 +1,5 @@
 """Bad input on every port (issue 5, item 1): each real process (SITL vehicle, target emulator,
-relay, agent) gets 100 000 fuzz datagrams (``tests/fuzz.py``: random bytes, truncated, oversized,
+relay, agent) gets 100 000 fuzz datagrams (the relay 50 000 at half the rate) (``tests/fuzz.py``: random bytes, truncated, oversized,
 bit-flipped and unknown-id frames, MAVLink 1 frames, valid frames with absurd values) over
 loopback UDP, paced at 10 000 per second with the last 20 % in one burst (far above any normal
 rate: the kernel drops some, and says how many).  Meanwhile the test plays the process's normal
@@ -7,7 +7,9 @@ peers and checks that it still does its job on time; afterwards, that its counte
 every datagram (``tests/reliability/flood.py``) and that nothing absurd got into its state.
 
 Timing bounds are for a shared, loaded 2-core machine: medians of a few milliseconds, maxima of
-a few hundred (a process may be descheduled while the test process sends at full speed).
+a few hundred (a process may be descheduled while the test process sends at full speed).  The
+relay runs at SCHED_FIFO as in a mission and is held to what a correct relay holds (every state
+delivered, p99 under 5 ms; the evidence is in its test).
 """
 
 from __future__ import annotations
@@ -251,13 +253,15 @@ def test_target_emulator_drops_a_fuzz_flood_and_keeps_its_sensor_period(processe
 RELAY_DELAY_S = 0.1
 JOB_PERIOD_S = 0.02
 #: The relay's flood is paced at half the others' rate (datagrams per wall second), with half the
-#: datagrams (the same 8 s).  The relay does the most per datagram: it forwards every valid
-#: frame to both agents, so 10 000 a second took 48 % of a core here, and a starved CI machine
-#: (the run of ec4c841) got through only about 7 600 a second of them, fell 0.5 s behind and lost
-#: agent 1's states in the kernel.  At 5 000 a second that machine would have been at about two
-#: thirds of what it managed.
+#: datagrams (the same 8 s): it forwards every valid frame of the team to each peer.  Its ceiling
+#: on one core of this machine is 25 000-35 000 of these datagrams a second (bench/relay_flood.py,
+#: docs/reliability.md), five to seven times this rate.
 RELAY_FLOOD_RATE_PER_S = 5_000.0
 RELAY_FUZZ_DATAGRAMS = 50_000
+#: What a correct relay holds through the flood: agent 1's states all delivered while the flood is
+#: paced, the delay error's p99 under 5 ms (as the test measures it, and as the relay does).  See
+#: the test for the evidence.
+RELAY_P99_BOUND_MS = 5.0
 
 
 def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(processes, tmp_path):
@@ -266,8 +270,10 @@ def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(process
     stats_path = tmp_path / "relay.json"
     (port,) = free_udp_ports(1)
     relay_address = ("127.0.0.1", port)
+    # SCHED_FIFO 10 where permitted, as in a mission (gcs/mission_runner.py; test_relay.py does the same).
     child = processes.start("sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{port}", "--mission", str(mission_path),
-                            "--delay-s", str(RELAY_DELAY_S), "--stats-file", str(stats_path), "-v")
+                            "--delay-s", str(RELAY_DELAY_S), "--stats-file", str(stats_path), "--rt-priority", "10",
+                            "-v")
     a1, a2 = Endpoint(1, AGENT_COMPONENT_ID, keep="none"), Endpoint(2, AGENT_COMPONENT_ID, keep="raw")
     fuzz = Endpoint(keep="none")
     heartbeat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
@@ -326,24 +332,33 @@ def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(process
     errors_ms = np.array([(arrivals[data] - t - RELAY_DELAY_S) * 1e3 for data, t in paced.items() if data in arrivals])
     late_burst = [d for d, t in sent.items() if t >= report.burst_start_unix_s and d not in arrivals]
     print(f"  agent 1 -> agent 2 during the paced flood: {len(errors_ms)}/{len(paced)} delivered, delay error median "
-          f"{np.median(errors_ms):.2f} ms, p90 {np.percentile(errors_ms, 90):.2f} ms, max {errors_ms.max():.1f} ms; "
+          f"{np.median(errors_ms):.2f} ms, p90 {np.percentile(errors_ms, 90):.2f} ms, p99 {np.percentile(errors_ms, 99):.2f} ms, "
+          f"max {errors_ms.max():.1f} ms; "
           f"{len(late_burst)} sent in the burst lost in the kernel; relay's own error {stats['delay_error_ms']}")
-    # Agent 1's states reached agent 2 while the flood was paced: all, on time (never early).
-    # "On time" is bounded loosely enough for a shared machine (a relay stalled by the flood
-    # is seconds late, or loses them); how close it holds the delay is bench/relay_delay.py's
-    # to measure. The CI run of ec9a3f7 had the relay's own median at 1.12 ms, p99 27 ms, and
-    # at a load of 0.05 the same test gave p99s from 3 to 185 ms, the code before too, while
-    # the hypervisor took 28 % of the machine (steal time in /proc/stat).
-    assert len(errors_ms) >= 0.99 * len(paced) and len(paced) >= 0.5 * report.wall_s / JOB_PERIOD_S
+    # Agent 1's states reached agent 2 while the flood was paced: every one, on time, never early.
+    # Measured on this 2-core machine (issue 25), 5 000 fuzz datagrams a second, the relay at
+    # SCHED_FIFO 10: idle, 375/375 delivered, p99 0.12 ms and the relay's own 0.15-0.24 ms (6 runs);
+    # with two busy loops competing for both cores, p99 0.08-0.11 ms, own 0.10-0.16 ms (3 runs).
+    # Without SCHED_FIFO, under the same busy loops, p99 2.5-3.2 ms, own 3.3-4.2 ms: the scheduler's
+    # slice, still under the bound.  The relay before its framer (1ba41db), under the same busy
+    # loops, without SCHED_FIFO as its test ran it, had its own p99 at 30-142 ms, and a new user's
+    # run of it p90 351 ms with 295 of 368 states delivered: a relay that falls behind the flood is
+    # tens of ms late or loses states in the kernel, and fails here.
+    p99_ms = float(np.percentile(errors_ms, 99))
+    assert len(errors_ms) == len(paced) and len(paced) >= 0.5 * report.wall_s / JOB_PERIOD_S
     assert errors_ms.min() >= -1.0
-    assert np.median(errors_ms) < 5.0 and np.percentile(errors_ms, 90) < 50.0 and errors_ms.max() < 5 * RELAY_DELAY_S * 1e3
-    assert stats["delay_error_ms"]["median"] < 5.0 and stats["delay_error_ms"]["early"] == 0
+    assert p99_ms < RELAY_P99_BOUND_MS, f"delay error p99 {p99_ms:.2f} ms (relay rt_priority {stats['relay']['rt_priority']})"
+    assert stats["delay_error_ms"]["p99"] < RELAY_P99_BOUND_MS and stats["delay_error_ms"]["early"] == 0
     # A flood under the agents' sysids did not take their places.
     sysids = {p["address"]: p["sysids"] for p in stats["peers"]}
     assert sysids[f"127.0.0.1:{a1.port}"] == [1] and sysids[f"127.0.0.1:{a2.port}"] == [2]
     assert stats["totals"]["sysid_conflicts"] > 0
     check_accounting(totals, corpus, target.markers, legit=a1.sent + a2.sent)
-    assert totals["used"] == totals["messages_in"]  # every valid frame forwarded
+    # Every valid frame of the team forwarded; the others' (the corpus's foreign systems, the target,
+    # the ground station) counted by sysid and carried to no one (docs/radio.md).
+    assert totals["used"] + totals["ignored"] == totals["messages_in"] and totals["rejected"] == 0
+    assert totals["ignored"] > 0 and set(totals["ignored_by_reason"]) == {"not_in_team"}
+    assert stats["totals"]["foreign_frames"] == totals["ignored"] and set(stats["foreign_by_sysid"]) >= {"77", "255"}
     assert stats["totals"]["datagrams"] == totals["datagrams_in"] and stats["totals"]["send_errors"] == 0
 
 

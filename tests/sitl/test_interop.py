@@ -97,6 +97,21 @@ def _mavproxy(cwd, port: int, command: str) -> subprocess.Popen:
     )
 
 
+def test_a_ground_station_counts_no_loss_on_a_clean_link(processes):
+    """pymavlink's own loss counter (what MAVProxy's link status and MAVExplorer show, and how
+    QGroundControl rates a link) on a loopback link to a SITL vehicle: no frame lost.  When every
+    frame went out with sequence number 0, it counted 99.6 % loss (345 received, 87 720 "lost")."""
+    client = Client()
+    processes.start("sitl", "vehicle", "--out", f"udpout:127.0.0.1:{client.port}")
+    try:
+        client.recv("HEARTBEAT", timeout_s=15.0)
+        client.collect("ATTITUDE", 3.0)
+        assert client.conn.mav_count > 100 and client.conn.mav_loss == 0, (client.conn.mav_count, client.conn.mav_loss)
+        assert client.conn.packet_loss() == 0.0
+    finally:
+        client.close()
+
+
 def test_mavproxy_lists_parameters_sets_one_and_the_simulation_changes(processes, tmp_path):
     """MAVProxy, headless: it sees the vehicle and its mode, fetches the parameter list (saved
     to mav.parm), and a parameter it sets changes the running simulation's speed."""

@@ -193,36 +193,60 @@ def join(agents: list[Agent], timeout_s: float = 5.0) -> None:
 
 def test_a_frame_reaches_every_other_agent_and_a_late_peer_only_gets_later_frames(processes, tmp_path, endpoints):
     relay = Relay(processes, tmp_path, "--delay-s", "0.3")
-    a1, a2, a3 = (endpoints(Agent, k, relay.port) for k in (1, 2, 3))
-    join([a1, a2, a3])
+    a1, a2 = (endpoints(Agent, k, relay.port) for k in (1, 2))
+    join([a1, a2])
 
     before, _ = a1.send(_odometry(1))
     time.sleep(0.05)                                   # the relay has it, 0.25 s before delivery
-    a4 = endpoints(Agent, 4, relay.port)
-    hello4, _ = a4.send(agent_heartbeat())
-    wait_for(a1, hello4, 2.0, others=[a2, a3, a4])     # agent 4 is known now
+    a3 = endpoints(Agent, 3, relay.port)
+    hello3, _ = a3.send(agent_heartbeat())
+    wait_for(a1, hello3, 2.0, others=[a2, a3])         # agent 3 is known now
     after, _ = a1.send(_odometry(2))
-    pump([a1, a2, a3, a4], 0.45)
+    pump([a1, a2, a3], 0.45)
 
-    got = {agent.sysid: [data for data, _ in agent.take()] for agent in (a1, a2, a3, a4)}
+    got = {agent.sysid: [data for data, _ in agent.take()] for agent in (a1, a2, a3)}
     assert got[2].count(before) == 1 and got[2].count(after) == 1
-    assert got[3].count(before) == 1 and got[3].count(after) == 1
     assert before not in got[1] and after not in got[1]    # never back to the sender
-    assert got[1] == [hello4]
-    assert got[4] == [after]                               # joined after `before` was sent
+    assert got[1] == [hello3]
+    assert got[3] == [after]                               # joined after `before` was sent
 
     status, stats, stderr = relay.stop()
     assert status == 0
     assert json.loads(stderr[-1]) == stats               # one JSON line at exit, as the file
     assert stats["relay"]["running"] is False
     radio_drops = {"dropped_queue": 0, "dropped_range": 0}  # (no comms.radio: none)
-    assert stats["by_sysid"]["1"] == {"received": 3, "bytes": 2 * 245 + 21, "delivered": 0 + 2 + 3, "dropped_loss": 0,
+    assert stats["by_sysid"]["1"] == {"received": 3, "bytes": 2 * 245 + 21, "delivered": 0 + 1 + 2, "dropped_loss": 0,
                                       "bad_frames": 0, **radio_drops,   # two ODOMETRY of 245 bytes and a HEARTBEAT of 21
                                       "received_from_t0": 3, "bytes_from_t0": 2 * 245 + 21}  # (a relay on its own: t >= 0)
-    assert stats["by_type"]["ODOMETRY"] == {"received": 2, "bytes": 2 * 245, "delivered": 5, "dropped_loss": 0,
+    assert stats["by_type"]["ODOMETRY"] == {"received": 2, "bytes": 2 * 245, "delivered": 3, "dropped_loss": 0,
                                             **radio_drops, "received_from_t0": 2, "bytes_from_t0": 2 * 245}
-    assert sorted(tuple(p["sysids"]) for p in stats["peers"]) == [(1,), (2,), (3,), (4,)]
+    assert sorted(tuple(p["sysids"]) for p in stats["peers"]) == [(1,), (2,), (3,)]
     assert stats["totals"]["send_errors"] == 0 and stats["totals"]["pending"] == 0
+    assert stats["team_sysids"] == [1, 2, 3] and stats["totals"]["foreign_frames"] == 0
+
+
+def test_frames_of_systems_outside_the_team_are_counted_not_carried(processes, tmp_path, endpoints):
+    # The relay plays the team's link (the mission's vehicles 1..3): a ground station or a
+    # stranger on its port is counted, by sysid, and none of its frames reaches an agent or a tap.
+    tap = endpoints(Endpoint)
+    relay = Relay(processes, tmp_path, "--delay-s", "0.1", "--tap", f"udpout:127.0.0.1:{tap.sock.getsockname()[1]}")
+    a1, a2 = (endpoints(Agent, k, relay.port) for k in (1, 2))
+    join([a1, a2])
+    stranger = endpoints(Agent, 77, relay.port)
+    for i in range(5):
+        stranger.send(_odometry(i))
+    hello, _ = a1.send(agent_heartbeat())
+    wait_for(a2, hello, 2.0, others=[a1, stranger, tap])
+    pump([a1, a2, stranger, tap], 0.2)
+    assert [data for data, _ in a1.take()] == [] and [data for data, _ in a2.take()] == [hello]
+    tapped = [data for data, _ in tap.take()]
+    assert hello in tapped and not any(data[5] == 77 for data in tapped)
+    status, stats, _ = relay.stop()
+    assert status == 0
+    assert stats["foreign_by_sysid"] == {"77": {"received": 5, "bytes": 5 * 245}}
+    assert stats["totals"]["foreign_frames"] == 5 and "77" not in stats["by_sysid"]
+    assert stats["input"]["ignored_by_reason"] == {"not_in_team": 5}
+    assert stats["input"]["used"] + stats["input"]["ignored"] == stats["input"]["messages_in"]
 
 
 def test_the_achieved_delay_is_the_configured_delay(processes, tmp_path, endpoints):

@@ -151,7 +151,7 @@ def test_the_kernel_drop_count_is_reported(udpin):
 
 
 def test_a_live_udpin_remote_keeps_its_place(udpin, monkeypatch):
-    monkeypatch.setattr(links, "REMOTE_HOLD_S", 0.2)
+    monkeypatch.setattr(links.udp, "REMOTE_HOLD_S", 0.2)
     link, address, sender = udpin
     autopilot, stranger = sender(), sender()
     autopilot.sendto(_heartbeat(1), address)
