@@ -69,13 +69,12 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from sitl.autopilot_sitl import SitlInstance, SitlNotFound, free_instance, start_ardupilot, start_px4  # noqa: E402
 from vehicle_agent import frames  # noqa: E402
 from vehicle_agent.conventions import AUTOPILOT_COMPID  # noqa: E402
+from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF  # noqa: E402
+from vehicle_agent.flight_modes import PX4_MAIN_OFFBOARD as PX4_OFFBOARD_MAIN_MODE, PX4_OFFBOARD  # noqa: E402
 from vehicle_agent.profiles import bank_angle_rad  # noqa: E402
 
 AIRFRAMES = ("ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
 GCS_SYSID = 250  # (not a mission's ground station, 255: this bench is another observer)
-ARDUCOPTER_GUIDED, ARDUPLANE_TAKEOFF, ARDUPLANE_GUIDED = 4, 13, 15
-PX4_OFFBOARD_MAIN_MODE = 6
-PX4_AUTO_MAIN_MODE = 4
 #: type_mask values (bits set = ignored): see each encoder.
 COPTER_VELOCITY_YAW_RATE_MASK = 1479   # use vx, vy, vz, yaw_rate
 PX4_VELOCITY_Z_YAW_RATE_MASK = 1475    # use z, vx, vy, vz, yaw_rate (x, y, accelerations, yaw ignored)
@@ -336,10 +335,6 @@ def _arduplane_take_off(link: Link, args: argparse.Namespace, state: dict) -> fl
     return float("nan")  # measured in straight flight
 
 
-def _px4_mode(main_mode: int) -> int:
-    return main_mode << 16
-
-
 def _px4_copter_take_off(link: Link, args: argparse.Namespace, state: dict) -> float:
     link.pump(1.0)
     while not link.tm.velocity:
@@ -347,13 +342,13 @@ def _px4_copter_take_off(link: Link, args: argparse.Namespace, state: dict) -> f
     state["z_m"] = link.tm.velocity[-1][4] - args.copter_alt_m
     hover = lambda: link.mav.mav.send(_copter_setpoint(link, 0.0, 0.0, state))  # noqa: E731
     deadline = time.monotonic() + args.ready_timeout_s
-    while not (link.tm.armed and link.tm.custom_mode == _px4_mode(PX4_OFFBOARD_MAIN_MODE)):
+    while not (link.tm.armed and link.tm.custom_mode == PX4_OFFBOARD):
         if time.monotonic() > deadline:
             raise FlightError(f"PX4 copter not armed in OFFBOARD after {args.ready_timeout_s:.0f} s")
         for _ in range(10):
             hover()
             link.pump(0.1)
-        if link.tm.custom_mode != _px4_mode(PX4_OFFBOARD_MAIN_MODE):
+        if link.tm.custom_mode != PX4_OFFBOARD:
             link.command(mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                          PX4_OFFBOARD_MAIN_MODE)
         elif not link.tm.armed:
@@ -390,7 +385,7 @@ def _px4_plane_take_off(link: Link, args: argparse.Namespace, state: dict) -> fl
                  thrust_trim=link.read_param("FW_THR_TRIM"))
     link.log(f"PX4 plane: loiter airspeed {trim_speed:.1f} m/s (FW_AIRSPD_TRIM {state['trim_airspeed_param_m_s']:.1f}), FW_PSP_OFF {math.degrees(state['pitch_trim_rad']):.1f}"
              f" deg, FW_THR_TRIM {state['thrust_trim']:.2f}, holding {state['alt_m']:.1f} m AMSL")
-    offboard = lambda: link.tm.custom_mode == _px4_mode(PX4_OFFBOARD_MAIN_MODE)  # noqa: E731
+    offboard = lambda: link.tm.custom_mode == PX4_OFFBOARD  # noqa: E731
     end = time.monotonic() + 20.0
     while not offboard():
         if time.monotonic() > end:
@@ -423,12 +418,12 @@ def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
             f"SET_ATTITUDE_TARGET mask {ARDUPLANE_ROLL_ONLY_MASK} (roll = atan(V w/g)), {rate}", 25.0),
         "px4-copter": Airframe(
             "px4-copter", px4("quadx"), _px4_copter_take_off,
-            _copter_setpoint, _px4_mode(PX4_OFFBOARD_MAIN_MODE),
+            _copter_setpoint, PX4_OFFBOARD,
             f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {PX4_VELOCITY_Z_YAW_RATE_MASK} "
             f"({velocity}, z held, yaw_rate), {rate}"),
         "px4-plane": Airframe(
             "px4-plane", px4("airplane"), _px4_plane_take_off,
-            _px4_plane_setpoint, _px4_mode(PX4_OFFBOARD_MAIN_MODE),
+            _px4_plane_setpoint, PX4_OFFBOARD,
             f"SET_ATTITUDE_TARGET mask {PX4_ATTITUDE_THRUST_MASK} (roll = atan(V w/g); pitch, thrust "
             f"from the bench's alt/speed loops), {rate}"),
     }

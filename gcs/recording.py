@@ -103,10 +103,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.autopilot import MODE_NAMES
 from sitl.cost import RunningCost
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
+from vehicle_agent.flight_modes import px4_mode_name
 from vehicle_agent.mission import Mission
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, STATE_TYPES, char_field, decode_follow_target, \
     decode_neighbour_ages, decode_odometry
@@ -936,8 +936,7 @@ class MissionRecording:
     def _on_heartbeat(self, msg, sysid: int, compid: int, t: float) -> None:
         armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         if msg.autopilot == mavlink2.MAV_AUTOPILOT_PX4:
-            mode = MODE_NAMES.get(((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF),
-                                  f"custom mode {msg.custom_mode}")
+            mode = px4_mode_name(msg.custom_mode)
         else:
             mode = f"custom mode {msg.custom_mode}"
         state = (armed, mode, msg.type, msg.autopilot)

@@ -75,12 +75,9 @@ from sitl.dynamics import LagCoefficients, step
 from vehicle_agent import frames
 from vehicle_agent.links import USED, Verdict, ignored, rejected
 from vehicle_agent.conventions import GRAVITY_M_S2
+from vehicle_agent.flight_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MODE_NAMES, PX4_SUB_AUTO_LOITER
 
 
-PX4_MAIN_AUTO = 4
-PX4_SUB_AUTO_LOITER = 3
-PX4_MAIN_OFFBOARD = 6
-MODE_NAMES = {(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "AUTO_LOITER", (PX4_MAIN_OFFBOARD, 0): "OFFBOARD"}
 
 #: Default telemetry: message id -> rate (Hz, mission time).
 DEFAULT_RATES_HZ = {
@@ -225,7 +222,7 @@ class KinematicAutopilot:
 
     @property
     def mode_name(self) -> str:
-        return MODE_NAMES.get(self.mode, f"MODE_{self.mode[0]}_{self.mode[1]}")
+        return PX4_MODE_NAMES.get(self.mode, f"MODE_{self.mode[0]}_{self.mode[1]}")
 
     def commanded_turn_rate_rad_s(self) -> float:
         """What the physics is asked to turn at now (mission frame, left positive)."""

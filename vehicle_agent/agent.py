@@ -537,10 +537,8 @@ class Agent:
             self.status.counters["setpoints_withheld"] += 1
             return
         stream = self.startup.stream()  # (none while waiting for the autopilot or the pilot has it)
-        if stream == "law" and now_s < 0.0 and self.config.profile.sequence != "kinematic":
-            # A real aircraft flying before mission time 0 waits for it where it is (the hold
-            # setpoint where its autopilot needs a stream, else none: GUIDED holds or loiters).
-            stream = "hold"
+        if stream == "law" and now_s < 0.0 and self.config.profile.holds_before_start:
+            stream = "hold"  # (a real aircraft waits for mission time 0 where it is: Profile.holds_before_start)
         heading = own.heading_rad if own else (self.fix.heading_rad or 0.0)
         profile = self.config.profile
         if stream != "hold":

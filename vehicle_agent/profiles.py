@@ -1,8 +1,9 @@
 """Autopilot profiles: how a turn-rate command becomes what a given autopilot takes.
 
-A profile says which mode to ask for, which start-up sequence brings the vehicle there
-(``vehicle_agent.startup``), how to read its telemetry, and how to encode a turn-rate setpoint
-(mission frame, rad/s, left positive) at the vehicle's speed V:
+A profile (one :class:`Profile` subclass per autopilot, one registry ``PROFILES``) says which mode
+to ask for, which start-up steps bring the vehicle there (built from ``vehicle_agent.startup``'s
+steps), how to read its telemetry, and how to encode a turn-rate setpoint (mission frame, rad/s,
+left positive) at the vehicle's speed V:
 
     kinematic         our SITL (PX4 custom modes): SET_POSITION_TARGET_LOCAL_NED, BODY_NED,
                       type_mask 1479 (velocity + yaw rate), forward speed V, yaw_rate = -u;
@@ -33,13 +34,16 @@ returns one pymavlink message; tests decode each profile's bytes back.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
 from vehicle_agent.conventions import AUTOPILOT_COMPID, GRAVITY_M_S2
+from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF, PX4_MAIN_OFFBOARD, \
+    PX4_OFFBOARD, set_mode_params
+from vehicle_agent.startup import Step, arm_step, climb_step, configure_step, flying_step, mode_step, param_step, \
+    ready_step, takeoff_command_step
 
 VELOCITY_YAW_RATE_MASK = 1479  # use vx, vy, vz and yaw_rate; ignore position, acceleration, yaw
 #: use z, vx, vy, vz (0: feed-forward) and yaw_rate; ignore x, y, acceleration, yaw
@@ -172,19 +176,16 @@ def _px4_plane_circle(heading_rad: float, altitude_m: float, target_system: int,
                                measured_altitude_m)
 
 
-@dataclass(frozen=True)
 class Profile:
-    name: str
-    #: DO_SET_MODE params (base mode, custom mode, custom sub mode) of the guided/offboard mode.
-    mode_params: tuple[float, float, float]
-    #: The HEARTBEAT custom_mode value that means we are in that mode.
-    custom_mode: int
-    #: The start-up sequence (``vehicle_agent.startup.sequence``).
-    sequence: str
-    setpoint: Callable[..., object]
-    #: The setpoint of the start-up's ``hold`` steps and of the wait for mission time 0,
-    #: ``(heading_rad, altitude_m, target_system, speed_m_s=, measured_altitude_m=, hold_ned_m=)``.
-    hold_setpoint: Callable[[float, float, int], object] | None = None
+    """One autopilot: its guided/offboard mode, the start-up steps that take it there
+    (:meth:`start_up_steps`), how the agent reads its telemetry, and how it encodes a turn-rate
+    setpoint (:meth:`setpoint`).  One subclass per autopilot, one instance of each in ``PROFILES``."""
+
+    name: str = ""
+    #: The HEARTBEAT custom_mode value that means we are in its guided/offboard mode.
+    custom_mode: int = 0
+    #: DO_SET_MODE params (base mode, custom mode, custom sub mode) of that mode.
+    mode_params: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: The fastest telemetry it takes (ArduPlane refuses ATTITUDE above 25 Hz).
     max_telemetry_hz: float = math.inf
     #: ATTITUDE's rates are body rates (a real autopilot's gyros): the heading rate is
@@ -200,6 +201,24 @@ class Profile:
     #: failsafe; our SITL's loiter): a mode change while the agent's own stream had stopped is
     #: then the agent's doing, not a pilot's (ArduPilot's GUIDED stays without setpoints).
     leaves_mode_without_stream: bool = False
+    #: A real aircraft flying before mission time 0 waits for it where it is (the hold setpoint
+    #: where its autopilot needs a stream, else none: GUIDED holds or loiters); our SITL's vehicles
+    #: stand at their starts until then and take the law's setpoints from the first step.
+    holds_before_start: bool = True
+    #: The setpoint of the start-up's ``hold`` steps and of the wait for mission time 0,
+    #: ``(heading_rad, altitude_m, target_system, speed_m_s=, measured_altitude_m=, hold_ned_m=)``;
+    #: None: the profile has no hold setpoint (it sends none while holding).
+    hold_setpoint: Callable[..., object] | None = None
+
+    def setpoint(self, turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
+                 altitude_m: float = 0.0, measured_altitude_m: float | None = None, **_):
+        """The pymavlink message that asks for ``turn_rate_rad_s`` (mission frame, rad/s, left
+        positive) at ``heading_rad`` (mission frame) and ``speed_m_s``, flying at ``altitude_m``."""
+        raise NotImplementedError
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        """Its start-up, from the first HEARTBEAT to ``flying`` (``vehicle_agent.startup``)."""
+        raise NotImplementedError
 
     @property
     def takeoff_first(self) -> bool:
@@ -207,28 +226,120 @@ class Profile:
 
     @property
     def sequence_phases(self) -> tuple[str, ...]:
-        from vehicle_agent.startup import sequence
+        return tuple(step.phase for step in self.start_up_steps())
 
-        return tuple(step.phase for step in sequence(self.sequence, self.custom_mode, self.mode_params))
+    def __repr__(self) -> str:
+        return f"<profile {self.name}>"
 
 
-_OFFBOARD = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
-_PX4_COPTER = Profile("px4-copter", _OFFBOARD, 6 << 16, "px4-copter", _local_velocity_altitude_yaw_rate,
-                      _hover_at_altitude, body_rates=True, clock_from_arrival=True, leaves_mode_without_stream=True)
+class Kinematic(Profile):
+    """Our kinematic SITL (``sitl.autopilot``, PX4's custom modes): arm, then OFFBOARD after a second
+    of setpoints; the law's setpoints from the start."""
 
+    name = "kinematic"
+    custom_mode = PX4_OFFBOARD
+    mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
+    leaves_mode_without_stream = True
+    holds_before_start = False
+    setpoint = staticmethod(_body_velocity_yaw_rate)
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        return (configure_step(False, "law"), arm_step("arming", "law"),
+                mode_step("mode", self.custom_mode, self.mode_params, "law", stream_first=True),
+                arm_step("arming-after-mode", "law"), flying_step())
+
+
+class Px4Copter(Profile):
+    """PX4 multicopter OFFBOARD.  Offboard needs a setpoint stream before the switch: the hold
+    setpoint (zero horizontal velocity, z at --alt-m) from the first step; once armed in OFFBOARD it
+    climbs on it."""
+
+    name = "px4-copter"
+    custom_mode = PX4_OFFBOARD
+    mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
+    body_rates = True
+    clock_from_arrival = True
+    leaves_mode_without_stream = True
+    setpoint = staticmethod(_local_velocity_altitude_yaw_rate)
+    hold_setpoint = staticmethod(_hover_at_altitude)
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        return (configure_step(True, "hold"), ready_step("px4", "hold"),
+                mode_step("mode", self.custom_mode, self.mode_params, "hold", stream_first=True),
+                arm_step("arming", "hold"), climb_step("hold"), flying_step())
+
+
+class ArduCopter(Profile):
+    """ArduCopter GUIDED: GUIDED, arm, NAV_TAKEOFF; no setpoint before the climb is over (a velocity
+    setpoint would end ArduCopter's take-off)."""
+
+    name = "ardupilot-copter"
+    custom_mode = ARDUCOPTER_GUIDED
+    mode_params = set_mode_params(ARDUCOPTER_GUIDED)
+    body_rates = True
+    clock_from_arrival = True
+    setpoint = staticmethod(_local_velocity_yaw_rate)
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        return (configure_step(True, "none"), ready_step("ardupilot"),
+                mode_step("mode", self.custom_mode, self.mode_params, "none", stream_first=False),
+                arm_step("arming", "none"), takeoff_command_step(), climb_step("none"), flying_step())
+
+
+class Px4Plane(Profile):
+    """PX4 fixed-wing OFFBOARD: NAV_TAKEOFF (with its altitude: AUTO.TAKEOFF by a mode change leaves
+    it undefined in this PX4), arm, climb (PX4 then loiters by itself), then OFFBOARD after a second
+    of setpoints."""
+
+    name = "px4-plane"
+    custom_mode = PX4_OFFBOARD
+    mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
+    body_rates = True
+    clock_from_arrival = True
+    adapt_turn_ratio = True
+    leaves_mode_without_stream = True
+    setpoint = staticmethod(_px4_plane_attitude)
+    hold_setpoint = staticmethod(_px4_plane_circle)
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
+                arm_step("arming", "none"), climb_step("none", fraction=0.9),
+                mode_step("mode", self.custom_mode, self.mode_params, "hold", stream_first=True), flying_step())
+
+
+class ArduPlane(Profile):
+    """ArduPlane GUIDED: its TAKEOFF mode climbs to TKOFF_ALT by itself; then GUIDED, which loiters
+    until setpoints come."""
+
+    name = "ardupilot-plane"
+    custom_mode = ARDUPLANE_GUIDED
+    mode_params = set_mode_params(ARDUPLANE_GUIDED)
+    max_telemetry_hz = 25.0
+    body_rates = True
+    clock_from_arrival = True
+    adapt_turn_ratio = True
+    setpoint = staticmethod(_bank_attitude)
+
+    def start_up_steps(self) -> tuple[Step, ...]:
+        return (configure_step(True, "none"), ready_step("ardupilot"),
+                param_step("TKOFF_ALT", lambda s: s.altitude_m),
+                mode_step("takeoff-mode", ARDUPLANE_TAKEOFF, set_mode_params(ARDUPLANE_TAKEOFF), "none",
+                          stream_first=False, persistent=False),
+                arm_step("arming", "none"), climb_step("none", fraction=0.9),
+                mode_step("mode", self.custom_mode, self.mode_params, "law", stream_first=False), flying_step())
+
+
+_PX4_COPTER = Px4Copter()
+
+#: The registry: profile name -> its one instance (``px4`` is px4-copter's name from before
+#: px4-plane existed).
 PROFILES: dict[str, Profile] = {
-    "kinematic": Profile("kinematic", _OFFBOARD, 6 << 16, "kinematic", _body_velocity_yaw_rate,
-                         leaves_mode_without_stream=True),
+    "kinematic": Kinematic(),
     "px4-copter": _PX4_COPTER,
-    "px4": _PX4_COPTER,  # (the name before px4-plane existed)
-    "ardupilot-copter": Profile("ardupilot-copter", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 0), 4,
-                                "ardupilot-copter", _local_velocity_yaw_rate, body_rates=True,
-                                clock_from_arrival=True),
-    "px4-plane": Profile("px4-plane", _OFFBOARD, 6 << 16, "px4-plane", _px4_plane_attitude, _px4_plane_circle,
-                         body_rates=True, clock_from_arrival=True, adapt_turn_ratio=True, leaves_mode_without_stream=True),
-    "ardupilot-plane": Profile("ardupilot-plane", (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0), 15,
-                               "ardupilot-plane", _bank_attitude, max_telemetry_hz=25.0, body_rates=True,
-                               clock_from_arrival=True, adapt_turn_ratio=True),
+    "px4": _PX4_COPTER,
+    "ardupilot-copter": ArduCopter(),
+    "px4-plane": Px4Plane(),
+    "ardupilot-plane": ArduPlane(),
 }
 
 

@@ -66,6 +66,8 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from vehicle_agent.flight_modes import mode_name
+
 log = logging.getLogger("swarmtrack.agent")
 
 COMMAND_RETRY_S = 1.0  # wall seconds between two sends of the same command
@@ -100,17 +102,6 @@ class RepeatFilter:
         suffix = f" (and {repeats} more times in the last {now - logged:.0f} s)" if repeats else ""
         log.warning("%s%s", line, suffix)
         self._last[line] = (now, 0)
-
-
-def mode_name(heartbeat) -> str:
-    """The flight mode a HEARTBEAT shows, by name (``LOITER``, ``AUTO_LOITER``: pymavlink's table,
-    imported here only, when it is needed: it takes a third of a second)."""
-    from pymavlink import mavutil
-
-    try:
-        return f"{mavutil.mode_string_v10(heartbeat)} ({heartbeat.custom_mode})"
-    except (AttributeError, KeyError, TypeError):
-        return str(heartbeat.custom_mode)
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -239,57 +230,16 @@ def climb_step(stream: str, fraction: float = CLIMB_FRACTION) -> Step:
                 lambda s, now_s: None, lambda s: s.view.relative_altitude_m >= fraction * s.altitude_m)
 
 
-# ------------------------------------------------------------------ the sequences
-
-GUIDED_PARAMS = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-
-
-def sequence(profile_name: str, custom_mode: int, mode_params: tuple[float, float, float]) -> tuple[Step, ...]:
-    """The start-up steps of profile ``profile_name`` (its guided mode ``custom_mode``, asked for
-    with DO_SET_MODE ``mode_params``), ending in ``flying``."""
-    flying = Step(FLYING, "(the end)", "", "law", lambda s, now_s: None, lambda s: False)
-    if profile_name == "kinematic":
-        # Our SITL: arm, then OFFBOARD after a second of setpoints; the law's setpoints from the start.
-        return (configure_step(False, "law"), arm_step("arming", "law"),
-                mode_step("mode", custom_mode, mode_params, "law", stream_first=True),
-                arm_step("arming-after-mode", "law"), flying)
-    if profile_name == "px4-copter":
-        # Offboard needs a setpoint stream before the switch: the hold setpoint (zero horizontal
-        # velocity, z at --alt-m) from the first step; once armed in OFFBOARD it climbs on it.
-        return (configure_step(True, "hold"), ready_step("px4", "hold"),
-                mode_step("mode", custom_mode, mode_params, "hold", stream_first=True),
-                arm_step("arming", "hold"), climb_step("hold"), flying)
-    if profile_name == "ardupilot-copter":
-        # GUIDED, arm, NAV_TAKEOFF; no setpoint before the climb is over (a velocity setpoint
-        # would end ArduCopter's take-off).
-        return (configure_step(True, "none"), ready_step("ardupilot"),
-                mode_step("mode", custom_mode, mode_params, "none", stream_first=False),
-                arm_step("arming", "none"), takeoff_command_step(), climb_step("none"), flying)
-    if profile_name == "px4-plane":
-        # NAV_TAKEOFF (with its altitude: AUTO.TAKEOFF by a mode change leaves it undefined in this
-        # PX4), arm, climb (PX4 then loiters by itself), then OFFBOARD after a second of setpoints.
-        return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
-                arm_step("arming", "none"), climb_step("none", fraction=0.9),
-                mode_step("mode", custom_mode, mode_params, "hold", stream_first=True), flying)
-    if profile_name == "ardupilot-plane":
-        # TAKEOFF mode climbs to TKOFF_ALT by itself; then GUIDED, which loiters until setpoints come.
-        return (configure_step(True, "none"), ready_step("ardupilot"),
-                param_step("TKOFF_ALT", lambda s: s.altitude_m),
-                mode_step("takeoff-mode", ARDUPLANE_TAKEOFF, (GUIDED_PARAMS, ARDUPLANE_TAKEOFF, 0), "none",
-                          stream_first=False, persistent=False),
-                arm_step("arming", "none"), climb_step("none", fraction=0.9),
-                mode_step("mode", custom_mode, mode_params, "law", stream_first=False), flying)
-    raise ValueError(f"no start-up sequence for profile {profile_name!r}")
-
-
-ARDUPLANE_TAKEOFF = 13
+def flying_step() -> Step:
+    """The last step of every sequence: the law's setpoints, for good."""
+    return Step(FLYING, "(the end)", "", "law", lambda s, now_s: None, lambda s: False)
 
 
 # ------------------------------------------------------------------ the machine
 
 
 class Startup:
-    """Runs a profile's sequence on the agent's status (``status.phase`` is the current step's
+    """Runs a profile's sequence (``profile.start_up_steps()``) on the agent's status (``status.phase`` is the current step's
     phase; ``status.armed`` / ``status.in_mode`` what the HEARTBEAT or an ACK said last).
 
     ``send(message)`` sends to the autopilot; ``say(severity, text, swarm)`` is the agent's event
@@ -300,7 +250,7 @@ class Startup:
                  send: Callable[[object], None], say: Callable[[int, str, bool], None],
                  wall_s: Callable[[float], float], retake_after_pilot_s: float | None = None) -> None:
         self.profile = profile
-        self.steps = sequence(profile.sequence, profile.custom_mode, profile.mode_params)
+        self.steps = profile.start_up_steps()
         self.index_of = {step.phase: k for k, step in enumerate(self.steps)}
         self.status = status
         self.sysid = sysid
@@ -538,7 +488,7 @@ GLOBAL_POSITION_RATE_HZ = 5.0
 def explain(profile) -> str:
     """The profile's start-up as text: one line per step (phase, proof, on refusal, setpoints)."""
     lines = [f"start-up of profile {profile.name}:"]
-    for k, step in enumerate(sequence(profile.sequence, profile.custom_mode, profile.mode_params), 1):
+    for k, step in enumerate(profile.start_up_steps(), 1):
         lines.append(f"  {k}. {step.phase}: done when {step.proof}; refusal: {step.on_refusal or '-'}; "
                      f"setpoints: {step.stream}")
     return "\n".join(lines)

@@ -22,9 +22,9 @@ import pytest
 
 from gcs.mission_runner import EXIT_J_INCOMPLETE, POLL_S
 from gcs.tlog import mission_time_s, read_tlog
-from sitl.autopilot import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER
 from tests.processes import write_team_mission
 from vehicle_agent.conventions import AGENT_REPORT_COMPID
+from vehicle_agent.flight_modes import PX4_AUTO_LOITER as LOITER, PX4_OFFBOARD as OFFBOARD
 
 SPEEDUP = 3.0
 SILENCE_TIMEOUT_S = 5.0  # the agents' default --silence-timeout-s (mission s)
@@ -37,8 +37,6 @@ DEATH_SLACK_S = POLL_S * SPEEDUP + 0.3
 #: From a restart to the restarted process doing its job: interpreter start-up and imports
 #: (about 1.5 s of wall time here), its first HEARTBEAT exchange and a broadcast period.
 RESTART_TO_WORKING_S = 6.0 * SPEEDUP
-OFFBOARD = PX4_MAIN_OFFBOARD << 16
-LOITER = (PX4_MAIN_AUTO << 16) | (PX4_SUB_AUTO_LOITER << 24)
 
 
 def _fly(mission_runs, tmp_path: Path, duration_s: float, fault, *flags: str,
