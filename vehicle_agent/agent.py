@@ -94,7 +94,7 @@ from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
 from vehicle_agent.profiles import Profile, TurnRateRatio
 from vehicle_agent.signing import SigningKey
-from vehicle_agent.startup import FLYING, PILOT, GLOBAL_POSITION_RATE_HZ, Startup
+from vehicle_agent.startup import Phase, Startup
 from vehicle_agent.conventions import AGENT_REPORT_COMPID
 from vehicle_agent.state_codec import AGENT_COMPONENT_ID, PeerState, Rejected, StateLimits, TargetSample, \
     encode_neighbour_ages, \
@@ -112,7 +112,6 @@ REPORT_PERIOD_S = 0.1  # NAMED_VALUE_FLOAT to the logger at 10 Hz of mission tim
 #: GLOBAL_POSITION_INT at 50 Hz are 6000 B/s of its 5760).)
 #: The latest peer drops and rejoins kept in ``peer_events``.
 PEER_EVENTS_KEPT = 100
-LINK_LOST = "autopilot link lost"
 #: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (wall s: the
 #: link's latency), or ``StateLimits.max_future_s`` ahead; else it is refused.
 CLOCK_LAG_TOLERANCE_WALL_S = 1.0
@@ -156,7 +155,7 @@ class OwnFix:
 
 @dataclass
 class AgentStatus:
-    phase: str = "waiting for autopilot"
+    phase: Phase = Phase.WAITING_FOR_AUTOPILOT
     armed: bool = False
     in_mode: bool = False
     counters: dict = field(default_factory=lambda: {
@@ -253,12 +252,12 @@ class Agent:
         fix = self.fix
         try:
             if kind == "HEARTBEAT":
-                if self.status.phase == LINK_LOST:
+                if self.status.phase == Phase.LINK_LOST:
                     self._autopilot_back(now_s)
                 self.startup.take(msg, now_s)
                 self._autopilot_heard_s = now_s
-                if self.status.phase == "waiting for autopilot":
-                    self.status.phase = "configuring"
+                if self.status.phase == Phase.WAITING_FOR_AUTOPILOT:
+                    self.status.phase = Phase.CONFIGURING
                     log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
             elif kind == "SYSTEM_TIME" and self.config.profile.clock_from_arrival:
                 # The boot clock placed by arrival: the latest estimate that makes the link's
@@ -441,24 +440,24 @@ class Agent:
 
     def _check_autopilot_link(self, now_s: float) -> None:
         """No HEARTBEAT from our autopilot for the timeout (wall time): the link is lost."""
-        if self.status.phase in ("waiting for autopilot", LINK_LOST) or self._autopilot_heard_s == -math.inf:
+        if self.status.phase in (Phase.WAITING_FOR_AUTOPILOT, Phase.LINK_LOST) or self._autopilot_heard_s == -math.inf:
             return
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
         if silent_wall_s < self.config.autopilot_timeout_wall_s:
             return
         self._phase_before_loss = self.status.phase
-        self.status.phase = LINK_LOST
+        self.status.phase = Phase.LINK_LOST
         self.status.counters["autopilot_link_losses"] += 1
         # A rebooted autopilot has another boot time and may have another EKF origin.
         self.fix.boot_to_mission_s = None
         self.fix.origin_m = None
         self.fix.local_ned_m = None  # (and its local frame: a hold must not anchor to the old one)
-        self._say(mavlink2.MAV_SEVERITY_WARNING, f"{LINK_LOST}, no HEARTBEAT for {silent_wall_s:.1f} s: setpoints stop")
+        self._say(mavlink2.MAV_SEVERITY_WARNING, f"{Phase.LINK_LOST}, no HEARTBEAT for {silent_wall_s:.1f} s: setpoints stop")
 
     def _autopilot_back(self, now_s: float) -> None:
         """A HEARTBEAT after the link was lost: start up again (rates, clock, origin, arm, mode)."""
         self.status.counters["autopilot_link_recoveries"] += 1
-        self.startup.restart(was_flying=self._phase_before_loss in (FLYING, PILOT))
+        self.startup.restart(was_flying=self._phase_before_loss in (Phase.FLYING, Phase.PILOT))
         self._origin_requested_s = -math.inf
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
         self._say(mavlink2.MAV_SEVERITY_NOTICE, f"autopilot link back after {silent_wall_s:.1f} s: restarting")
@@ -487,11 +486,11 @@ class Agent:
             fresh_inputs += self._read_swarm(now)
         if readable_fds is None or self.target_link.fileno() in readable_fds:
             fresh_inputs += self._read_target(now)
-        if self.status.phase not in ("waiting for autopilot", FLYING, LINK_LOST, PILOT):
+        if self.status.phase not in (Phase.WAITING_FOR_AUTOPILOT, Phase.FLYING, Phase.LINK_LOST, Phase.PILOT):
             self.startup.advance(now)
-            if self.status.phase == FLYING and self.flying_since_s is None:
+            if self.status.phase == Phase.FLYING and self.flying_since_s is None:
                 self.flying_since_s = now  # the first time (not again after a lost autopilot link)
-        if self.fix.origin_m is None and self.status.phase not in ("waiting for autopilot", LINK_LOST):
+        if self.fix.origin_m is None and self.status.phase not in (Phase.WAITING_FOR_AUTOPILOT, Phase.LINK_LOST):
             self._request_origin(now)
         self._broadcast_due(now)
         if now >= self.next_tick_s:
@@ -518,7 +517,7 @@ class Agent:
         return min(self.next_tick_s, self.next_broadcast_s(), self._next_heartbeat_s)
 
     def next_broadcast_s(self) -> float:
-        if self.status.phase == LINK_LOST:
+        if self.status.phase == Phase.LINK_LOST:
             return math.inf  # (no broadcasts until the autopilot is back)
         period = self.mission.comms.period_s
         return self.broadcasts * period if period > 0 else self.next_tick_s
@@ -533,7 +532,7 @@ class Agent:
                 self.command_rad_s = command
             else:  # never send it: hold the last good command
                 self.status.counters["bad_commands"] += 1
-        if self.status.phase == LINK_LOST:
+        if self.status.phase == Phase.LINK_LOST:
             self.status.counters["setpoints_withheld"] += 1
             return
         stream = self.startup.stream()  # (none while waiting for the autopilot or the pilot has it)
@@ -571,7 +570,7 @@ class Agent:
 
     def _broadcast_due(self, now_s: float) -> None:
         period = self.mission.comms.period_s
-        if now_s < 0.0 or self.status.phase == LINK_LOST:
+        if now_s < 0.0 or self.status.phase == Phase.LINK_LOST:
             return
         if period > 0:
             if now_s < self.broadcasts * period:
@@ -613,7 +612,7 @@ class Agent:
         control tick, when it is used: that halves the wake-ups of a flying agent.  (Two lists,
         made once: every link keeps its descriptor number, ``vehicle_agent.links``; do not change
         them.)"""
-        flying = self.status.phase == FLYING
+        flying = self.status.phase == Phase.FLYING
         fds = self._wake_fds.get(flying)
         if fds is None:
             fds = self._wake_fds[flying] = [link.fileno() for link in self.links()

@@ -42,7 +42,7 @@ from vehicle_agent import frames
 from vehicle_agent.conventions import AUTOPILOT_COMPID, GRAVITY_M_S2
 from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF, PX4_MAIN_OFFBOARD, \
     PX4_OFFBOARD, set_mode_params
-from vehicle_agent.startup import Step, arm_step, climb_step, configure_step, flying_step, mode_step, param_step, \
+from vehicle_agent.startup import Phase, Step, arm_step, climb_step, configure_step, flying_step, mode_step, param_step, \
     ready_step, takeoff_command_step
 
 VELOCITY_YAW_RATE_MASK = 1479  # use vx, vy, vz and yaw_rate; ignore position, acceleration, yaw
@@ -222,7 +222,7 @@ class Profile:
 
     @property
     def takeoff_first(self) -> bool:
-        return "takeoff" in self.sequence_phases
+        return Phase.TAKEOFF in self.sequence_phases
 
     @property
     def sequence_phases(self) -> tuple[str, ...]:
@@ -244,9 +244,9 @@ class Kinematic(Profile):
     setpoint = staticmethod(_body_velocity_yaw_rate)
 
     def start_up_steps(self) -> tuple[Step, ...]:
-        return (configure_step(False, "law"), arm_step("arming", "law"),
-                mode_step("mode", self.custom_mode, self.mode_params, "law", stream_first=True),
-                arm_step("arming-after-mode", "law"), flying_step())
+        return (configure_step(False, "law"), arm_step(Phase.ARMING, "law"),
+                mode_step(Phase.MODE, self.custom_mode, self.mode_params, "law", stream_first=True),
+                arm_step(Phase.ARMING_AFTER_MODE, "law"), flying_step())
 
 
 class Px4Copter(Profile):
@@ -265,8 +265,8 @@ class Px4Copter(Profile):
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "hold"), ready_step("px4", "hold"),
-                mode_step("mode", self.custom_mode, self.mode_params, "hold", stream_first=True),
-                arm_step("arming", "hold"), climb_step("hold"), flying_step())
+                mode_step(Phase.MODE, self.custom_mode, self.mode_params, "hold", stream_first=True),
+                arm_step(Phase.ARMING, "hold"), climb_step("hold"), flying_step())
 
 
 class ArduCopter(Profile):
@@ -282,8 +282,8 @@ class ArduCopter(Profile):
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("ardupilot"),
-                mode_step("mode", self.custom_mode, self.mode_params, "none", stream_first=False),
-                arm_step("arming", "none"), takeoff_command_step(), climb_step("none"), flying_step())
+                mode_step(Phase.MODE, self.custom_mode, self.mode_params, "none", stream_first=False),
+                arm_step(Phase.ARMING, "none"), takeoff_command_step(), climb_step("none"), flying_step())
 
 
 class Px4Plane(Profile):
@@ -303,8 +303,8 @@ class Px4Plane(Profile):
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
-                arm_step("arming", "none"), climb_step("none", fraction=0.9),
-                mode_step("mode", self.custom_mode, self.mode_params, "hold", stream_first=True), flying_step())
+                arm_step(Phase.ARMING, "none"), climb_step("none", fraction=0.9),
+                mode_step(Phase.MODE, self.custom_mode, self.mode_params, "hold", stream_first=True), flying_step())
 
 
 class ArduPlane(Profile):
@@ -323,10 +323,10 @@ class ArduPlane(Profile):
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("ardupilot"),
                 param_step("TKOFF_ALT", lambda s: s.altitude_m),
-                mode_step("takeoff-mode", ARDUPLANE_TAKEOFF, set_mode_params(ARDUPLANE_TAKEOFF), "none",
+                mode_step(Phase.TAKEOFF_MODE, ARDUPLANE_TAKEOFF, set_mode_params(ARDUPLANE_TAKEOFF), "none",
                           stream_first=False, persistent=False),
-                arm_step("arming", "none"), climb_step("none", fraction=0.9),
-                mode_step("mode", self.custom_mode, self.mode_params, "law", stream_first=False), flying_step())
+                arm_step(Phase.ARMING, "none"), climb_step("none", fraction=0.9),
+                mode_step(Phase.MODE, self.custom_mode, self.mode_params, "law", stream_first=False), flying_step())
 
 
 _PX4_COPTER = Px4Copter()

@@ -62,6 +62,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -75,9 +76,30 @@ PRE_SWITCH_STREAM_S = 1.0  # wall seconds of setpoints before asking for a mode 
 MODE_SETTLE_WALL_S = 2.0  # a HEARTBEAT this soon after our mode command may predate it
 STALL_WALL_S = 1.0  # our setpoints stopped this long: a mode change is the autopilot's failsafe
 CLIMB_FRACTION = 0.95
-PILOT = "pilot in charge"
 PILOT_TOOK_OVER = "pilot took over"
-FLYING = "flying"
+
+
+class Phase(StrEnum):
+    """Where the agent is, as its stats' ``phase`` shows it (a str: the stats, logs and tests read
+    the value).  The start-up steps' phases in their order, then the agent's own."""
+
+    WAITING_FOR_AUTOPILOT = "waiting for autopilot"  # no HEARTBEAT from the autopilot yet
+    CONFIGURING = "configuring"
+    WAITING_FOR_READY = "waiting for ready"
+    PARAMETER = "parameter"
+    TAKEOFF_MODE = "takeoff-mode"
+    MODE = "mode"
+    ARMING = "arming"
+    ARMING_AFTER_MODE = "arming-after-mode"
+    TAKEOFF = "takeoff"
+    CLIMBING = "climbing"
+    FLYING = "flying"
+    PILOT = "pilot in charge"  # someone else took the vehicle: setpoints stopped
+    LINK_LOST = "autopilot link lost"  # no HEARTBEAT for --autopilot-timeout-s: setpoints withheld
+
+
+PILOT = Phase.PILOT
+FLYING = Phase.FLYING
 PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK (common.xml MAV_SYS_STATUS_SENSOR)
 ACK_OK = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
 #: Messages asked for at 1 Hz on a real autopilot (the readiness signals).
@@ -137,7 +159,7 @@ class Step:
     (None: a one-off step; else the condition that must still hold for the steps after it, e.g.
     armed)."""
 
-    phase: str
+    phase: Phase
     proof: str
     on_refusal: str
     stream: str
@@ -153,7 +175,7 @@ def configure_step(real_autopilot: bool, stream: str) -> Step:
     def act(s: Startup, now_s: float) -> None:
         s.configure(real_autopilot)
 
-    return Step("configuring", "at once (the telemetry shows whether it took)", "none (nothing to refuse)", stream,
+    return Step(Phase.CONFIGURING, "at once (the telemetry shows whether it took)", "none (nothing to refuse)", stream,
                 act, lambda s: s.configured)
 
 
@@ -168,7 +190,7 @@ def ready_step(autopilot: str, stream: str = "none") -> Step:
         def ready(s: Startup) -> bool:
             return s.view.prearm_ok and s.view.position_valid
         proof = "SYS_STATUS pre-arm check healthy and GLOBAL_POSITION_INT with a position"
-    return Step("waiting for ready", proof, "waits (the autopilot's STATUSTEXT says what it waits for)", stream,
+    return Step(Phase.WAITING_FOR_READY, proof, "waits (the autopilot's STATUSTEXT says what it waits for)", stream,
                 lambda s, now_s: None, ready)
 
 
@@ -180,10 +202,10 @@ def param_step(name: str, value: Callable[["Startup"], float]) -> Step:
         got = s.view.params.get(name)
         return got is not None and math.isclose(got, value(s), rel_tol=1e-5, abs_tol=1e-3)
 
-    return Step("parameter", f"PARAM_VALUE {name} with the value set", "resent every second", "none", act, done)
+    return Step(Phase.PARAMETER, f"PARAM_VALUE {name} with the value set", "resent every second", "none", act, done)
 
 
-def mode_step(phase: str, custom_mode: int, mode_params: tuple[float, float, float], stream: str,
+def mode_step(phase: Phase, custom_mode: int, mode_params: tuple[float, float, float], stream: str,
               stream_first: bool, persistent: bool = True) -> Step:
     def act(s: Startup, now_s: float) -> None:
         if stream_first and s.clock_wall_s(now_s - s.step_started_s) < PRE_SWITCH_STREAM_S:
@@ -198,7 +220,7 @@ def mode_step(phase: str, custom_mode: int, mode_params: tuple[float, float, flo
                 act, in_mode, in_mode if persistent else None)
 
 
-def arm_step(phase: str, stream: str) -> Step:
+def arm_step(phase: Phase, stream: str) -> Step:
     def act(s: Startup, now_s: float) -> None:
         s.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], now_s)
 
@@ -220,12 +242,12 @@ def takeoff_command_step(amsl: bool = False) -> Step:
         return (s.accepted(mavlink2.MAV_CMD_NAV_TAKEOFF)
                 or s.view.relative_altitude_m >= CLIMB_FRACTION * s.altitude_m)
 
-    return Step("takeoff", "NAV_TAKEOFF's COMMAND_ACK ACCEPTED (or already at 95 % of --alt-m)",
+    return Step(Phase.TAKEOFF, "NAV_TAKEOFF's COMMAND_ACK ACCEPTED (or already at 95 % of --alt-m)",
                 "resent every second (ArduCopter refuses it outside GUIDED or disarmed)", "none", act, done)
 
 
 def climb_step(stream: str, fraction: float = CLIMB_FRACTION) -> Step:
-    return Step("climbing", f"GLOBAL_POSITION_INT relative_alt >= {fraction:.0%} of --alt-m",
+    return Step(Phase.CLIMBING, f"GLOBAL_POSITION_INT relative_alt >= {fraction:.0%} of --alt-m",
                 "waits (a disarm on the way sends the sequence back to arming)", stream,
                 lambda s, now_s: None, lambda s: s.view.relative_altitude_m >= fraction * s.altitude_m)
 
@@ -271,7 +293,7 @@ class Startup:
         self._requested_mode: int | None = None
         self._accepted: set[int] = set()
         self._param_sent_s = -math.inf
-        self._last_phase: str | None = None
+        self._last_phase: Phase | None = None
         self.last_setpoint_s = -math.inf
         self.pilot_since_s: float | None = None
         self.pilot_mode: int | None = None
@@ -393,7 +415,7 @@ class Startup:
         self.status.phase = self.steps[index].phase
         self.step_started_s = now_s if now_s is not None else -math.inf
         for later in self.steps[index:]:
-            if later.phase == "takeoff":
+            if later.phase == Phase.TAKEOFF:
                 self._accepted.discard(mavlink2.MAV_CMD_NAV_TAKEOFF)
 
     def stream(self) -> str:
@@ -466,7 +488,7 @@ class Startup:
                 self._say(mavlink2.MAV_SEVERITY_WARNING,
                           f"autopilot left {self.profile.name}'s mode (now {mode_name(self.heartbeat)}) after our "
                           "setpoints stopped: asking again", False)
-                self._enter(self.index_of["mode"], now_s)
+                self._enter(self.index_of[Phase.MODE], now_s)
                 return
             self._yield(now_s)
         elif self.status.phase == PILOT:
@@ -479,7 +501,7 @@ class Startup:
                 self._say(mavlink2.MAV_SEVERITY_NOTICE,
                           f"retaking after {self.retake_after_pilot_s:g} s of the pilot's mode", True)
                 self.pilot_since_s = None
-                self._enter(self.index_of["mode"], now_s)
+                self._enter(self.index_of[Phase.MODE], now_s)
 
 
 GLOBAL_POSITION_RATE_HZ = 5.0
