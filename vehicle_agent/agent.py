@@ -154,16 +154,42 @@ class OwnFix:
 
 
 @dataclass
+class AgentCounters:
+    """What the agent counted since it started (its stats' counters, in this order).  The start-up
+    (``vehicle_agent.startup.Startup``) counts ``commands_sent``, ``acks``, ``commands_refused`` and
+    ``pilot_takeovers``; the agent the rest."""
+
+    ticks: int = 0
+    tick_revisions: int = 0
+    setpoints: int = 0
+    broadcasts: int = 0
+    peer_states: int = 0
+    peer_rejected: int = 0
+    target_samples: int = 0
+    target_rejected: int = 0
+    fix_rejected: int = 0
+    bad_commands: int = 0
+    peers_dropped: int = 0
+    peers_rejoined: int = 0
+    commands_sent: int = 0
+    acks: int = 0
+    autopilot_link_losses: int = 0
+    autopilot_link_recoveries: int = 0
+    setpoints_withheld: int = 0
+    own_sysid_heard: int = 0
+    commands_refused: int = 0
+    pilot_takeovers: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(vars(self))
+
+
+@dataclass
 class AgentStatus:
     phase: Phase = Phase.WAITING_FOR_AUTOPILOT
     armed: bool = False
     in_mode: bool = False
-    counters: dict = field(default_factory=lambda: {
-        "ticks": 0, "tick_revisions": 0, "setpoints": 0, "broadcasts": 0, "peer_states": 0, "peer_rejected": 0,
-        "target_samples": 0, "target_rejected": 0, "fix_rejected": 0, "bad_commands": 0, "peers_dropped": 0,
-        "peers_rejoined": 0, "commands_sent": 0, "acks": 0, "autopilot_link_losses": 0,
-        "autopilot_link_recoveries": 0, "setpoints_withheld": 0, "own_sysid_heard": 0, "commands_refused": 0,
-        "pilot_takeovers": 0})
+    counters: AgentCounters = field(default_factory=AgentCounters)
 
 
 class Agent:
@@ -241,7 +267,7 @@ class Agent:
         for msg in self.autopilot.receive():
             verdict = self._autopilot_message(msg, now_s)
             if verdict.kind == "rejected":
-                self.status.counters["fix_rejected"] += 1
+                self.status.counters.fix_rejected += 1
             stats.count(verdict)
 
     def _autopilot_message(self, msg, now_s: float) -> Verdict:
@@ -348,18 +374,18 @@ class Agent:
         try:
             state = read_odometry(msg, self.clock.epoch_unix_s, now_s, self.limits)
         except Rejected as refusal:
-            self.status.counters["peer_rejected"] += 1
+            self.status.counters.peer_rejected += 1
             return rejected(refusal.reason)
         if state.sysid == self.config.sysid:
             # The relay never echoes our own frames back: someone else flies under our sysid.
-            if self.status.counters["own_sysid_heard"] == 0:
+            if self.status.counters.own_sysid_heard == 0:
                 log.warning("agent %d: another system broadcasts its state under this agent's sysid %d "
                             "(a duplicate sysid?)", self.config.sysid, state.sysid)
-            self.status.counters["own_sysid_heard"] += 1
+            self.status.counters.own_sysid_heard += 1
             return ignored("own_sysid")
         if not self.table.update(state, now_s):
             return ignored("not_newer")
-        self.status.counters["peer_states"] += 1
+        self.status.counters.peer_states += 1
         self._last_delay_s = now_s - state.stamp_s
         return USED
 
@@ -373,12 +399,12 @@ class Agent:
         try:
             sample = read_follow_target(msg, self.mission.home.lat_deg, self.mission.home.lon_deg, now_s, self.limits)
         except Rejected as refusal:
-            self.status.counters["target_rejected"] += 1
+            self.status.counters.target_rejected += 1
             return rejected(refusal.reason)
         if sample.stamp_s < self.target_sample.stamp_s:
             return ignored("not_newer")
         self.target_sample = sample
-        self.status.counters["target_samples"] += 1
+        self.status.counters.target_samples += 1
         return USED
 
     # ------------------------------------------------------------ state and control
@@ -412,12 +438,12 @@ class Agent:
     def _peers_changed(self, peers: set[int], now_s: float) -> None:
         """The peers in the centroid are now ``peers``: count and log who dropped out and who rejoined."""
         for gone in sorted(self.active_peers - peers):
-            self.status.counters["peers_dropped"] += 1
+            self.status.counters.peers_dropped += 1
             self._peer_event(gone, "dropped", now_s)
             log.warning("agent %d: peer %d silent for over %.1f s, dropped from the centroid",
                         self.config.sysid, gone, self.config.silence_timeout_s)
         for back in sorted(peers - self.active_peers):
-            self.status.counters["peers_rejoined"] += 1
+            self.status.counters.peers_rejoined += 1
             self._peer_event(back, "rejoined", now_s)
             log.warning("agent %d: peer %d heard again, back in the centroid", self.config.sysid, back)
         self.active_peers = peers
@@ -447,7 +473,7 @@ class Agent:
             return
         self._phase_before_loss = self.status.phase
         self.status.phase = Phase.LINK_LOST
-        self.status.counters["autopilot_link_losses"] += 1
+        self.status.counters.autopilot_link_losses += 1
         # A rebooted autopilot has another boot time and may have another EKF origin.
         self.fix.boot_to_mission_s = None
         self.fix.origin_m = None
@@ -456,7 +482,7 @@ class Agent:
 
     def _autopilot_back(self, now_s: float) -> None:
         """A HEARTBEAT after the link was lost: start up again (rates, clock, origin, arm, mode)."""
-        self.status.counters["autopilot_link_recoveries"] += 1
+        self.status.counters.autopilot_link_recoveries += 1
         self.startup.restart(was_flying=self._phase_before_loss in (Phase.FLYING, Phase.PILOT))
         self._origin_requested_s = -math.inf
         silent_wall_s = self.clock.wall_delay_s(now_s - self._autopilot_heard_s)
@@ -526,14 +552,17 @@ class Agent:
         """Compute the turn-rate command from the state at ``now_s`` and send the setpoint."""
         own = self.own_state(now_s)
         if own is not None:
-            self.status.counters["tick_revisions" if revision else "ticks"] += 1
+            if revision:
+                self.status.counters.tick_revisions += 1
+            else:
+                self.status.counters.ticks += 1
             command = self.compute_command(now_s, own)
             if math.isfinite(command):
                 self.command_rad_s = command
             else:  # never send it: hold the last good command
-                self.status.counters["bad_commands"] += 1
+                self.status.counters.bad_commands += 1
         if self.status.phase == Phase.LINK_LOST:
-            self.status.counters["setpoints_withheld"] += 1
+            self.status.counters.setpoints_withheld += 1
             return
         stream = self.startup.stream()  # (none while waiting for the autopilot or the pilot has it)
         if stream == "law" and now_s < 0.0 and self.config.profile.holds_before_start:
@@ -564,7 +593,7 @@ class Agent:
             return
         self._send(self.autopilot, setpoint)
         self.startup.setpoint_sent(now_s)
-        self.status.counters["setpoints"] += 1
+        self.status.counters.setpoints += 1
         if self.first_setpoint_s is None and stream == "law":
             self.first_setpoint_s = now_s
 
@@ -587,7 +616,7 @@ class Agent:
             return
         self._send(self.swarm, encode_state(own, self.clock.epoch_unix_s, self.mission.comms.state_message,
                                             self.config.altitude_m))
-        self.status.counters["broadcasts"] += 1
+        self.status.counters.broadcasts += 1
 
     def _report(self, now_s: float) -> None:
         """NAMED_VALUE_FLOAT to the logger, stamped with mission milliseconds (our "boot" is
@@ -626,7 +655,7 @@ class Agent:
         """Everything the agent reports (its exit line and ``--stats-file``)."""
         target = self.target_sample
         key = self.config.signing_key
-        return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters,
+        return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters.as_dict(),
                 **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
                 "flying_since_s": self.flying_since_s, "pilot_since_s": self.startup.pilot_since_s,
                 "turn_rate_ratio": self.turn_ratio.ratio if self.turn_ratio else None,

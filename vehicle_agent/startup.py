@@ -307,7 +307,7 @@ class Startup:
             p = params + [0.0] * (7 - len(params))
             self._send(mavlink2.MAVLink_command_long_message(self.sysid, 1, command, 0, *p))
             self._pending, self._sent_s = (command, params), now_s
-            self.status.counters["commands_sent"] += 1
+            self.status.counters.commands_sent += 1
             if command == mavlink2.MAV_CMD_DO_SET_MODE:
                 self._mode_asked_s = now_s
 
@@ -370,7 +370,7 @@ class Startup:
         elif kind == "COMMAND_ACK":
             if not self._pending or msg.command != self._pending[0]:
                 return "not_pending"
-            self.status.counters["acks"] += 1
+            self.status.counters.acks += 1
             if msg.result in ACK_OK:
                 self._accepted.add(msg.command)
                 # Take the ACK as done; the next HEARTBEAT confirms (or undoes) it.
@@ -380,7 +380,7 @@ class Startup:
                     view.custom_mode = self._requested_mode
                     self.status.in_mode = view.custom_mode == self.profile.custom_mode
             else:
-                self.status.counters["commands_refused"] += 1
+                self.status.counters.commands_refused += 1
                 self._lines.warning(f"agent {self.sysid}: autopilot refused {enum_name('MAV_CMD', msg.command)}: "
                                     f"{enum_name('MAV_RESULT', msg.result)}")
         return None
@@ -470,7 +470,7 @@ class Startup:
         self.status.phase = PILOT
         self.pilot_since_s = now_s
         self.pilot_mode = view.custom_mode
-        self.status.counters["pilot_takeovers"] += 1
+        self.status.counters.pilot_takeovers += 1
         what = mode_name(self.heartbeat) if view.armed else "disarmed"
         self._say(mavlink2.MAV_SEVERITY_WARNING,
                   f"{PILOT_TOOK_OVER}: {what}{f' {when}' if when else ''}; setpoints stop", True)

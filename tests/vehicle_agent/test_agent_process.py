@@ -745,7 +745,7 @@ def test_a_non_finite_command_is_never_sent(tmp_path, monkeypatch):
         autopilot.close()
     (setpoint,) = [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert setpoint.yaw_rate == pytest.approx(-0.25)  # the held command, NED
-    assert agent.status.counters["bad_commands"] == 1 and agent.command_rad_s == 0.25
+    assert agent.status.counters.bad_commands == 1 and agent.command_rad_s == 0.25
 
 
 def test_agent_asks_for_its_position_and_attitude_at_the_control_rate_and_the_global_fix_slower(tmp_path):
