@@ -115,6 +115,18 @@ PEER_EVENTS_KEPT = 100
 #: SYSTEM_TIME tells the time at the autopilot now: it may be this much behind ours (wall s: the
 #: link's latency), or ``StateLimits.max_future_s`` ahead; else it is refused.
 CLOCK_LAG_TOLERANCE_WALL_S = 1.0
+#: The autopilot link's handlers: message type -> the Agent method that takes it (returns None
+#: when it used the message, else the Verdict; raises Rejected for an absurd value).
+AUTOPILOT_HANDLERS = {
+    "HEARTBEAT": "_on_heartbeat",
+    "SYSTEM_TIME": "_on_system_time",
+    "GPS_GLOBAL_ORIGIN": "_on_gps_global_origin",
+    "ATTITUDE": "_on_attitude",
+    "LOCAL_POSITION_NED": "_on_local_position_ned",
+    "GLOBAL_POSITION_INT": "_on_global_position_int",
+}
+#: Telemetry stamped by the autopilot's boot clock: ignored (``no_clock_yet``) until SYSTEM_TIME placed it.
+NEEDS_AUTOPILOT_CLOCK = frozenset({"ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"})
 
 
 @dataclass
@@ -255,6 +267,7 @@ class Agent:
         self._next_log_clock_s = -math.inf
         self._autopilot_heard_s = -math.inf  # mission time of the last HEARTBEAT from our autopilot
         self.peer_events: list[dict] = []
+        self._autopilot_handlers = {kind: getattr(self, name) for kind, name in AUTOPILOT_HANDLERS.items()}
 
     # ------------------------------------------------------------ links
 
@@ -271,85 +284,97 @@ class Agent:
             stats.count(verdict)
 
     def _autopilot_message(self, msg, now_s: float) -> Verdict:
-        """Take one message from the autopilot link; what was done with it."""
+        """Take one message from the autopilot link; what was done with it (its handler in
+        ``AUTOPILOT_HANDLERS``, a message of the start-up's ``Startup.TAKES``, or ignored)."""
         if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
             return ignored("other_system")
         kind = msg.get_type()
-        fix = self.fix
+        handler = self._autopilot_handlers.get(kind)
         try:
-            if kind == "HEARTBEAT":
-                if self.status.phase == Phase.LINK_LOST:
-                    self._autopilot_back(now_s)
-                self.startup.take(msg, now_s)
-                self._autopilot_heard_s = now_s
-                if self.status.phase == Phase.WAITING_FOR_AUTOPILOT:
-                    self.status.phase = Phase.CONFIGURING
-                    log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
-            elif kind == "SYSTEM_TIME" and self.config.profile.clock_from_arrival:
-                # The boot clock placed by arrival: the latest estimate that makes the link's
-                # latency smallest (a real SITL's UTC is not a clock: ArduPilot's ran 0.66 s behind).
-                candidate = now_s - msg.time_boot_ms / 1e3
-                if fix.boot_to_mission_s is None or candidate > fix.boot_to_mission_s:
-                    fix.boot_to_mission_s = candidate
-            elif kind == "SYSTEM_TIME":
-                if msg.time_unix_usec == 0:
-                    return ignored("no_time")
-                autopilot_now_s = msg.time_unix_usec / 1e6 - self.clock.epoch_unix_s
-                check_stamp(autopilot_now_s, now_s, self.clock_limits)
-                fix.boot_to_mission_s = autopilot_now_s - msg.time_boot_ms / 1e3
-            elif kind == "GPS_GLOBAL_ORIGIN":
-                origin = complex(frames.global_to_local(msg.latitude / 1e7, msg.longitude / 1e7,
-                                                        self.mission.home.lat_deg, self.mission.home.lon_deg))
-                check_position(origin, self.limits)
-                fix.origin_m = origin
-                self.startup.view.origin_known = True
-            elif kind in ("ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED") and fix.boot_to_mission_s is None:
-                return ignored("no_clock_yet")
-            elif kind == "ATTITUDE":
-                if not (math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed)):
-                    raise Rejected("non_finite")
-                yaw_rate = msg.yawspeed
-                if self.config.profile.body_rates:  # body rates -> the Euler (heading) rate
-                    if not (math.isfinite(msg.roll) and math.isfinite(msg.pitch) and math.isfinite(msg.pitchspeed)):
-                        raise Rejected("non_finite")
-                    yaw_rate = (msg.pitchspeed * math.sin(msg.roll) + msg.yawspeed * math.cos(msg.roll)) / \
-                        max(math.cos(msg.pitch), 0.1)
-                turn_rate = frames.yaw_rate_to_turn_rate_one(yaw_rate)
-                check_turn_rate(turn_rate, self.limits)
-                fix.heading_rad, fix.turn_rate_rad_s = frames.yaw_to_heading_one(msg.yaw), turn_rate
-            elif kind == "LOCAL_POSITION_NED":
-                if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
-                    raise Rejected("non_finite")
-                check_position(complex(msg.x, msg.y), self.limits)  # (from its origin: near home too)
-                fix.local_ned_m = (msg.x, msg.y)
-                if fix.origin_m is None:
-                    return ignored("no_origin_yet")
-                position = fix.origin_m + frames.ned_to_mission_one(msg.x, msg.y)
-                check_position(position, self.limits)
-                stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
-                check_stamp(stamp, now_s, self.limits)
-                fix.position_m, fix.stamp_s = position, stamp
-            elif kind == "GLOBAL_POSITION_INT":
-                # Checked always (an absurd fix gives no altitude either), used as the position only
-                # until the origin is known; then LOCAL_POSITION_NED's float metres.
-                position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
-                                                          self.mission.home.lat_deg, self.mission.home.lon_deg))
-                check_position(position, self.limits)
-                stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
-                check_stamp(stamp, now_s, self.limits)
-                if fix.origin_m is None:
-                    fix.position_m, fix.stamp_s = position, stamp
-                self.relative_altitude_m = msg.relative_alt / 1000.0
-                self.startup.position_seen(self.relative_altitude_m, msg.alt / 1000.0)
-            elif kind in Startup.TAKES:  # (the start-up's: readiness, acks, STATUSTEXT, parameters)
+            if handler is not None:
+                if kind in NEEDS_AUTOPILOT_CLOCK and self.fix.boot_to_mission_s is None:
+                    return ignored("no_clock_yet")
+                return handler(msg, now_s) or USED
+            if kind in Startup.TAKES:  # (the start-up's: readiness, acks, STATUSTEXT, parameters)
                 reason = self.startup.take(msg, now_s)
-                if reason is not None:
-                    return ignored(reason)
-            else:
-                return ignored("unused_type")
+                return USED if reason is None else ignored(reason)
         except Rejected as refusal:
             return rejected(refusal.reason)
-        return USED
+        return ignored("unused_type")
+
+    def _on_heartbeat(self, msg, now_s: float) -> None:
+        if self.status.phase == Phase.LINK_LOST:
+            self._autopilot_back(now_s)
+        self.startup.take(msg, now_s)
+        self._autopilot_heard_s = now_s
+        if self.status.phase == Phase.WAITING_FOR_AUTOPILOT:
+            self.status.phase = Phase.CONFIGURING
+            log.info("agent %d: autopilot found (type %d, autopilot %d)", self.config.sysid, msg.type, msg.autopilot)
+
+    def _on_system_time(self, msg, now_s: float) -> Verdict | None:
+        fix = self.fix
+        if self.config.profile.clock_from_arrival:
+            # The boot clock placed by arrival: the latest estimate that makes the link's
+            # latency smallest (a real SITL's UTC is not a clock: ArduPilot's ran 0.66 s behind).
+            candidate = now_s - msg.time_boot_ms / 1e3
+            if fix.boot_to_mission_s is None or candidate > fix.boot_to_mission_s:
+                fix.boot_to_mission_s = candidate
+            return None
+        if msg.time_unix_usec == 0:
+            return ignored("no_time")
+        autopilot_now_s = msg.time_unix_usec / 1e6 - self.clock.epoch_unix_s
+        check_stamp(autopilot_now_s, now_s, self.clock_limits)
+        fix.boot_to_mission_s = autopilot_now_s - msg.time_boot_ms / 1e3
+        return None
+
+    def _on_gps_global_origin(self, msg, now_s: float) -> None:
+        origin = complex(frames.global_to_local(msg.latitude / 1e7, msg.longitude / 1e7,
+                                                self.mission.home.lat_deg, self.mission.home.lon_deg))
+        check_position(origin, self.limits)
+        self.fix.origin_m = origin
+        self.startup.view.origin_known = True
+
+    def _on_attitude(self, msg, now_s: float) -> None:
+        if not (math.isfinite(msg.yaw) and math.isfinite(msg.yawspeed)):
+            raise Rejected("non_finite")
+        yaw_rate = msg.yawspeed
+        if self.config.profile.body_rates:  # body rates -> the Euler (heading) rate
+            if not (math.isfinite(msg.roll) and math.isfinite(msg.pitch) and math.isfinite(msg.pitchspeed)):
+                raise Rejected("non_finite")
+            yaw_rate = (msg.pitchspeed * math.sin(msg.roll) + msg.yawspeed * math.cos(msg.roll)) / \
+                max(math.cos(msg.pitch), 0.1)
+        turn_rate = frames.yaw_rate_to_turn_rate_one(yaw_rate)
+        check_turn_rate(turn_rate, self.limits)
+        self.fix.heading_rad, self.fix.turn_rate_rad_s = frames.yaw_to_heading_one(msg.yaw), turn_rate
+
+    def _on_local_position_ned(self, msg, now_s: float) -> Verdict | None:
+        fix = self.fix
+        if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+            raise Rejected("non_finite")
+        check_position(complex(msg.x, msg.y), self.limits)  # (from its origin: near home too)
+        fix.local_ned_m = (msg.x, msg.y)
+        if fix.origin_m is None:
+            return ignored("no_origin_yet")
+        position = fix.origin_m + frames.ned_to_mission_one(msg.x, msg.y)
+        check_position(position, self.limits)
+        stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
+        check_stamp(stamp, now_s, self.limits)
+        fix.position_m, fix.stamp_s = position, stamp
+        return None
+
+    def _on_global_position_int(self, msg, now_s: float) -> None:
+        # Checked always (an absurd fix gives no altitude either), used as the position only
+        # until the origin is known; then LOCAL_POSITION_NED's float metres.
+        fix = self.fix
+        position = complex(frames.global_to_local(msg.lat / 1e7, msg.lon / 1e7,
+                                                  self.mission.home.lat_deg, self.mission.home.lon_deg))
+        check_position(position, self.limits)
+        stamp = msg.time_boot_ms / 1e3 + fix.boot_to_mission_s
+        check_stamp(stamp, now_s, self.limits)
+        if fix.origin_m is None:
+            fix.position_m, fix.stamp_s = position, stamp
+        self.relative_altitude_m = msg.relative_alt / 1000.0
+        self.startup.position_seen(self.relative_altitude_m, msg.alt / 1000.0)
 
     @staticmethod
     def _take(link, classify, now_s: float) -> int:
