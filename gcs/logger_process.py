@@ -54,6 +54,7 @@ from vehicle_agent.conventions import LOGGER_PORT
 from vehicle_agent.links import ConnectionStringError, DatagramReader, Endpoint, FrameDecoder, UdpLink, open_link, \
     parse_connection
 from vehicle_agent.mission import Mission, load_mission
+from vehicle_agent.process import replace_file
 
 DEFAULT_LISTEN = f"udpin:127.0.0.1:{LOGGER_PORT}"
 TLOG_NAME = "mission.tlog"
@@ -81,9 +82,7 @@ class LoggerError(RuntimeError):
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     """Write ``data`` as JSON to ``path`` through a temporary file and ``os.replace``: readers
     see the old file or the new one, never half of one."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    replace_file(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 class StampedReader:

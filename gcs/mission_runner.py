@@ -56,7 +56,6 @@ others dropped it and took it back: the gap) and the resolved mission, and print
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import random
@@ -78,7 +77,7 @@ from vehicle_agent.mission import Mission, MissionError
 from sitl.autopilot_sitl import instance_connections
 from sitl.radio import frames_airtime_s
 from sitl.vehicle_process import GCS_PORT, SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
-from vehicle_agent.process import write_stats_file
+from vehicle_agent.process import die_with_parent, write_stats_file
 from vehicle_agent.conventions import EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE, TARGET_SYSID
 
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
@@ -102,7 +101,6 @@ TICK_RT_PRIORITY = 6
 POLL_S = 0.1
 #: A child is restarted at most this many times.
 MAX_RESTARTS = 3
-PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 #: ``--autopilot``: what flies each vehicle.  ``kinematic`` is our SITL (``swarmtrack sitl
 #: vehicle``); the others are real autopilot SITL instances (``sitl.autopilot_sitl``), each with
 #: the agent profile of the same name: ``(autopilot, vehicle or SIH model, agent profile)``.
@@ -170,20 +168,6 @@ def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic"
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise MissionError("--out", "", f"cannot create {out_dir} ({error.strerror or error})") from None
-
-
-def _die_with_parent(parent_pid: int):
-    """A ``preexec_fn``: SIGTERM this child when its parent dies (Linux; elsewhere nothing)."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up in the parent, not after fork
-
-    def preexec() -> None:
-        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent_pid:  # the parent died before the call: nobody would tell us
-            os._exit(1)
-
-    return preexec
 
 
 #: Planned ports are drawn from below the kernel's ephemeral range, from here up.
@@ -438,7 +422,7 @@ class MissionRun:
         self.fatal: Death | None = None
         (plan.out_dir / "processes").mkdir(parents=True, exist_ok=True)
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self._preexec = _die_with_parent(os.getpid())
+        self._preexec = die_with_parent(signal.SIGTERM, os.getpid())
         self.epoch_released = False
 
     def start(self) -> None:

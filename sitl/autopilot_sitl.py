@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vehicle_agent.conventions import OFFBOARD_BASE_PORT
+from vehicle_agent.process import die_with_parent
 
 ARDUPILOT_DIR_VARIABLE = "SWARMTRACK_ARDUPILOT_DIR"
 PX4_DIR_VARIABLE = "SWARMTRACK_PX4_DIR"
@@ -295,24 +296,13 @@ def _wait_until(ready, process: subprocess.Popen, log_path: Path, what: str, tim
         time.sleep(0.05)
 
 
-PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGKILL when the process that started it dies (ArduPilot exits
-    by itself then only once booted; one still waiting for its SERIAL0 client would linger)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
-
-
 def _spawn(argv: list[str], cwd: Path, env: dict[str, str], log_path: Path) -> subprocess.Popen:
     with open(log_path, "wb") as log_file:
+        # SIGKILL when the process that started it dies: ArduPilot exits by itself then only once
+        # booted, and one still waiting for its SERIAL0 client would linger.
         return subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log_file,
-                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+                                stderr=subprocess.STDOUT, start_new_session=True,
+                                preexec_fn=die_with_parent(signal.SIGKILL))
 
 
 def _px4_command_links(bin_dir: Path, into: Path) -> Path:

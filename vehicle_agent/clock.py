@@ -56,9 +56,9 @@ def wait_for_epoch(epoch_file: str | Path, timeout_s: float = EPOCH_WAIT_TIMEOUT
 
 def release_epoch(epoch_file: str | Path, epoch_unix_s: float) -> None:
     """Write the epoch for every process waiting on ``epoch_file`` (atomically: tmp, then rename)."""
-    tmp = Path(f"{epoch_file}.tmp")
-    tmp.write_text(repr(epoch_unix_s))
-    os.replace(tmp, epoch_file)
+    from vehicle_agent.process import replace_file
+
+    replace_file(epoch_file, repr(epoch_unix_s))
 
 
 class Clock(Protocol):

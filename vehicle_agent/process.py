@@ -89,12 +89,35 @@ def write_stats_file(path: str, stats: dict) -> None:
     replace_file(path, json.dumps(stats) + "\n")
 
 
-def replace_file(path: str, text: str) -> None:
-    """Replace ``path`` atomically with ``text`` (tmp file, then os.replace)."""
-    tmp = f"{path}.tmp{os.getpid()}"
+def replace_file(path: str | os.PathLike, text: str) -> None:
+    """Replace ``path`` atomically with ``text`` (tmp file, then os.replace): a reader sees the
+    old file or the new one, never half of one."""
+    tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as f:
         f.write(text)
     os.replace(tmp, path)
+
+
+PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
+
+
+def die_with_parent(signum: int, parent_pid: int | None = None) -> Callable[[], None] | None:
+    """A ``preexec_fn`` for a child process: the kernel sends it ``signum`` when the thread that
+    started it dies (Linux's PR_SET_PDEATHSIG; elsewhere None: no such thing).  With
+    ``parent_pid``, a child whose parent died before the call (nobody would tell it) exits at once
+    with status 1.  prctl is looked up here, in the parent, not after the fork."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+        if parent_pid is not None and os.getppid() != parent_pid:
+            os._exit(1)
+
+    return preexec
 
 
 class StatsFile:
