@@ -186,6 +186,13 @@ class StepMetrics:
     overshoot: float
 
 
+def _first_time(progress: NDArray[np.float64], times_s: NDArray[np.float64], fraction: float) -> float:
+    """The first time (s) at which a step's ``progress`` (0 before, 1 at its new level) reaches
+    ``fraction``; NaN if it never does."""
+    hit = np.flatnonzero(progress >= fraction)
+    return float(times_s[hit[0]]) if len(hit) else float("nan")
+
+
 def step_metrics(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, levels: ArrayLike,
                  half_window_samples: int = 3) -> list[StepMetrics]:
     """For each transition of the command: when the measured rate (central difference of the heading,
@@ -211,10 +218,6 @@ def step_metrics(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, le
         r0, r1 = float(np.mean(before)), float(np.mean(final))
         progress = (rate[during] - r0) / (r1 - r0)
         times = t[during] - start
-
-        def first(fraction: float) -> float:
-            hit = np.flatnonzero(progress >= fraction)
-            return float(times[hit[0]]) if len(hit) else float("nan")
-
-        out.append(StepMetrics(first(0.632), first(0.9), max(float(np.max(progress)) - 1.0, 0.0)))
+        out.append(StepMetrics(_first_time(progress, times, 0.632), _first_time(progress, times, 0.9),
+                               max(float(np.max(progress)) - 1.0, 0.0)))
     return out

@@ -6,7 +6,6 @@ Bad flags, connection strings or mission files print one line and exit with stat
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Sequence
 
 from sitl.autopilot import VehicleConfig
@@ -21,7 +20,6 @@ from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-expor
     mission_clock,
     run_command,
 )
-from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 
 

@@ -26,7 +26,7 @@ import pytest
 from gcs.logger_process import STATS_PERIOD_S, TLOG_FLUSH_PERIOD_S
 from gcs.recording import SERIES_FLUSH_S, read_recording
 from gcs.tlog import TlogReadStats, mission_time_s, read_tlog
-from tests.processes import REPO, alive, write_team_mission
+from tests.processes import alive, write_team_mission
 
 SPEEDUP = 3.0
 KILL_AT_S = 12.0  # mission time of the kill: the team is flying, the tlog holds thousands of frames

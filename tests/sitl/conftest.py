@@ -118,3 +118,20 @@ def sitl(processes):
     yield start
     for client in clients:
         client.close()
+
+
+@pytest.fixture
+def endpoints():
+    """``endpoints(cls=Endpoint, *args)`` makes a relay test endpoint (``tests.sitl.test_relay``'s
+    ``Endpoint`` or ``Agent``) and closes every one it made after the test."""
+    from tests.sitl.test_relay import Endpoint
+
+    made: list[Endpoint] = []
+
+    def make(cls=Endpoint, *args):
+        made.append(cls(*args))
+        return made[-1]
+
+    yield make
+    for e in made:
+        e.close()

@@ -14,7 +14,7 @@ import yaml
 from sitl.radio import RadioChannel, airtime_s, link_loss_probability, range_loss_probability
 from sitl.relay import RelayComms, RelayCore
 from sitl.simulator import engine_refusal, simulate
-from tests.sitl.test_relay import Agent, Relay, endpoints, join, pump, _odometry  # noqa: F401 (a fixture)
+from tests.sitl.test_relay import Agent, Relay, join, pump, _odometry
 from vehicle_agent.clock import ManualClock
 from vehicle_agent.links import MavlinkEncoder
 from vehicle_agent.mission import Radio, load_mission, with_overrides

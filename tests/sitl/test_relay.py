@@ -162,19 +162,6 @@ class Relay:
         return self.child.returncode, self.stats(), err.strip().splitlines()
 
 
-@pytest.fixture
-def endpoints():
-    made: list[Endpoint] = []
-
-    def make(cls=Endpoint, *args):
-        made.append(cls(*args))
-        return made[-1]
-
-    yield make
-    for e in made:
-        e.close()
-
-
 def join(agents: list[Agent], timeout_s: float = 5.0) -> None:
     """Each agent says hello in turn; wait until the last hello reached the first agent (so the
     relay knows them all), then forget what has arrived (with the jitter still to come)."""

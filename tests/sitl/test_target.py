@@ -5,7 +5,6 @@ from 100 s to 150 s), in closed form."""
 from __future__ import annotations
 
 import cmath
-import math
 
 import numpy as np
 import pytest

@@ -4,6 +4,7 @@ Every problem must raise MissionError whose str() is one line "source: key: prob
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,6 @@ from vehicle_agent.mission import (
     Cost,
     Home,
     InitialState,
-    Mission,
     MissionError,
     RandomInitial,
     Target,
@@ -542,7 +542,7 @@ def test_missions_are_hashable_and_frozen():
     # The simulator groups identical targets by using Target as a dict key.
     m = mission_from_dict(minimal())
     assert hash(m.target) == hash(Target())
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         m.seed = 3  # type: ignore[misc]
 
 
