@@ -3,7 +3,7 @@
 The paper (*Target Tracking Control with Limited Communication and Steering Dynamics*) models a
 vehicle's steering as the first-order lag of eq. (31), ``tau_omega * d(omega)/dt = u - omega``.
 This bench measures which ``tau`` fits real autopilots: it starts each SITL with
-``sitl.autopilot_sitl`` (binaries from ``SWARMTRACK_ARDUPILOT_DIR`` / ``SWARMTRACK_PX4_DIR``), takes
+``sitl.real_autopilots`` (binaries from ``SWARMTRACK_ARDUPILOT_DIR`` / ``SWARMTRACK_PX4_DIR``), takes
 the vehicle to flight in its guided/offboard mode, holds straight flight, then commands turn-rate
 steps (``0 -> +a -> -a -> 0 -> -a -> +a -> 0`` rad/s, ``--step-s`` each) at the vehicle's natural
 speed, and fits a first-order lag with gain and dead time (``bench/first_order_fit.py``) to the
@@ -66,7 +66,7 @@ from relay_delay import cpu_seconds  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from sitl.autopilot_sitl import SitlInstance, SitlNotFound, free_instance, start_ardupilot, start_px4  # noqa: E402
+from sitl.real_autopilots import SitlInstance, SitlNotFound, free_instance, start_ardupilot, start_px4  # noqa: E402
 from vehicle_agent import frames  # noqa: E402
 from vehicle_agent.conventions import AUTOPILOT_COMPID  # noqa: E402
 from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF  # noqa: E402
@@ -705,7 +705,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.step_rad_s <= 0 or args.step_s <= 2 or args.rate_hz < 2:
         parser.error("--step-rad-s must be > 0, --step-s > 2, --rate-hz >= 2 (autopilots drop slower streams)")
 
-    from sitl.autopilot_sitl import DEFAULT_HOME, Home
+    from sitl.real_autopilots import DEFAULT_HOME, Home
 
     airframes = _airframes(Home(DEFAULT_HOME.lat_deg, DEFAULT_HOME.lon_deg, DEFAULT_HOME.alt_m, 0.0), args)
     print(f"turn-rate steps 0 -> +{args.step_rad_s:g} -> -{args.step_rad_s:g} -> 0 -> -{args.step_rad_s:g} -> "

@@ -74,7 +74,7 @@ from gcs.progress import Progress
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
-from sitl.autopilot_sitl import instance_connections
+from sitl.real_autopilots import instance_connections
 from sitl.radio import frames_airtime_s
 from sitl.vehicle_process import GCS_PORT, SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.process import die_with_parent, write_stats_file
@@ -102,7 +102,7 @@ POLL_S = 0.1
 #: A child is restarted at most this many times.
 MAX_RESTARTS = 3
 #: ``--autopilot``: what flies each vehicle.  ``kinematic`` is our SITL (``swarmtrack sitl
-#: vehicle``); the others are real autopilot SITL instances (``sitl.autopilot_sitl``), each with
+#: vehicle``); the others are real autopilot SITL instances (``sitl.real_autopilots``), each with
 #: the agent profile of the same name: ``(autopilot, vehicle or SIH model, agent profile)``.
 AUTOPILOTS: dict[str, tuple[str, str, str] | None] = {
     "kinematic": None,
@@ -144,7 +144,7 @@ def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic"
         raise MissionError("--autopilot", "", f"unknown autopilot {autopilot!r}; expected one of {', '.join(AUTOPILOTS)}")
     real = AUTOPILOTS[autopilot]
     if real is not None:
-        from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlNotFound, sitl_directory
+        from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlNotFound, sitl_directory
 
         if speedup != 1.0:
             raise MissionError("--speedup", "", f"real autopilots fly in real time: --speedup 1 with --autopilot {autopilot}")
@@ -317,7 +317,7 @@ def real_homes(mission: Mission, alt_m: float = 0.0):
     above sea level (PX4's SIH starts facing north whatever it is given)."""
     import math as _math
 
-    from sitl.autopilot_sitl import Home
+    from sitl.real_autopilots import Home
     from vehicle_agent import frames
 
     positions, headings = mission.initial_states()
@@ -369,7 +369,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
             instance = k - 1
             run_dir = out_dir.resolve() / "processes" / f"vehicle{k}"
             home = homes[k - 1]
-            add(Child(f"vehicle{k}", [python, "-m", "sitl.autopilot_sitl", kind, vehicle, "--instance", str(instance),
+            add(Child(f"vehicle{k}", [python, "-m", "sitl.real_autopilots", kind, vehicle, "--instance", str(instance),
                                       "--sysid", str(k), "--run-dir", str(run_dir),
                                       "--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r},{home.heading_deg!r}"],
                       epoch_aware=False))

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from typing import Sequence
 
-from sitl.autopilot import VehicleConfig
+from sitl.kinematic_autopilot import VehicleConfig
 from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent import arguments
 from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-exported)

@@ -1,7 +1,7 @@
 """``swarmtrack sitl vehicle``: one simulated aircraft per process, on real UDP sockets
 (``swarmtrack sitl fleet``: many, each still on its own links and sysid, in one process).
 
-The process runs :class:`sitl.autopilot.KinematicAutopilot` against the mission clock: every
+The process runs :class:`sitl.kinematic_autopilot.KinematicAutopilot` against the mission clock: every
 loop it reads a bounded batch of the datagrams waiting on each link (``vehicle_agent.links``: a
 flood on one link never holds up the physics, the telemetry or the other links), integrates the
 physics up to each message's arrival (the kernel's receive stamp of its datagram, so a setpoint
@@ -27,7 +27,7 @@ import math
 import select
 from dataclasses import dataclass
 
-from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
+from sitl.kinematic_autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link, send_frames
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging, reduce_timer_slack  # noqa: F401 (re-exported for the CLIs)

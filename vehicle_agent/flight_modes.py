@@ -7,7 +7,7 @@ A HEARTBEAT's ``custom_mode`` is autopilot-specific:
     PX4         ``main_mode << 16 | sub_mode << 24`` (PX4's ``px4_custom_mode.h``; OFFBOARD is
                 main mode 6, AUTO_LOITER main 4 sub 3); our kinematic SITL speaks PX4's modes
 
-The agent's profiles (``vehicle_agent.profiles``), the kinematic SITL (``sitl.autopilot``), the
+The agent's profiles (``vehicle_agent.profiles``), the kinematic SITL (``sitl.kinematic_autopilot``), the
 recording (``gcs.recording``) and the benches take the numbers and names from here.  Names of
 modes that swarmtrack does not use come from pymavlink (:func:`mode_name`).
 """

@@ -233,7 +233,7 @@ class Profile:
 
 
 class Kinematic(Profile):
-    """Our kinematic SITL (``sitl.autopilot``, PX4's custom modes): arm, then OFFBOARD after a second
+    """Our kinematic SITL (``sitl.kinematic_autopilot``, PX4's custom modes): arm, then OFFBOARD after a second
     of setpoints; the law's setpoints from the start."""
 
     name = "kinematic"

@@ -1,4 +1,4 @@
-"""Fixtures for the tests that fly real autopilot SITL (``sitl.autopilot_sitl``).
+"""Fixtures for the tests that fly real autopilot SITL (``sitl.real_autopilots``).
 
 They read only the environment variables ``SWARMTRACK_ARDUPILOT_DIR`` and ``SWARMTRACK_PX4_DIR``
 (CI's ``.ci/run`` sets them when the binaries are there); without them every test here is skipped,
@@ -11,7 +11,7 @@ import os
 
 import pytest
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlInstance, SitlNotFound, sitl_directory
+from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlInstance, SitlNotFound, sitl_directory
 
 
 def require_sitl(variable: str, needs: tuple[str, ...] = ()):

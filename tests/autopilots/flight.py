@@ -21,7 +21,7 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
-from sitl.autopilot_sitl import SitlInstance, listening_tcp_ports
+from sitl.real_autopilots import SitlInstance, listening_tcp_ports
 from tests.processes import REPO, free_udp_port
 
 OBSERVER_SYSID = 245  # a ground station's own system id (not a vehicle of the mission)
@@ -184,7 +184,7 @@ class AgentFlight:
         with open(self.log_path, "w") as log:
             self.agent = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
         try:
-            if sitl.autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
+            if sitl.kinematic_autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
                 port = int(sitl.observer_connection.rsplit(":", 1)[1])
                 deadline = time.monotonic() + 60.0
                 while port not in listening_tcp_ports() and time.monotonic() < deadline and self.agent.poll() is None:

@@ -1,4 +1,4 @@
-"""The SITL launcher (``sitl.autopilot_sitl``) on the real binaries: each instance boots, speaks
+"""The SITL launcher (``sitl.real_autopilots``) on the real binaries: each instance boots, speaks
 MAVLink with its own system id on the agent link and on the observer link, lives in its own run
 directory with the loopback shim, and stop() ends its process group."""
 
@@ -10,7 +10,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, SitlPortsInUse, \
+from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, SitlPortsInUse, \
     free_instance, sitl_directory, start_ardupilot, start_px4
 from tests.processes import alive
 
@@ -90,17 +90,17 @@ def test_px4_instance_boots_with_its_sysid(px4_dir, sitl_instances):
 
 
 def test_the_exec_entry_point_runs_an_instance_from_a_relative_run_directory(px4_dir, tmp_path):
-    """``python -m sitl.autopilot_sitl`` (what ``mission run --autopilot`` starts, with the run
+    """``python -m sitl.real_autopilots`` (what ``mission run --autopilot`` starts, with the run
     folder under ``--out``, often relative): the instance it becomes answers with its sysid."""
     import signal
     import subprocess
     import sys
 
-    from sitl.autopilot_sitl import free_instance
+    from sitl.real_autopilots import free_instance
     from tests.processes import REPO
 
     instance = free_instance("px4", first=6)
-    child = subprocess.Popen([sys.executable, "-m", "sitl.autopilot_sitl", "px4", "quadx", "--instance", str(instance),
+    child = subprocess.Popen([sys.executable, "-m", "sitl.real_autopilots", "px4", "quadx", "--instance", str(instance),
                               "--home", "47.397742,8.545594,488.0,0.0", "--run-dir", "rel/vehicle1"],
                              cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, start_new_session=True)

@@ -14,7 +14,7 @@ import pytest
 
 from gcs.autopilot_tap import FORWARDED, TRUTH_RATE_HZ
 from gcs.mission_runner import free_udp_ports
-from sitl.autopilot_sitl import start_ardupilot, start_px4
+from sitl.real_autopilots import start_ardupilot, start_px4
 from vehicle_agent.links import open_link
 
 REPO = Path(__file__).resolve().parents[2]

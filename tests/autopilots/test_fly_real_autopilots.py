@@ -27,7 +27,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, free_instance, \
+from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, Home, SitlNotFound, free_instance, \
     sitl_directory, start_ardupilot, start_px4
 from tests.autopilots.conftest import skip_or_fail
 from tests.autopilots.flight import AgentFlight, heading_rate_rad_s, interpolate

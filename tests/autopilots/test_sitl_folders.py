@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from sitl.autopilot_sitl import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE
+from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE
 from tests.autopilots.conftest import require_sitl
 
 

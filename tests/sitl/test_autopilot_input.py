@@ -1,4 +1,4 @@
-"""sitl/autopilot.py against bad values (the logic, no sockets): what it refuses never reaches its
+"""sitl/kinematic_autopilot.py against bad values (the logic, no sockets): what it refuses never reaches its
 state, each refusal is counted with its reason, and a flood of bad requests is not echoed as
 STATUSTEXT.  (tests/reliability/test_fuzz.py floods the real process.)"""
 
@@ -9,7 +9,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
+from sitl.kinematic_autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.links import USED
 
 SYSID = 1

@@ -1,5 +1,5 @@
 """The SITL vehicle on the wire, driven by pymavlink's own client (mavutil) over loopback UDP:
-every message and command the emulator claims to handle (see ``sitl/autopilot.py``)."""
+every message and command the emulator claims to handle (see ``sitl/kinematic_autopilot.py``)."""
 
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl.autopilot import KinematicAutopilot, VehicleConfig
+from sitl.kinematic_autopilot import KinematicAutopilot, VehicleConfig
 from vehicle_agent.flight_modes import PX4_MAIN_OFFBOARD
 
 START = 10.0 + 20.0j

@@ -9,7 +9,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.autopilot import KinematicAutopilot, LinkSession, VehicleConfig
+from sitl.kinematic_autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent import frames
 from vehicle_agent.links import MavlinkEncoder
 from vehicle_agent.profiles import GRAVITY_M_S2, PROFILES, bank_angle_rad, get_profile

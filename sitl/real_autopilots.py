@@ -38,7 +38,7 @@ Two ArduPilot pitfalls this module handles or documents:
 
 API (all that a bench or a test needs)::
 
-    from sitl.autopilot_sitl import Home, start_ardupilot, start_px4
+    from sitl.real_autopilots import Home, start_ardupilot, start_px4
 
     with start_ardupilot("copter", instance=0, home=Home(-35.363261, 149.165230, 584.0, 90.0)) as sitl:
         sitl.agent_connection      # 'tcp:127.0.0.1:5760'
@@ -429,13 +429,13 @@ def start_px4(model: str, instance: int = 0, home: Home | None = None, *, direct
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sitl.autopilot_sitl ardupilot VEHICLE|px4 MODEL --instance I --home LAT,LON,ALT,HDG
+    """``python -m sitl.real_autopilots ardupilot VEHICLE|px4 MODEL --instance I --home LAT,LON,ALT,HDG
     --run-dir DIR [--sysid S]``: become that SITL instance (exec, in ``--run-dir``), so that a
     mission runner starts, watches and restarts it as any other child (its parent is the runner,
     which ArduPilot needs to stay alive)."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m sitl.autopilot_sitl", description=main.__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m sitl.real_autopilots", description=main.__doc__.split("\n\n")[0])
     parser.add_argument("autopilot", choices=("ardupilot", "px4"))
     parser.add_argument("vehicle", help="ArduPilot: copter | plane; PX4: a SIH model (quadx, airplane, ...)")
     parser.add_argument("--instance", type=int, required=True)
