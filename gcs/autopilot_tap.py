@@ -39,7 +39,7 @@ from typing import Sequence
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import arguments
-from vehicle_agent.cli import OneLineParser, add_clock_flags, add_stats_file_flag, mission_clock, \
+from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_stats_file_flag, mission_clock, \
     run_command
 from vehicle_agent.links import MavlinkEncoder, input_summary, open_link, send_frames
 from vehicle_agent.process import StatsFile, StopFlag, configure_logging

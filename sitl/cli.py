@@ -11,7 +11,7 @@ from typing import Sequence
 from sitl.kinematic_autopilot import VehicleConfig
 from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent import arguments
-from vehicle_agent.cli import (  # noqa: F401 (shared flag conventions, re-exported)
+from vehicle_agent.command_line import (  # noqa: F401 (shared flag conventions, re-exported)
     EXIT_USAGE,
     OneLineParser,
     add_clock_flags,

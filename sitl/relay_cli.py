@@ -1,7 +1,7 @@
 """Command line of the radio-network relay: ``swarmtrack relay`` and ``python -m sitl.relay_cli``.
 
 Bad flags, connection strings or mission files print one line and exit with status 2 (the
-conventions of ``vehicle_agent.cli``, which ``sitl.cli`` re-exports).  This module imports
+conventions of ``vehicle_agent.command_line``, which ``sitl.cli`` re-exports).  This module imports
 nothing from ``sitl.cli``, so ``sitl.cli`` and ``gcs.cli`` may import it at their top.
 
     python -m sitl.relay_cli --mission missions/paper/beacon-both.yaml --tap udpout:127.0.0.1:14700
@@ -16,7 +16,7 @@ from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
 from vehicle_agent import arguments
-from vehicle_agent.cli import OneLineParser, add_clock_flags, add_rt_priority_flag, add_stats_file_flag, \
+from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_rt_priority_flag, add_stats_file_flag, \
     mission_clock, run_command
 from vehicle_agent.mission import load_mission
 from vehicle_agent.process import StopFlag, configure_logging

@@ -2,7 +2,7 @@
 processes, the relay, the logger and the ``swarmtrack`` command line).
 
 Each turns one flag's text into its value, or raises ``argparse.ArgumentTypeError`` with a
-one-line reason, which ``vehicle_agent.cli.OneLineParser`` prints as
+one-line reason, which ``vehicle_agent.command_line.OneLineParser`` prints as
 ``prog: error: argument --flag: reason`` (exit status 2).
 """
 

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from tests.processes import REPO
-from vehicle_agent.cli import EpochFile, OneLineParser, add_clock_flags, mission_clock
+from vehicle_agent.command_line import EpochFile, OneLineParser, add_clock_flags, mission_clock
 from vehicle_agent.clock import EpochTimeout, ready_marker, release_epoch, wait_for_epoch
 
 
