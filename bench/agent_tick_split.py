@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from agent_budget import budget_mission
 from gcs.mission_runner import free_udp_ports
-from vehicle_agent.agent import Agent, AgentConfig
+from vehicle_agent.agent import Agent, AgentConfig, open_agent_links
 from vehicle_agent.clock import ManualClock
 from vehicle_agent.links import MavlinkEncoder
 from vehicle_agent.profiles import get_profile
@@ -49,7 +49,7 @@ def flying_agent(vehicles: int) -> tuple[Agent, ManualClock, int, socket.socket]
                          autopilot=f"udpin:127.0.0.1:{autopilot_port}", swarm=f"udpout:127.0.0.1:{swarm_port}",
                          target=f"udpin:127.0.0.1:{target_port}")
     clock = ManualClock(start_s=START_S)
-    agent = Agent(config, clock)
+    agent = Agent(config, clock, open_agent_links(config))
     agent.fix.boot_to_mission_s, agent.fix.origin_m = 0.0, 0j  # (SYSTEM_TIME and GPS_GLOBAL_ORIGIN came)
     agent.status.armed, agent.status.phase = True, FLYING
     agent.startup.stream = lambda: "law"  # (its start-up done: the law's setpoints)

@@ -88,7 +88,7 @@ from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.kinematics import propagate_arc_one
 from vehicle_agent.laws import turn_rate_command_one
-from vehicle_agent.links import USED, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
+from vehicle_agent.links import USED, Link, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import StatsFile, reduce_timer_slack
@@ -204,19 +204,47 @@ class AgentStatus:
     counters: AgentCounters = field(default_factory=AgentCounters)
 
 
-class Agent:
-    """One vehicle's agent: state, control and protocol, driven by :meth:`step`."""
+@dataclass
+class AgentLinks:
+    """The agent's four links, opened by the caller (:func:`open_agent_links` for the connection
+    strings of an :class:`AgentConfig`; in-process ``MemoryLink`` ends in tests): the agent itself
+    opens no socket."""
 
-    def __init__(self, config: AgentConfig, clock: MissionClock) -> None:
+    autopilot: Link
+    swarm: Link
+    target: Link
+    log: Link | None = None
+
+
+def open_agent_links(config: AgentConfig) -> AgentLinks:
+    """The links of ``config``'s connection strings (the swarm link signed with its key, if any);
+    a one-line ``ConnectionStringError`` if one cannot be opened (those opened before it are closed)."""
+    opened: list = []
+    try:
+        for text, signing in ((config.autopilot, None), (config.swarm, config.signing_key), (config.target, None)):
+            opened.append(open_link(text, signing=signing))
+        log_link = open_link(config.log_link) if config.log_link else None
+    except BaseException:
+        for link in opened:
+            link.close()
+        raise
+    return AgentLinks(*opened, log=log_link)
+
+
+class Agent:
+    """One vehicle's agent: state, control and protocol, driven by :meth:`step` on the links it is
+    given (``links``; it closes them in :meth:`close`)."""
+
+    def __init__(self, config: AgentConfig, clock: MissionClock, links: AgentLinks) -> None:
         self.config = config
         self.clock = clock
         self.mission = config.mission
         self.control = config.mission.control
         self.speed_m_s = config.mission.vehicles.speed_m_s
-        self.autopilot = open_link(config.autopilot)
-        self.swarm = open_link(config.swarm, signing=config.signing_key)
-        self.target_link = open_link(config.target)
-        self.log_link = open_link(config.log_link) if config.log_link else None
+        self.autopilot = links.autopilot
+        self.swarm = links.swarm
+        self.target_link = links.target
+        self.log_link = links.log
         # One encoder a link: each link numbers its own frames (sequence numbers).
         self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)  # the autopilot link
         self.log_encoder = MavlinkEncoder(config.sysid, AGENT_REPORT_COMPID)
@@ -708,7 +736,7 @@ class Agent:
 
 def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None,
               stats_file: str | None = None) -> dict:
-    agent = Agent(config, clock)
+    agent = Agent(config, clock, open_agent_links(config))
     stats_out = StatsFile(stats_file, log=log)
     try:
         stats_out.first_write(agent.counters())

@@ -480,7 +480,7 @@ def _receiver() -> socket.socket:
 def in_process_agent(tmp_path: Path, start_s: float, **links: str):
     """Agent 1 of MISSION_YAML on a manual clock at ``start_s``, its links on free loopback ports
     unless given (``autopilot``, ``swarm``, ``target``)."""
-    from vehicle_agent.agent import Agent, AgentConfig
+    from vehicle_agent.agent import Agent, AgentConfig, open_agent_links
     from vehicle_agent.clock import ManualClock
     from vehicle_agent.profiles import get_profile
 
@@ -490,7 +490,7 @@ def in_process_agent(tmp_path: Path, start_s: float, **links: str):
                 "target": f"udpin:127.0.0.1:{free_udp_port()}"}
     config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
                          **{**defaults, **links})
-    return Agent(config, ManualClock(start_s=start_s))
+    return Agent(config, ManualClock(start_s=start_s), open_agent_links(config))
 
 
 def test_broadcast_state_is_the_state_at_its_stamp_even_when_the_fix_is_newer(tmp_path):
@@ -531,7 +531,7 @@ def test_a_sample_due_at_the_tick_but_handed_over_just_after_it_revises_that_tic
     guard (1 ms of wall time) the tick's command is recomputed with it and sent again, later
     than that it waits for the next tick, 20 ms on.  Speedup 5: 0.2 ms of wall time is 1 ms of
     mission time, 3 ms is 15 ms."""
-    from vehicle_agent.agent import Agent, AgentConfig, OwnFix
+    from vehicle_agent.agent import Agent, AgentConfig, open_agent_links, OwnFix
     from vehicle_agent.clock import ManualClock
     from vehicle_agent.profiles import get_profile
 
@@ -546,7 +546,7 @@ def test_a_sample_due_at_the_tick_but_handed_over_just_after_it_revises_that_tic
                          autopilot=f"udpout:127.0.0.1:{autopilot.getsockname()[1]}",
                          swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{sensor_port}")
     clock = ManualClock(start_s=5.0, speedup=5.0)
-    agent = Agent(config, clock)
+    agent = Agent(config, clock, open_agent_links(config))
     sensor = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     parser = mavlink2.MAVLink(None)
 
@@ -590,7 +590,7 @@ def test_own_position_is_the_ekf_origin_plus_local_position_not_the_1e7_degree_g
     """Agent docstring, item 1: GLOBAL_POSITION_INT carries 1e-7 degree (1.1 cm north here), so
     once GPS_GLOBAL_ORIGIN is known the position is origin + LOCAL_POSITION_NED (float metres),
     and a later GLOBAL_POSITION_INT no longer moves it.  Real messages over a real socket."""
-    from vehicle_agent.agent import Agent, AgentConfig
+    from vehicle_agent.agent import Agent, AgentConfig, open_agent_links
     from vehicle_agent.clock import ManualClock
     from vehicle_agent.profiles import get_profile
 
@@ -601,7 +601,7 @@ def test_own_position_is_the_ekf_origin_plus_local_position_not_the_1e7_degree_g
     port = free_udp_port()
     config = AgentConfig(sysid=1, mission=mission, profile=get_profile("kinematic"), autopilot=f"udpin:127.0.0.1:{port}",
                          swarm=f"udpout:127.0.0.1:{free_udp_port()}", target=f"udpin:127.0.0.1:{free_udp_port()}")
-    agent = Agent(config, ManualClock(start_s=1.0))
+    agent = Agent(config, ManualClock(start_s=1.0), open_agent_links(config))
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     true_position = 3.21234 + 4.56789j
@@ -753,7 +753,7 @@ def test_agent_asks_for_its_position_and_attitude_at_the_control_rate_and_the_gl
     20 000 us), GLOBAL_POSITION_INT at ``GLOBAL_POSITION_RATE_HZ`` (5 Hz: only its altitude is
     used once the EKF origin is known), SYSTEM_TIME at 1 Hz; MAV_CMD_SET_MESSAGE_INTERVAL to the
     autopilot, read back here over a real loopback socket."""
-    from vehicle_agent.agent import GLOBAL_POSITION_RATE_HZ
+    from vehicle_agent.startup import GLOBAL_POSITION_RATE_HZ
 
     autopilot = _receiver()
     agent_port = free_udp_port()

@@ -12,6 +12,8 @@ framing kept apart).
 ``udp``        :class:`UdpLink`, and :class:`DatagramReader`: the kernel-stamped read of one UDP
                socket that the links, the relay and the logger all use
 ``stream``     :class:`TcpLink`, :class:`SerialLink` (byte streams: reconnect, resynchronise)
+``memory``     :class:`MemoryLink`: two in-process ends, no socket (the agent's core against the
+               socket-free kinematic autopilot, in tests)
 ``codec``      the framer, :class:`FrameDecoder` and :class:`MavlinkEncoder` (MAVLink 2 and 1;
                bad bytes counted by reason; signing)
 ``stats``      :class:`LinkStats`: what a link received and what the process did with each
@@ -34,6 +36,7 @@ from vehicle_agent.links.codec import (MAX_PARSED_DATAGRAM_BYTES, Frame, FrameDe
 from vehicle_agent.links.endpoint import DEFAULT_BAUD, ConnectionStringError, Endpoint, parse_connection
 from vehicle_agent.links.link import (MAX_DATAGRAM, MAX_DATAGRAMS_PER_READ, READ_BUDGET_S, Link, pack_frames,
                                       send_frames)
+from vehicle_agent.links.memory import MemoryLink
 from vehicle_agent.links.stats import (INPUT_COUNTERS, INPUT_REASONS, USED, LinkStats, Verdict, ignored,
                                        input_summary, rejected)
 from vehicle_agent.links.stream import RETRY_S, SerialLink, StreamLink, TcpLink
@@ -45,7 +48,7 @@ __all__ = [
     "ANCILLARY_BYTES", "DEFAULT_BAUD", "INPUT_COUNTERS", "INPUT_REASONS", "MAX_DATAGRAM", "MAX_DATAGRAMS_PER_READ",
     "MAX_PARSED_DATAGRAM_BYTES", "MAX_STAMP_AGE_S", "READ_BUDGET_S", "RETRY_S", "SO_RXQ_OVFL", "SO_TIMESTAMPNS",
     "USED", "ConnectionStringError", "DatagramReader", "Endpoint", "Frame", "FrameDecoder", "Link", "LinkStats",
-    "MavlinkEncoder", "SerialLink", "StreamLink", "TcpLink", "UdpLink", "Verdict", "decode_plain_v2",
+    "MavlinkEncoder", "MemoryLink", "SerialLink", "StreamLink", "TcpLink", "UdpLink", "Verdict", "decode_plain_v2",
     "enable_receive_metadata", "ignored", "input_summary", "open_link", "pack_frames", "pack_plain_v2",
     "parse_connection", "receive_metadata", "rejected", "send_frames", "split_frames",
 ]
