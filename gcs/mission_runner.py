@@ -646,7 +646,7 @@ def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:
 
 def j_complete(cost: dict) -> bool:
     """Whether J is the mission's (the logger's ``cost.json``): the recording holds all of it
-    (``gcs.recording.CostSummary``), and the logger recorded every message it logged to the tlog."""
+    (``gcs.cost_sampler.CostSummary``), and the logger recorded every message it logged to the tlog."""
     return bool(cost.get("complete")) and not cost.get("recording_errors")
 
 

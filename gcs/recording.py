@@ -30,16 +30,10 @@ onto mission time (``epoch_unix_s`` is needed; a source without SYSTEM_TIME, or 
 mapping is implausible, is stamped at reception).  A late logger (busy, messages queued for
 seconds) thus records the same truth as a prompt one.
 
-The running cost J(t) of eq. (29) (``sitl.cost.RunningCost``) is sampled on a fixed grid of
-mission time, t = 0, 1/``cost_rate_hz``, ... up to ``mission.duration_s``, from the time every
-vehicle 1..N and the target have reported.  The sample at grid time g is taken once every one of
-them has a report stamped at or after g (so it never extrapolates; a system ``STALE_S`` behind
-the newest is taken as silent and dead-reckoned), and uses each system's position at g
-interpolated linearly between its last report at or before g and its first after g (a short
-history per system; reports arriving out of order are put in their place).  At close, the
-remaining grid times up to the last message (and ``duration_s``) are sampled by dead-reckoning
-the newest reports with their velocity (at most ``MAX_EXTRAPOLATION_S``).  Other message types
-(and unknown ids) are ignored.
+The running cost J(t) of eq. (29) is sampled by ``gcs.cost_sampler.CostSampler`` (on a fixed
+grid of mission time, from the truth reports above, interpolated; its docstring says how), and
+each sample is drawn here (distances, the cost so far, the centroid).  Other message types (and
+unknown ids) are ignored.
 
 Cost.  rerun costs ~0.1-0.3 ms per ``log`` call, about what a mission's telemetry leaves a logger
 on a busy machine; so map entities (points, arrows, trails' ``recent``, the rho_t0 circle) are
@@ -87,14 +81,13 @@ rates (a tab per vehicle) and delays/ages, with the text log under the map.
 from __future__ import annotations
 
 import array
-import bisect
 import math
 import os
 import re
 import sys
 import uuid
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -103,7 +96,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl.cost import RunningCost
+from gcs.cost_sampler import CostSample, CostSampler, CostSummary, Report
 from sitl.target import TargetTrajectory
 from vehicle_agent import frames
 from vehicle_agent.flight_modes import px4_mode_name
@@ -122,21 +115,8 @@ CENTROID_COLOR = (230, 230, 230)
 CIRCLE_POINTS = 96
 TRAIL_MIN_SPACING_M = 0.05
 TRAIL_HISTORY_PERIOD_S = 5.0
-#: A cost sample dead-reckons each system's latest report with its velocity this far at most
-#: (a silent vehicle is then held where it was last going, not flown off to infinity).
-MAX_EXTRAPOLATION_S = 0.5
-#: A system whose newest report is this much (source time) behind the newest report of any
-#: system is taken as silent: the cost samples go on without waiting for it (dead-reckoning it).
-STALE_S = 3.0
-#: A cost sample whose truth for some system rests on reports further apart than this (mission
-#: seconds), or this far from its nearest report, is *unsupported* for that system: the J of a
-#: recording with such samples is not the mission's J (a logger that fell behind and lost datagrams
-#: in the kernel, a silent vehicle).  Truth comes at 10 Hz or more: 1 s is ten lost in a row.
-MAX_SUPPORT_GAP_S = 1.0
 #: GLOBAL_POSITION_INT.hdg when the heading is not known (UINT16_MAX).
 UNKNOWN_HEADING_CDEG = 65535
-#: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
-MAX_TRACK_REPORTS = 600
 #: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
 #: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
 SOURCE_LEAD_S = 1.0
@@ -274,97 +254,6 @@ class _Trail:
         self.owner._log(f"{self.path}/recent", rr.Clear(recursive=False))
 
 
-@dataclass(frozen=True)
-class _Report:
-    """One truth report of a system: position (m) and velocity (m/s), mission frame, as of
-    ``time_s`` (the source's mission time of the state, or its reception when the source's
-    clock is unknown)."""
-
-    position_m: complex
-    velocity_m_s: complex
-    time_s: float
-    #: the heading it reported (GLOBAL_POSITION_INT.hdg, mission frame), None if unknown
-    heading_rad: float | None = None
-
-    def at(self, time_s: float) -> complex:
-        """The position dead-reckoned to ``time_s`` (at most ``MAX_EXTRAPOLATION_S`` ahead)."""
-        return self.position_m + self.velocity_m_s * min(max(time_s - self.time_s, 0.0), MAX_EXTRAPOLATION_S)
-
-
-class _Track:
-    """The recent truth reports of one system, sorted by stamp (out-of-order arrivals are
-    inserted in place; a second report with the same stamp replaces the first)."""
-
-    def __init__(self) -> None:
-        self.times: list[float] = []
-        self.reports: list[_Report] = []
-        self.first_s = math.inf
-
-    @property
-    def latest(self) -> _Report:
-        return self.reports[-1]
-
-    def add(self, report: _Report) -> bool:
-        """Insert ``report``; True if it is the newest."""
-        self.first_s = min(self.first_s, report.time_s)
-        i = bisect.bisect_left(self.times, report.time_s)
-        if i < len(self.times) and self.times[i] == report.time_s:
-            self.reports[i] = report
-        else:
-            self.times.insert(i, report.time_s)
-            self.reports.insert(i, report)
-        return i == len(self.times) - 1
-
-    def position_at(self, time_s: float) -> complex:
-        """Linear interpolation between the last report at or before ``time_s`` and the first
-        after it; past the newest, its dead-reckoning; before the oldest, the oldest."""
-        i = bisect.bisect_right(self.times, time_s)
-        if i == 0:
-            return self.reports[0].position_m
-        a = self.reports[i - 1]
-        if i == len(self.reports) or a.time_s == time_s:
-            return a.at(time_s)
-        b = self.reports[i]
-        return a.position_m + (b.position_m - a.position_m) * ((time_s - a.time_s) / (b.time_s - a.time_s))
-
-    def heading_at(self, time_s: float) -> float | None:
-        """The heading (rad, mission frame) of the report nearest ``time_s``: its own, or else
-        the direction of its velocity; None if neither is known."""
-        i = min(range(len(self.times)), key=lambda j: abs(self.times[j] - time_s))
-        report = self.reports[i]
-        if report.heading_rad is not None:
-            return report.heading_rad
-        return math.atan2(report.velocity_m_s.imag, report.velocity_m_s.real) if report.velocity_m_s else None
-
-    def support_gap_s(self, time_s: float) -> float:
-        """How far the position at ``time_s`` is from the data: the span between the two reports
-        it is interpolated from, or its distance from the one report it is taken or
-        dead-reckoned from (0 on a report)."""
-        i = bisect.bisect_right(self.times, time_s)
-        if i == 0:
-            return self.times[0] - time_s
-        if i == len(self.times) or self.times[i - 1] == time_s:
-            return time_s - self.times[i - 1]
-        return self.times[i] - self.times[i - 1]
-
-    def drop_after(self, time_s: float) -> list[_Report]:
-        """Remove (and return) the reports stamped after ``time_s``."""
-        i = bisect.bisect_right(self.times, time_s)
-        dropped = self.reports[i:]
-        del self.times[i:]
-        del self.reports[i:]
-        return dropped
-
-    def prune(self, horizon_s: float) -> None:
-        """Drop the reports that no sample at or after ``horizon_s`` needs (all before the last
-        one at or before it), and keep at most ``MAX_TRACK_REPORTS``."""
-        i = bisect.bisect_right(self.times, horizon_s) - 1
-        i = max(i, len(self.times) - MAX_TRACK_REPORTS)
-        if i > 0:
-            del self.times[:i]
-            del self.reports[:i]
-
-
 class _MapRows:
     """The map rows of one entity not sent yet (:meth:`MissionRecording._flush_map` sends them
     as one column chunk): their mission times and each field's instances, rows after rows."""
@@ -418,52 +307,6 @@ class _Throttle:
         return True
 
 
-@dataclass
-class CostSummary:
-    """J of eq. (29) over the samples so far; None before the first sample.
-
-    Whether it is the mission's J: ``expected_samples`` is the grid's size (t = 0 ..
-    ``duration_s``), ``unsupported_samples`` counts, per system (``vehicle_k``, ``target``), the
-    samples whose truth for it was more than ``MAX_SUPPORT_GAP_S`` from its reports, and
-    ``largest_gap_s`` is the widest such gap per system (mission s)."""
-
-    J: float | None = None
-    J_centroid: float | None = None
-    J_vehicles: float | None = None
-    J_by_vehicle: dict[str, float] = field(default_factory=dict)
-    samples: int = 0
-    first_sample_s: float | None = None
-    last_sample_s: float | None = None
-    expected_samples: int = 0
-    unsupported_samples: dict[str, int] = field(default_factory=dict)
-    largest_gap_s: dict[str, float] = field(default_factory=dict)
-    #: Where each vehicle really was at the first sample: ``{"vehicle_k": {"time_s", "position_m":
-    #: [x, y], "heading_rad"}}`` (mission frame): the mission as flown starts there.
-    start_states: dict[str, dict] = field(default_factory=dict)
-
-    def gaps(self) -> list[str]:
-        """One line per way in which J falls short of the mission's (empty: it is the mission's J)."""
-        lines = []
-        if self.samples < self.expected_samples:
-            span = ("no sample" if self.first_sample_s is None
-                    else f"t = {self.first_sample_s:g} .. {self.last_sample_s:g} s")
-            lines.append(f"J covers {self.samples} of the {self.expected_samples} cost samples of the mission ({span})")
-        for who, count in sorted(self.unsupported_samples.items()):
-            if count:
-                lines.append(f"{who}: truth missing at {count} of {self.samples} cost samples (gaps over "
-                             f"{MAX_SUPPORT_GAP_S:g} s; the largest {self.largest_gap_s.get(who, 0.0):.1f} s)")
-        return lines
-
-    @property
-    def complete(self) -> bool:
-        """Every sample of the mission taken, each from truth at most ``MAX_SUPPORT_GAP_S`` away."""
-        return self.samples > 0 and not self.gaps()
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**vars(self), "complete": self.complete, "gaps": self.gaps(),
-                "max_support_gap_s": MAX_SUPPORT_GAP_S}
-
-
 class MissionRecording:
     """A mission's rerun recording, fed decoded MAVLink messages.
 
@@ -485,28 +328,20 @@ class MissionRecording:
                  cost_rate_hz: float = DEFAULT_COST_RATE_HZ, epoch_unix_s: float | None = None,
                  stream: rr.RecordingStream | None = None, spawn: bool = False, connect_url: str | None = None,
                  application_id: str = "swarmtrack", vehicle_clocks_on_mission_time: bool = True) -> None:
-        if not cost_rate_hz > 0:
-            raise ValueError(f"cost_rate_hz must be > 0, got {cost_rate_hz}")
         self.mission = mission
         self.vehicle_count = mission.vehicle_count
         self.target_sysid = target_sysid
         self.rho_t0_m = float(mission.cost.rho_t0_m)
-        self.sample_period_s = 1.0 / float(cost_rate_hz)
+        self._sampler = CostSampler(mission, target_sysid, cost_rate_hz, self.who, self._log_sample)
         self.epoch_unix_s = epoch_unix_s
         self._epoch_us = epoch_unix_s * 1e6 if epoch_unix_s is not None else None
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self.warnings: list[str] = []
         self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
         self.rec.send_recording_name(mission.name)
-        self._cost = RunningCost(np.asarray(self.rho_t0_m), self.vehicle_count)
-        self._summary = CostSummary(
-            expected_samples=int(math.floor(mission.duration_s * cost_rate_hz + 1e-9)) + 1,
-            unsupported_samples={self.who(k): 0 for k in [*range(1, self.vehicle_count + 1), self.target_sysid]})
-        self._tracks: dict[int, _Track] = {}  # sysid -> truth reports (vehicles 1..N, the target)
         self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
         self.vehicle_clocks_on_mission_time = vehicle_clocks_on_mission_time
         self._target_from_gpi = False
-        self._next_sample: int | None = None  # grid index of the next cost sample, once all are seen
         self._trails: dict[str, _Trail] = {}
         self._map_throttle = _Throttle(1.0 / MAP_RATE_HZ)
         self._series_throttle = _Throttle(1.0 / SERIES_RATE_HZ)
@@ -752,23 +587,8 @@ class MissionRecording:
         key = (sysid, compid)
         known = key in self._offsets
         self._offsets[key] = mission_s - msg.time_boot_ms / 1e3
-        if not known and sysid in self._tracks and (sysid == self.target_sysid or compid == AUTOPILOT_COMPID):
-            self._drop_receipt_stamps(sysid, mission_s)
-
-    def _drop_receipt_stamps(self, sysid: int, now_s: float) -> None:
-        """The source's clock just became known: its reports stamped (at reception) after the
-        time the source itself says it is now are dropped (they would hold the samples back)."""
-        track = self._tracks[sysid]
-        dropped = track.drop_after(now_s)
-        if not dropped:
-            return
-        if self._cost.samples == 0:  # no sample yet: when they start is decided again
-            self._next_sample = None
-            if not track.reports:
-                del self._tracks[sysid]
-            self._check_all_seen()
-        elif not track.reports:  # the samples have started: keep the newest, as of now
-            track.add(_Report(dropped[-1].position_m, dropped[-1].velocity_m_s, now_s))
+        if not known and sysid in self._sampler.tracks and (sysid == self.target_sysid or compid == AUTOPILOT_COMPID):
+            self._sampler.drop_after(sysid, mission_s)
 
     def _global_position(self, lat_e7: int, lon_e7: int) -> complex | None:
         if not (-90e7 <= lat_e7 <= 90e7 and -180e7 <= lon_e7 <= 180e7):
@@ -788,32 +608,24 @@ class MissionRecording:
             return
         velocity = frames.ned_to_mission_one(msg.vx / 100.0, msg.vy / 100.0)  # cm/s NED -> m/s mission
         heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else frames.yaw_to_heading_one(math.radians(msg.hdg / 100.0))
-        report = _Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
+        report = Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
         if sysid == self.target_sysid and not self._target_from_gpi:
             self._target_from_gpi = True
-            self._tracks.pop(sysid, None)  # from now on the target's own truth, not FOLLOW_TARGET samples
+            self._sampler.forget(sysid)  # from now on the target's own truth, not FOLLOW_TARGET samples
         self._update_truth(sysid, report)
 
-    def _update_truth(self, sysid: int, report: _Report) -> None:
-        """A truth report of vehicle ``sysid`` or the target: into its track, onto the map (at
-        the report's time, if it is the newest), then the cost samples it completes."""
-        track = self._tracks.get(sysid)
-        if track is None:
-            track = self._tracks[sysid] = _Track()
-        if track.add(report):
+    def _update_truth(self, sysid: int, report: Report) -> None:
+        """A truth report of vehicle ``sysid`` or the target: onto the map (at the report's
+        time, if it is the newest), then to the cost sampler, which takes the samples it
+        completes (:meth:`_log_sample` draws each)."""
+        if self._sampler.insert(sysid, report):
             if sysid == self.target_sysid:
                 self._map_target(report)
             else:
                 self._map_vehicle(sysid, report)
-        if self._next_sample is None:
-            track.prune(track.latest.time_s - STALE_S - 1.0)
-            self._check_all_seen()
-        if self._next_sample is not None and report.time_s >= self._next_sample * self.sample_period_s:
-            # (an older report completes no sample: the next one needs every system at or past
-            # its grid time, or one STALE_S past it)
-            self._sample_ready(final=False)
+        self._sampler.advance(sysid, report)
 
-    def _map_vehicle(self, sysid: int, report: _Report) -> None:
+    def _map_vehicle(self, sysid: int, report: Report) -> None:
         t, position, velocity = report.time_s, report.position_m, report.velocity_m_s
         color = vehicle_color(sysid)
         base = f"map/vehicles/{sysid}"
@@ -827,7 +639,7 @@ class MissionRecording:
             origins=xy, vectors=[[velocity.real, velocity.imag]]))
         self._trail(f"{base}/trail", color).add(t, position)
 
-    def _map_target(self, report: _Report) -> None:
+    def _map_target(self, report: Report) -> None:
         t, position = report.time_s, report.position_m
         xy = [[position.real, position.imag]]
         self._set_time(t)
@@ -858,7 +670,7 @@ class MissionRecording:
             "map/target/sensed", rr.Points2D, {"colors": [_dim(TARGET_COLOR, 0.8)], "radii": rr.Radius.ui_points(3.0)},
             positions=xy))
         if not self._target_from_gpi:
-            self._update_truth(sysid, _Report(sample.position_m, sample.velocity_m_s, stamp_s))
+            self._update_truth(sysid, Report(sample.position_m, sample.velocity_m_s, stamp_s))
 
     def _on_attitude(self, msg, sysid: int, compid: int, t: float) -> None:
         if self._is_vehicle(sysid) and compid == AUTOPILOT_COMPID and math.isfinite(msg.yawspeed):
@@ -953,88 +765,28 @@ class MissionRecording:
 
     # ------------------------------------------------------------------ the cost
 
-    def _check_all_seen(self) -> None:
-        if self._next_sample is not None or self.target_sysid not in self._tracks:
-            return
-        if all(k in self._tracks for k in range(1, self.vehicle_count + 1)):
-            start_s = max(track.first_s for track in self._cost_tracks())
-            self._next_sample = max(0, math.ceil(start_s / self.sample_period_s - 1e-9))
-
-    def _cost_tracks(self) -> list[_Track]:
-        """The tracks of vehicles 1..N, then the target's."""
-        return [self._tracks[k] for k in range(1, self.vehicle_count + 1)] + [self._tracks[self.target_sysid]]
-
-    def _sample_ready(self, final: bool) -> None:
-        """Take the cost samples on the grid whose truth is known: every system has a report at
-        or after the grid time (or is silent, ``STALE_S``); at close (``final``) all the rest up
-        to the last message, dead-reckoning from the newest reports."""
-        tracks = self._cost_tracks()
-        latest = [track.latest.time_s for track in tracks]
-        oldest, newest = min(latest), max(latest)
-        end_s = self.mission.duration_s + 1e-9
-        if final:
-            end_s = min(end_s, max(newest, self.last_time_s if self.last_time_s is not None else newest) + 1e-9)
-        taken = False
-        while True:
-            grid_s = self._next_sample * self.sample_period_s
-            if grid_s > end_s or not (final or oldest >= grid_s or newest >= grid_s + STALE_S):
-                break
-            self._take_sample(grid_s, tracks)
-            self._next_sample += 1
-            taken = True
-        if taken:
-            horizon_s = self._next_sample * self.sample_period_s
-            for track in tracks:
-                track.prune(horizon_s)
-
-    def _take_sample(self, time_s: float, tracks: list[_Track]) -> None:
-        summary = self._summary
-        for sysid, track in zip([*range(1, self.vehicle_count + 1), self.target_sysid], tracks):
-            gap_s = track.support_gap_s(time_s)
-            who = self.who(sysid)
-            if gap_s > summary.largest_gap_s.get(who, 0.0):
-                summary.largest_gap_s[who] = gap_s
-            if gap_s > MAX_SUPPORT_GAP_S:
-                summary.unsupported_samples[who] += 1
-        positions = np.array([track.position_at(time_s) for track in tracks[:-1]])
-        if not summary.start_states:
-            for k, track in enumerate(tracks[:-1], 1):
-                heading = track.heading_at(time_s)
-                summary.start_states[self.who(k)] = {"time_s": time_s, "position_m": [float(positions[k - 1].real),
-                                                                                      float(positions[k - 1].imag)],
-                                                     "heading_rad": heading}
-        target = tracks[-1].position_at(time_s)
-        centroid = complex(positions.mean())
-        centroid_distance = abs(centroid - target)
-        vehicle_distance = np.abs(positions - target)
-        self._cost.add(np.asarray(centroid_distance), vehicle_distance)
-        terms = self._cost.terms()
+    def _log_sample(self, sample: CostSample) -> None:
+        """Draw one cost sample: the distances and the cost so far as scalars at its time, the
+        centroid on the map."""
+        time_s, terms, vehicle_distance = sample.time_s, sample.terms, sample.vehicle_distance_m
         self._set_time(time_s)
-        self._scalar("distance/centroid", centroid_distance, CENTROID_COLOR, "centroid", throttle=False)
+        self._scalar("distance/centroid", sample.centroid_distance_m, CENTROID_COLOR, "centroid", throttle=False)
         for k in range(1, self.vehicle_count + 1):
             self._scalar(f"distance/vehicle_{k}", vehicle_distance[k - 1], vehicle_color(k), f"UAV {k}", throttle=False)
         self._scalar("distance/rho_t0", self.rho_t0_m, TARGET_COLOR, "rho_t0", throttle=False)
         self._scalar("cost/J", float(terms.J), (250, 250, 250), "J", throttle=False)
         self._scalar("cost/J_centroid", float(terms.J_centroid), (140, 140, 140), "J centroid", throttle=False)
         self._scalar("cost/J_vehicles", float(terms.J_vehicles), (255, 127, 14), "J vehicles", throttle=False)
+        centroid = sample.centroid_m
         xy = [[centroid.real, centroid.imag]]
         self._throttled("map/centroid/position", time_s, lambda: self._log_styled(
             "map/centroid/position", rr.Points2D, {"colors": [CENTROID_COLOR], "radii": rr.Radius.ui_points(4.0),
                                                    "labels": ["centroid"]}, positions=xy))
         self._trail("map/centroid/trail", CENTROID_COLOR).add(time_s, centroid)
-        summary.J, summary.J_centroid, summary.J_vehicles = float(terms.J), float(terms.J_centroid), float(terms.J_vehicles)
-        per_vehicle = np.sqrt(self._cost.vehicle_sum / self._cost.samples)
-        summary.J_by_vehicle = {str(k): float(per_vehicle[k - 1]) for k in range(1, self.vehicle_count + 1)}
-        summary.samples = self._cost.samples
-        summary.first_sample_s = time_s if summary.first_sample_s is None else summary.first_sample_s
-        summary.last_sample_s = time_s
 
     def summary(self) -> CostSummary:
         """The cost so far (a copy)."""
-        s = self._summary
-        return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
-                           s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s),
-                           dict(s.start_states))
+        return self._sampler.summary()
 
     # ------------------------------------------------------------------ output
 
@@ -1052,8 +804,7 @@ class MissionRecording:
         if self.closed:
             return self.summary()
         try:
-            if self._next_sample is not None:
-                self._sample_ready(final=True)
+            self._sampler.finish(self.last_time_s)
             for key, (time_s, log) in self._pending.items():  # the newest rows the throttle held back
                 self._set_time(time_s)
                 log()
@@ -1067,7 +818,7 @@ class MissionRecording:
             for trail in self._trails.values():
                 trail.finish()
             self._flush_map()
-            s = self._summary
+            s = self._sampler.summary()
             if s.samples:
                 text = (f"final cost J = {s.J:.4f} (centroid {s.J_centroid:.4f} + vehicles {s.J_vehicles:.4f}) "
                         f"over {s.samples} samples, t = {s.first_sample_s:g} .. {s.last_sample_s:g} s")

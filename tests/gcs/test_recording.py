@@ -323,7 +323,7 @@ def test_truth_missing_for_over_a_second_marks_j_as_not_the_missions_and_says_wh
     between): the 13 samples at 0.8 .. 2.0 s are interpolated across a 1.4 s gap, over
     MAX_SUPPORT_GAP_S (1 s): J is computed, but it is not the mission's J (issue 13: a J from a
     recording with gaps)."""
-    from gcs.recording import MAX_SUPPORT_GAP_S
+    from gcs.cost_sampler import MAX_SUPPORT_GAP_S
 
     mission = make_mission(duration_s=2.0)
     recording = MissionRecording(mission, tmp_path / "mission.rrd", epoch_unix_s=EPOCH_S)
