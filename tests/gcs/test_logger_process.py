@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs.recording import read_recording
+from gcs.recording_reader import read_recording
 from gcs.tlog import TlogReadStats, read_tlog
 from sitl.target import TargetTrajectory
 from tests.processes import REPO, ChildProcesses, free_udp_port

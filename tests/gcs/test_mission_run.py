@@ -14,7 +14,7 @@ import pytest
 
 from pymavlink import mavutil
 
-from gcs.recording import read_recording
+from gcs.recording_reader import read_recording
 from gcs.tlog import read_tlog
 from sitl.simulator import simulate
 from tests.processes import alive, write_team_mission

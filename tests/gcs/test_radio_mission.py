@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from gcs.recording import read_recording
+from gcs.recording_reader import read_recording
 from gcs.tlog import read_tlog
 from sitl.simulator import simulate
 from vehicle_agent.mission import load_mission, with_overrides

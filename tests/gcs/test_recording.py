@@ -1,5 +1,5 @@
 """The rerun recording (``gcs/recording.py``): synthetic MAVLink in, the .rrd read back with
-rerun's own reader (``rerun.chunk.RrdReader``, through ``gcs.recording.read_recording``)."""
+rerun's own reader (``rerun.chunk.RrdReader``, through ``gcs.recording_reader.read_recording``)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs.recording import MissionRecording, read_recording
+from gcs.recording import MissionRecording
+from gcs.recording_reader import read_recording
 from sitl.cost import mission_cost
 from vehicle_agent import frames
 from vehicle_agent.mission import mission_from_dict

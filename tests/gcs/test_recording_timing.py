@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs.recording import MissionRecording, read_recording
+from gcs.recording import MissionRecording
+from gcs.recording_reader import read_recording
 from sitl.cost import mission_cost
 from vehicle_agent import frames
 from vehicle_agent.mission import mission_from_dict

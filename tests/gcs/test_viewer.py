@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.recording import MissionRecording, read_recording, vehicle_color
+from gcs.recording import MissionRecording, vehicle_color
+from gcs.recording_reader import read_recording
 from tests.gcs.test_recording import EPOCH_S, Feed, fly, make_mission
 
 REPO = Path(__file__).resolve().parents[2]

@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 from gcs.logger_process import STATS_PERIOD_S, TLOG_FLUSH_PERIOD_S
-from gcs.recording import SERIES_FLUSH_S, read_recording
+from gcs.recording import SERIES_FLUSH_S
+from gcs.recording_reader import read_recording
 from gcs.tlog import TlogReadStats, mission_time_s, read_tlog
 from tests.processes import alive, write_team_mission
 
