@@ -74,7 +74,7 @@ Entity paths (``k`` = 1..N; ``who`` = ``vehicle_k``, ``target`` or ``sysid_<s>``
 
 rerun's 2-D views draw y downwards; the static transform on ``map`` flips the view so north is
 up, while every logged value stays in mission coordinates.  The default blueprint
-(:func:`mission_blueprint`) opens the map beside time-series views of distances, cost, turn
+(``gcs.blueprint.mission_blueprint``) opens the map beside time-series views of distances, cost, turn
 rates (a tab per vehicle) and delays/ages, with the text log under the map.
 """
 
@@ -91,11 +91,10 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs.blueprint import TIMELINE, mission_blueprint
 from gcs.cost_sampler import CostSample, CostSampler, CostSummary, Report
-from sitl.target import TargetTrajectory
 from vehicle_agent import frames
 from vehicle_agent.flight_modes import px4_mode_name
 from vehicle_agent.mission import Mission
@@ -103,7 +102,6 @@ from vehicle_agent.state_codec import AGENT_COMPONENT_ID, STATE_TYPES, char_fiel
     decode_neighbour_ages, decode_odometry
 from vehicle_agent.conventions import AUTOPILOT_COMPID, TARGET_SYSID
 
-TIMELINE = "mission_time"
 DEFAULT_COST_RATE_HZ = 10.0
 #: Vehicle colours (RGB), the paper's blue, green, cyan first.
 PALETTE = [(31, 119, 180), (44, 160, 44), (23, 190, 207), (255, 127, 14), (148, 103, 189),
@@ -155,52 +153,6 @@ def vehicle_color(k: int) -> tuple[int, int, int]:
 
 def _dim(color: tuple[int, int, int], factor: float = 0.6) -> tuple[int, int, int]:
     return tuple(int(c * factor) for c in color)  # type: ignore[return-value]
-
-
-def map_bounds(mission: Mission) -> rrb.VisualBounds2D:
-    """The map's initial view: the vehicles' starts and the target's planned path, with a margin
-    of the beacon orbit radius and rho_t0 (a live viewer would otherwise frame the first few
-    points only).  In the view's space, which is the mission frame with y negated."""
-    positions, _ = mission.initial_states()
-    path = TargetTrajectory(mission.target).state(np.linspace(0.0, mission.duration_s, 200)).position_m
-    points = np.concatenate([np.atleast_1d(positions), path])
-    margin = max(mission.cost.rho_t0_m, mission.vehicles.speed_m_s / mission.control.omega0) + 2.0
-    return rrb.VisualBounds2D(x_range=[points.real.min() - margin, points.real.max() + margin],
-                              y_range=[-points.imag.max() - margin, -points.imag.min() + margin])
-
-
-def mission_blueprint(mission: Mission) -> rrb.Blueprint:
-    """The viewer layout: map and events on the left; on the right the distances and the running
-    cost over the whole mission, and tabs with each vehicle's turn rates and the radio's delays
-    and neighbour ages (tabs, so that each plot and its legend get the room).  The viewer opens
-    following the newest data: on a finished recording, the end, with the whole trails drawn."""
-    whole_mission = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
-                                                          end=rrb.TimeRangeBoundary.absolute(seconds=mission.duration_s)))
-
-    def series(name: str, origin: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, origin=origin, axis_x=whole_mission)
-
-    turn_rates = [series(f"Turn rate UAV {k} (rad/s)", f"/turn_rate/vehicle_{k}")
-                  for k in range(1, mission.vehicle_count + 1)]
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial2DView(name="Map (x east, y north, m)", origin="/", contents=["+ /map/**"],
-                                  visual_bounds=map_bounds(mission)),
-                rrb.TextLogView(name="Events", origin="/log"),
-                row_shares=[4, 1],
-            ),
-            rrb.Vertical(
-                series("Distance to target (m)", "/distance"),
-                series("Running cost J(t), eq. (29)", "/cost"),
-                rrb.Tabs(*turn_rates, series("Delays and neighbour ages (s)", "/comms"),
-                         series("Swarm link (bytes/s)", "/radio"), name="Turn rates, radio"),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
-        collapse_panels=True,
-    )
 
 
 class _Trail:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs.recording import TIMELINE
+from gcs.blueprint import TIMELINE
 
 
 @dataclass
