@@ -21,14 +21,9 @@ Truth, in the mission frame (x east, y north, metres; ``vehicle_agent.frames``):
   ``DEBUG_FLOAT_ARRAY`` ``nbr_age`` (``vehicle_agent.state_codec.encode_neighbour_ages``): every peer's age in one frame,
   ``data[i]`` for peer ``58 array_id + i + 1`` (NaN: none), recorded as ``nbr_age_<j>`` is.
 
-Times.  Truth is stamped with the *source's* time, not its reception: every SITL vehicle and the
-target emulator send ``SYSTEM_TIME`` (``time_unix_usec`` = epoch + mission time on the mission
-clock, and ``time_boot_ms``), and stamp ``GLOBAL_POSITION_INT``/``ATTITUDE``/
-``POSITION_TARGET_LOCAL_NED`` ``time_boot_ms`` with the physics time of the state they carry; so
-for each (sysid, compid) the offset ``time_unix_usec - epoch - time_boot_ms`` maps its messages
-onto mission time (``epoch_unix_s`` is needed; a source without SYSTEM_TIME, or one whose
-mapping is implausible, is stamped at reception).  A late logger (busy, messages queued for
-seconds) thus records the same truth as a prompt one.
+Times.  Truth is stamped with the *source's* time, not its reception: each source's SYSTEM_TIME
+places its boot clock on mission time (``gcs.source_clocks``; ``epoch_unix_s`` is needed), so a
+late logger records the same truth as a prompt one.
 
 The running cost J(t) of eq. (29) is sampled by ``gcs.cost_sampler.CostSampler`` (on a fixed
 grid of mission time, from the truth reports above, interpolated; its docstring says how), and
@@ -95,6 +90,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs.blueprint import TIMELINE, mission_blueprint
 from gcs.cost_sampler import CostSample, CostSampler, CostSummary, Report
+from gcs.source_clocks import SourceClocks
 from vehicle_agent import frames
 from vehicle_agent.flight_modes import px4_mode_name
 from vehicle_agent.mission import Mission
@@ -113,13 +109,6 @@ TRAIL_MIN_SPACING_M = 0.05
 TRAIL_HISTORY_PERIOD_S = 5.0
 #: GLOBAL_POSITION_INT.hdg when the heading is not known (UINT16_MAX).
 UNKNOWN_HEADING_CDEG = 65535
-#: A source's clock (from SYSTEM_TIME) is trusted for a message when the mission time it gives is
-#: at most SOURCE_LEAD_S after the message's reception and at most SOURCE_LAG_S before it.
-SOURCE_LEAD_S = 1.0
-#: The lag covers a logger that fell behind by up to the logger's drain budget (60 wall s) at a
-#: speed-up of 10: a starved logger read a 150 s mission's truth up to 108 mission s late (its
-#: datagrams queued in its 8 MiB socket buffer), which a 60 s window stamped at reading time.
-SOURCE_LAG_S = 600.0
 #: Map entities (points, arrows, trails' ``recent``) at most this often per entity (mission time).
 MAP_RATE_HZ = 5.0
 #: Per-message scalar series (turn rates, NAMED_VALUE_FLOAT, ODOMETRY age) at most this often.
@@ -284,12 +273,11 @@ class MissionRecording:
         self.rho_t0_m = float(mission.cost.rho_t0_m)
         self._sampler = CostSampler(mission, target_sysid, cost_rate_hz, self.who, self._log_sample)
         self.epoch_unix_s = epoch_unix_s
-        self._epoch_us = epoch_unix_s * 1e6 if epoch_unix_s is not None else None
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self.warnings: list[str] = []
         self.rec = stream if stream is not None else self._open_stream(application_id, spawn, connect_url)
         self.rec.send_recording_name(mission.name)
-        self._offsets: dict[tuple[int, int], float] = {}  # (sysid, compid) -> mission time - boot time, s
+        self._clocks = SourceClocks(epoch_unix_s)  # (sysid, compid) -> its clock on mission time
         self.vehicle_clocks_on_mission_time = vehicle_clocks_on_mission_time
         self._target_from_gpi = False
         self._trails: dict[str, _Trail] = {}
@@ -517,28 +505,18 @@ class MissionRecording:
         return 1 <= sysid <= self.vehicle_count and sysid != self.target_sysid
 
     def _source_time(self, sysid: int, compid: int, time_boot_ms: int, t: float) -> float:
-        """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid), through
-        that source's latest SYSTEM_TIME; its reception ``t`` if the source's clock is unknown
-        (or gives an implausible time)."""
+        """The mission time of a message stamped ``time_boot_ms`` by (sysid, compid): through its
+        source's clock (``gcs.source_clocks``), or at its reception ``t``; a real autopilot's
+        (not on the mission clock: its UTC is its GPS's) always at reception."""
         if not self.vehicle_clocks_on_mission_time and compid == AUTOPILOT_COMPID and self._is_vehicle(sysid):
-            return t  # a real autopilot: its UTC is not the mission's clock
-        offset = self._offsets.get((sysid, compid))
-        if offset is None:
             return t
-        source_s = time_boot_ms / 1e3 + offset
-        return source_s if t - SOURCE_LAG_S <= source_s <= t + SOURCE_LEAD_S else t
+        return self._clocks.mission_time_s(sysid, compid, time_boot_ms, t)
 
     def _on_system_time(self, msg, sysid: int, compid: int, t: float) -> None:
-        if self._epoch_us is None or msg.time_unix_usec <= 0:
-            return  # no mission epoch, or a source without UNIX time
-        mission_s = (msg.time_unix_usec - self._epoch_us) / 1e6
-        if not t - SOURCE_LAG_S <= mission_s <= t + SOURCE_LEAD_S:
-            return  # not on the mission clock (e.g. a real autopilot's GPS time at another speed-up)
-        key = (sysid, compid)
-        known = key in self._offsets
-        self._offsets[key] = mission_s - msg.time_boot_ms / 1e3
-        if not known and sysid in self._sampler.tracks and (sysid == self.target_sysid or compid == AUTOPILOT_COMPID):
-            self._sampler.drop_after(sysid, mission_s)
+        mission_s = self._clocks.take_system_time(msg, sysid, compid, t)
+        if mission_s is not None and sysid in self._sampler.tracks and (sysid == self.target_sysid
+                                                                        or compid == AUTOPILOT_COMPID):
+            self._sampler.drop_after(sysid, mission_s)  # (its reports stamped at reception before)
 
     def _global_position(self, lat_e7: int, lon_e7: int) -> complex | None:
         if not (-90e7 <= lat_e7 <= 90e7 and -180e7 <= lon_e7 <= 180e7):
