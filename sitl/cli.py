@@ -17,6 +17,7 @@ from vehicle_agent.command_line import (  # noqa: F401 (shared flag conventions,
     add_clock_flags,
     add_rt_priority_flag,
     add_stats_file_flag,
+    enter_loop,
     mission_clock,
     run_command,
 )
@@ -148,15 +149,12 @@ def vehicle_config_from_args(args: argparse.Namespace) -> VehicleConfig:
 
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     from sitl.vehicle_process import default_outs, run_vehicle
-    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
+    from vehicle_agent.process import configure_logging
 
     clock = mission_clock(args)
     configure_logging(args.verbose)
     config = vehicle_config_from_args(args)
-    if args.rt_priority:
-        set_realtime_priority(args.rt_priority, f"sitl vehicle {config.sysid}")
-    stop = StopFlag()
-    stop.install()
+    stop = enter_loop(args, f"sitl vehicle {config.sysid}")
     run_vehicle(config, args.out or default_outs(config.sysid), clock,
                 duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0
@@ -176,7 +174,7 @@ def _vehicle_range(text: str) -> tuple[int, int]:
 
 def _cmd_fleet(args: argparse.Namespace) -> int:
     from sitl.vehicle_process import OFFBOARD_BASE_PORT, GCS_PORT, run_fleet
-    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
+    from vehicle_agent.process import configure_logging
 
     clock = mission_clock(args)
     configure_logging(args.verbose)
@@ -198,17 +196,14 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
         one.alt_m = args.alt_m + args.alt_step_m * k
         stats = None if args.stats_dir is None else f"{args.stats_dir}/vehicle{k}.json"
         members.append((vehicle_config_from_args(one), [f"udpout:127.0.0.1:{port}", *shared], stats))
-    if args.rt_priority:
-        set_realtime_priority(args.rt_priority, f"sitl fleet {low}-{high}")
-    stop = StopFlag()
-    stop.install()
+    stop = enter_loop(args, f"sitl fleet {low}-{high}")
     run_fleet(members, clock, duration_s=args.duration_s, stop=stop)
     return 0
 
 
 def _cmd_target(args: argparse.Namespace) -> int:
     from sitl.target_emulator import run_target
-    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
+    from vehicle_agent.process import configure_logging
 
     clock = mission_clock(args)
     configure_logging(args.verbose)
@@ -216,10 +211,7 @@ def _cmd_target(args: argparse.Namespace) -> int:
     if args.sysid <= mission.vehicle_count:
         raise MissionError("--sysid", "", f"{args.sysid} is a vehicle's sysid in {args.mission} (vehicles are 1-"
                            f"{mission.vehicle_count}); the target needs its own")
-    if args.rt_priority:
-        set_realtime_priority(args.rt_priority, "sitl target")
-    stop = StopFlag()
-    stop.install()
+    stop = enter_loop(args, "sitl target")
     run_target(mission, args.out, clock, sysid=args.sysid,
                duration_s=args.duration_s, stop=stop, stats_file=args.stats_file)
     return 0

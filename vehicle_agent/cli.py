@@ -9,7 +9,7 @@ from typing import Sequence
 
 from vehicle_agent import arguments
 from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_rt_priority_flag, add_stats_file_flag, \
-    mission_clock, run_command
+    enter_loop, mission_clock, run_command
 from vehicle_agent.mission import MissionError
 from vehicle_agent.profiles import PROFILES
 from vehicle_agent.signing import SigningKey, load_signing_key, write_new_key
@@ -94,7 +94,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 def _cmd_agent(args: argparse.Namespace) -> int:
     from vehicle_agent.agent import AgentConfig, run_agent
     from vehicle_agent.mission import load_mission
-    from vehicle_agent.process import StopFlag, configure_logging, set_realtime_priority
+    from vehicle_agent.process import configure_logging
     from vehicle_agent.profiles import get_profile
 
     clock = mission_clock(args)
@@ -109,10 +109,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          input_guard_wall_s=args.input_guard_ms / 1e3,
                          signing_key=signing_key_of(args.signing_key, mission),
                          retake_after_pilot_s=args.retake_after_pilot)
-    if args.rt_priority:
-        set_realtime_priority(args.rt_priority, f"agent {args.sysid}")
-    stop = StopFlag()
-    stop.install()
+    stop = enter_loop(args, f"agent {args.sysid}")
     run_agent(config, clock, stop, duration_s=args.duration_s,
               stats_file=args.stats_file)
     return 0

@@ -17,7 +17,7 @@ from vehicle_agent.clock import MissionClock, wait_for_epoch
 from vehicle_agent.conventions import EXIT_USAGE
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError
-from vehicle_agent.process import enable_stack_dumps
+from vehicle_agent.process import StopFlag, enable_stack_dumps, set_realtime_priority
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -95,3 +95,14 @@ def run_command(args: argparse.Namespace, prog: str) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+
+
+def enter_loop(args: argparse.Namespace, who: str) -> StopFlag:
+    """What a flight-side command does just before its loop: the real-time priority of its
+    ``--rt-priority`` (if given; ``who`` names the process in the one-line warning when it is
+    refused) and the stop flag that SIGINT/SIGTERM set, installed."""
+    if getattr(args, "rt_priority", 0):
+        set_realtime_priority(args.rt_priority, who)
+    stop = StopFlag()
+    stop.install()
+    return stop
