@@ -184,7 +184,7 @@ class AgentFlight:
         with open(self.log_path, "w") as log:
             self.agent = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
         try:
-            if sitl.kinematic_autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
+            if sitl.autopilot == "ardupilot":  # (SERIAL1 listens once the agent's connection has booted it)
                 port = int(sitl.observer_connection.rsplit(":", 1)[1])
                 deadline = time.monotonic() + 60.0
                 while port not in listening_tcp_ports() and time.monotonic() < deadline and self.agent.poll() is None:

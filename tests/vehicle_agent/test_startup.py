@@ -116,7 +116,7 @@ def test_a_pilot_takes_over_and_hands_back():
     bench.now = 5.0
     bench.startup.setpoint_sent(bench.now)
     assert bench.feed(heartbeat(LOITER, True), advance=False) == PILOT
-    assert bench.startup.stream() == "none" and bench.status.counters["pilot_takeovers"] == 1
+    assert bench.startup.stream() == "none" and bench.status.counters.pilot_takeovers == 1
     assert bench.said and bench.said[-1][0].startswith("pilot took over: LOITER") and bench.said[-1][1]  # (to the swarm)
     for _ in range(30):  # the agent leaves the pilot's mode alone
         assert bench.feed(heartbeat(LOITER, True), advance=False, dt=1.0) == PILOT
@@ -142,7 +142,7 @@ def test_a_mode_change_after_the_agents_own_stall_is_the_failsafe_on_px4_only():
     px4 = _flying("px4-copter", PX4_OFFBOARD)
     px4.now = 5.0  # (the last setpoint at 0 s)
     assert px4.feed(heartbeat(PX4_POSCTL, True), advance=False) == "mode"
-    assert px4.status.counters["pilot_takeovers"] == 0
+    assert px4.status.counters.pilot_takeovers == 0
     copter = _flying("ardupilot-copter", GUIDED)
     copter.now = 5.0
     assert copter.feed(heartbeat(LOITER, True), advance=False) == PILOT
