@@ -7,8 +7,9 @@ Every datagram is split into frames by ``vehicle_agent.links.codec.FrameDecoder.
 semantics of pymavlink's robust ``v20.common`` parser, at C speed for unsigned MAVLink 2: one
 datagram may carry several frames; MAVLink 1 and signed frames go through pymavlink's own parser
 and are accepted too, and counted).  Bytes that are not a valid frame (bad prefix, bad CRC,
-truncated, unknown message id) are counted as bad frames, by reason, and dropped; a datagram too long to be MAVLink (``vehicle_agent.links``:
-``MAX_PARSED_DATAGRAM_BYTES``) is counted ``oversized`` and dropped unparsed.  A valid frame is
+truncated, unknown message id) are counted as bad frames, by reason, and dropped; a datagram
+too long to be MAVLink (``vehicle_agent.links``: ``MAX_PARSED_DATAGRAM_BYTES``) is counted
+``oversized`` and dropped unparsed.  A valid frame is
 forwarded as its **original bytes**, one frame per datagram, never re-encoded: sequence numbers,
 truncated payloads and MAVLink 2 signatures pass through byte-identical.  The relay does not
 judge values (an ODOMETRY full of NaN is a valid frame): that is each receiver's job.
