@@ -71,15 +71,14 @@ from vehicle_agent import frames  # noqa: E402
 from vehicle_agent.conventions import AUTOPILOT_COMPID  # noqa: E402
 from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF  # noqa: E402
 from vehicle_agent.flight_modes import PX4_MAIN_OFFBOARD as PX4_OFFBOARD_MAIN_MODE, PX4_OFFBOARD  # noqa: E402
-from vehicle_agent.profiles import bank_angle_rad  # noqa: E402
+from vehicle_agent.profiles import ARDUPLANE_ROLL_ONLY_MASK, PROFILES, VELOCITY_ALTITUDE_YAW_RATE_MASK, \
+    VELOCITY_YAW_RATE_MASK, bank_angle_rad  # noqa: E402
 
 AIRFRAMES = ("ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
 GCS_SYSID = 250  # (not a mission's ground station, 255: this bench is another observer)
-#: type_mask values (bits set = ignored): see each encoder.
-COPTER_VELOCITY_YAW_RATE_MASK = 1479   # use vx, vy, vz, yaw_rate
-PX4_VELOCITY_Z_YAW_RATE_MASK = 1475    # use z, vx, vy, vz, yaw_rate (x, y, accelerations, yaw ignored)
-ARDUPLANE_ROLL_ONLY_MASK = 198         # ArduPlane: roll from the quaternion; pitch, throttle its own
-PX4_ATTITUDE_THRUST_MASK = 7           # body rates ignored: attitude quaternion + thrust
+#: SET_ATTITUDE_TARGET type_mask of this bench's own PX4-plane encoder: body rates ignored,
+#: attitude quaternion + thrust (the other airframes' setpoints are the agent's, ``PROFILES``).
+PX4_ATTITUDE_THRUST_MASK = 7
 PLANE_ALT_GAIN_RAD_M = 0.03
 PLANE_CLIMB_GAIN_RAD_S_M = 0.08
 PLANE_SPEED_GAIN_PER_M_S = 0.05
@@ -251,16 +250,13 @@ def _velocity_yaw_rad(link: Link, yaw_rate_rad_s: float, state: dict) -> float:
 
 
 def _copter_setpoint(link: Link, turn_rate_rad_s: float, speed_m_s: float, state: dict):
-    """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED: velocity V (north, east) + yaw rate, and with
-    ``state["z_m"]`` (PX4) a position z as the altitude anchor, else vz 0 (ArduCopter holds it)."""
-    yaw_rate = float(frames.turn_rate_to_yaw_rate(turn_rate_rad_s))
-    direction = _velocity_yaw_rad(link, yaw_rate, state)
-    z = state.get("z_m")
-    return mavlink2.MAVLink_set_position_target_local_ned_message(
-        0, link.target, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED,
-        COPTER_VELOCITY_YAW_RATE_MASK if z is None else PX4_VELOCITY_Z_YAW_RATE_MASK,
-        0.0, 0.0, 0.0 if z is None else z, speed_m_s * math.cos(direction), speed_m_s * math.sin(direction), 0.0,
-        0.0, 0.0, 0.0, 0.0, yaw_rate)
+    """The agent's own copter setpoint (``PROFILES[state["profile"]].setpoint``): velocity V along
+    the direction of ``--copter-velocity`` + yaw rate (SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED), and
+    for PX4 the altitude as position z (``state["z_m"]``, LOCAL_NED z: the anchor, as velocity alone
+    drifts), which ArduCopter's mask leaves out (vz 0: it holds the altitude itself)."""
+    direction = _velocity_yaw_rad(link, frames.turn_rate_to_yaw_rate_one(turn_rate_rad_s), state)
+    return PROFILES[state["profile"]].setpoint(turn_rate_rad_s, frames.yaw_to_heading_one(direction), speed_m_s,
+                                               link.target, altitude_m=-state.get("z_m", 0.0))
 
 
 def _quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
@@ -272,9 +268,8 @@ def _quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float
 
 
 def _arduplane_setpoint(link: Link, turn_rate_rad_s: float, speed_m_s: float, state: dict):
-    roll = bank_angle_rad(turn_rate_rad_s, speed_m_s)
-    return mavlink2.MAVLink_set_attitude_target_message(0, link.target, AUTOPILOT_COMPID, ARDUPLANE_ROLL_ONLY_MASK,
-                                                        _quaternion(roll, 0.0, 0.0), 0.0, 0.0, 0.0, 0.0)
+    """The agent's own ArduPlane setpoint: the coordinated-turn bank as roll, the rest ArduPlane's."""
+    return PROFILES["ardupilot-plane"].setpoint(turn_rate_rad_s, 0.0, speed_m_s, link.target)
 
 
 def _px4_plane_setpoint(link: Link, turn_rate_rad_s: float, speed_m_s: float, state: dict):
@@ -411,7 +406,7 @@ def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
     return {
         "ardupilot-copter": Airframe(
             "ardupilot-copter", ardupilot("copter"), _arducopter_take_off, _copter_setpoint,
-            ARDUCOPTER_GUIDED, f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {COPTER_VELOCITY_YAW_RATE_MASK} "
+            ARDUCOPTER_GUIDED, f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {VELOCITY_YAW_RATE_MASK} "
                                f"({velocity} + yaw_rate), {rate}"),
         "ardupilot-plane": Airframe(
             "ardupilot-plane", ardupilot("plane"), _arduplane_take_off, _arduplane_setpoint, ARDUPLANE_GUIDED,
@@ -419,7 +414,7 @@ def _airframes(ardupilot_home, args: argparse.Namespace) -> dict[str, Airframe]:
         "px4-copter": Airframe(
             "px4-copter", px4("quadx"), _px4_copter_take_off,
             _copter_setpoint, PX4_OFFBOARD,
-            f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {PX4_VELOCITY_Z_YAW_RATE_MASK} "
+            f"SET_POSITION_TARGET_LOCAL_NED LOCAL_NED mask {VELOCITY_ALTITUDE_YAW_RATE_MASK} "
             f"({velocity}, z held, yaw_rate), {rate}"),
         "px4-plane": Airframe(
             "px4-plane", px4("airplane"), _px4_plane_take_off,
@@ -501,7 +496,7 @@ def fly(airframe: Airframe, args: argparse.Namespace, run_dir: Path) -> Flight:
                                     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0)):
             link.stream(message_id, rate_hz)
             link.pump(0.1)
-        state: dict = {"velocity": args.copter_velocity}
+        state: dict = {"velocity": args.copter_velocity, "profile": airframe.name}
         speed = airframe.take_off(link, args, state)
         startup = time.monotonic() - launched  # in the guided/offboard mode, airborne at altitude
         send = lambda u=0.0: link.mav.mav.send(airframe.setpoint(link, u, speed, state))  # noqa: E731

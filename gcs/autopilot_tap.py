@@ -39,10 +39,10 @@ from typing import Sequence
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import arguments
-from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_stats_file_flag, mission_clock, \
+from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_stats_file_flag, enter_loop, mission_clock, \
     run_command
 from vehicle_agent.links import MavlinkEncoder, input_summary, open_link, send_frames
-from vehicle_agent.process import StatsFile, StopFlag, configure_logging
+from vehicle_agent.process import ProcessLoop, configure_logging
 from vehicle_agent.conventions import GCS_COMPID, GCS_SYSID
 
 log = logging.getLogger("swarmtrack.tap")
@@ -129,22 +129,15 @@ class Tap:
 def run_tap(args: argparse.Namespace) -> int:
     configure_logging(args.verbose)
     clock = mission_clock(args)
-    stop = StopFlag()
-    stop.install()
+    stop = enter_loop(args, "tap")
     tap = Tap(args.source, args.sink, args.sysid, forward_all=args.all)
-    stats = StatsFile(args.stats_file)
-    stats.first_write(tap.counters())
-    log.info("tap: %s -> %s", args.source, args.sink)
-    try:
-        while not stop.stopped and (args.duration_s is None or clock.now_s() < args.duration_s):
+    with ProcessLoop("tap", tap.counters, clock=clock, stats_file=args.stats_file, stop=stop,
+                     duration_s=args.duration_s, close=tap.close, log=log) as loop:
+        log.info("tap: %s -> %s", args.source, args.sink)
+        while loop.running():
             select.select([tap.fileno()], [], [], IDLE_WAIT_S)
             tap.step(time.monotonic())
-            if stats.due():
-                stats.write(tap.counters())
-    finally:
-        stats.final_write(tap.counters())
-        tap.close()
-    log.info("tap stopped: %d frames forwarded", tap.frames_forwarded)
+            loop.write_stats_if_due()
     return 0
 
 

@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from gcs.progress import Progress
-from sitl.cli import OneLineParser, add_sitl_commands
+from sitl.cli import add_sitl_commands
+from vehicle_agent.command_line import OneLineParser
 from sitl.relay_cli import add_relay_command
 from vehicle_agent import arguments
 from vehicle_agent.cli import add_agent_command, add_keygen_command, add_signing_key_flag

@@ -46,22 +46,21 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from sitl.cli import EXIT_USAGE, OneLineParser, add_clock_flags, mission_clock, run_command
-from sitl.vehicle_process import StopFlag, configure_logging
+from vehicle_agent.command_line import OneLineParser, add_clock_flags, enter_loop, mission_clock, run_command
+from vehicle_agent.conventions import EXIT_USAGE
 from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.conventions import LOGGER_PORT
 from vehicle_agent.links import ConnectionStringError, DatagramReader, Endpoint, FrameDecoder, UdpLink, open_link, \
     parse_connection
 from vehicle_agent.mission import Mission, load_mission
-from vehicle_agent.process import replace_file
+from vehicle_agent.process import STATS_PERIOD_S, ProcessLoop, StopFlag, configure_logging, replace_file  # noqa: F401 (STATS_PERIOD_S: cost.json's period, for its readers)
 
 DEFAULT_LISTEN = f"udpin:127.0.0.1:{LOGGER_PORT}"
 TLOG_NAME = "mission.tlog"
 RRD_NAME = "mission.rrd"
 STATS_NAME = "cost.json"
 TLOG_FLUSH_PERIOD_S = 0.5
-STATS_PERIOD_S = 1.0
 IDLE_WAIT_S = 0.05
 #: After a wake-up, wait this long (wall s) before reading, so that one read takes everything a
 #: moment brings: each datagram keeps its own kernel arrival stamp, so a late read changes nothing
@@ -79,10 +78,15 @@ class LoggerError(RuntimeError):
     """The logger cannot start (output folder, files); the message is one line."""
 
 
+def _pretty_json(data: dict[str, Any]) -> str:
+    """``cost.json``'s layout: indented, keys sorted (a file people read)."""
+    return json.dumps(data, indent=2, sort_keys=True)
+
+
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     """Write ``data`` as JSON to ``path`` through a temporary file and ``os.replace``: readers
     see the old file or the new one, never half of one."""
-    replace_file(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    replace_file(path, _pretty_json(data) + "\n")
 
 
 class StampedReader:
@@ -158,7 +162,6 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
     mission clock (its epoch stamps the tlog).  ``monotonic``: wall seconds for the flush and
     stats periods.
     """
-    stop = stop or StopFlag()
     out = Path(out_dir)
     tlog_path, rrd_path = out / TLOG_NAME, out / RRD_NAME
     stats_path = Path(stats_file) if stats_file is not None else out / STATS_NAME
@@ -222,26 +225,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                         log.exception("logger: recording failed on %s (counted, logging goes on)",
                                       message.get_type())
 
-    next_stats = monotonic() + STATS_PERIOD_S
-    try:
-        write_json_atomic(stats_path, stats(True))
-        while not stop.stopped:
-            if duration_s is not None and clock.now_s() >= duration_s:
-                break
-            if select.select([link.fileno()], [], [], IDLE_WAIT_S)[0]:
-                time.sleep(BATCH_WAIT_S)
-            take(reader.read())
-            tlog.maybe_flush()
-            if monotonic() >= next_stats:
-                recording.flush()  # to the file itself: rerun's file sink buffers until told
-                write_json_atomic(stats_path, stats(True))
-                next_stats = monotonic() + STATS_PERIOD_S
-        # What arrived before the stop is part of the mission: a logger short of CPU during the
-        # flight (normal scheduling, under the others' SCHED_FIFO) is behind, not done.
-        drain_until = monotonic() + DRAIN_BUDGET_S
-        while monotonic() < drain_until and (batch := reader.read()):
-            take(batch)
-    finally:
+    def close() -> None:
         try:
             tlog.close()
         finally:
@@ -250,8 +234,24 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             finally:
                 reader.close()
                 link.close()
-                final = stats(False)
-                write_json_atomic(stats_path, final)
+
+    with ProcessLoop("logger", lambda: stats(True), clock=clock, stats_file=stats_path, stop=stop,
+                     duration_s=duration_s, close=close, final_counters=lambda: stats(False), timer=monotonic,
+                     log=log, dumps=_pretty_json, exit_line=False) as loop:
+        while loop.running():
+            if select.select([link.fileno()], [], [], IDLE_WAIT_S)[0]:
+                time.sleep(BATCH_WAIT_S)
+            take(reader.read())
+            tlog.maybe_flush()
+            if loop.stats.due():
+                recording.flush()  # to the file itself: rerun's file sink buffers until told
+                loop.write_stats()
+        # What arrived before the stop is part of the mission: a logger short of CPU during the
+        # flight (normal scheduling, under the others' SCHED_FIFO) is behind, not done.
+        drain_until = monotonic() + DRAIN_BUDGET_S
+        while monotonic() < drain_until and (batch := reader.read()):
+            take(batch)
+    final = loop.final
     for warning in recording.warnings[warned:]:
         log.warning("logger: %s", warning)
     for gap in final["gaps"]:
@@ -319,8 +319,7 @@ def _cmd_logger(args: argparse.Namespace) -> int:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise LoggerError(f"{out}: cannot create the output folder ({error.strerror or error})") from None
-        stop = StopFlag()
-        stop.install()
+        stop = enter_loop(args, "logger")
         run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
                    connect_url=args.connect, cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks)

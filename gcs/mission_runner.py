@@ -76,9 +76,9 @@ from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
 from sitl.real_autopilots import instance_connections
 from sitl.radio import frames_airtime_s
-from sitl.vehicle_process import GCS_PORT, SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
+from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.process import die_with_parent, write_stats_file
-from vehicle_agent.conventions import EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE, TARGET_SYSID
+from vehicle_agent.conventions import GCS_PORT, EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE, TARGET_SYSID
 
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
 PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost first HEARTBEAT, 1 s of setpoints, acks)

@@ -31,7 +31,8 @@ from typing import Any, Sequence
 from gcs.logger_process import write_json_atomic
 from gcs.recording import DEFAULT_COST_RATE_HZ, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogReadStats, frame_source, mission_time_s, read_tlog
-from sitl.cli import EXIT_USAGE, OneLineParser, run_command
+from vehicle_agent.command_line import OneLineParser, run_command
+from vehicle_agent.conventions import EXIT_USAGE
 from vehicle_agent import arguments
 from vehicle_agent.mission import Mission, load_mission
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from sitl.cli import OneLineParser
+from vehicle_agent.command_line import OneLineParser
 from vehicle_agent.conventions import EXIT_USAGE
 
 EXIT_VIEWER_FAILED = 1

@@ -11,8 +11,7 @@ from typing import Sequence
 from sitl.kinematic_autopilot import VehicleConfig
 from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent import arguments
-from vehicle_agent.command_line import (  # noqa: F401 (shared flag conventions, re-exported)
-    EXIT_USAGE,
+from vehicle_agent.command_line import (
     OneLineParser,
     add_clock_flags,
     add_rt_priority_flag,
@@ -173,7 +172,8 @@ def _vehicle_range(text: str) -> tuple[int, int]:
 
 
 def _cmd_fleet(args: argparse.Namespace) -> int:
-    from sitl.vehicle_process import OFFBOARD_BASE_PORT, GCS_PORT, run_fleet
+    from sitl.vehicle_process import run_fleet
+    from vehicle_agent.conventions import GCS_PORT, OFFBOARD_BASE_PORT
     from vehicle_agent.process import configure_logging
 
     clock = mission_clock(args)

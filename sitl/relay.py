@@ -105,7 +105,7 @@ from vehicle_agent.links import (
 from sitl.radio import RadioChannel, airtime_s, range_loss_probability_one
 from vehicle_agent.mission import Comms, Mission, Radio
 from vehicle_agent.state_codec import STATE_TYPES, decode_odometry
-from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack, set_realtime_priority, write_stats_file  # noqa: F401 (write_stats_file: re-exported)
+from vehicle_agent.process import ProcessLoop, StopFlag, set_realtime_priority
 from vehicle_agent.timing import LatenessHistogram
 
 DEFAULT_LISTEN = f"udpin:127.0.0.1:{RELAY_PORT}"
@@ -496,7 +496,6 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     :class:`ConnectionStringError` for a bad ``listen``/``taps`` string or a busy port and
     :class:`MissionError` for an unwritable ``stats_file``.
     """
-    stop = stop or StopFlag()
     endpoint = listen_endpoint(listen)
     sock = _bind(endpoint)
     tap_links: list[UdpLink] = []
@@ -517,9 +516,11 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
     realtime_priority = rt_priority if rt_priority > 0 and set_realtime_priority(rt_priority, "relay") else 0
     start_wall_s = timer()
 
+    host, port = sock.getsockname()
+    listening = f"udpin:{host}:{port}"
+
     def snapshot(running: bool) -> dict:
-        host, port = sock.getsockname()
-        stats = {"relay": {"listen": f"udpin:{host}:{port}", "pid": os.getpid(), "running": running,
+        stats = {"relay": {"listen": listening, "pid": os.getpid(), "running": running,
                            "mission_time_s": round(clock.now_s(), 3), "uptime_s": round(timer() - start_wall_s, 3),
                            "kernel_stamps": receiver.kernel_stamps, "rt_priority": realtime_priority},
                  **core.stats()}
@@ -531,33 +532,29 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
         stats["totals"]["tap_send_errors"] = sum(link.stats.send_errors for link in tap_links)
         return stats
 
-    stats_out = StatsFile(stats_file, timer=timer, log=log)
-    try:
-        stats_out.first_write(snapshot(True))
-    except ValueError:
-        close_all()
-        raise
-    log.info("relay on %s: delay %g s + U(0, %g s), loss %g, seed %d, speedup %g (wall delay %.6f s), taps: %s, "
-             "kernel receive stamps %s, %s", endpoint, comms.delay_s, comms.jitter_s, comms.loss, comms.seed,
-             clock.speedup, clock.wall_delay_s(comms.delay_s),
-             ", ".join(str(link.endpoint) for link in tap_links) or "none", "on" if receiver.kernel_stamps else "off",
-             f"SCHED_FIFO {realtime_priority}" if realtime_priority else "normal scheduling")
-    if comms.radio is not None:
-        radio = comms.radio
-        log.info("relay: radio channel %g bit/s, %g bytes of overhead a frame, %d-byte buffers, range %s",
-                 radio.air_rate_bps, radio.frame_overhead_bytes, radio.queue_bytes,
-                 "unlimited" if radio.range_m is None else
-                 f"{radio.range_m:g} m (n {radio.path_loss_exponent:g}, shadowing {radio.shadowing_db:g} dB)")
+    with ProcessLoop("relay", lambda: snapshot(True), clock=clock, stats_file=stats_file, stop=stop,
+                     duration_s=duration_s, close=close_all, final_counters=lambda: snapshot(False), timer=timer,
+                     log=log, exit_line=False) as loop:
+        log.info("relay on %s: delay %g s + U(0, %g s), loss %g, seed %d, speedup %g (wall delay %.6f s), taps: %s, "
+                 "kernel receive stamps %s, %s", endpoint, comms.delay_s, comms.jitter_s, comms.loss, comms.seed,
+                 clock.speedup, clock.wall_delay_s(comms.delay_s),
+                 ", ".join(str(link.endpoint) for link in tap_links) or "none", "on" if receiver.kernel_stamps else "off",
+                 f"SCHED_FIFO {realtime_priority}" if realtime_priority else "normal scheduling")
+        if comms.radio is not None:
+            radio = comms.radio
+            log.info("relay: radio channel %g bit/s, %g bytes of overhead a frame, %d-byte buffers, range %s",
+                     radio.air_rate_bps, radio.frame_overhead_bytes, radio.queue_bytes,
+                     "unlimited" if radio.range_m is None else
+                     f"{radio.range_m:g} m (n {radio.path_loss_exponent:g}, shadowing {radio.shadowing_db:g} dB)")
 
-    reduce_timer_slack()
-    listen_fd = sock.fileno()
-    fds = [listen_fd] + [link.fileno() for link in tap_links]
-    tap_fds = {link.fileno(): link for link in tap_links}
-    sendto = sock.sendto
-    spin = spin_s
-    window_start_s, asleep_s = timer(), 0.0  # the current busy-or-idle window; time slept in it
+        stats_out = loop.stats
+        listen_fd = sock.fileno()
+        fds = [listen_fd] + [link.fileno() for link in tap_links]
+        tap_fds = {link.fileno(): link for link in tap_links}
+        sendto = sock.sendto
+        spin = spin_s
+        window_start_s, asleep_s = timer(), 0.0  # the current busy-or-idle window; time slept in it
 
-    try:
         while True:
             now = timer()
             if core.next_due_wall_s() <= now:
@@ -569,11 +566,11 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                     except OSError:  # EAGAIN/ENOBUFS (full), ECONNREFUSED, EPERM...: count, go on
                         core.sent(delivery, sent_at, False)
                 now = timer()
-            if stop.stopped or (duration_s is not None and clock.now_s() >= duration_s):
+            if not loop.running():
                 break
             if stats_out.due() and (core.next_due_wall_s() - now > STATS_QUIET_S
                                     or now >= stats_out.next_s + STATS_MAX_DEFER_S):
-                stats_out.write(snapshot(True))
+                loop.write_stats()
                 now = timer()
             if now - window_start_s >= BUSY_WINDOW_S:  # busy or idle: the spin for the next window
                 asleep_share = asleep_s / (now - window_start_s)
@@ -583,7 +580,7 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                     spin = spin_s
                 window_start_s, asleep_s = now, 0.0
             wait_s = min(core.next_due_wall_s() - now - spin, MAX_WAIT_S)
-            if stats_file and stats_out.next_s > now:  # (an overdue, deferred rewrite waits for a gap)
+            if stats_out.path and stats_out.next_s > now:  # (an overdue, deferred rewrite waits for a gap)
                 wait_s = min(wait_s, stats_out.next_s - now)
             if wait_s > 0.0:
                 readable, _, _ = select.select(fds, [], [], wait_s)
@@ -607,8 +604,6 @@ def run_relay(comms: RelayComms, clock: Clock, listen: str = DEFAULT_LISTEN, tap
                                 link.stats.send_errors += 1
                     if core.next_due_wall_s() <= timer():
                         break  # deliveries first; the rest keep their kernel arrival stamps
-    finally:
-        stats = snapshot(False)
-        close_all()
-        stats_out.final_write(stats)
-    return stats
+    return loop.final
+
+

@@ -21,7 +21,6 @@ written to ``--stats-file`` (rewritten about once a second too).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 
@@ -32,7 +31,7 @@ from vehicle_agent import frames
 from vehicle_agent.clock import MissionClock, wait_for_input_or
 from vehicle_agent.links import MavlinkEncoder, ignored, input_summary, open_link
 from vehicle_agent.mission import Mission
-from vehicle_agent.process import StatsFile, StopFlag, reduce_timer_slack
+from vehicle_agent.process import ProcessLoop, StopFlag
 from vehicle_agent.conventions import TARGET_SYSID
 
 CONTINUOUS_SENSOR_PERIOD_S = 0.02
@@ -67,41 +66,38 @@ UNUSED = ignored("target_uses_no_input")
 
 def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: int = TARGET_SYSID,
                duration_s: float | None = None, stop: StopFlag | None = None, stats_file: str | None = None) -> dict:
-    stop = stop or StopFlag()
+    """Send the target's sensor feed and position to ``outs`` until ``stop.stopped`` (or mission
+    time passes ``duration_s``); the final counters."""
     trajectory = TargetTrajectory(mission.target)
     links = [open_link(text) for text in outs]
     encoder = MavlinkEncoder(sysid, 1)
     period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
     samples_sent = skipped = next_index = 0
-    stats_out = StatsFile(stats_file, log=log)
 
     def counters() -> dict:
         return {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
                 "input": input_summary(link.stats for link in links),
                 "links": {str(link.endpoint): link.stats.totals() for link in links}}
 
-    try:
-        stats_out.first_write(counters())
-    except ValueError:
+    def close() -> None:
         for link in links:
             link.close()
-        raise
+
     next_heartbeat = next_position = -math.inf
     prepared: tuple[int, object] | None = None  # (sample index, its FOLLOW_TARGET, built ahead)
     fds = [link.fileno() for link in links]
-    reduce_timer_slack()
-    log.info("sitl target %d: sensor every %g s to %s", sysid, period, ", ".join(str(link.endpoint) for link in links))
 
     def broadcast(message) -> None:
         data = encoder.pack(message)
         for link in links:
             link.send_bytes(data)
 
-    try:
-        while not stop.stopped:
+    with ProcessLoop("sitl target", counters, clock=clock, stats_file=stats_file, stop=stop, duration_s=duration_s,
+                     close=close, log=log) as loop:
+        log.info("sitl target %d: sensor every %g s to %s", sysid, period,
+                 ", ".join(str(link.endpoint) for link in links))
+        while loop.running():
             now = clock.now_s()
-            if duration_s is not None and now >= duration_s:
-                break
             for link in links:
                 for _ in link.receive():
                     link.stats.count(UNUSED)
@@ -125,17 +121,10 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
                     broadcast(prepared[1])
                     samples_sent += 1
                     next_index = latest + 1
-            if stats_out.due():
-                stats_out.write(counters())
+            loop.write_stats_if_due()
             next_sample = next_index * period if now >= 0.0 else 0.0
             if prepared is None or prepared[0] != next_index:  # built ahead, so it leaves on time
                 prepared = (next_index, follow_target_message(trajectory, mission, next_sample))
             next_event = min(next_heartbeat, next_position, next_sample)
             wait_for_input_or(clock, next_event, fds, on_time=next_event == next_sample)
-    finally:
-        for link in links:
-            link.close()
-    final = counters()
-    stats_out.final_write(final)
-    log.info("sitl target stopped: %s", json.dumps(final))
-    return final
+    return loop.final

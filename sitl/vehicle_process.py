@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from sitl.kinematic_autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.clock import MissionClock
 from vehicle_agent.links import MavlinkEncoder, UdpLink, input_summary, open_link, send_frames
-from vehicle_agent.process import StatsFile, StopFlag, configure_logging, reduce_timer_slack  # noqa: F401 (re-exported for the CLIs)
+from vehicle_agent.process import ProcessLoop, StatsFile, StopFlag
 from vehicle_agent.conventions import GCS_PORT, OFFBOARD_BASE_PORT
 
 #: A mission's SITL vehicle k flies at ``SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M k`` above
@@ -173,7 +173,6 @@ def run_fleet(members: list[tuple[VehicleConfig, list[str], str | None]], clock:
     it is the same aircraft as in a process of its own; what they share is the wake-up: one
     ``select`` over every link, after which only the vehicles with input or due telemetry run.
     """
-    stop = stop or StopFlag()
     vehicles: list[SitlVehicle] = []
     try:
         for config, outs, stats_file in members:
@@ -186,12 +185,15 @@ def run_fleet(members: list[tuple[VehicleConfig, list[str], str | None]], clock:
     fds = list(by_fd)
     due_s = [-math.inf] * len(vehicles)  # each vehicle's next due telemetry, mission s
     readable: set[int] | None = None  # the first pass reads every link
-    reduce_timer_slack()
-    try:
-        while not stop.stopped:
+    finished: list[dict] = []
+
+    def finish() -> None:  # each vehicle writes its own stats file and exit line
+        finished.extend(vehicle.finish() for vehicle in vehicles)
+
+    with ProcessLoop("sitl fleet", lambda: {"vehicles": len(vehicles)}, clock=clock, stop=stop,
+                     duration_s=duration_s, close=finish, log=log, exit_line=False) as loop:
+        while loop.running():
             now = clock.now_s()
-            if duration_s is not None and now >= duration_s:
-                break
             woken = None if readable is None else {id(by_fd[fd]) for fd in readable}
             for i, vehicle in enumerate(vehicles):
                 if woken is None or id(vehicle) in woken or due_s[i] <= now:
@@ -203,6 +205,4 @@ def run_fleet(members: list[tuple[VehicleConfig, list[str], str | None]], clock:
             if not math.isfinite(wait_s):
                 wait_s = 0.05
             readable = set(select.select(fds, [], [], wait_s)[0])
-    finally:
-        counters = [vehicle.finish() for vehicle in vehicles]
-    return counters
+    return finished

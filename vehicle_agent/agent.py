@@ -75,7 +75,6 @@ reaching "flying" (``first_setpoint_s``, ``flying_since_s``).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -91,7 +90,7 @@ from vehicle_agent.laws import turn_rate_command_one
 from vehicle_agent.links import USED, Link, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
-from vehicle_agent.process import StatsFile, reduce_timer_slack
+from vehicle_agent.process import ProcessLoop
 from vehicle_agent.profiles import Profile, TurnRateRatio
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import Phase, Startup
@@ -736,32 +735,20 @@ class Agent:
 
 def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None,
               stats_file: str | None = None) -> dict:
+    """Fly until ``stop.stopped`` (or mission time passes ``duration_s``); the final counters."""
     agent = Agent(config, clock, open_agent_links(config))
-    stats_out = StatsFile(stats_file, log=log)
-    try:
-        stats_out.first_write(agent.counters())
-    except ValueError:
-        agent.close()
-        raise
     key = config.signing_key
-    log.info("agent %d: autopilot %s, swarm %s (%s), target %s, law %s, estimator %s, profile %s", config.sysid,
-             config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
-             config.target, agent.control.law, agent.control.estimator, config.profile.name)
-    reduce_timer_slack()
-    readable_fds = None  # (the first step reads every link)
-    try:
-        while not stop.stopped:
-            if duration_s is not None and clock.now_s() >= duration_s:
-                break
+    with ProcessLoop(f"agent {config.sysid}", agent.counters, clock=clock, stats_file=stats_file, stop=stop,
+                     duration_s=duration_s, close=agent.close, log=log) as loop:
+        log.info("agent %d: autopilot %s, swarm %s (%s), target %s, law %s, estimator %s, profile %s", config.sysid,
+                 config.autopilot, config.swarm, f"signed, key {key.path} id {key.key_id}" if key else "unsigned",
+                 config.target, agent.control.law, agent.control.estimator, config.profile.name)
+        readable_fds = None  # (the first step reads every link)
+        while loop.running():
             next_s = agent.step(readable_fds)
-            if stats_out.due():
-                stats_out.write(agent.counters())
+            loop.write_stats_if_due()
             # Broadcasts go out on time (the radio's delay starts at k P, as in the simulator).
             # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
             on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
             readable_fds = wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
-    finally:
-        counters = agent.close()
-        stats_out.final_write(counters)
-        log.info("agent %d stopped: %s", config.sysid, json.dumps(counters))
-    return counters
+    return loop.final

@@ -135,12 +135,14 @@ class StatsFile:
     exits.  (The thread inherits the process's SCHED_FIFO priority on purpose: at a lower one it
     could be preempted holding the interpreter lock that the control loop needs.)"""
 
-    def __init__(self, path: str | None, period_s: float = STATS_PERIOD_S,
-                 timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None) -> None:
+    def __init__(self, path: str | os.PathLike | None, period_s: float = STATS_PERIOD_S,
+                 timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None,
+                 dumps: Callable[[dict], str] = json.dumps) -> None:
         self.path = path
         self.period_s = period_s
         self.timer = timer
         self.log = log or logging.getLogger("swarmtrack")
+        self.dumps = dumps
         self._next_s = timer() + period_s
         self._pending: str | None = None
         self._closing = False
@@ -205,7 +207,7 @@ class StatsFile:
     def _restart_period(self, stats: dict) -> str | None:
         """Restart the period; ``stats`` as the file's text (None without a path)."""
         self._next_s = self.timer() + self.period_s
-        return None if self.path is None else json.dumps(stats) + "\n"
+        return None if self.path is None else self.dumps(stats) + "\n"
 
 
     def _replace_or_warn(self, text: str) -> None:
@@ -220,3 +222,81 @@ class StatsFile:
         except OSError as error:
             return os.strerror(error.errno) if error.errno else str(error)
         return None
+
+
+class ProcessLoop:
+    """What every long-running process does around its own loop, written once: the agent, the
+    relay, the target emulator, the SITL vehicle and fleet, the logger and the autopilot tap.
+
+    Use as a context manager::
+
+        with ProcessLoop("sitl target", counters, clock=clock, stats_file=path, stop=stop,
+                         duration_s=duration_s, close=close_links) as loop:
+            while loop.running():
+                ...                        # the process's own work
+                loop.write_stats_if_due()
+        return loop.final
+
+    On entry: the first ``--stats-file`` write (an unwritable path is a usage error, and then
+    ``close`` runs before the error goes on) and a fine timer slack (:func:`reduce_timer_slack`).
+    :meth:`running` is False once ``stop`` is set (SIGINT/SIGTERM, :class:`StopFlag`) or mission
+    time (``clock.now_s()``, s) reaches ``duration_s``.  On exit, however the loop ended (an
+    exception included): ``close`` (the links, files, recordings: what the final counters
+    count); the final counters (``final_counters``, default ``counters``); the final stats write;
+    and the line ``"<who> stopped: <counters as JSON>"`` at INFO (``exit_line=False`` for a
+    process that writes its own).  The final counters are :attr:`final`.
+
+    The stop flag's signal handlers and the real-time priority are the command line's
+    (``vehicle_agent.command_line.enter_loop``), so that a loop run from a test or a bench
+    installs nothing."""
+
+    def __init__(self, who: str, counters: Callable[[], dict], *, clock, stats_file: str | os.PathLike | None = None,
+                 stop: StopFlag | None = None, duration_s: float | None = None,
+                 close: Callable[[], object] | None = None, final_counters: Callable[[], dict] | None = None,
+                 timer: Callable[[], float] = time.monotonic, log: logging.Logger | None = None,
+                 dumps: Callable[[dict], str] = json.dumps, exit_line: bool = True) -> None:
+        self.who = who
+        self.counters = counters
+        self.clock = clock
+        self.stop = stop if stop is not None else StopFlag()
+        self.duration_s = duration_s
+        self.log = log or logging.getLogger("swarmtrack")
+        self.stats = StatsFile(stats_file, timer=timer, log=self.log, dumps=dumps)
+        self.final: dict | None = None
+        self._close = close
+        self._final_counters = final_counters or counters
+        self._exit_line = exit_line
+
+    def __enter__(self) -> ProcessLoop:
+        try:
+            self.stats.first_write(self.counters())
+        except BaseException:
+            if self._close is not None:
+                self._close()
+            raise
+        reduce_timer_slack()
+        return self
+
+    def running(self) -> bool:
+        """False once stopped or past ``duration_s`` of mission time."""
+        return not self.stop.stopped and (self.duration_s is None or self.clock.now_s() < self.duration_s)
+
+    def write_stats(self) -> None:
+        """Rewrite the stats file now (from the background writer; :meth:`StatsFile.write`)."""
+        self.stats.write(self.counters())
+
+    def write_stats_if_due(self) -> None:
+        """Rewrite the stats file if its period has passed."""
+        if self.stats.due():
+            self.stats.write(self.counters())
+
+    def __exit__(self, *exc_info) -> bool:
+        try:
+            if self._close is not None:
+                self._close()
+        finally:
+            self.final = self._final_counters()
+            self.stats.final_write(self.final)
+            if self._exit_line:
+                self.log.info("%s stopped: %s", self.who, json.dumps(self.final))
+        return False

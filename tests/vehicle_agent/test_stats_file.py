@@ -72,3 +72,71 @@ def test_no_path_writes_nothing_and_starts_no_thread(tmp_path):
     stats.write({"n": 1})
     stats.final_write({"n": 2})
     assert list(tmp_path.iterdir()) == [] and [t for t in threading.enumerate() if t.name == "stats-file"] == []
+
+
+# ---------------------------------------------------------------------- ProcessLoop
+
+
+class _Clock:
+    """Mission time that a test moves by hand (s)."""
+
+    def __init__(self) -> None:
+        self.t_s = 0.0
+
+    def now_s(self) -> float:
+        return self.t_s
+
+
+def test_a_process_loop_runs_until_its_duration_and_writes_the_final_counters_after_close(tmp_path, caplog):
+    from vehicle_agent.process import ProcessLoop, StopFlag
+
+    path, clock, timer = tmp_path / "stats.json", _Clock(), [0.0]
+    state = {"ticks": 0, "closed": False}
+    events: list[str] = []
+
+    def counters() -> dict:
+        return {"ticks": state["ticks"], "closed": state["closed"]}
+
+    def close() -> None:
+        events.append("close")
+        state["closed"] = True
+
+    with caplog.at_level(logging.INFO, logger="test-loop"):
+        with ProcessLoop("demo 7", counters, clock=clock, stats_file=path, duration_s=1.0, close=close,
+                         stop=StopFlag(), timer=lambda: timer[0], log=logging.getLogger("test-loop")) as loop:
+            assert json.loads(path.read_text()) == {"ticks": 0, "closed": False}  # written on entry
+            while loop.running():
+                state["ticks"] += 1
+                clock.t_s += 0.25  # mission time: the loop ends at duration_s = 1 s
+                timer[0] += 0.6    # wall time: a rewrite is due every other tick
+                loop.write_stats_if_due()
+    assert state["ticks"] == 4 and events == ["close"]
+    assert loop.final == {"ticks": 4, "closed": True}  # counted after close: what close settled is in
+    assert json.loads(path.read_text()) == loop.final
+    assert [r.getMessage() for r in caplog.records] == ['demo 7 stopped: {"ticks": 4, "closed": true}']
+
+
+def test_a_process_loop_stops_on_its_flag_and_still_writes_when_the_loop_raises(tmp_path):
+    from vehicle_agent.process import ProcessLoop, StopFlag
+
+    path, stop = tmp_path / "stats.json", StopFlag()
+    closed = []
+    with pytest.raises(RuntimeError, match="link broke"):
+        with ProcessLoop("demo", lambda: {"closed": len(closed)}, clock=_Clock(), stats_file=path, stop=stop,
+                         close=lambda: closed.append(1)) as loop:
+            assert loop.running()
+            stop.stopped = True  # as SIGINT sets it
+            assert not loop.running()
+            raise RuntimeError("link broke")
+    assert closed == [1] and json.loads(path.read_text()) == {"closed": 1}
+
+
+def test_a_process_loop_whose_stats_file_cannot_be_written_closes_what_it_opened(tmp_path):
+    from vehicle_agent.process import ProcessLoop
+
+    closed = []
+    with pytest.raises(MissionError, match="--stats-file.*cannot write"):
+        with ProcessLoop("demo", dict, clock=_Clock(), stats_file=tmp_path / "no" / "such.json",
+                         close=lambda: closed.append(1)):
+            raise AssertionError("the loop must not start")
+    assert closed == [1]
