@@ -46,7 +46,7 @@ from typing import Any, Callable, Sequence
 
 from gcs.recording import DEFAULT_COST_RATE_HZ, DEFAULT_GRPC_URL, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogWriter, frame_source, mission_time_s
-from vehicle_agent.command_line import OneLineParser, add_clock_flags, enter_loop, mission_clock, run_command
+from vehicle_agent.command_line import add_clock_flags, enter_loop, mission_clock, run_program
 from vehicle_agent.conventions import EXIT_USAGE
 from vehicle_agent import arguments
 from vehicle_agent.clock import MissionClock
@@ -287,6 +287,18 @@ def viewer_url(text: str) -> str:
     return f"rerun+http://{host or '127.0.0.1'}:{port}/proxy"
 
 
+def add_recording_flags(parser: argparse.ArgumentParser) -> None:
+    """How a recording reads a mission's traffic, the same for the live logger and ``replay``:
+    ``--target-sysid``, ``--cost-rate-hz``, ``--vehicle-clocks``."""
+    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
+                        help="the target emulator's system id (default: %(default)s)")
+    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
+                        help="cost samples per second of mission time (default: %(default)s)")
+    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
+                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
+                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
+
+
 def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", type=arguments.connection_of(_listen_endpoint), default=DEFAULT_LISTEN, metavar="CONNECTION",
                         help="where the mission's MAVLink arrives (default: %(default)s)")
@@ -296,13 +308,7 @@ def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder, created if needed (default: logs/<mission name>)")
     parser.add_argument("--stats-file", default=None, metavar="FILE",
                         help="where to keep the running cost and counters (default: DIR/cost.json)")
-    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
-                        help="the target emulator's system id (default: %(default)s)")
-    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
-                        help="cost samples per second of mission time (default: %(default)s)")
-    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
-                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
-                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
+    add_recording_flags(parser)
     parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer on the live recording")
     parser.add_argument("--connect", nargs="?", const=DEFAULT_GRPC_URL, default=None, type=viewer_url, metavar="URL",
                         help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
@@ -336,10 +342,7 @@ DESCRIPTION = ("Log a mission: listen for its MAVLink (SITL vehicles, target emu
 
 def main(argv: Sequence[str] | None = None, prog: str = "python -m gcs.logger_process") -> int:
     """The logger's command line; ``prog`` names it in usage and errors (``swarmtrack logger``)."""
-    parser = OneLineParser(prog=prog, description=DESCRIPTION)
-    add_logger_arguments(parser)
-    parser.set_defaults(run=_cmd_logger, error_prog=parser.prog)
-    return run_command(parser.parse_args(argv), parser.prog)
+    return run_program(argv, prog, DESCRIPTION, add_logger_arguments, _cmd_logger)
 
 
 if __name__ == "__main__":

@@ -28,12 +28,11 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from gcs.logger_process import write_json_atomic
+from gcs.logger_process import add_recording_flags, write_json_atomic
 from gcs.recording import DEFAULT_COST_RATE_HZ, TARGET_SYSID, MissionRecording
 from gcs.tlog import TlogError, TlogReadStats, frame_source, mission_time_s, read_tlog
-from vehicle_agent.command_line import OneLineParser, run_command
+from vehicle_agent.command_line import run_program
 from vehicle_agent.conventions import EXIT_USAGE
-from vehicle_agent import arguments
 from vehicle_agent.mission import Mission, load_mission
 
 
@@ -136,13 +135,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
                         help="UNIX time of mission time 0 (default: inferred from the target's SYSTEM_TIME or "
                              "FOLLOW_TARGET)")
-    parser.add_argument("--target-sysid", type=arguments.sysid, default=TARGET_SYSID,
-                        help="the target emulator's system id (default: %(default)s)")
-    parser.add_argument("--cost-rate-hz", type=arguments.positive, default=DEFAULT_COST_RATE_HZ,
-                        help="cost samples per second of mission time (default: %(default)s)")
-    parser.add_argument("--vehicle-clocks", choices=("mission", "arrival"), default="mission",
-                        help="mission: the vehicles' SYSTEM_TIME is the mission clock (our SITL, the default); "
-                        "arrival: real autopilots, whose UTC is their GPS's: their truth is stamped at reception")
+    add_recording_flags(parser)
     parser.add_argument("--stats-file", default=None, metavar="FILE", help="also write the cost and counters as JSON")
     parser.add_argument("--json", action="store_true", help="print the cost and counters as JSON")
 
@@ -181,10 +174,7 @@ DESCRIPTION = ("Rebuild a mission's rerun recording and its cost (29) from a tel
 
 def main(argv: Sequence[str] | None = None, prog: str = "python -m gcs.replay") -> int:
     """``replay``'s command line; ``prog`` names it in usage and errors (``swarmtrack replay``)."""
-    parser = OneLineParser(prog=prog, description=DESCRIPTION)
-    add_replay_arguments(parser)
-    parser.set_defaults(run=_cmd_replay, error_prog=parser.prog)
-    return run_command(parser.parse_args(argv), parser.prog)
+    return run_program(argv, prog, DESCRIPTION, add_replay_arguments, _cmd_replay)
 
 
 if __name__ == "__main__":

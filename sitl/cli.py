@@ -18,7 +18,7 @@ from vehicle_agent.command_line import (
     add_stats_file_flag,
     enter_loop,
     mission_clock,
-    run_command,
+    run_program,
 )
 from vehicle_agent.mission import MissionError, load_mission
 
@@ -218,8 +218,9 @@ def _cmd_target(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m sitl", description="swarmtrack SITL processes")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    sub.required = True
-    add_sitl_commands(sub)
-    return run_command(parser.parse_args(argv), parser.prog)
+    def add_commands(parser: argparse.ArgumentParser) -> None:
+        sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+        sub.required = True
+        add_sitl_commands(sub)
+
+    return run_program(argv, "python -m sitl", "swarmtrack SITL processes", add_commands)

@@ -16,8 +16,8 @@ from typing import Sequence
 
 from sitl.relay import DEFAULT_LISTEN, RelayComms, listen_endpoint, run_relay
 from vehicle_agent import arguments
-from vehicle_agent.command_line import OneLineParser, add_clock_flags, add_rt_priority_flag, add_stats_file_flag, \
-    mission_clock, run_command
+from vehicle_agent.command_line import add_clock_flags, add_rt_priority_flag, add_stats_file_flag, mission_clock, \
+    run_program
 from vehicle_agent.mission import load_mission
 from vehicle_agent.process import StopFlag, configure_logging
 
@@ -95,9 +95,7 @@ def _cmd_relay(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = OneLineParser(prog="python -m sitl.relay_cli", description=DESCRIPTION)
-    add_relay_arguments(parser)
-    return run_command(parser.parse_args(argv), parser.prog)
+    return run_program(argv, "python -m sitl.relay_cli", DESCRIPTION, add_relay_arguments)
 
 
 if __name__ == "__main__":

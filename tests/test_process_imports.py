@@ -16,20 +16,11 @@ import time
 
 import pytest
 
-from tests.processes import REPO
+from tests.processes import REPO, write_team_mission
 
 #: Top-level packages no flight-side process may load.
 FORBIDDEN = ("rerun", "rerun_bindings", "matplotlib", "dask", "distributed", "tqdm", "pandas", "pyarrow", "gcs")
 
-MISSION = """
-name: imports
-duration_s: 10.0
-vehicles:
-  initial:
-    - {position_m: [0.0, 0.0], heading_rad: 0.0}
-    - {position_m: [3.0, 0.0], heading_rad: 1.5708}
-control: {law: beacon}
-"""
 
 #: Writes the loaded top-level module names to argv[1] at exit, then runs ``-m argv[2]`` with the rest.
 RUNNER = """
@@ -58,8 +49,7 @@ def _programs(mission: str, port: int) -> dict[str, list[str]]:
 def test_flight_processes_do_not_load_the_ground_station_libraries(tmp_path):
     from gcs.mission_runner import free_udp_ports
 
-    mission = tmp_path / "m.yaml"
-    mission.write_text(MISSION)
+    mission = write_team_mission(tmp_path / "m.yaml", 10.0)
     port = free_udp_ports(1)[0]
     runs = {}
     for name, argv in _programs(str(mission), port).items():

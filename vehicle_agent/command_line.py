@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Callable, Sequence
 from dataclasses import dataclass
 
 from vehicle_agent import arguments
@@ -95,6 +96,19 @@ def run_command(args: argparse.Namespace, prog: str) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+
+
+def run_program(argv: Sequence[str] | None, prog: str, description: str,
+                add_arguments: Callable[[argparse.ArgumentParser], None],
+                run: Callable[[argparse.Namespace], int] | None = None) -> int:
+    """A program's whole ``main``: a :class:`OneLineParser` named ``prog``, its arguments
+    (``add_arguments(parser)``; ``run``, if given, is what they run, else ``add_arguments`` set
+    it), ``argv`` parsed (None: ``sys.argv``) and :func:`run_command`.  ``args.error_prog`` is
+    ``prog``, for a command that prints its own one-line errors."""
+    parser = OneLineParser(prog=prog, description=description)
+    add_arguments(parser)
+    parser.set_defaults(error_prog=parser.prog, **({} if run is None else {"run": run}))
+    return run_command(parser.parse_args(argv), parser.prog)
 
 
 def enter_loop(args: argparse.Namespace, who: str) -> StopFlag:

@@ -45,31 +45,34 @@ def _roll_pitch_yaw(q):
     return roll, pitch, yaw
 
 
+def _velocity_setpoint(profile: str, u: float, heading: float, speed: float, frame: int):
+    """The profile's setpoint off the wire, checked for what every velocity + yaw-rate form shares:
+    SET_POSITION_TARGET_LOCAL_NED to the autopilot, in ``frame``, type_mask 1479 (velocity and yaw
+    rate used; position, acceleration, force, yaw ignored), yaw rate -u (NED yaw rate = -u)."""
+    msg = _wire(get_profile(profile).setpoint(u, heading, speed, SYSID))
+    assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert (msg.target_system, msg.target_component) == (SYSID, 1)
+    assert msg.coordinate_frame == frame
+    assert msg.type_mask == 1479
+    assert msg.type_mask & (POSITION_BITS | ACCELERATION_BITS | YAW_BIT) == POSITION_BITS | ACCELERATION_BITS | YAW_BIT
+    assert msg.type_mask & (VELOCITY_BITS | YAW_RATE_BIT | FORCE_BIT) == 0
+    assert msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)
+    return msg
+
+
 @pytest.mark.parametrize("u", TURN_RATES)
 @pytest.mark.parametrize("heading", HEADINGS)
 def test_body_velocity_yaw_rate_setpoint(u, heading):
     speed = 12.0
-    msg = _wire(get_profile("kinematic").setpoint(u, heading, speed, SYSID))
-    assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-    assert (msg.target_system, msg.target_component) == (SYSID, 1)
-    assert msg.coordinate_frame == mavlink2.MAV_FRAME_BODY_NED
-    assert msg.type_mask == 1479
-    # velocity and yaw rate used; position, acceleration, force, yaw ignored
-    assert msg.type_mask & (POSITION_BITS | ACCELERATION_BITS | YAW_BIT) == POSITION_BITS | ACCELERATION_BITS | YAW_BIT
-    assert msg.type_mask & (VELOCITY_BITS | YAW_RATE_BIT | FORCE_BIT) == 0
+    msg = _velocity_setpoint("kinematic", u, heading, speed, mavlink2.MAV_FRAME_BODY_NED)
     assert (msg.vx, msg.vy, msg.vz) == (pytest.approx(speed), 0.0, 0.0)  # body frame: forward
-    assert msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)  # NED yaw rate = -u
 
 
 @pytest.mark.parametrize("u", TURN_RATES)
 @pytest.mark.parametrize("heading", HEADINGS)
 def test_ardupilot_copter_local_velocity_yaw_rate_setpoint(u, heading):
     speed = 5.0
-    msg = _wire(get_profile("ardupilot-copter").setpoint(u, heading, speed, SYSID))
-    assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-    assert (msg.target_system, msg.target_component) == (SYSID, 1)
-    assert msg.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED
-    assert msg.type_mask == 1479
+    msg = _velocity_setpoint("ardupilot-copter", u, heading, speed, mavlink2.MAV_FRAME_LOCAL_NED)
     yaw = math.pi / 2 - heading
     assert msg.vx == pytest.approx(speed * math.cos(yaw), abs=1e-5)  # north
     assert msg.vy == pytest.approx(speed * math.sin(yaw), abs=1e-5)  # east
@@ -78,7 +81,6 @@ def test_ardupilot_copter_local_velocity_yaw_rate_setpoint(u, heading):
     assert complex(frames.ned_to_mission([msg.vx, msg.vy])) == pytest.approx(speed * complex(math.cos(heading),
                                                                                                math.sin(heading)),
                                                                                abs=1e-5)
-    assert msg.yaw_rate == pytest.approx(-u, rel=1e-6, abs=1e-9)
 
 
 @pytest.mark.parametrize("name", ["px4-copter", "px4"])
