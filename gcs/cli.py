@@ -24,7 +24,7 @@ from sitl.cli import add_sitl_commands
 from vehicle_agent.command_line import OneLineParser
 from sitl.relay_cli import add_relay_command
 from vehicle_agent import arguments
-from vehicle_agent.cli import add_agent_command, add_keygen_command, add_signing_key_flag
+from vehicle_agent.cli import add_agent_command, add_keygen_command, add_on_stop_flags, add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 from vehicle_agent.process import enable_stack_dumps
@@ -165,7 +165,8 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
                                   keep_going=args.keep_going, restart_after_s=args.restart_after_s,
-                                  autopilot=args.autopilot, sitl=args.sitl)
+                                  autopilot=args.autopilot, sitl=args.sitl, on_stop=args.on_stop,
+                                  stop_timeout_s=args.stop_timeout_s)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -179,6 +180,15 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
             print(f"swarmtrack: error: {dead['process']} died (exit {dead['exit_code']}) at mission time "
                   f"{dead['died_mission_s']:.1f} s; see {dead['log']}", file=sys.stderr)
     return status
+
+
+def _cmd_mission_stop(args: argparse.Namespace) -> int:
+    from gcs.mission_runner import stop_run
+
+    summary = stop_run(Path(args.run_dir), timeout_s=args.timeout_s)
+    lines = _team_stop_lines(summary) if summary else []
+    print("\n".join(lines) if lines else f"stopped the processes of {args.run_dir} (no summary.json with a team stop)")
+    return 0
 
 
 def format_summary(summary: dict) -> str:
@@ -202,6 +212,7 @@ def format_summary(summary: dict) -> str:
         f"p99 {number(delay.get('p99'))} ms",
         *_swarm_link_lines(summary),
         *_signing_lines(summary),
+        *_team_stop_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
     return "\n".join(lines)
@@ -244,6 +255,22 @@ def _spread_lines(summary: dict) -> list[str]:
     return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
             f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
             f"{spread['J_median']:.3f}{verdict}"]
+
+
+def _team_stop_lines(summary: dict) -> list[str]:
+    """The team stop: how many vehicles' autopilots confirmed the safe mode, and which did not."""
+    stop = summary.get("team_stop")
+    if not stop or not stop["vehicles"]:
+        return []
+    n = len(stop["vehicles"])
+    modes = sorted({entry["mode"] for entry in stop["vehicles"].values() if entry and entry.get("mode")})
+    line = (f"  team stop ({', '.join(stop['actions']) or 'none'}: {', '.join(modes) or '-'}): "
+            f"{stop['confirmed']} of {n} confirmed by their HEARTBEAT")
+    if stop["slowest_wall_s"] is not None:
+        line += f", the slowest after {stop['slowest_wall_s']:.1f} s"
+    others = [f"{name} {'left alone: ' + entry['skipped'] if entry and entry.get('skipped') else 'NOT CONFIRMED' if entry else 'no report'}"
+              for name, entry in stop["vehicles"].items() if not (entry and entry.get("confirmed"))]
+    return [line + (f"; {', '.join(others)}" if others else "")]
 
 
 def _signing_lines(summary: dict) -> list[str]:
@@ -375,7 +402,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_signing_key_flag(run)
+    add_on_stop_flags(run)
     run.set_defaults(run=_cmd_mission_run)
+    stop = mission_sub.add_parser("stop", help="stop a running mission: its team first, then its processes",
+                                  description="Stop the mission running in RUN_DIR (started by `mission run`, "
+                                  "here or in another terminal): SIGTERM its runner, which puts every vehicle in its "
+                                  "--on-stop mode and waits for each HEARTBEAT to confirm it before it stops the "
+                                  "processes, as on Ctrl-C. If the runner is gone, each agent left is stopped the same way "
+                                  "(each puts its own vehicle in its mode first). Prints the team stop from summary.json.")
+    stop.add_argument("run_dir", metavar="RUN_DIR", help="the run folder (holds processes.json)")
+    stop.add_argument("--timeout-s", type=arguments.positive, default=90.0,
+                      help="how long to wait for the run to end (wall s, default: %(default)s)")
+    stop.set_defaults(run=_cmd_mission_stop)
 
     sitl = sub.add_parser("sitl", help="SITL processes: a simulated aircraft, the ground target",
                           description="Software-in-the-loop processes that stand in for the world.")

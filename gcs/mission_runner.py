@@ -78,6 +78,8 @@ from sitl.real_autopilots import instance_connections
 from sitl.radio import frames_airtime_s
 from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.process import die_with_parent, write_stats_file
+from vehicle_agent.profiles import get_profile
+from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S
 from vehicle_agent.conventions import GCS_PORT, EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE, TARGET_SYSID
 
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch ...
@@ -285,6 +287,7 @@ class MissionPlan:
     startup: dict = field(default_factory=dict)  # launch, all loaded and the lead, wall s
     autopilot: str = "kinematic"  # what flies the vehicles (AUTOPILOTS)
     sitl: str = "processes"  # our SITL vehicles: one process each, or one ``sitl fleet`` (SITL_LAYOUTS)
+    stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S  # each agent's wait for its vehicle's safe mode, wall s
 
     def mission_time_s(self) -> float:
         """The mission clock now (as every child reads it)."""
@@ -331,7 +334,8 @@ def real_homes(mission: Mission, alt_m: float = 0.0):
 
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
                  startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable,
-                 autopilot: str = "kinematic", sitl: str = "processes") -> MissionPlan:
+                 autopilot: str = "kinematic", sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
+                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S) -> MissionPlan:
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
     ports = free_udp_ports(2 + 2 * n)
@@ -343,7 +347,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
                        ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
-                       epoch_file=epoch_file, autopilot=autopilot, sitl=sitl)
+                       epoch_file=epoch_file, autopilot=autopilot, sitl=sitl, stop_timeout_s=stop_timeout_s)
     add = plan.children.append
     add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
                          "--mission", m, "--out", str(out_dir), *clock, "-v",
@@ -384,7 +388,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                 "--autopilot", agent_links[k - 1], *agent_flags[k - 1],
                                 "--swarm", f"udpout:127.0.0.1:{relay_port}",
                                 "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
-                                "--log", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file(f"agent{k}"), "-v"]))
+                                "--log", f"udpout:127.0.0.1:{log_port}", "--on-stop", on_stop,
+                                "--stop-timeout-s", repr(stop_timeout_s), *clock, *stats_file(f"agent{k}"), "-v"]))
     if real is None and sitl == "fleet":
         add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,
                             "--agent-ports", ",".join(str(p) for p in autopilot_ports),
@@ -536,11 +541,18 @@ class MissionRun:
         return [c.name for c in self.plan.children if c.died]
 
     def stop(self) -> None:
-        """SIGTERM everyone (agents first, then the world, the logger last), then SIGKILL stragglers."""
-        order = ([c for c in self.plan.children if c.name.startswith("agent")]
-                 + [c for c in self.plan.children if c.name.startswith(("vehicle", "fleet", "target", "relay", "tap"))]
-                 + [c for c in self.plan.children if c.name == "logger"])
-        for group, grace_s in ((order[:-1], STOP_GRACE_S), (order[-1:], LOGGER_STOP_GRACE_S)):
+        """The team stop, then the processes: SIGTERM the agents first, each of which puts its
+        vehicle in its ``--on-stop`` mode and waits (``stop_timeout_s``) for the autopilot's
+        HEARTBEAT to confirm it (``vehicle_agent.safe_stop``), while the world and the logger go on
+        (the vehicles fly, the logger records the confirming HEARTBEATs); then the world (SITL
+        vehicles, taps, target, relay); the logger last.  A group's stragglers get SIGKILL after
+        its grace period."""
+        children = self.plan.children
+        agents = [c for c in children if c.name.startswith("agent")]
+        world = [c for c in children if c.name.startswith(("vehicle", "fleet", "target", "relay", "tap"))]
+        logger = [c for c in children if c.name == "logger"]
+        for group, grace_s in ((agents, self.plan.stop_timeout_s + STOP_GRACE_S), (world, STOP_GRACE_S),
+                               (logger, LOGGER_STOP_GRACE_S)):
             for child in group:
                 if child.process is not None and child.process.poll() is None:
                     try:
@@ -561,6 +573,62 @@ class MissionRun:
         self.write_processes()
 
 
+def _running(pid: int | None, argv_part: str) -> bool:
+    """Whether ``pid`` is alive and still the process we started (its command line holds
+    ``argv_part``: a pid can be reused)."""
+    if not pid:
+        return False
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return any(argv_part.encode() in arg for arg in argv)
+
+
+def _wait_gone(pids: list[tuple[int, str]], deadline: float) -> list[int]:
+    """Wait until none of ``(pid, argv part)`` runs, or the deadline (monotonic s); the pids left."""
+    left = [(pid, part) for pid, part in pids if _running(pid, part)]
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = [(pid, part) for pid, part in left if _running(pid, part)]
+    return [pid for pid, _ in left]
+
+
+def stop_run(out_dir: Path, timeout_s: float = 90.0) -> dict:
+    """``swarmtrack mission stop RUN_DIR``: stop a mission started elsewhere, its team first.
+
+    SIGTERM to the runner of ``OUT/processes.json``, which stops as on Ctrl-C (:meth:`MissionRun.stop`:
+    every agent puts its vehicle in its ``--on-stop`` mode and waits for its HEARTBEAT first) and
+    writes ``summary.json``, which is returned.  With the runner gone, the agents still running are
+    sent SIGTERM first (each does its own vehicle's stop), then the rest; the returned mapping then
+    has only ``team_stop``, from the agents' stats files.  A folder without ``processes.json`` is a
+    :class:`MissionError`."""
+    listing = _read_json(out_dir / "processes.json")
+    if not listing:
+        raise MissionError(str(out_dir), "", "no processes.json here: not the folder of a `mission run`")
+    deadline = time.monotonic() + timeout_s
+    runner = listing.get("runner_pid")
+    if _running(runner, "mission"):
+        os.kill(runner, signal.SIGTERM)
+        if _wait_gone([(runner, "mission")], deadline):
+            raise MissionError(str(out_dir), "", f"the runner (pid {runner}) is still running after {timeout_s:g} s")
+        return _read_json(out_dir / "summary.json")
+    children = listing.get("children", {})
+    parts = {"agent": "vehicle_agent", "logger": "gcs.logger_process", "relay": "sitl.relay_cli", "tap": "gcs.autopilot_tap",
+             "vehicle": "sitl", "fleet": "sitl", "target": "sitl"}
+    groups = [[name for name in children if name.startswith("agent")],
+              [name for name in children if not name.startswith("agent") and name != "logger"], ["logger"]]
+    for names in groups:
+        pids = [(children[name]["pid"], next(v for k, v in parts.items() if name.startswith(k)))
+                for name in names if name in children]
+        for pid, part in pids:
+            if _running(pid, part):
+                os.kill(pid, signal.SIGTERM)
+        _wait_gone(pids, deadline)
+    return {"team_stop": team_stop({name: _read_json(Path(entry["stats"])).get("stop")
+                                    for name, entry in children.items() if name.startswith("agent")})}
+
+
 def stats_path(out_dir: Path, name: str) -> Path:
     """Where child ``name`` keeps its ``--stats-file`` (the relay: ``relay.json``)."""
     return out_dir / "relay.json" if name == "relay" else out_dir / "processes" / f"{name}.json"
@@ -576,11 +644,18 @@ def _read_json(path: Path) -> dict:
 def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float = 1.0,
                 progress: bool = True, startup_wall_s: float | None = None, keep_going: bool = False,
                 restart_after_s: float | None = None, autopilot: str = "kinematic",
-                sitl: str = "processes") -> tuple[dict, int]:
+                sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
+                stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S) -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  ``sitl``: ``processes`` (one ``sitl vehicle``
-    per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  A mission it cannot run raises
-    :class:`MissionError` before any child starts."""
+    per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  ``on_stop``, ``stop_timeout_s``:
+    the team stop (:meth:`MissionRun.stop`, ``vehicle_agent.safe_stop``).  A mission it cannot run
+    raises :class:`MissionError` before any child starts."""
+    if autopilot in AUTOPILOTS:
+        profile = get_profile("kinematic" if AUTOPILOTS[autopilot] is None else AUTOPILOTS[autopilot][2])
+        if on_stop != "none" and on_stop not in profile.stop_modes:
+            raise MissionError("--on-stop", "", f"{profile.name} has no {on_stop} mode; choose one of "
+                               f"{', '.join([*profile.stop_modes, 'none'])}")
     check_runnable(mission, out_dir, autopilot, speedup)
     if sitl not in SITL_LAYOUTS:
         raise MissionError("--sitl", "", f"expected one of {', '.join(SITL_LAYOUTS)}, got {sitl!r}")
@@ -592,7 +667,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
         startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
-    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot, sitl=sitl)
+    plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot, sitl=sitl,
+                        on_stop=on_stop, stop_timeout_s=stop_timeout_s)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)
@@ -774,6 +850,22 @@ def swarm_link_figures(mission: Mission, relay: dict) -> dict:
     return figures
 
 
+def team_stop(stops: dict[str, dict | None]) -> dict:
+    """The team stop as each agent reported it (its stats' ``stop``, ``vehicle_agent.safe_stop``):
+    per agent what it asked for and whether its autopilot's HEARTBEAT confirmed it, and for the
+    team how many confirmed, how many were left alone (a pilot's, disarmed, ``none``) and the
+    slowest confirmation (wall s).  An agent with no report died or was killed before its stop."""
+    vehicles = {name: stop for name, stop in sorted(stops.items(), key=lambda kv: int(kv[0][len("agent"):]))}
+    reported = [stop for stop in vehicles.values() if stop]
+    confirmed = [stop for stop in reported if stop.get("confirmed")]
+    return {"vehicles": vehicles, "confirmed": len(confirmed),
+            "skipped": sum(1 for stop in reported if stop.get("skipped")),
+            "unconfirmed": sum(1 for stop in reported if not stop.get("confirmed") and not stop.get("skipped")),
+            "no_report": len(vehicles) - len(reported),
+            "slowest_wall_s": max((stop["after_wall_s"] for stop in confirmed), default=None),
+            "actions": sorted({stop["action"] for stop in reported})}
+
+
 def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
                   run: MissionRun) -> dict:
     cost = _read_json(out_dir / "cost.json")
@@ -811,6 +903,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "swarm_link": swarm_link_figures(mission, relay),
         "signing": plan.signing,
         "agents": agents,
+        "team_stop": team_stop({name: s.get("stop") for name, s in stats.items() if name.startswith("agent")}),
         "startup": plan.startup,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
                                "restarts": c.restarts, "input": stats[c.name].get("input")}

@@ -16,7 +16,7 @@ What it answers (anything for another sysid/compid is ignored):
 
     COMMAND_LONG / COMMAND_INT -> COMMAND_ACK, always:
         COMPONENT_ARM_DISARM (400)          arm / disarm
-        DO_SET_MODE (176)                   OFFBOARD (6) or AUTO_LOITER (4, 3)
+        DO_SET_MODE (176)                   OFFBOARD (6), AUTO_LOITER (4, 3) or AUTO_RTL (4, 5)
         SET_MESSAGE_INTERVAL (511)          per-link rate; -1 stops, 0 restores the default
         GET_MESSAGE_INTERVAL (510)          + MESSAGE_INTERVAL
         REQUEST_MESSAGE (512)               HOME_POSITION, GPS_GLOBAL_ORIGIN, AUTOPILOT_VERSION, any
@@ -40,7 +40,8 @@ speed.  Disarmed, it sits at its start.  Armed, it loiters (a clockwise circle o
 ``NAV_LOITER_RAD``) until switched to OFFBOARD, where it turns at the commanded rate (clipped to
 ``SIM_TURN_MAX``, through the first-order lag ``SIM_TAU``).  If setpoints stop for longer than
 ``COM_OF_LOSS_T`` (default 3 s), it falls back to loiter, says so in HEARTBEAT and STATUSTEXT, and
-resumes OFFBOARD when setpoints return.
+resumes OFFBOARD when setpoints return.  In AUTO_RTL it flies to its HOME_POSITION (the mission
+frame's origin) and circles it clockwise at ``NAV_LOITER_RAD``.
 
 Bad input.  :meth:`KinematicAutopilot.handle_counted` says what it did with each message (a
 ``vehicle_agent.links.Verdict``: used, ignored, or rejected with a reason) and nothing it
@@ -75,7 +76,8 @@ from sitl.dynamics import LagCoefficients, step
 from vehicle_agent import frames
 from vehicle_agent.links import USED, Verdict, ignored, rejected
 from vehicle_agent.conventions import GRAVITY_M_S2
-from vehicle_agent.flight_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MODE_NAMES, PX4_SUB_AUTO_LOITER
+from vehicle_agent.flight_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MODE_NAMES, PX4_SUB_AUTO_LOITER, \
+    PX4_SUB_AUTO_RTL
 
 
 
@@ -235,10 +237,22 @@ class KinematicAutopilot:
                 command = COURSE_GAIN_1_S * float(frames.wrap_pi(self.setpoint_course_rad - self.heading_rad))
             else:
                 command = 0.0
+        elif self.mode == (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL):
+            command = self._orbit_turn_rate_rad_s(0j)  # HOME_POSITION: the mission frame's origin
         else:
             command = -self.speed_m_s / self.params["NAV_LOITER_RAD"].value  # clockwise loiter
         limit = self.params["SIM_TURN_MAX"].value
         return min(max(command, -limit), limit)
+
+    def _orbit_turn_rate_rad_s(self, centre_m: complex) -> float:
+        """AUTO_RTL's guidance: fly to ``centre_m`` and circle it clockwise at ``NAV_LOITER_RAD``
+        (the vector field chi = phi - pi/2 - atan((r - R) / R) of the bearing phi from the centre,
+        steered onto with ``COURSE_GAIN_1_S`` over the circle's own turn rate): from far away the
+        course points at the centre, on the circle along it."""
+        radius_m = self.params["NAV_LOITER_RAD"].value
+        offset = self.position_m - centre_m
+        course_rad = math.atan2(offset.imag, offset.real) - math.pi / 2 - math.atan((abs(offset) - radius_m) / radius_m)
+        return -self.speed_m_s / radius_m + COURSE_GAIN_1_S * float(frames.wrap_pi(course_rad - self.heading_rad))
 
     def advance_to(self, now_s: float) -> None:
         """Integrate exactly up to ``now_s`` (mission time): whole physics steps, then the partial
@@ -378,6 +392,8 @@ class KinematicAutopilot:
             new = (PX4_MAIN_OFFBOARD, 0)
         elif main_mode == PX4_MAIN_AUTO and sub_mode in (0, PX4_SUB_AUTO_LOITER):
             new = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+        elif main_mode == PX4_MAIN_AUTO and sub_mode == PX4_SUB_AUTO_RTL:
+            new = (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL)
         else:
             return mavlink2.MAV_RESULT_DENIED
         self.resume_offboard = False
@@ -546,7 +562,11 @@ class KinematicAutopilot:
         sensors = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                    | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
                    | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
-        return mavlink2.MAVLink_sys_status_message(sensors, sensors, sensors, 100, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+        # No fence here: its bit neither present nor enabled, but healthy, as ArduPilot reports a fence
+        # that has not failed (ground stations announce "fence breach" when the health bit is clear:
+        # MAVProxy did, the moment it connected to this SITL).
+        health = sensors | mavlink2.MAV_SYS_STATUS_GEOFENCE
+        return mavlink2.MAVLink_sys_status_message(sensors, sensors, health, 100, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
 
     def _system_time(self, now_s: float):
         return mavlink2.MAVLink_system_time_message(self.clock_unix_us(now_s), self.boot_ms(now_s))

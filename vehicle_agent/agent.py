@@ -92,6 +92,7 @@ from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import ProcessLoop
 from vehicle_agent.profiles import Profile, TurnRateRatio
+from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S, SafeStop
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import Phase, Startup
 from vehicle_agent.conventions import AGENT_REPORT_COMPID
@@ -145,6 +146,10 @@ class AgentConfig:
     #: After a pilot took over, redo the start-up once the pilot's mode has lasted this long (wall
     #: s; None: never, the pilot stays in charge until they hand the guided mode back).
     retake_after_pilot_s: float | None = None
+    #: What the agent leaves its vehicle in when it stops (``vehicle_agent.safe_stop``), and how
+    #: long (wall s) it waits for the autopilot's HEARTBEAT to confirm it.
+    on_stop: str = DEFAULT_STOP_ACTION
+    stop_timeout_wall_s: float = DEFAULT_STOP_TIMEOUT_WALL_S
 
 
 @dataclass
@@ -295,6 +300,8 @@ class Agent:
         self._autopilot_heard_s = -math.inf  # mission time of the last HEARTBEAT from our autopilot
         self.peer_events: list[dict] = []
         self._autopilot_handlers = {kind: getattr(self, name) for kind, name in AUTOPILOT_HANDLERS.items()}
+        #: The stop under way or done (:meth:`begin_stop`); None while the agent flies.
+        self.safe_stop: SafeStop | None = None
 
     # ------------------------------------------------------------ links
 
@@ -316,6 +323,12 @@ class Agent:
         if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
             return ignored("other_system")
         kind = msg.get_type()
+        if kind == "COMMAND_ACK" and self.safe_stop is not None:
+            refusal = self.safe_stop.ack(msg.command, msg.result, now_s)
+            if refusal is not None:
+                log.warning("agent %d: stop: the autopilot refused %s (%s); asking again", self.config.sysid,
+                            self.safe_stop.stop_mode.name, refusal)
+            return USED
         handler = self._autopilot_handlers.get(kind)
         try:
             if handler is not None:
@@ -330,6 +343,13 @@ class Agent:
         return ignored("unused_type")
 
     def _on_heartbeat(self, msg, now_s: float) -> None:
+        if self.safe_stop is not None:  # (stopping: the mode changes are ours, not a pilot's)
+            self._autopilot_heard_s = now_s
+            if self.safe_stop.heartbeat(msg.custom_mode, now_s):
+                result = self.safe_stop.result()
+                self._say(mavlink2.MAV_SEVERITY_NOTICE,
+                          f"stop: {result['mode']} confirmed after {result['after_wall_s']:.1f} s")
+            return
         if self.status.phase == Phase.LINK_LOST:
             self._autopilot_back(now_s)
         self.startup.take(msg, now_s)
@@ -594,6 +614,41 @@ class Agent:
             self._next_heartbeat_s = (math.floor(now / period_s + 1e-9) + 1) * period_s
         return min(self.next_tick_s, self.next_broadcast_s(), self._next_heartbeat_s)
 
+    def begin_stop(self, action: str | None = None) -> SafeStop:
+        """Stop flying the law and ask the autopilot for ``action``'s mode (default: the config's
+        ``on_stop``), unless the pilot has the vehicle, it is disarmed, or the action is ``none``;
+        then :meth:`step_stopping` until ``safe_stop.done``.  (``status.phase`` stays what it was
+        when the stop began: the stats' ``phase`` says how the flight ended, ``stop`` the stop.)"""
+        action = action or self.config.on_stop
+        now = self.clock.now_s()
+        stop_mode = self.config.profile.stop_modes.get(action)
+        skipped = ("--on-stop none" if action == "none"
+                   else f"{self.config.profile.name} has no {action} mode" if stop_mode is None
+                   else "the pilot has the vehicle" if self.status.phase == Phase.PILOT
+                   else "disarmed" if not self.status.armed
+                   else None)
+        self.safe_stop = SafeStop(action, stop_mode, self.config.sysid, now, self.clock.wall_delay_s,
+                                  self.config.stop_timeout_wall_s, skipped=skipped)
+        if skipped is None:
+            self._say(mavlink2.MAV_SEVERITY_NOTICE, f"stop: asking for {stop_mode.name} ({action})")
+        else:
+            log.info("agent %d: stop: nothing asked (%s)", self.config.sysid, skipped)
+        return self.safe_stop
+
+    def step_stopping(self) -> float:
+        """One step of the stop: read the autopilot, send the mode request if due; the mission
+        time of the next request (inf when done)."""
+        now = self.clock.now_s()
+        self._read_autopilot(now)
+        request = self.safe_stop.request_due(now)
+        if request is not None:
+            self._send(self.autopilot, request)
+            self.status.counters.commands_sent += 1
+        if self.safe_stop.take_timeout():
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"stop: {self.safe_stop.stop_mode.name} not confirmed in "
+                      f"{self.config.stop_timeout_wall_s:g} s")
+        return self.safe_stop.next_s()
+
     def next_broadcast_s(self) -> float:
         if self.status.phase == Phase.LINK_LOST:
             return math.inf  # (no broadcasts until the autopilot is back)
@@ -710,6 +765,7 @@ class Agent:
         return {"sysid": self.config.sysid, "phase": self.status.phase, **self.status.counters.as_dict(),
                 **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
                 "flying_since_s": self.flying_since_s, "pilot_since_s": self.startup.pilot_since_s,
+                "stop": None if self.safe_stop is None else self.safe_stop.result(),
                 "turn_rate_ratio": self.turn_ratio.ratio if self.turn_ratio else None,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "peer_events": list(self.peer_events),
@@ -751,4 +807,8 @@ def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float 
             # (a tick due at the same instant may come out 1e-16 s earlier: that wake-up is the broadcast's)
             on_time = config.mission.comms.period_s > 0 and agent.next_broadcast_s() - next_s < 1e-6
             readable_fds = wait_for_input_or(clock, next_s, agent.wake_fds(), on_time=on_time)
+        agent.begin_stop()
+        while not agent.safe_stop.done:
+            next_s = agent.step_stopping()
+            wait_for_input_or(clock, next_s, [agent.autopilot.fileno()])
     return loop.final

@@ -40,6 +40,7 @@ def add_agent_command(sub) -> None:
                        help="after a pilot or ground station took the vehicle out of its guided mode, take it back "
                        "once their mode has lasted this long (wall s; default: never, the pilot stays in charge "
                        "until they switch back to the guided mode)")
+    add_on_stop_flags(agent)
     agent.add_argument("--silence-timeout-s", type=arguments.positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--autopilot-timeout-s", type=arguments.positive, default=3.0,
@@ -55,6 +56,22 @@ def add_agent_command(sub) -> None:
     add_stats_file_flag(agent)
     add_rt_priority_flag(agent, "its control ticks and broadcasts")
     agent.set_defaults(run=_cmd_agent)
+
+
+def add_on_stop_flags(parser: argparse.ArgumentParser) -> None:
+    """``--on-stop`` and ``--stop-timeout-s``: what an agent leaves its vehicle in when it stops
+    (``vehicle_agent.safe_stop``), for ``agent`` and ``mission run`` alike."""
+    from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S, STOP_ACTIONS
+
+    parser.add_argument("--on-stop", choices=STOP_ACTIONS, default=DEFAULT_STOP_ACTION,
+                        help="when the agent stops (Ctrl-C, SIGTERM, the mission's end), put the vehicle in this mode "
+                        "of its autopilot and wait for its HEARTBEAT to show it: hold (LOITER / AUTO.LOITER where "
+                        "it is: a team keeps its spacing and altitudes), rtl (every vehicle heads for home at "
+                        "once), land (copters), none (leave the mode; the autopilot's failsafe decides). A vehicle "
+                        "a pilot has taken is left alone (default: %(default)s)")
+    parser.add_argument("--stop-timeout-s", type=arguments.positive, default=DEFAULT_STOP_TIMEOUT_WALL_S,
+                        metavar="SECONDS", help="how long to wait for the autopilot to confirm that mode "
+                        "(wall s, default: %(default)s)")
 
 
 def add_signing_key_flag(parser: argparse.ArgumentParser) -> None:
@@ -108,7 +125,11 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          autopilot_timeout_wall_s=args.autopilot_timeout_s,
                          input_guard_wall_s=args.input_guard_ms / 1e3,
                          signing_key=signing_key_of(args.signing_key, mission),
-                         retake_after_pilot_s=args.retake_after_pilot)
+                         retake_after_pilot_s=args.retake_after_pilot, on_stop=args.on_stop,
+                         stop_timeout_wall_s=args.stop_timeout_s)
+    if args.on_stop != "none" and args.on_stop not in config.profile.stop_modes:
+        raise MissionError("--on-stop", "", f"{config.profile.name} has no {args.on_stop} mode; "
+                           f"choose one of {', '.join([*config.profile.stop_modes, 'none'])}")
     stop = enter_loop(args, f"agent {args.sysid}")
     run_agent(config, clock, stop, duration_s=args.duration_s,
               stats_file=args.stats_file)

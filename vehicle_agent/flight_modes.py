@@ -20,16 +20,24 @@ from pymavlink.dialects.v20 import common as mavlink2
 CUSTOM_MODE_ENABLED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 ARDUCOPTER_GUIDED = 4
+ARDUCOPTER_LOITER = 5
+ARDUCOPTER_RTL = 6
+ARDUCOPTER_LAND = 9
+ARDUPLANE_RTL = 11
+ARDUPLANE_LOITER = 12
 ARDUPLANE_TAKEOFF = 13
 ARDUPLANE_GUIDED = 15
 
 PX4_MAIN_AUTO = 4
 PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_RTL = 5
+PX4_SUB_AUTO_LAND = 6
 PX4_MAIN_OFFBOARD = 6
 
 #: Our names of the PX4 (main, sub) modes the kinematic SITL flies (its STATUSTEXT, stats and the
 #: recording's heartbeat lines): pymavlink calls AUTO_LOITER "LOITER".
-PX4_MODE_NAMES = {(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "AUTO_LOITER", (PX4_MAIN_OFFBOARD, 0): "OFFBOARD"}
+PX4_MODE_NAMES = {(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "AUTO_LOITER", (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL): "AUTO_RTL",
+                  (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND): "AUTO_LAND", (PX4_MAIN_OFFBOARD, 0): "OFFBOARD"}
 
 
 def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
@@ -44,6 +52,8 @@ def px4_main_sub(custom_mode: int) -> tuple[int, int]:
 
 PX4_OFFBOARD = px4_custom_mode(PX4_MAIN_OFFBOARD)
 PX4_AUTO_LOITER = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+PX4_AUTO_RTL = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL)
+PX4_AUTO_LAND = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
 
 
 def set_mode_params(custom_mode_number: int, sub_mode: int = 0) -> tuple[float, float, float]:

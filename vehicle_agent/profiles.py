@@ -34,14 +34,17 @@ returns one pymavlink message; tests decode each profile's bytes back.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
 from vehicle_agent.conventions import AUTOPILOT_COMPID, GRAVITY_M_S2
-from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUPLANE_GUIDED, ARDUPLANE_TAKEOFF, PX4_MAIN_OFFBOARD, \
-    PX4_OFFBOARD, set_mode_params
+from vehicle_agent.flight_modes import ARDUCOPTER_GUIDED, ARDUCOPTER_LAND, ARDUCOPTER_LOITER, ARDUCOPTER_RTL, \
+    ARDUPLANE_GUIDED, ARDUPLANE_LOITER, ARDUPLANE_RTL, ARDUPLANE_TAKEOFF, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_RTL, \
+    PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_OFFBOARD, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_RTL, \
+    set_mode_params
 from vehicle_agent.startup import Phase, Step, arm_step, climb_step, configure_step, flying_step, mode_step, param_step, \
     ready_step, takeoff_command_step
 
@@ -176,6 +179,28 @@ def _px4_plane_circle(heading_rad: float, altitude_m: float, target_system: int,
                                measured_altitude_m)
 
 
+@dataclass(frozen=True)
+class StopMode:
+    """A mode the agent leaves its vehicle in when it stops (``vehicle_agent.safe_stop``): the
+    autopilot's name of it, the HEARTBEAT ``custom_mode`` that shows it, and DO_SET_MODE's params."""
+
+    name: str
+    custom_mode: int
+    mode_params: tuple[float, float, float]
+
+
+def _ardupilot_stop_mode(name: str, number: int) -> StopMode:
+    return StopMode(name, number, set_mode_params(number))
+
+
+def _px4_stop_mode(name: str, custom_mode: int, sub_mode: int) -> StopMode:
+    return StopMode(name, custom_mode, set_mode_params(PX4_MAIN_AUTO, sub_mode))
+
+
+_PX4_HOLD = _px4_stop_mode("AUTO.LOITER", PX4_AUTO_LOITER, PX4_SUB_AUTO_LOITER)
+_PX4_RTL = _px4_stop_mode("AUTO.RTL", PX4_AUTO_RTL, PX4_SUB_AUTO_RTL)
+
+
 class Profile:
     """One autopilot: its guided/offboard mode, the start-up steps that take it there
     (:meth:`start_up_steps`), how the agent reads its telemetry, and how it encodes a turn-rate
@@ -209,6 +234,9 @@ class Profile:
     #: ``(heading_rad, altitude_m, target_system, speed_m_s=, measured_altitude_m=, hold_ned_m=)``;
     #: None: the profile has no hold setpoint (it sends none while holding).
     hold_setpoint: Callable[..., object] | None = None
+    #: ``--on-stop`` action (``vehicle_agent.safe_stop.STOP_ACTIONS``) -> the mode it asks for; an
+    #: action missing here is one this autopilot cannot do (a fixed wing cannot land in place).
+    stop_modes: dict[str, StopMode] = {}
 
     def setpoint(self, turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
                  altitude_m: float = 0.0, measured_altitude_m: float | None = None, **_):
@@ -242,6 +270,8 @@ class Kinematic(Profile):
     leaves_mode_without_stream = True
     holds_before_start = False
     setpoint = staticmethod(_body_velocity_yaw_rate)
+    stop_modes = {"hold": _px4_stop_mode("AUTO_LOITER", PX4_AUTO_LOITER, PX4_SUB_AUTO_LOITER),
+                  "rtl": _px4_stop_mode("AUTO_RTL", PX4_AUTO_RTL, PX4_SUB_AUTO_RTL)}
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(False, "law"), arm_step(Phase.ARMING, "law"),
@@ -262,6 +292,8 @@ class Px4Copter(Profile):
     leaves_mode_without_stream = True
     setpoint = staticmethod(_local_velocity_altitude_yaw_rate)
     hold_setpoint = staticmethod(_hover_at_altitude)
+    stop_modes = {"hold": _PX4_HOLD, "rtl": _PX4_RTL,
+                  "land": _px4_stop_mode("AUTO.LAND", PX4_AUTO_LAND, PX4_SUB_AUTO_LAND)}
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "hold"), ready_step("px4", "hold"),
@@ -279,6 +311,9 @@ class ArduCopter(Profile):
     body_rates = True
     clock_from_arrival = True
     setpoint = staticmethod(_local_velocity_yaw_rate)
+    stop_modes = {"hold": _ardupilot_stop_mode("LOITER", ARDUCOPTER_LOITER),
+                  "rtl": _ardupilot_stop_mode("RTL", ARDUCOPTER_RTL),
+                  "land": _ardupilot_stop_mode("LAND", ARDUCOPTER_LAND)}
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("ardupilot"),
@@ -300,6 +335,7 @@ class Px4Plane(Profile):
     leaves_mode_without_stream = True
     setpoint = staticmethod(_px4_plane_attitude)
     hold_setpoint = staticmethod(_px4_plane_circle)
+    stop_modes = {"hold": _PX4_HOLD, "rtl": _PX4_RTL}
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("px4"), takeoff_command_step(amsl=True),
@@ -319,6 +355,8 @@ class ArduPlane(Profile):
     clock_from_arrival = True
     adapt_turn_ratio = True
     setpoint = staticmethod(_bank_attitude)
+    stop_modes = {"hold": _ardupilot_stop_mode("LOITER", ARDUPLANE_LOITER),
+                  "rtl": _ardupilot_stop_mode("RTL", ARDUPLANE_RTL)}
 
     def start_up_steps(self) -> tuple[Step, ...]:
         return (configure_step(True, "none"), ready_step("ardupilot"),

@@ -47,7 +47,7 @@ SETPOINTS_S = 8.0
 #: two benches on one PX4 instance number hear each other's vehicle).
 FIRST_INSTANCE = {"ardupilot": 10, "px4": 6}
 ARDUCOPTER_GUIDED, ARDUCOPTER_LOITER = 4, 5
-ARDUPLANE_GUIDED = 15
+ARDUPLANE_GUIDED, ARDUPLANE_LOITER = 15, 12
 PX4_OFFBOARD = 6 << 16
 PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
 
@@ -271,3 +271,37 @@ def test_a_restarted_autopilot_is_flown_again(copters):
         assert heartbeats[-1].custom_mode == PX4_OFFBOARD and heartbeats[-1].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     finally:
         fresh.stop()
+
+
+#: The hold each profile's stop asks for (``Profile.stop_modes["hold"]``), as HEARTBEAT shows it.
+HOLD_MODE = {"ardupilot-copter": ARDUCOPTER_LOITER, "px4-copter": PX4_AUTO_LOITER, "ardupilot-plane": ARDUPLANE_LOITER}
+
+
+@pytest.mark.parametrize("profile", ["ardupilot-copter", "px4-copter", "ardupilot-plane"])
+def test_stopping_the_agent_leaves_its_vehicle_in_hold(copters, profile):
+    """The team stop on real autopilots (``vehicle_agent.safe_stop``; last in this module: it ends
+    each agent): SIGTERM to the agent, which asks for the profile's hold (ArduCopter LOITER, PX4
+    AUTO.LOITER, ArduPlane LOITER) and exits once a HEARTBEAT shows it; the ground-station observer
+    (another link of the autopilot, not the agent) sees the vehicle in that mode, armed, after the
+    agent is gone.  A vehicle a pilot has (the pilot test above may leave one so) is left alone."""
+    flight = _flight(copters, profile)
+    _flying(flight)
+    before = flight.stats()
+    stopped_at = flight.observer.mission_now_s()
+    began = time.monotonic()
+    flight._kill_agent()  # SIGTERM; the agent stops its vehicle first (at most --stop-timeout-s, 5 s)
+    took_s = time.monotonic() - began
+    time.sleep(2.0)  # (the autopilot's HEARTBEATs after the agent left)
+    stats = flight.stats()
+    stop = stats["stop"]
+    heartbeats = [(t, m) for t, m in flight.observer.get("HEARTBEAT") if t > stopped_at]
+    print(f"{profile}: stop {stop}; agent gone after {took_s:.1f} s; HEARTBEAT modes after the stop "
+          f"{sorted({m.custom_mode for t, m in heartbeats})}")
+    assert flight.agent.returncode == 0, flight.log_text()[-2000:]
+    if before.get("phase") == PILOT:
+        assert stop["skipped"] == "the pilot has the vehicle" and stop["requests"] == 0, stop
+        return
+    assert stop["confirmed"] and stop["action"] == "hold", (stop, flight.log_text()[-2000:])
+    assert stop["after_wall_s"] <= 5.0 and took_s < 10.0
+    last = heartbeats[-1][1]
+    assert last.custom_mode == HOLD_MODE[profile] and last.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED

@@ -21,6 +21,7 @@ from vehicle_agent.conventions import AGENT_REPORT_COMPID
 REPO = Path(__file__).resolve().parents[2]
 DURATION_S = 25.0
 PX4_OFFBOARD = 6 << 16  # HEARTBEAT custom_mode: PX4 main mode 6 (OFFBOARD) in the second byte
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)  # AUTO (4), sub mode LOITER (3): the team stop's hold
 
 
 def _pair_mission(path: Path, duration_s: float = DURATION_S) -> Path:
@@ -73,6 +74,13 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
         commands = [m.value for t, m in records if m.get_type() == "NAMED_VALUE_FLOAT" and m.get_srcSystem() == k
                     and m.name.rstrip("\0") == "cmd_rate" and t >= 0.0]
         assert len(commands) > 10 and any(abs(c) > 0.05 for c in commands), (k, commands[:5])  # the law turns
+        # The team stop at the mission's end (vehicle_agent.safe_stop): the last HEARTBEAT the tap
+        # brought from each PX4 shows AUTO.LOITER, armed: in hold where it was, not left in OFFBOARD.
+        last = [m for t, m in records if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == k
+                and m.get_srcComponent() == 1][-1]
+        assert last.custom_mode == PX4_AUTO_LOITER and last.base_mode & 128, (k, last)  # (128: SAFETY_ARMED)
+    team = summary["team_stop"]
+    assert team["confirmed"] == 2 and team["actions"] == ["hold"] and team["slowest_wall_s"] <= 5.0, team
 
 
 def test_a_px4_instance_killed_and_restarted_the_agent_says_so_and_flies_it_again(px4_dir, mission_runs, tmp_path):

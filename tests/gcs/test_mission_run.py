@@ -7,6 +7,8 @@ import json
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -17,7 +19,7 @@ from pymavlink import mavutil
 from gcs.recording_reader import read_recording
 from gcs.tlog import read_tlog
 from sitl.simulator import simulate
-from tests.processes import alive, write_team_mission
+from tests.processes import REPO, alive, write_team_mission
 from vehicle_agent.mission import load_mission
 
 @pytest.fixture
@@ -98,14 +100,61 @@ def test_ctrl_c_stops_every_process_and_keeps_a_readable_log(mission_file, missi
     while time.monotonic() < deadline and not ((out / "mission.tlog").exists()
                                                and (out / "mission.tlog").stat().st_size > 20_000):
         time.sleep(0.5)
+    stopped_mission_s = runner.mission_time_s()
+    epoch_unix_s = runner.children()["epoch_unix_s"]
     runner.process.send_signal(signal.SIGINT)
-    _, stderr = runner.reap()
+    stdout, stderr = runner.reap()
     assert runner.returncode == 130, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and not summary["completed"]
     assert not any(alive(p["pid"]) for p in summary["processes"].values())
     assert len(list(read_tlog(out / "mission.tlog"))) > 100
     read_recording(out / "mission.rrd")  # readable after the interrupted mission
+    # The team stop (vehicle_agent.safe_stop): every vehicle left in hold, armed, as its own
+    # HEARTBEATs in the logger's tlog say (an observer that is not the agents).
+    last = _last_heartbeats(out / "mission.tlog")
+    assert {k: (m.custom_mode, armed) for k, (t, m, armed) in last.items()} == {k: (HOLD, True) for k in (1, 2, 3)}, last
+    assert all(t - epoch_unix_s > stopped_mission_s for t, _, _ in last.values())  # (tlog stamps: mission time)
+    team = summary["team_stop"]
+    assert team["confirmed"] == 3 and team["actions"] == ["hold"] and team["slowest_wall_s"] <= 5.0, team
+    assert "team stop (hold: AUTO_LOITER): 3 of 3 confirmed by their HEARTBEAT" in stdout
+
+
+#: PX4's AUTO.LOITER and AUTO.RTL as HEARTBEAT shows them (main << 16 | sub << 24): what our SITL speaks.
+HOLD, RTL = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24)
+
+
+def _last_heartbeats(tlog: Path) -> dict[int, tuple[float, object, bool]]:
+    """Each vehicle's (sysid 1..199, compid 1) last HEARTBEAT in ``tlog``: (its tlog stamp, UNIX s
+    of the mission clock; the message; armed)."""
+    last = {}
+    for frame in read_tlog(tlog):
+        m = frame.message
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.get_srcSystem() < 200:
+            last[m.get_srcSystem()] = (frame.timestamp_s, m, bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+    return last
+
+
+def test_mission_stop_from_another_terminal_stops_the_team_first(mission_file, mission_runs, tmp_path):
+    """``swarmtrack mission stop RUN_DIR`` on a run started elsewhere (``--on-stop rtl``): the runner
+    stops as on Ctrl-C, every vehicle confirms AUTO_RTL, and the command prints the team stop."""
+    path = mission_file(300.0)
+    out = tmp_path / "run"
+    runner = mission_runs(path, out, "--speedup", "2", "--on-stop", "rtl")
+    runner.wait_for_log("agent3", "flying")
+    runner.wait_until(2.0)
+    stop = subprocess.run([sys.executable, "-m", "gcs", "mission", "stop", str(out)], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+    assert stop.returncode == 0, stop.stderr
+    assert "team stop (rtl: AUTO_RTL): 3 of 3 confirmed by their HEARTBEAT" in stop.stdout, stop.stdout
+    runner.reap()
+    assert runner.returncode == 130
+    last = _last_heartbeats(out / "mission.tlog")
+    assert {k: m.custom_mode for k, (t, m, armed) in last.items()} == {1: RTL, 2: RTL, 3: RTL}
+    refused = subprocess.run([sys.executable, "-m", "gcs", "mission", "stop", str(tmp_path)], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert "no processes.json here" in refused.stderr
 
 
 def test_a_dead_child_is_reported_and_everything_stops(mission_file, mission_runs, tmp_path):
@@ -120,6 +169,18 @@ def test_a_dead_child_is_reported_and_everything_stops(mission_file, mission_run
     summary = json.loads((out / "summary.json").read_text())
     assert [d["process"] for d in summary["died"]] == ["agent2"] and summary["down_at_end"] == ["agent2"]
     assert not any(alive(p["pid"]) for p in summary["processes"].values())
+    team = summary["team_stop"]  # (the dead agent's vehicle: no agent left to stop it)
+    assert (team["confirmed"], team["no_report"]) == (2, 1), team
+
+
+def test_an_on_stop_mode_the_autopilot_lacks_is_one_line_and_nothing_starts(mission_file, mission_runs, tmp_path):
+    """A fixed wing cannot land in place: ``--on-stop land`` with ArduPlane is refused before anything
+    starts (no SITL build needed to be told)."""
+    runner = mission_runs(mission_file(10.0), tmp_path / "run", "--autopilot", "ardupilot-plane", "--on-stop", "land")
+    _, stderr = runner.reap(30)
+    assert runner.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "--on-stop: ardupilot-plane has no land mode; choose one of hold, rtl, none" in stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_bad_mission_file_is_one_line_and_nothing_starts(mission_runs, tmp_path):

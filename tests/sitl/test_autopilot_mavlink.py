@@ -33,6 +33,25 @@ def test_heartbeat_identifies_a_px4_fixed_wing_and_reflects_arming(sitl):
     client.recv("HEARTBEAT", condition=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
 
+def test_sys_status_reports_no_fence_and_a_healthy_fence_bit_as_ardupilot_does(sitl):
+    """Our SITL has no fence: MAV_SYS_STATUS_GEOFENCE neither present nor enabled, but healthy (as
+    ArduPilot reports a fence that has not failed).  A ground station reads a clear health bit as
+    a breach: MAVProxy said "fence breach" the moment it connected while the bit was left out."""
+    client, _ = sitl()
+    status = client.recv("SYS_STATUS", condition=lambda m: m.get_srcSystem() == 1)
+    fence = mavlink.MAV_SYS_STATUS_GEOFENCE
+    assert status.onboard_control_sensors_health & fence
+    assert not status.onboard_control_sensors_present & fence and not status.onboard_control_sensors_enabled & fence
+
+
+def test_a_set_mode_to_auto_rtl_is_accepted_and_shown(sitl):
+    """AUTO_RTL (PX4's main 4, sub 5), which the team stop's ``--on-stop rtl`` asks for."""
+    client, _ = sitl()
+    assert client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 5).result == mavlink.MAV_RESULT_ACCEPTED
+    client.recv("HEARTBEAT", condition=lambda m: px4_mode(m.custom_mode) == (4, 5))
+    assert client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 6).result == mavlink.MAV_RESULT_DENIED  # (no AUTO_LAND)
+
+
 def test_default_telemetry_rates(sitl):
     """HEARTBEAT, SYS_STATUS, SYSTEM_TIME at 1 Hz; ATTITUDE, LOCAL_POSITION_NED,
     GLOBAL_POSITION_INT at 10 Hz of mission time (measured on time_boot_ms at speedup 4)."""

@@ -7,14 +7,16 @@ and a pilot's takeover are unit tests.  (The same start-up over real sockets and
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.kinematic_autopilot import KinematicAutopilot, LinkSession, VehicleConfig
 from vehicle_agent.agent import Agent, AgentConfig, AgentLinks
 from vehicle_agent.clock import ManualClock
-from vehicle_agent.flight_modes import PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, set_mode_params
+from vehicle_agent.flight_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER, set_mode_params
 from vehicle_agent.links import MavlinkEncoder, MemoryLink
 from vehicle_agent.mission import load_mission
 from vehicle_agent.profiles import get_profile
@@ -132,3 +134,93 @@ def test_a_pilot_takes_over_in_process_the_agent_stops_and_says_so(tmp_path):
     bench.run_until(8.0)
     assert bench.setpoints == before  # no setpoint while the pilot has it
     assert agent.status.phase == Phase.PILOT and bench.autopilot.mode_name == "AUTO_LOITER"
+
+
+# ---------------------------------------------------------------------- the stop (vehicle_agent.safe_stop)
+
+
+def _stop_until(bench: Bench, end_s: float, answer: bool = True) -> list:
+    """Drive the agent's stop (``Agent.step_stopping``) to mission time ``end_s`` against the
+    autopilot (``answer=False``: an autopilot that has gone silent); the messages the agent sent."""
+    sent = []
+    while bench.clock.now_s() < end_s - 1e-9 and not bench.agent.safe_stop.done:
+        bench.clock.advance(STEP_S)
+        now_s = bench.clock.now_s()
+        bench.autopilot.advance_to(now_s)
+        if answer:
+            bench._to_agent(bench.autopilot.take_statustexts() + bench.autopilot.telemetry(bench.session, now_s))
+        bench.agent.step_stopping()
+        for message in bench.vehicle_end.receive():
+            sent.append(message)
+            if answer:
+                bench._to_agent(bench.autopilot.handle(message, bench.session, now_s))
+    return sent
+
+
+def test_a_stop_in_flight_leaves_the_vehicle_in_hold_and_the_heartbeat_confirms_it(tmp_path):
+    """``--on-stop hold`` (the default): DO_SET_MODE AUTO_LOITER (PX4's main 4, sub 3, as our SITL
+    speaks it) until a HEARTBEAT shows it (the SITL's are 1 Hz: confirmed within about a second),
+    no setpoint after the stop began, and the result in the agent's counters."""
+    bench = Bench(tmp_path)
+    bench.run_until(1.0)
+    assert bench.agent.status.phase == Phase.FLYING and bench.autopilot.mode_name == "OFFBOARD"
+    bench.agent.begin_stop()
+    sent = _stop_until(bench, 4.0)
+    stop = bench.agent.counters()["stop"]
+    assert bench.agent.safe_stop.done and stop["confirmed"], stop
+    assert stop["action"] == "hold" and stop["mode"] == "AUTO_LOITER" and stop["skipped"] is None
+    assert 0.0 < stop["after_wall_s"] <= 1.0 + 2 * STEP_S, stop  # (the next 1 Hz HEARTBEAT)
+    assert bench.autopilot.mode_name == "AUTO_LOITER" and bench.autopilot.armed
+    assert [m.get_type() for m in sent] == ["COMMAND_LONG"] * len(sent) and 1 <= len(sent) == stop["requests"] <= 3
+    assert (sent[0].command, sent[0].param2, sent[0].param3) == (mavlink2.MAV_CMD_DO_SET_MODE, 4, 3)
+    assert bench.agent.counters()["phase"] == Phase.FLYING  # (how the flight ended; the stop is "stop")
+
+
+def test_a_stop_with_rtl_flies_the_kinematic_vehicle_home(tmp_path):
+    """``--on-stop rtl``: our SITL's AUTO_RTL flies to HOME_POSITION (the mission frame's origin)
+    and circles it at NAV_LOITER_RAD (5 m)."""
+    bench = Bench(tmp_path)
+    bench.run_until(1.0)
+    bench.agent.begin_stop("rtl")
+    _stop_until(bench, 4.0)
+    assert bench.agent.counters()["stop"]["confirmed"] and bench.autopilot.mode_name == "AUTO_RTL"
+    speed_m_s = bench.autopilot.speed_m_s
+    far_m = abs(bench.autopilot.position_m)
+    # Fly on for long enough to reach home from there, and then some (the circle settles).
+    radii = []
+    for _ in range(int((far_m / speed_m_s + 60.0) / STEP_S)):
+        bench.autopilot.advance_to(bench.autopilot.time_s + STEP_S)
+        radii.append(abs(bench.autopilot.position_m))
+    last_lap = radii[-int(2 * math.pi * 5.0 / speed_m_s / STEP_S):]
+    assert max(last_lap) < 5.0 + 0.5 and min(last_lap) > 5.0 - 0.5, (min(last_lap), max(last_lap))
+
+
+def test_a_stop_never_fights_the_pilot(tmp_path):
+    """A vehicle a pilot took (``pilot in charge``) stays in the pilot's mode: nothing is sent."""
+    bench = Bench(tmp_path)
+    bench.run_until(1.0)
+    bench.pilot_sets_mode(*set_mode_params(PX4_MAIN_OFFBOARD))  # (harmless: it is in OFFBOARD)
+    bench.pilot_sets_mode(1, 4, 5)  # the pilot's RTL ... but not what the agent would ask for
+    bench.run_until(3.0)
+    assert bench.agent.status.phase == Phase.PILOT
+    bench.agent.begin_stop("hold")
+    sent = _stop_until(bench, 5.0)
+    stop = bench.agent.counters()["stop"]
+    assert sent == [] and stop["skipped"] == "the pilot has the vehicle" and not stop["confirmed"], stop
+    assert bench.autopilot.mode_name == "AUTO_RTL"
+
+
+def test_a_stop_that_no_heartbeat_confirms_gives_up_after_its_timeout_and_says_so(tmp_path, caplog):
+    """An autopilot gone silent: the request goes out every 0.5 s until ``stop_timeout_wall_s``
+    (here 2 s; the manual clock runs at speed-up 1), then the stop ends unconfirmed."""
+    bench = Bench(tmp_path)
+    bench.agent.config.stop_timeout_wall_s = 2.0
+    bench.run_until(1.0)
+    bench.agent.begin_stop()
+    with caplog.at_level("WARNING", logger="swarmtrack.agent"):
+        sent = _stop_until(bench, 10.0, answer=False)
+    stop = bench.agent.counters()["stop"]
+    assert bench.agent.safe_stop.done and not stop["confirmed"] and stop["after_wall_s"] is None, stop
+    assert len(sent) == stop["requests"] == 4  # at 0, 0.5, 1.0 and 1.5 s
+    assert bench.clock.now_s() == pytest.approx(3.0, abs=2 * STEP_S)
+    assert any("AUTO_LOITER not confirmed in 2 s" in r.getMessage() for r in caplog.records)
