@@ -138,12 +138,40 @@ AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped",
                   "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard")
 
 
+def altitude_stack_m(mission: Mission, autopilot: str = "kinematic") -> tuple[float, float]:
+    """``(base_m, step_m)``: vehicle k (1-based) flies at ``base_m + step_m (k - 1)`` above home,
+    apart so that the team never collides (the paper's vehicles fly at different altitudes;
+    collision avoidance is not part of the laws).  Real autopilots: ``REAL_BASE_ALTITUDE_M`` and
+    ``REAL_ALTITUDE_STEP_M``; a stack that does not fit between ``safety.floor_m`` and
+    ``safety.ceiling_m`` is a one-line :class:`MissionError` that says what would fit.  Our
+    kinematic SITL flies no altitude (the laws are planar; its altitude is the label the
+    recording and ground stations show): its ``SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M k``
+    is squeezed to fit instead."""
+    n, safety = mission.vehicle_count, mission.safety
+    floor_m, ceiling_m = safety.floor_m, safety.ceiling_m
+    if AUTOPILOTS.get(autopilot) is None:
+        base_m = max(floor_m, min(SITL_BASE_ALTITUDE_M, ceiling_m - SITL_ALTITUDE_STEP_M * n))
+        step_m = min(SITL_ALTITUDE_STEP_M, (ceiling_m - base_m) / n)
+        return base_m + step_m, step_m
+    base_m, step_m = REAL_BASE_ALTITUDE_M[autopilot], REAL_ALTITUDE_STEP_M[autopilot]
+    top_m = base_m + step_m * (n - 1)
+    if base_m < floor_m:
+        raise MissionError(mission.source, "safety.floor_m", f"{autopilot} vehicles fly from {base_m:g} m, below the "
+                           f"floor of {floor_m:g} m")
+    if top_m > ceiling_m:
+        fit = int((ceiling_m - base_m) // step_m) + 1
+        raise MissionError(mission.source, "safety.ceiling_m", f"{n} {autopilot} vehicles {step_m:g} m apart from "
+                           f"{base_m:g} m reach {top_m:g} m, above the ceiling of {ceiling_m:g} m: at most {fit} fit")
+    return base_m, step_m
+
+
 def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic", speedup: float = 1.0) -> None:
     """What a multi-process run needs beyond a valid mission file, checked before any child
     starts; then ``out_dir`` is created.  Raises a one-line :class:`MissionError`."""
     n = mission.vehicle_count
     if autopilot not in AUTOPILOTS:
         raise MissionError("--autopilot", "", f"unknown autopilot {autopilot!r}; expected one of {', '.join(AUTOPILOTS)}")
+    altitude_stack_m(mission, autopilot)  # (the mission file's own limits first)
     real = AUTOPILOTS[autopilot]
     if real is not None:
         from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlNotFound, sitl_directory
@@ -338,6 +366,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                  stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S) -> MissionPlan:
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
+    base_m, step_m = altitude_stack_m(mission, autopilot)
     ports = free_udp_ports(2 + 2 * n)
     log_port, relay_port = ports[0], ports[1]
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
@@ -381,7 +410,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
             add(Child(f"tap{k}", [python, "-m", "gcs.autopilot_tap", "--from", observer, "--to",
                                   f"udpout:127.0.0.1:{log_port}", *clock, "--stats-file", str(stats_path(out_dir, f"tap{k}")),
                                   "-v"]))
-            altitude_m = REAL_BASE_ALTITUDE_M[autopilot] + REAL_ALTITUDE_STEP_M[autopilot] * (k - 1)
+            altitude_m = base_m + step_m * (k - 1)
             agent_flags[k - 1] = ["--profile", profile, "--alt-m", f"{altitude_m:g}"]
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
@@ -394,14 +423,14 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
         add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,
                             "--agent-ports", ",".join(str(p) for p in autopilot_ports),
                             "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                            "--alt-m", repr(SITL_BASE_ALTITUDE_M), "--alt-step-m", repr(SITL_ALTITUDE_STEP_M),
+                            "--alt-m", repr(base_m - step_m), "--alt-step-m", repr(step_m),
                             "--stats-dir", str(out_dir / "processes"),
                             "--rt-priority", str(PROCESS_RT_PRIORITY), *clock, "-v"]))
     for k in range(1, n + 1 if real is None and sitl == "processes" else 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
                                   "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                                  "--alt-m", repr(SITL_BASE_ALTITUDE_M + SITL_ALTITUDE_STEP_M * k), *clock, *stats_file(f"vehicle{k}"), "-v"]))
+                                  "--alt-m", repr(base_m + step_m * (k - 1)), *clock, *stats_file(f"vehicle{k}"), "-v"]))
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
                          *[a for p in sensor_ports for a in ("--out", f"udpout:127.0.0.1:{p}")],
                          "--out", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file("target"), "-v"]))

@@ -56,6 +56,11 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
         shadowing_db: 4.0       #   log-normal shadowing, standard deviation
     cost:
       rho_t0_m: 10.0            # reference tracking distance of (30)
+    safety:                     # where the team may fly (docs/safety.md)
+      fence: null               # null = no fence, or {radius_m: R}: a circle about home; every
+                                # start must be inside it; real autopilots get it as their own fence
+      ceiling_m: 120.0          # highest flight altitude above home: the team's altitude stack must
+      floor_m: 5.0              # fit between floor and ceiling, or the mission is refused
 """
 
 from __future__ import annotations
@@ -339,6 +344,21 @@ class Cost:
 
 
 @dataclass(frozen=True)
+class Fence:
+    radius_m: float = spec(number(0.0, exclusive_minimum=True), doc="a circle about home (the mission frame's origin)")
+
+
+@dataclass(frozen=True)
+class Safety:
+    """Where the team may fly (``docs/safety.md``): checked before anything starts, and set on real
+    autopilots as their own fence (``vehicle_agent.profiles.Profile.fence_params``)."""
+
+    fence: Fence | None = spec(optional_section(Fence), None, "the horizontal fence; null = none")
+    ceiling_m: float = spec(number(0.0, exclusive_minimum=True), 120.0, "highest flight altitude above home")
+    floor_m: float = spec(number(0.0), 5.0, "lowest flight altitude above home (once airborne)")
+
+
+@dataclass(frozen=True)
 class Mission:
     vehicles: Vehicles = spec(section(Vehicles), doc="the team")
     control: Control = spec(section(Control), doc="the control law")
@@ -350,6 +370,7 @@ class Mission:
     target: Target = spec(section(Target), Target(), "the ground target")
     comms: Comms = spec(section(Comms), Comms(), "the radio network")
     cost: Cost = spec(section(Cost), Cost(), "the cost (29)/(30)")
+    safety: Safety = spec(section(Safety), Safety(), "fence, ceiling and floor")
     source: str = field(default="<mission>", compare=False, repr=False)
 
     @property
@@ -414,12 +435,36 @@ def _check_consistency(mission: Mission) -> None:
     for i, turn in enumerate(mission.target.turns):
         if turn.end_s <= turn.start_s:
             raise MissionError(src, f"target.turns[{i}]", "end_s must be after start_s")
+    _check_safety(mission)
     if mission.dt_s > mission.duration_s:
         raise MissionError(src, "dt_s", f"must not exceed duration_s ({mission.duration_s:g})")
     if mission.control.rate_hz > 0 and 1.0 / mission.control.rate_hz < mission.dt_s * (1 - 1e-9):
         raise MissionError(
             src, "control.rate_hz", f"control period is shorter than dt_s ({mission.dt_s:g} s)"
         )
+
+
+def _check_safety(mission: Mission) -> None:
+    """The safety section against itself and the starts: a ceiling above the floor, every start
+    inside the fence (a random draw's whole disc)."""
+    src, safety = mission.source, mission.safety
+    if safety.ceiling_m <= safety.floor_m:
+        raise MissionError(src, "safety.ceiling_m", f"must be above safety.floor_m ({safety.floor_m:g} m), "
+                           f"got {safety.ceiling_m:g} m")
+    if safety.fence is None:
+        return
+    radius_m = safety.fence.radius_m
+    initial = mission.vehicles.initial
+    if isinstance(initial, RandomInitial):
+        if initial.within_m > radius_m:
+            raise MissionError(src, "vehicles.initial.random.within_m", f"{initial.within_m:g} m reaches outside "
+                               f"safety.fence.radius_m ({radius_m:g} m)")
+        return
+    for k, start in enumerate(initial):
+        distance_m = math.hypot(*start.position_m)
+        if distance_m > radius_m:
+            raise MissionError(src, f"vehicles.initial[{k}].position_m", f"starts {distance_m:.1f} m from home, "
+                               f"outside safety.fence.radius_m ({radius_m:g} m)")
 
 
 class _MissionLoader(yaml.SafeLoader):
