@@ -57,6 +57,7 @@ others dropped it and took it back: the gap) and the resolved mission, and print
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -101,6 +102,8 @@ TICK_RT_PRIORITY = 6
 #: Exit statuses of ``mission run`` besides 0 (and 2, a mission it cannot run).
 #: How often the runner looks at its children (wall seconds).
 POLL_S = 0.1
+#: How often the progress line reads the agents' phases (wall s).
+STATUS_POLL_S = 1.0
 #: A child is restarted at most this many times.
 MAX_RESTARTS = 3
 #: ``--autopilot``: what flies each vehicle.  ``kinematic`` is our SITL (``swarmtrack sitl
@@ -710,9 +713,14 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
         run.write_processes()  # with the epoch now set
         bar = Progress(mission.duration_s, f"mission {mission.name}", "s", quantity="mission time", decimals=1,
                        enabled=progress)
+        next_status_s = -math.inf
         while True:
             now = plan.mission_time_s()
             bar.set(min(max(now, 0.0), mission.duration_s))
+            if time.monotonic() >= next_status_s:  # (the agents' stats files: about once a second)
+                bar.set_status(startup_status([_read_json(stats_path(out_dir, c.name)).get("phase")
+                                               for c in plan.children if c.name.startswith("agent")]))
+                next_status_s = time.monotonic() + STATUS_POLL_S
             if run.watch(now) or now >= mission.duration_s:
                 break
             time.sleep(POLL_S)
@@ -732,6 +740,17 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     else:
         status = EXIT_J_INCOMPLETE if not summary["J_complete"] else 0
     return summary, status
+
+
+def startup_status(phases: list[str | None]) -> str:
+    """Where the team's agents are, for the progress line: "start-up: 2 flying, 1 climbing" (most
+    first; an agent that has written no stats yet is "starting"), or "" once every one flies."""
+    counts: dict[str, int] = {}
+    for phase in phases:
+        counts[phase or "starting"] = counts.get(phase or "starting", 0) + 1
+    if not counts or set(counts) == {"flying"}:
+        return ""
+    return "start-up: " + ", ".join(f"{n} {phase}" for phase, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:

@@ -21,6 +21,8 @@ from typing import Callable, TextIO
 LINE_EVERY_S = 10.0
 #: A log gets a line each time the work crosses another this fraction of its total.
 LINE_EVERY_FRACTION = 0.1
+#: A changed status (:meth:`Progress.set_status`) gets a log line at most this often (wall s).
+STATUS_LINE_EVERY_S = 5.0
 
 
 class Progress:
@@ -50,6 +52,9 @@ class Progress:
         self._last_line_s = self._started_s
         self._last_line_done: float | None = None
         self._closed = False
+        self.status = ""
+        self._status_line_s = -math.inf
+        self._status_logged = ""
         self._bar = self._make_bar() if enabled and self.terminal else None
 
     def _make_bar(self):
@@ -81,6 +86,21 @@ class Progress:
         if (now_s - self._last_line_s >= LINE_EVERY_S
                 or self._tenth(self.done) > self._tenth(self._last_line_done or 0.0)):
             self._line(now_s)
+
+    def set_status(self, text: str) -> None:
+        """What the work is doing besides its count ("start-up: 2 flying, 1 climbing"; "" for
+        nothing): after the bar on a terminal; in a log, a line when it changed, at most every
+        :data:`STATUS_LINE_EVERY_S`."""
+        if self._closed or text == self.status:
+            return
+        self.status = text
+        if self._bar is not None:
+            self._bar.set_postfix_str(text, refresh=False)
+            return
+        now_s = self.clock()
+        if self.enabled and text and text != self._status_logged and now_s - self._status_line_s >= STATUS_LINE_EVERY_S:
+            print(f"{self.label}: {text}, {now_s - self._started_s:.0f} s wall", file=self.stream, flush=True)
+            self._status_line_s, self._status_logged = now_s, text
 
     def close(self) -> None:
         """The work ended (done or not): a terminal keeps the bar; a log gets its last line."""

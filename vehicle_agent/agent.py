@@ -91,7 +91,7 @@ from vehicle_agent.links import USED, Link, MavlinkEncoder, Verdict, ignored, in
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import ProcessLoop
-from vehicle_agent.profiles import Profile, TurnRateRatio
+from vehicle_agent.profiles import Profile, TurnRateRatio, autopilot_fence
 from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S, SafeStop
 from vehicle_agent.signing import SigningKey
 from vehicle_agent.startup import Phase, Startup
@@ -289,9 +289,11 @@ class Agent:
         #: Where the current hold stream began, ``((north_m, east_m) in LOCAL_NED, heading_rad)``:
         #: the vehicle hovers over it (None outside a hold, or before a local position came).
         self._hold_anchor: tuple[tuple[float, float], float] | None = None
+        start_distance_m = abs(complex(np.atleast_1d(positions)[config.sysid - 1]))
         self.startup = Startup(config.profile, self.status, config.sysid, config.altitude_m, self.control_period_s,
                                send=lambda message: self._send(self.autopilot, message), say=self._announce,
-                               wall_s=clock.wall_delay_s, retake_after_pilot_s=config.retake_after_pilot_s)
+                               wall_s=clock.wall_delay_s, retake_after_pilot_s=config.retake_after_pilot_s,
+                               fence=autopilot_fence(config.profile, self.mission.safety, start_distance_m))
         self._last_delay_s = math.nan
         self.relative_altitude_m = 0.0
         self._next_heartbeat_s = -math.inf

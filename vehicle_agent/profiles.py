@@ -201,6 +201,36 @@ _PX4_HOLD = _px4_stop_mode("AUTO.LOITER", PX4_AUTO_LOITER, PX4_SUB_AUTO_LOITER)
 _PX4_RTL = _px4_stop_mode("AUTO.RTL", PX4_AUTO_RTL, PX4_SUB_AUTO_RTL)
 
 
+#: ArduPilot's FENCE_TYPE bits (AC_Fence): maximum altitude, circle about home.
+ARDUPILOT_FENCE_ALT_MAX, ARDUPILOT_FENCE_CIRCLE = 1, 2
+ARDUPILOT_FENCE_ACTION_RTL = 1  # FENCE_ACTION: RTL (ArduCopter: RTL, or land where RTL cannot be done)
+PX4_GEOFENCE_ACTION_RETURN = 3  # GF_ACTION: Return mode
+#: The autopilot's own fence lies this far beyond the mission's ceiling and circle: the last line
+#: of defence, for an agent that is dead or wrong, not a limit the team flies to.
+AUTOPILOT_FENCE_SLACK_M = 10.0
+
+
+def autopilot_fence(profile: "Profile", safety, start_distance_m: float) -> tuple[tuple[str, float, bool], ...]:
+    """The parameters of ``profile``'s own fence for a vehicle that starts (takes off: the
+    autopilot's home) ``start_distance_m`` from the mission's home: the mission's ceiling and
+    (``safety.fence``) its circle, as a circle about the vehicle's own home that contains it, each
+    ``AUTOPILOT_FENCE_SLACK_M`` further out."""
+    radius_m = None if safety.fence is None else safety.fence.radius_m + start_distance_m + AUTOPILOT_FENCE_SLACK_M
+    return profile.fence_params(safety.ceiling_m + AUTOPILOT_FENCE_SLACK_M, radius_m)
+
+
+def _ardupilot_fence(ceiling_m: float, radius_m: float | None) -> tuple[tuple[str, float, bool], ...]:
+    circle = () if radius_m is None else (("FENCE_RADIUS", radius_m, False),)
+    kinds = ARDUPILOT_FENCE_ALT_MAX | (0 if radius_m is None else ARDUPILOT_FENCE_CIRCLE)
+    return (("FENCE_ALT_MAX", ceiling_m, False), *circle, ("FENCE_TYPE", kinds, True),
+            ("FENCE_ACTION", ARDUPILOT_FENCE_ACTION_RTL, True), ("FENCE_ENABLE", 1, True))
+
+
+def _px4_fence(ceiling_m: float, radius_m: float | None) -> tuple[tuple[str, float, bool], ...]:
+    return (("GF_MAX_VER_DIST", ceiling_m, False), ("GF_MAX_HOR_DIST", 0.0 if radius_m is None else radius_m, False),
+            ("GF_ACTION", PX4_GEOFENCE_ACTION_RETURN, True))
+
+
 class Profile:
     """One autopilot: its guided/offboard mode, the start-up steps that take it there
     (:meth:`start_up_steps`), how the agent reads its telemetry, and how it encodes a turn-rate
@@ -237,6 +267,15 @@ class Profile:
     #: ``--on-stop`` action (``vehicle_agent.safe_stop.STOP_ACTIONS``) -> the mode it asks for; an
     #: action missing here is one this autopilot cannot do (a fixed wing cannot land in place).
     stop_modes: dict[str, StopMode] = {}
+    #: PX4 sends and takes an integer parameter as its four bytes in PARAM_VALUE's float
+    #: (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); ArduPilot as the number.
+    bytewise_params: bool = False
+
+    def fence_params(self, ceiling_m: float, radius_m: float | None) -> tuple[tuple[str, float, bool], ...]:
+        """The autopilot's own fence as parameters ``(name, value, integer)``: a ceiling
+        ``ceiling_m`` above home and (``radius_m``, None: none) a circle about home, breached ->
+        return to launch.  None here: our kinematic SITL has no fence."""
+        return ()
 
     def setpoint(self, turn_rate_rad_s: float, heading_rad: float, speed_m_s: float, target_system: int,
                  altitude_m: float = 0.0, measured_altitude_m: float | None = None, **_):
@@ -285,6 +324,8 @@ class Px4Copter(Profile):
     climbs on it."""
 
     name = "px4-copter"
+    fence_params = staticmethod(_px4_fence)
+    bytewise_params = True
     custom_mode = PX4_OFFBOARD
     mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
     body_rates = True
@@ -306,6 +347,7 @@ class ArduCopter(Profile):
     setpoint would end ArduCopter's take-off)."""
 
     name = "ardupilot-copter"
+    fence_params = staticmethod(_ardupilot_fence)
     custom_mode = ARDUCOPTER_GUIDED
     mode_params = set_mode_params(ARDUCOPTER_GUIDED)
     body_rates = True
@@ -327,6 +369,8 @@ class Px4Plane(Profile):
     of setpoints."""
 
     name = "px4-plane"
+    fence_params = staticmethod(_px4_fence)
+    bytewise_params = True
     custom_mode = PX4_OFFBOARD
     mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
     body_rates = True
@@ -348,6 +392,7 @@ class ArduPlane(Profile):
     until setpoints come."""
 
     name = "ardupilot-plane"
+    fence_params = staticmethod(_ardupilot_fence)
     custom_mode = ARDUPLANE_GUIDED
     mode_params = set_mode_params(ARDUPLANE_GUIDED)
     max_telemetry_hz = 25.0

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import time
 from dataclasses import dataclass
 from enum import StrEnum
@@ -87,6 +88,7 @@ class Phase(StrEnum):
     CONFIGURING = "configuring"
     WAITING_FOR_READY = "waiting for ready"
     PARAMETER = "parameter"
+    FENCE = "fence"  # the autopilot's own fence and ceiling, from the mission's safety section
     TAKEOFF_MODE = "takeoff-mode"
     MODE = "mode"
     ARMING = "arming"
@@ -103,6 +105,9 @@ FLYING = Phase.FLYING
 PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK (common.xml MAV_SYS_STATUS_SENSOR)
 ACK_OK = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
 #: Messages asked for at 1 Hz on a real autopilot (the readiness signals).
+#: PARAM_VALUE types that a byte-wise autopilot (PX4) sends as the integer's own bytes.
+INTEGER_PARAM_TYPES = frozenset({mavlink2.MAV_PARAM_TYPE_INT8, mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT16,
+                                 mavlink2.MAV_PARAM_TYPE_UINT16, mavlink2.MAV_PARAM_TYPE_INT32, mavlink2.MAV_PARAM_TYPE_UINT32})
 READINESS_MESSAGES = (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT)
 
 
@@ -205,6 +210,21 @@ def param_step(name: str, value: Callable[["Startup"], float]) -> Step:
     return Step(Phase.PARAMETER, f"PARAM_VALUE {name} with the value set", "resent every second", "none", act, done)
 
 
+def fence_step(params: tuple[tuple[str, float, bool], ...]) -> Step:
+    """Set the autopilot's own fence (``Profile.fence_params``: ``(name, value, integer)``), each
+    parameter resent every second until its PARAM_VALUE echoes the value (the read-back)."""
+    def pending(s: Startup) -> list[tuple[str, float, bool]]:
+        return [(name, value, integer) for name, value, integer in params
+                if not math.isclose(s.view.params.get(name, math.nan), value, rel_tol=1e-5, abs_tol=1e-3)]
+
+    def act(s: Startup, now_s: float) -> None:
+        s.params_set(pending(s), now_s)
+
+    names = ", ".join(f"{name} {value:g}" for name, value, _ in params)
+    return Step(Phase.FENCE, f"PARAM_VALUE of each of {names}", "resent every second", "none", act,
+                lambda s: not pending(s))
+
+
 def mode_step(phase: Phase, custom_mode: int, mode_params: tuple[float, float, float], stream: str,
               stream_first: bool, persistent: bool = True) -> Step:
     def act(s: Startup, now_s: float) -> None:
@@ -270,9 +290,13 @@ class Startup:
 
     def __init__(self, profile, status, sysid: int, altitude_m: float, control_period_s: float,
                  send: Callable[[object], None], say: Callable[[int, str, bool], None],
-                 wall_s: Callable[[float], float], retake_after_pilot_s: float | None = None) -> None:
+                 wall_s: Callable[[float], float], retake_after_pilot_s: float | None = None,
+                 fence: tuple[tuple[str, float, bool], ...] = ()) -> None:
         self.profile = profile
-        self.steps = profile.start_up_steps()
+        steps = profile.start_up_steps()
+        # The autopilot's own fence (``fence``: ``Profile.fence_params``) right after configuring:
+        # before arming, so that no vehicle of the team flies without it.
+        self.steps = (steps[0], fence_step(fence), *steps[1:]) if fence else steps
         self.index_of = {step.phase: k for k, step in enumerate(self.steps)}
         self.status = status
         self.sysid = sysid
@@ -326,6 +350,22 @@ class Startup:
         self._send(mavlink2.MAVLink_param_set_message(self.sysid, 1, name.encode(), float(value),
                                                       mavlink2.MAV_PARAM_TYPE_REAL32))
 
+    def params_set(self, params: list[tuple[str, float, bool]], now_s: float) -> None:
+        """PARAM_SET of each ``(name, value, integer)``, all again only after ``COMMAND_RETRY_S``
+        of wall time.  An integer goes as MAV_PARAM_TYPE_INT32, in PX4 byte-wise (its four bytes
+        in the float field: ``Profile.bytewise_params``), in ArduPilot as the number."""
+        if not params or self.clock_wall_s(now_s - self._param_sent_s) < COMMAND_RETRY_S:
+            return
+        self._param_sent_s = now_s
+        for name, value, integer in params:
+            if integer and self.profile.bytewise_params:
+                wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+            else:
+                wire = float(value)
+            self._send(mavlink2.MAVLink_param_set_message(
+                self.sysid, 1, name.encode(), wire,
+                mavlink2.MAV_PARAM_TYPE_INT32 if integer else mavlink2.MAV_PARAM_TYPE_REAL32))
+
     def configure(self, real_autopilot: bool) -> None:
         rate_us = int(1e6 * max(self.control_period_s, 1.0 / self.profile.max_telemetry_hz))
         requests = [(mavlink2.MAVLINK_MSG_ID_ATTITUDE, rate_us), (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_us),
@@ -361,7 +401,10 @@ class Startup:
             view.gps_fix_type = msg.fix_type
         elif kind == "PARAM_VALUE":
             name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
-            view.params[name] = msg.param_value
+            value = msg.param_value
+            if self.profile.bytewise_params and msg.param_type in INTEGER_PARAM_TYPES:
+                value = float(struct.unpack("<i", struct.pack("<f", value))[0])  # (PX4: the int's own bytes)
+            view.params[name] = value
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self._lines.warning(f"agent {self.sysid}: autopilot says "

@@ -39,6 +39,7 @@ vehicles:
   initial: [{initial}]
 control: {{law: beacon, rate_hz: 20}}
 comms: {{period_s: 1.0}}
+safety: {{fence: {{radius_m: 300.0}}}}
 """
 
 
@@ -63,7 +64,7 @@ class Observer:
     the observer sends a HEARTBEAT every second."""
 
     KINDS = ("HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SIMSTATE", "HIL_STATE_QUATERNION",
-             "STATUSTEXT", "COMMAND_ACK")
+             "STATUSTEXT", "COMMAND_ACK", "PARAM_VALUE")
 
     def __init__(self, connection: str, sysid: int, epoch_unix_s: float, truth: str | None = None) -> None:
         self.sysid = sysid

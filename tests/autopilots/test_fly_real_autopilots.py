@@ -273,6 +273,39 @@ def test_a_restarted_autopilot_is_flown_again(copters):
         fresh.stop()
 
 
+#: The autopilot's own fence the agent sets from the solo mission (ceiling 120 m, fence 300 m about
+#: home, the vehicle's start at home): 10 m beyond each, RTL on a breach (``profiles.autopilot_fence``).
+OWN_FENCE = {"ardupilot-copter": {"FENCE_ALT_MAX": 130.0, "FENCE_RADIUS": 310.0, "FENCE_TYPE": 3, "FENCE_ACTION": 1,
+                                  "FENCE_ENABLE": 1},
+             "px4-copter": {"GF_MAX_VER_DIST": 130.0, "GF_MAX_HOR_DIST": 310.0, "GF_ACTION": 3}}
+OWN_FENCE["ardupilot-plane"] = OWN_FENCE["ardupilot-copter"]
+
+
+@pytest.mark.parametrize("profile", ["ardupilot-copter", "px4-copter", "ardupilot-plane"])
+def test_the_autopilots_own_fence_is_set_from_the_mission(copters, profile):
+    """Read back by a ground station on the autopilot's other link (PARAM_REQUEST_READ), not from
+    the agent: the fence parameters the agent set before arming (its ``fence`` step)."""
+    import struct
+
+    flight = _flight(copters, profile)
+    _flying(flight)
+    observer, got = flight.observer, {}
+    deadline = time.monotonic() + 15.0
+    while set(got) != set(OWN_FENCE[profile]) and time.monotonic() < deadline:
+        for name in set(OWN_FENCE[profile]) - set(got):
+            observer.send(mavlink.MAVLink_param_request_read_message(flight.sitl.sysid, 1, name.encode(), -1))
+        time.sleep(1.0)
+        for _, m in observer.get("PARAM_VALUE"):
+            name = m.param_id.rstrip("\x00")
+            value = m.param_value
+            if profile.startswith("px4") and m.param_type == mavlink.MAV_PARAM_TYPE_INT32:
+                value = struct.unpack("<i", struct.pack("<f", value))[0]  # (PX4: the integer's own bytes)
+            got[name] = value
+    got = {name: got[name] for name in OWN_FENCE[profile] if name in got}
+    print(f"{profile}: its own fence, read back: {got}")
+    assert got == pytest.approx(OWN_FENCE[profile]), (got, flight.log_text()[-1500:])
+
+
 #: The hold each profile's stop asks for (``Profile.stop_modes["hold"]``), as HEARTBEAT shows it.
 HOLD_MODE = {"ardupilot-copter": ARDUCOPTER_LOITER, "px4-copter": PX4_AUTO_LOITER, "ardupilot-plane": ARDUPLANE_LOITER}
 

@@ -161,6 +161,29 @@ def test_a_captured_mission_run_writes_a_line_per_tenth(tmp_path, processes):
     assert runner.returncode in (0, 3), stderr
     assert "\r" not in stderr
     lines = [line for line in stderr.splitlines() if line.startswith("mission ci-beacon-both: mission time")]
-    assert lines == stderr.splitlines(), stderr  # nothing else on stderr
+    status = [line for line in stderr.splitlines() if line.startswith("mission ci-beacon-both: start-up: ")]
+    assert sorted(lines + status) == sorted(stderr.splitlines()), stderr  # nothing else on stderr
+    assert len(status) <= 3, status  # (before mission time 0, the agents' phases: sparse)
     assert 1 <= len(lines) <= 12, lines
     assert re.fullmatch(r"mission ci-beacon-both: mission time 20\.0 / 20\.0 s \(100 %\), \d+ s wall", lines[-1])
+
+
+def test_the_start_up_status_is_a_sparse_line_in_a_log(pipe):
+    """``Progress.set_status`` (the runner's "start-up: ..." before mission time 0): a line when it
+    changes, at most every 5 s, none for the same text again or for ""."""
+    from gcs.mission_runner import startup_status
+
+    stream, drain = pipe
+    clock = SteppedClock()
+    progress = Progress(150.0, "mission m", "s", quantity="mission time", decimals=1, stream=stream, clock=clock)
+    assert startup_status([None, None, "configuring"]) == "start-up: 2 starting, 1 configuring"
+    assert startup_status(["flying", "climbing", "flying"]) == "start-up: 2 flying, 1 climbing"
+    assert startup_status(["flying", "flying"]) == ""
+    for t, phases in ((1, [None, None, None]), (2, ["arming", "arming", None]), (7, ["arming", "arming", "mode"]),
+                      (8, ["arming", "arming", "mode"]), (13, ["flying", "climbing", "flying"]), (20, ["flying"] * 3)):
+        clock.now_s = 1000.0 + t
+        progress.set_status(startup_status(phases))
+    progress.close()
+    assert [line for line in drain().splitlines() if "start-up" in line] == ["mission m: start-up: 3 starting, 1 s wall",
+                                    "mission m: start-up: 2 arming, 1 mode, 7 s wall",
+                                    "mission m: start-up: 2 flying, 1 climbing, 13 s wall"]

@@ -154,3 +154,53 @@ def test_after_a_lost_link_a_vehicle_in_the_pilots_mode_stays_the_pilots():
     assert bench.status.phase == "configuring"
     assert bench.feed(heartbeat(LOITER, True)) == PILOT
     assert not bench.commands(mavlink2.MAV_CMD_DO_SET_MODE)
+
+
+def _param_value(name: str, value: float, param_type: int):
+    return _wire(mavlink2.MAVLink_param_value_message(name.encode(), value, param_type, 100, 1))
+
+
+def test_the_autopilots_own_fence_is_set_before_arming_and_read_back(caplog):
+    """The fence step (``startup.fence_step``, from ``profiles.autopilot_fence``): after configuring,
+    every parameter is sent (an integer as INT32: PX4 takes its four bytes, ``bytewise_params``)
+    and sent again each second until its PARAM_VALUE echoes the value; only then the start-up goes
+    on to readiness and arming."""
+    import struct
+
+    from vehicle_agent.mission import Safety, Fence
+    from vehicle_agent.profiles import autopilot_fence
+
+    fence = autopilot_fence(get_profile("px4-copter"), Safety(fence=Fence(radius_m=100.0)), start_distance_m=6.0)
+    assert fence == (("GF_MAX_VER_DIST", 130.0, False), ("GF_MAX_HOR_DIST", 116.0, False), ("GF_ACTION", 3, True))
+    bench = Bench("px4-copter")
+    bench.startup = Startup(get_profile("px4-copter"), bench.status, SYSID, 10.0, 0.05, send=bench.sent.append,
+                            say=lambda severity, text, swarm: None, wall_s=lambda mission_s: mission_s, fence=fence)
+    assert bench.feed(heartbeat(PX4_POSCTL, False)) == "fence"
+    sets = {m.param_id: m for m in bench.sent if m.get_type() == "PARAM_SET"}
+    assert set(sets) == {"GF_MAX_VER_DIST", "GF_MAX_HOR_DIST", "GF_ACTION"}
+    assert sets["GF_ACTION"].param_type == mavlink2.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", sets["GF_ACTION"].param_value))[0] == 3  # byte-wise
+    assert sets["GF_MAX_HOR_DIST"].param_value == 116.0 and sets["GF_MAX_HOR_DIST"].param_type == mavlink2.MAV_PARAM_TYPE_REAL32
+    assert not any(m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM for m in bench.sent)
+    # Two read back, the third not yet: still the fence step; a second later only that one is sent again.
+    bytes_of_3 = struct.unpack("<f", struct.pack("<i", 3))[0]
+    bench.feed(_param_value("GF_MAX_VER_DIST", 130.0, mavlink2.MAV_PARAM_TYPE_REAL32),
+               _param_value("GF_ACTION", bytes_of_3, mavlink2.MAV_PARAM_TYPE_INT32))
+    before = len(bench.sent)
+    assert bench.feed(dt=1.1) == "fence"
+    assert [m.param_id for m in bench.sent[before:] if m.get_type() == "PARAM_SET"] == ["GF_MAX_HOR_DIST"]
+    assert bench.feed(_param_value("GF_MAX_HOR_DIST", 116.0, mavlink2.MAV_PARAM_TYPE_REAL32)) == "waiting for ready"
+
+
+def test_ardupilot_fence_parameters_are_its_fence_type_bits_and_rtl():
+    from vehicle_agent.mission import Fence, Safety
+    from vehicle_agent.profiles import autopilot_fence
+
+    ceiling_only = autopilot_fence(get_profile("ardupilot-copter"), Safety(), start_distance_m=3.0)
+    assert ceiling_only == (("FENCE_ALT_MAX", 130.0, False), ("FENCE_TYPE", 1, True), ("FENCE_ACTION", 1, True),
+                            ("FENCE_ENABLE", 1, True))
+    circle = dict((n, v) for n, v, _ in autopilot_fence(get_profile("ardupilot-plane"),
+                                                         Safety(fence=Fence(radius_m=500.0), ceiling_m=200.0), 30.0))
+    assert circle == {"FENCE_ALT_MAX": 210.0, "FENCE_RADIUS": 540.0, "FENCE_TYPE": 3, "FENCE_ACTION": 1,
+                      "FENCE_ENABLE": 1}
+    assert autopilot_fence(get_profile("kinematic"), Safety(fence=Fence(radius_m=50.0)), 0.0) == ()  # (no fence in our SITL)
