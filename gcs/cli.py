@@ -212,6 +212,7 @@ def format_summary(summary: dict) -> str:
         f"p99 {number(delay.get('p99'))} ms",
         *_swarm_link_lines(summary),
         *_signing_lines(summary),
+        *_separation_lines(summary),
         *_team_stop_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
@@ -255,6 +256,19 @@ def _spread_lines(summary: dict) -> list[str]:
     return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
             f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
             f"{spread['J_median']:.3f}{verdict}"]
+
+
+def _separation_lines(summary: dict) -> list[str]:
+    """How close two vehicles came (3D, at the cost samples: ``gcs.separation``)."""
+    separation = summary.get("separation") or {}
+    closest = separation.get("closest")
+    if not closest:
+        return []
+    passes = separation["passes_below_min"]
+    return [f"  separation: closest {closest['distance_m']:.1f} m (vehicles {closest['pair']}, {closest['horizontal_m']:.1f} m "
+            f"apart horizontally, at t = {closest['time_s']:.1f} s); {passes} pass{'es' if passes != 1 else ''} below "
+            f"safety.min_separation_m {separation['min_separation_m']:g} m"
+            + ("" if not passes else " (collision avoidance is not part of the laws: docs/safety.md)")]
 
 
 def _team_stop_lines(summary: dict) -> list[str]:

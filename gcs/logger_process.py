@@ -204,6 +204,7 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=reader.stamped,
             by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),
             warnings=list(recording.warnings),
+            separation=recording.separation.to_dict(),
         )
         return data
 

@@ -951,6 +951,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "swarm_link": swarm_link_figures(mission, relay),
         "signing": plan.signing,
         "agents": agents,
+        "separation": cost.get("separation"),
         "team_stop": team_stop({name: s.get("stop") for name, s in stats.items() if name.startswith("agent")}),
         "startup": plan.startup,
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,

@@ -89,6 +89,7 @@ import rerun as rr
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs.blueprint import TIMELINE, mission_blueprint
+from gcs.separation import Separation
 from gcs.cost_sampler import CostSample, CostSampler, CostSummary, Report
 from gcs.source_clocks import SourceClocks
 from vehicle_agent import frames
@@ -272,6 +273,9 @@ class MissionRecording:
         self.target_sysid = target_sysid
         self.rho_t0_m = float(mission.cost.rho_t0_m)
         self._sampler = CostSampler(mission, target_sysid, cost_rate_hz, self.who, self._log_sample)
+        #: How close the vehicles came to each other, at the cost samples (``gcs.separation``).
+        self.separation = Separation(self.vehicle_count, mission.safety.min_separation_m)
+        self._altitude_m = np.full(self.vehicle_count, np.nan)  # each vehicle's latest altitude above home
         self.epoch_unix_s = epoch_unix_s
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
         self.warnings: list[str] = []
@@ -534,6 +538,8 @@ class MissionRecording:
         position = self._global_position(msg.lat, msg.lon)
         if position is None:
             return
+        if sysid != self.target_sysid:
+            self._altitude_m[sysid - 1] = msg.relative_alt / 1000.0
         velocity = frames.ned_to_mission_one(msg.vx / 100.0, msg.vy / 100.0)  # cm/s NED -> m/s mission
         heading = None if msg.hdg == UNKNOWN_HEADING_CDEG else frames.yaw_to_heading_one(math.radians(msg.hdg / 100.0))
         report = Report(position, velocity, self._source_time(sysid, compid, msg.time_boot_ms, t), heading)
@@ -705,6 +711,11 @@ class MissionRecording:
         self._scalar("cost/J", float(terms.J), (250, 250, 250), "J", throttle=False)
         self._scalar("cost/J_centroid", float(terms.J_centroid), (140, 140, 140), "J centroid", throttle=False)
         self._scalar("cost/J_vehicles", float(terms.J_vehicles), (255, 127, 14), "J vehicles", throttle=False)
+        closest_m = self.separation.add(time_s, sample.positions_m, self._altitude_m)
+        if math.isfinite(closest_m):
+            self._scalar("separation/closest", closest_m, (250, 250, 250), "closest pair (3D)", throttle=False)
+            self._scalar("separation/minimum", self.separation.min_separation_m, (214, 39, 40), "safety.min_separation_m",
+                         throttle=False)
         centroid = sample.centroid_m
         xy = [[centroid.real, centroid.imag]]
         self._throttled("map/centroid/position", time_s, lambda: self._log_styled(

@@ -118,6 +118,7 @@ def replay(tlog_path: str | Path, rrd_path: str | Path, mission: Mission, *, epo
         frames=read_stats.records, bad_frames=read_stats.bad_regions, bad_bytes=read_stats.bad_bytes,
         truncated_bytes=read_stats.truncated_bytes, by_type=dict(sorted(read_stats.by_type.items())),
         by_sysid=dict(sorted(by_sysid.items(), key=lambda kv: int(kv[0]))),
+        separation=recording.separation.to_dict(),
     )
     return data
 

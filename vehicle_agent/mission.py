@@ -61,6 +61,7 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
                                 # start must be inside it; real autopilots get it as their own fence
       ceiling_m: 120.0          # highest flight altitude above home: the team's altitude stack must
       floor_m: 5.0              # fit between floor and ceiling, or the mission is refused
+      min_separation_m: 2.0     # the summary counts each pass of two vehicles closer than this (3D)
 """
 
 from __future__ import annotations
@@ -356,6 +357,7 @@ class Safety:
     fence: Fence | None = spec(optional_section(Fence), None, "the horizontal fence; null = none")
     ceiling_m: float = spec(number(0.0, exclusive_minimum=True), 120.0, "highest flight altitude above home")
     floor_m: float = spec(number(0.0), 5.0, "lowest flight altitude above home (once airborne)")
+    min_separation_m: float = spec(number(0.0), 2.0, "two vehicles closer than this (3D) count as a pass too close")
 
 
 @dataclass(frozen=True)

@@ -75,6 +75,12 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     assert any(path.startswith("/map/vehicles/1") for path in recording)
     final_J = recording["/cost/J"]
     assert final_J.times_s[-1] > 35.0  # the running cost reaches the end of the mission
+    # Separation (gcs.separation), from the vehicles' own GLOBAL_POSITION_INT: our SITL's vehicles fly
+    # 5 m apart in altitude (45, 50, 55 m), so no pair comes closer than 5 m, whatever the plane does.
+    separation = summary["separation"]
+    assert set(separation["pairs"]) == {"1-2", "1-3", "2-3"} and separation["samples"] == summary["cost"]["samples"]
+    assert 5.0 - 1e-3 <= separation["closest"]["distance_m"] < 15.0 and separation["passes_below_min"] == 0, separation
+    assert recording["/separation/closest"].times_s[-1] > 35.0
 
     # Read the way the ecosystem reads it, pymavlink's own parser and loss counter (what MAVProxy
     # shows): every sender numbers its frames without a gap.  Before, every frame had sequence
