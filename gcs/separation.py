@@ -1,5 +1,6 @@
-"""How close the team's vehicles came to each other: the closest approach of every pair, in 3D,
-from the vehicles' own telemetry (their GLOBAL_POSITION_INT: position and altitude above home).
+"""How close the team's vehicles came to each other (the closest approach of every pair, in 3D)
+and how far each went from home, from the vehicles' own telemetry (their GLOBAL_POSITION_INT:
+position and altitude above home).
 
 The laws of *Target Tracking Control with Limited Communication and Steering Dynamics* do not avoid
 collisions (our missions keep vehicles apart by altitude, ``gcs.mission_runner.altitude_stack_m``):
@@ -37,18 +38,22 @@ class Separation:
     min_separation_m: float
     pairs: dict[str, PairApproach] = field(default_factory=dict)
     samples: int = 0
+    #: each vehicle's farthest horizontal distance from home so far (m, shape (N,))
+    farthest_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._index = [(i, j) for i in range(self.vehicle_count) for j in range(i + 1, self.vehicle_count)]
         self.pairs = {f"{i + 1}-{j + 1}": PairApproach() for i, j in self._index}
         self._rows = np.array([i for i, _ in self._index], dtype=int)
         self._cols = np.array([j for _, j in self._index], dtype=int)
+        self.farthest_m = np.zeros(self.vehicle_count)
 
     def add(self, time_s: float, positions_m: np.ndarray, altitudes_m: np.ndarray) -> float:
         """One sample at ``time_s``: positions (complex, mission frame, shape (N,)) and altitudes
         above home (m, shape (N,); NaN where unknown: counted as 0).  The closest pair's distance now
         (inf for a team of one)."""
         self.samples += 1
+        np.maximum(self.farthest_m, np.abs(positions_m), out=self.farthest_m)
         if not self._index:
             return math.inf
         altitudes = np.nan_to_num(np.asarray(altitudes_m, dtype=float))
@@ -79,6 +84,7 @@ class Separation:
                                                      "horizontal_m": round(closest[1].horizontal_m, 3),
                                                      "time_s": closest[1].time_s},
             "passes_below_min": sum(p.passes_below for p in self.pairs.values()),
+            "farthest_from_home_m": {str(k + 1): round(float(d), 3) for k, d in enumerate(self.farthest_m)},
             "pairs": {name: {"distance_m": round(p.distance_m, 3) if math.isfinite(p.distance_m) else None,
                              "horizontal_m": round(p.horizontal_m, 3) if math.isfinite(p.horizontal_m) else None,
                              "time_s": p.time_s, "passes_below_min": p.passes_below}

@@ -26,6 +26,7 @@ group with a radio mission with numpy, and ``numba`` refuses such a batch.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -39,6 +40,7 @@ from sitl.cost import RunningCost
 from sitl.dynamics import LagCoefficients, step
 from sitl.target import TargetTrajectory
 from vehicle_agent.kinematics import propagate_arc
+from vehicle_agent.fence import fence_turn_rate
 from vehicle_agent.laws import ZERO_DISTANCE, check_klein_team, turn_rate_command
 from vehicle_agent.mission import Mission
 from vehicle_agent.state_codec import swarm_frame_bytes
@@ -103,9 +105,15 @@ def _step_count(mission: Mission) -> int:
 
 
 def batch_key(mission: Mission) -> tuple[float, int, int, bool]:
-    """``(dt_s, steps, team size, has a radio)``: missions with equal keys fly as one vectorised
-    group (those with ``comms.radio`` apart, so that the compiled engine flies the others)."""
-    return (mission.dt_s, _step_count(mission), mission.vehicle_count, mission.comms.radio is not None)
+    """``(dt_s, steps, team size, needs numpy)``: missions with equal keys fly as one vectorised
+    group (those with ``comms.radio`` or ``safety.fence`` apart, so that the compiled engine flies
+    the others)."""
+    return (mission.dt_s, _step_count(mission), mission.vehicle_count, _needs_numpy(mission))
+
+
+def _needs_numpy(mission: Mission) -> bool:
+    """The compiled engine has neither the radio model nor the soft fence (``vehicle_agent.fence``)."""
+    return mission.comms.radio is not None or mission.safety.fence is not None
 
 
 ENGINES = ("auto", "numpy", "numba")
@@ -129,6 +137,8 @@ def engine_refusal(engine: str, missions: Sequence[Mission]) -> str | None:
     model (``comms.radio``); ``auto`` flies those groups with numpy instead."""
     if engine == "numba" and any(m.comms.radio is not None for m in missions):
         return "the radio model (comms.radio) runs on the numpy engine only: use --engine auto or numpy"
+    if engine == "numba" and any(m.safety.fence is not None for m in missions):
+        return "the soft fence (safety.fence) runs on the numpy engine only: use --engine auto or numpy"
     return None
 
 
@@ -166,8 +176,8 @@ def _simulate(missions: Sequence[Mission], record: bool, record_period_s: float,
     results: list[MissionResult | None] = [None] * len(missions)
     for indices in groups.values():
         group = _Group([missions[i] for i in indices])
-        # (the compiled engine has no radio model: a group with one flies with numpy)
-        (_fly_group_numpy if group.network.has_radio else fly_group)(group, record, record_period_s, progress)
+        # (the compiled engine has no radio model and no fence: such a group flies with numpy)
+        (_fly_group_numpy if _needs_numpy(group.missions[0]) else fly_group)(group, record, record_period_s, progress)
         for i, result in zip(indices, group.results(record)):
             results[i] = result
     return results  # type: ignore[return-value]
@@ -229,6 +239,16 @@ class _Group:
         self.target_velocity_all = np.stack([s.velocity_m_s for s in target_states])
 
         self.cost = RunningCost(_per_mission(missions, lambda m: m.cost.rho_t0_m), n)
+        #: The soft fence (``vehicle_agent.fence``), (M, 1) each; None when no mission has one (an
+        #: unfenced mission of a fenced group has radius inf: its commands unchanged).
+        fenced = [m.safety.fence for m in missions]
+        self.fence_radius_m = self.fence_margin_m = None
+        if any(f is not None for f in fenced):
+            self.fence_radius_m = np.array([math.inf if f is None else f.radius_m for f in fenced])[:, None]
+            self.fence_margin_m = np.array([1.0 if f is None else f.margin_m for f in fenced])[:, None]
+        #: Per vehicle, how often the fence took over from the law (M, N), and the farthest from home (m).
+        self.fence_turns = np.zeros((m_count, n), dtype=np.int64)
+        self.farthest_m = np.zeros((m_count, n))
         #: Recorded trajectories, (R, M[, N]) each once flown with ``record``.
         self.recorded: dict[str, NDArray] = {}
 
@@ -257,8 +277,10 @@ class _Group:
                         "stale": int(network.stale[i]),
                     },
                     **per_mission,
-                    extra={} if (radio := network.radios[i]) is None else {
-                        "radio": radio.summary(mission.duration_s, mission.vehicle_count)},
+                    extra={**({} if (radio := network.radios[i]) is None else {
+                        "radio": radio.summary(mission.duration_s, mission.vehicle_count)}),
+                        **({} if mission.safety.fence is None else {"fence": {
+                            "turns": self.fence_turns[i].tolist(), "farthest_m": self.farthest_m[i].tolist()}})},
                 )
             )
         return results
@@ -279,6 +301,7 @@ def _fly_group_numpy(
     target_index = group.target_index
     target_position_all, target_velocity_all = group.target_position_all, group.target_velocity_all
 
+    fenced = np.zeros((m_count, n), dtype=bool)  # the fence had the vehicle at its last tick
     sensed_position = np.zeros(m_count, dtype=complex)
     sensed_velocity = np.zeros(m_count, dtype=complex)
     sensed_stamp = np.zeros(m_count)
@@ -342,10 +365,17 @@ def _fly_group_numpy(
                 gains["Ks"],
                 believed_direction=believed_direction,
             )
+            if group.fence_radius_m is not None:
+                new_command, fencing = fence_turn_rate(new_command, position, heading, group.fence_radius_m,
+                                                       group.fence_margin_m, speed)
+                group.fence_turns += ticking[:, None] & fencing & ~fenced
+                fenced = np.where(ticking[:, None], fencing, fenced)
             command = np.where(ticking[:, None], new_command, command)
             control_ticks += ticking
             next_tick_s = float(np.min(control_ticks * control_period))
 
+        if group.fence_radius_m is not None:
+            np.maximum(group.farthest_m, np.abs(position), out=group.farthest_m)
         centroid = position.mean(axis=1)
         centroid_distance = np.abs(centroid - true_target_position)
         vehicle_distance = np.abs(position - true_target_position[:, None])

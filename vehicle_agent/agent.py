@@ -91,6 +91,7 @@ from vehicle_agent.links import USED, Link, MavlinkEncoder, Verdict, ignored, in
 from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import ProcessLoop
+from vehicle_agent.fence import fence_turn_rate_one
 from vehicle_agent.profiles import Profile, TurnRateRatio, autopilot_fence
 from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S, SafeStop
 from vehicle_agent.signing import SigningKey
@@ -125,6 +126,8 @@ AUTOPILOT_HANDLERS = {
     "LOCAL_POSITION_NED": "_on_local_position_ned",
     "GLOBAL_POSITION_INT": "_on_global_position_int",
 }
+#: The soft fence's event line (log, STATUSTEXT) at most this often (mission s); each take-over counts.
+FENCE_ANNOUNCE_PERIOD_S = 10.0
 #: Telemetry stamped by the autopilot's boot clock: ignored (``no_clock_yet``) until SYSTEM_TIME placed it.
 NEEDS_AUTOPILOT_CLOCK = frozenset({"ATTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"})
 
@@ -150,6 +153,9 @@ class AgentConfig:
     #: long (wall s) it waits for the autopilot's HEARTBEAT to confirm it.
     on_stop: str = DEFAULT_STOP_ACTION
     stop_timeout_wall_s: float = DEFAULT_STOP_TIMEOUT_WALL_S
+    #: The soft fence of ``safety.fence`` (``vehicle_agent.fence``); off only to prove the
+    #: autopilot's own fence in tests (``--no-soft-fence``, not in --help).
+    soft_fence: bool = True
 
 
 @dataclass
@@ -195,6 +201,7 @@ class AgentCounters:
     own_sysid_heard: int = 0
     commands_refused: int = 0
     pilot_takeovers: int = 0
+    fence_turns: int = 0  # the soft fence took over from the law (vehicle_agent.fence)
 
     def as_dict(self) -> dict[str, int]:
         return dict(vars(self))
@@ -304,6 +311,8 @@ class Agent:
         self._autopilot_handlers = {kind: getattr(self, name) for kind, name in AUTOPILOT_HANDLERS.items()}
         #: The stop under way or done (:meth:`begin_stop`); None while the agent flies.
         self.safe_stop: SafeStop | None = None
+        self._fencing = False  # the soft fence had the vehicle at the last tick
+        self._fence_announced_s = -math.inf
 
     # ------------------------------------------------------------ links
 
@@ -616,6 +625,18 @@ class Agent:
             self._next_heartbeat_s = (math.floor(now / period_s + 1e-9) + 1) * period_s
         return min(self.next_tick_s, self.next_broadcast_s(), self._next_heartbeat_s)
 
+    def _fence_event(self, fencing: bool, own: PeerState, now_s: float) -> None:
+        """Count each time the fence takes over; say so (log, STATUSTEXT to the logger) at most
+        every ``FENCE_ANNOUNCE_PERIOD_S`` of mission time."""
+        if fencing and not self._fencing:
+            counters = self.status.counters
+            counters.fence_turns += 1
+            if now_s - self._fence_announced_s >= FENCE_ANNOUNCE_PERIOD_S:
+                self._fence_announced_s = now_s
+                self._say(mavlink2.MAV_SEVERITY_NOTICE, f"fence: turning back at {abs(own.position_m):.0f} m "
+                          f"({counters.fence_turns} times)")
+        self._fencing = fencing
+
     def begin_stop(self, action: str | None = None) -> SafeStop:
         """Stop flying the law and ask the autopilot for ``action``'s mode (default: the config's
         ``on_stop``), unless the pilot has the vehicle, it is disarmed, or the action is ``none``;
@@ -666,6 +687,11 @@ class Agent:
             else:
                 self.status.counters.ticks += 1
             command = self.compute_command(now_s, own)
+            fence = self.mission.safety.fence
+            if fence is not None and self.config.soft_fence:
+                command, fencing = fence_turn_rate_one(command, own.position_m, own.heading_rad, fence.radius_m,
+                                                       fence.margin_m, self.speed_m_s)
+                self._fence_event(fencing, own, now_s)
             if math.isfinite(command):
                 self.command_rad_s = command
             else:  # never send it: hold the last good command

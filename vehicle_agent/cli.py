@@ -41,6 +41,7 @@ def add_agent_command(sub) -> None:
                        "once their mode has lasted this long (wall s; default: never, the pilot stays in charge "
                        "until they switch back to the guided mode)")
     add_on_stop_flags(agent)
+    agent.add_argument("--no-soft-fence", action="store_true", help=argparse.SUPPRESS)  # (tests: the autopilot's own fence)
     agent.add_argument("--silence-timeout-s", type=arguments.positive, default=5.0,
                        help="drop a peer silent this long from the centroid (mission s, default: %(default)s)")
     agent.add_argument("--autopilot-timeout-s", type=arguments.positive, default=3.0,
@@ -126,7 +127,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
                          input_guard_wall_s=args.input_guard_ms / 1e3,
                          signing_key=signing_key_of(args.signing_key, mission),
                          retake_after_pilot_s=args.retake_after_pilot, on_stop=args.on_stop,
-                         stop_timeout_wall_s=args.stop_timeout_s)
+                         stop_timeout_wall_s=args.stop_timeout_s, soft_fence=not args.no_soft_fence)
     if args.on_stop != "none" and args.on_stop not in config.profile.stop_modes:
         raise MissionError("--on-stop", "", f"{config.profile.name} has no {args.on_stop} mode; "
                            f"choose one of {', '.join([*config.profile.stop_modes, 'none'])}")

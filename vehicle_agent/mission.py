@@ -57,8 +57,10 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
     cost:
       rho_t0_m: 10.0            # reference tracking distance of (30)
     safety:                     # where the team may fly (docs/safety.md)
-      fence: null               # null = no fence, or {radius_m: R}: a circle about home; every
-                                # start must be inside it; real autopilots get it as their own fence
+      fence: null               # null = no fence, or {radius_m: R, margin_m: 10.0}: a circle about
+                                # home; every start must be inside it; the agents turn back margin_m
+                                # inside it (vehicle_agent.fence); real autopilots get it, further
+                                # out, as their own fence
       ceiling_m: 120.0          # highest flight altitude above home: the team's altitude stack must
       floor_m: 5.0              # fit between floor and ceiling, or the mission is refused
       min_separation_m: 2.0     # the summary counts each pass of two vehicles closer than this (3D)
@@ -347,6 +349,8 @@ class Cost:
 @dataclass(frozen=True)
 class Fence:
     radius_m: float = spec(number(0.0, exclusive_minimum=True), doc="a circle about home (the mission frame's origin)")
+    margin_m: float = spec(number(0.0, exclusive_minimum=True), 10.0,
+                           "the agent turns back this far inside the circle (vehicle_agent.fence)")
 
 
 @dataclass(frozen=True)
@@ -456,6 +460,9 @@ def _check_safety(mission: Mission) -> None:
     if safety.fence is None:
         return
     radius_m = safety.fence.radius_m
+    if safety.fence.margin_m >= radius_m:
+        raise MissionError(src, "safety.fence.margin_m", f"must be less than safety.fence.radius_m ({radius_m:g} m), "
+                           f"got {safety.fence.margin_m:g} m")
     initial = mission.vehicles.initial
     if isinstance(initial, RandomInitial):
         if initial.within_m > radius_m:

@@ -276,3 +276,32 @@ def test_the_ports_of_a_team_of_100_and_beyond_are_planned_below_the_ephemeral_r
     finally:
         for sock in held:
             sock.close()
+
+
+def test_a_fenced_team_stays_inside_and_the_stack_agrees_with_the_simulator(mission_runs, tmp_path):
+    """``missions/safety/fence-flee.yaml`` cut to 80 s: the target drives off at 0.5 m/s; every
+    agent's soft fence (``vehicle_agent.fence``) turns it back 10 m inside the 40 m circle, as the
+    simulator does.  Read from the vehicles' own telemetry (the recording's ``separation``), not the
+    agents': no vehicle beyond 40 m.  J against the simulator's: its own spread for starts moved by
+    1 cm is 0.4 % here (32 draws), so 2 % is the stack's error."""
+    import yaml
+
+    data = yaml.safe_load((REPO / "missions" / "safety" / "fence-flee.yaml").read_text())
+    data["duration_s"] = 80.0
+    path = tmp_path / "fence.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    runner = mission_runs(path, out, "--speedup", "4", "--json")
+    stdout, stderr = runner.reap()
+    assert runner.returncode == 0, stderr
+    summary = json.loads(stdout)
+    farthest = summary["separation"]["farthest_from_home_m"]
+    turns = {name: agent["fence_turns"] for name, agent in summary["agents"].items()}
+    (expected,) = simulate([load_mission(path)], record=False, engine="numpy")
+    print(f"farthest from home {farthest} m, fence turns {turns} (sim {expected.extra['fence']['turns']}); "
+          f"J stack {summary['J']:.4f}, sim {expected.J:.4f}")
+    assert all(30.0 < d < 40.0 for d in farthest.values()), farthest
+    assert all(n >= 1 for n in turns.values()), turns
+    assert summary["J"] == pytest.approx(expected.J, rel=0.02)
+    texts = [f.message.text for f in read_tlog(out / "mission.tlog") if f.message.get_type() == "STATUSTEXT"]
+    assert any(text.startswith("fence: turning back at") for text in texts)  # (the recording's events)
