@@ -213,6 +213,7 @@ def format_summary(summary: dict) -> str:
         *_swarm_link_lines(summary),
         *_signing_lines(summary),
         *_separation_lines(summary),
+        *_ladder_lines(summary),
         *_team_stop_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
@@ -256,6 +257,19 @@ def _spread_lines(summary: dict) -> list[str]:
     return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
             f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
             f"{spread['J_median']:.3f}{verdict}"]
+
+
+def _ladder_lines(summary: dict) -> list[str]:
+    """The target-loss ladder and the peer-loss figures, per agent that climbed it or flew alone."""
+    lines = []
+    for name, agent in sorted((summary.get("agents") or {}).items()):
+        events = ((agent or {}).get("target_lost") or {}).get("events") or []
+        alone_s = (agent or {}).get("alone_s") or 0.0
+        if not events and not alone_s:
+            continue
+        steps = ", ".join(f"{e['step']} at {e['mission_s']:.1f} s" for e in events)
+        lines.append(f"  {name}: target lost: {steps or 'never'}" + (f"; flew alone {alone_s:.1f} s" if alone_s else ""))
+    return lines
 
 
 def _separation_lines(summary: dict) -> list[str]:

@@ -138,7 +138,8 @@ FITTED_TAU_S: dict[str, float] = {"ardupilot-copter": 0.81, "ardupilot-plane": 0
 #: Instances of one autopilot on one machine: ArduPilot's ports step by 10 from 5760, PX4's by 1 (0-9).
 MAX_REAL_VEHICLES = {"ardupilot": 20, "px4": 10}
 AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
-                  "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard", "fence_turns")
+                  "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard", "fence_turns",
+                  "alone_s", "target_lost")
 
 
 def altitude_stack_m(mission: Mission, autopilot: str = "kinematic") -> tuple[float, float]:

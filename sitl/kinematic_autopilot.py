@@ -73,6 +73,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.dynamics import LagCoefficients, step
+from sitl.guidance import COURSE_GAIN_1_S, LOITER_RADIUS_M, loiter_turn_rate, orbit_turn_rate
 from vehicle_agent import frames
 from vehicle_agent.links import USED, Verdict, ignored, rejected
 from vehicle_agent.conventions import GRAVITY_M_S2
@@ -100,8 +101,6 @@ VELOCITY_IGNORE = (
 )
 BODY_FRAMES = {mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mavlink2.MAV_FRAME_BODY_FRD}
 LOCAL_FRAMES = {mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED, mavlink2.MAV_FRAME_LOCAL_FRD}
-#: Gain (1/s) that turns a course error into a turn rate for velocity-only setpoints.
-COURSE_GAIN_1_S = 1.0
 #: Setpoint turn rates (rad/s) and velocities (m/s) beyond this magnitude are refused, not clipped.
 ABSURD_SETPOINT = 1e4
 #: An attitude quaternion is a unit quaternion: one whose norm is further from 1 is refused.
@@ -142,7 +141,7 @@ class VehicleConfig:
     physics_rate_hz: float = 100.0
     max_turn_rate_rad_s: float = 3.0
     setpoint_timeout_s: float = 3.0
-    loiter_radius_m: float = 5.0
+    loiter_radius_m: float = LOITER_RADIUS_M
 
 
 @dataclass
@@ -238,21 +237,13 @@ class KinematicAutopilot:
             else:
                 command = 0.0
         elif self.mode == (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL):
-            command = self._orbit_turn_rate_rad_s(0j)  # HOME_POSITION: the mission frame's origin
+            # HOME_POSITION: the mission frame's origin
+            command = float(orbit_turn_rate(self.position_m, self.heading_rad, 0j, self.speed_m_s,
+                                            self.params["NAV_LOITER_RAD"].value))
         else:
-            command = -self.speed_m_s / self.params["NAV_LOITER_RAD"].value  # clockwise loiter
+            command = float(loiter_turn_rate(self.speed_m_s, self.params["NAV_LOITER_RAD"].value))
         limit = self.params["SIM_TURN_MAX"].value
         return min(max(command, -limit), limit)
-
-    def _orbit_turn_rate_rad_s(self, centre_m: complex) -> float:
-        """AUTO_RTL's guidance: fly to ``centre_m`` and circle it clockwise at ``NAV_LOITER_RAD``
-        (the vector field chi = phi - pi/2 - atan((r - R) / R) of the bearing phi from the centre,
-        steered onto with ``COURSE_GAIN_1_S`` over the circle's own turn rate): from far away the
-        course points at the centre, on the circle along it."""
-        radius_m = self.params["NAV_LOITER_RAD"].value
-        offset = self.position_m - centre_m
-        course_rad = math.atan2(offset.imag, offset.real) - math.pi / 2 - math.atan((abs(offset) - radius_m) / radius_m)
-        return -self.speed_m_s / radius_m + COURSE_GAIN_1_S * float(frames.wrap_pi(course_rad - self.heading_rad))
 
     def advance_to(self, now_s: float) -> None:
         """Integrate exactly up to ``now_s`` (mission time): whole physics steps, then the partial

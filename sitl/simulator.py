@@ -40,7 +40,10 @@ from sitl.cost import RunningCost
 from sitl.dynamics import LagCoefficients, step
 from sitl.target import TargetTrajectory
 from vehicle_agent.kinematics import propagate_arc
+from sitl.guidance import loiter_turn_rate, orbit_turn_rate
+from sitl.kinematic_autopilot import VehicleConfig
 from vehicle_agent.fence import fence_turn_rate
+from vehicle_agent.target_loss import Step, ladder_steps
 from vehicle_agent.laws import ZERO_DISTANCE, check_klein_team, turn_rate_command
 from vehicle_agent.mission import Mission
 from vehicle_agent.state_codec import swarm_frame_bytes
@@ -104,6 +107,10 @@ def _step_count(mission: Mission) -> int:
     return max(1, int(round(mission.duration_s / mission.dt_s)))
 
 
+#: Our SITL's turn-rate limit, which its AUTO modes obey.
+SITL_TURN_MAX_RAD_S = VehicleConfig.max_turn_rate_rad_s
+
+
 def batch_key(mission: Mission) -> tuple[float, int, int, bool]:
     """``(dt_s, steps, team size, needs numpy)``: missions with equal keys fly as one vectorised
     group (those with ``comms.radio`` or ``safety.fence`` apart, so that the compiled engine flies
@@ -112,8 +119,11 @@ def batch_key(mission: Mission) -> tuple[float, int, int, bool]:
 
 
 def _needs_numpy(mission: Mission) -> bool:
-    """The compiled engine has neither the radio model nor the soft fence (``vehicle_agent.fence``)."""
-    return mission.comms.radio is not None or mission.safety.fence is not None
+    """The compiled engine has neither the radio model, nor the soft fence (``vehicle_agent.fence``),
+    nor sensor outages and the target-loss ladder (``vehicle_agent.target_loss``).  (The ladder
+    steps in only when the sensor is quiet longer than its first step, which ``_check_safety``
+    makes longer than the sensor period: without outages it never does.)"""
+    return mission.comms.radio is not None or mission.safety.fence is not None or bool(mission.target.sensor_outages)
 
 
 ENGINES = ("auto", "numpy", "numba")
@@ -139,6 +149,8 @@ def engine_refusal(engine: str, missions: Sequence[Mission]) -> str | None:
         return "the radio model (comms.radio) runs on the numpy engine only: use --engine auto or numpy"
     if engine == "numba" and any(m.safety.fence is not None for m in missions):
         return "the soft fence (safety.fence) runs on the numpy engine only: use --engine auto or numpy"
+    if engine == "numba" and any(m.target.sensor_outages for m in missions):
+        return "sensor outages (target.sensor_outages) run on the numpy engine only: use --engine auto or numpy"
     return None
 
 
@@ -246,6 +258,22 @@ class _Group:
         if any(f is not None for f in fenced):
             self.fence_radius_m = np.array([math.inf if f is None else f.radius_m for f in fenced])[:, None]
             self.fence_margin_m = np.array([1.0 if f is None else f.margin_m for f in fenced])[:, None]
+        #: Sensor outages, (M, W) windows [start, end) padded with empty ones (inf, inf).
+        windows = max([len(m.target.sensor_outages) for m in missions] + [1])
+        self.outage_start_s = np.full((m_count, windows), np.inf)
+        self.outage_end_s = np.full((m_count, windows), np.inf)
+        for i, m in enumerate(missions):
+            for w, outage in enumerate(m.target.sensor_outages):
+                self.outage_start_s[i, w], self.outage_end_s[i, w] = outage.start_s, outage.end_s
+        #: The target-loss ladder's thresholds (M,) (inf: no such step) and each mission's step.
+        ladders = [m.safety.target_lost for m in missions]
+        for name in ("orbit_after_s", "hold_after_s", "rtl_after_s"):
+            setattr(self, name, np.array([math.inf if lad is None or getattr(lad, name) is None
+                                          else getattr(lad, name) for lad in ladders]))
+        self.resume_after_hold = np.array([lad is not None and lad.resume_after_hold for lad in ladders])
+        self.ladder_step = np.zeros(m_count, dtype=np.int64)
+        #: Each mission's ladder steps as ``[(mission s, step name)]``, in order.
+        self.ladder_events: list[list[tuple[float, str]]] = [[] for _ in missions]
         #: Per vehicle, how often the fence took over from the law (M, N), and the farthest from home (m).
         self.fence_turns = np.zeros((m_count, n), dtype=np.int64)
         self.farthest_m = np.zeros((m_count, n))
@@ -280,7 +308,9 @@ class _Group:
                     extra={**({} if (radio := network.radios[i]) is None else {
                         "radio": radio.summary(mission.duration_s, mission.vehicle_count)}),
                         **({} if mission.safety.fence is None else {"fence": {
-                            "turns": self.fence_turns[i].tolist(), "farthest_m": self.farthest_m[i].tolist()}})},
+                            "turns": self.fence_turns[i].tolist(), "farthest_m": self.farthest_m[i].tolist()}}),
+                        **({} if not self.ladder_events[i] else {"target_lost": [
+                            {"mission_s": round(t, 6), "step": step} for t, step in self.ladder_events[i]]})},
                 )
             )
         return results
@@ -302,6 +332,7 @@ def _fly_group_numpy(
     target_position_all, target_velocity_all = group.target_position_all, group.target_velocity_all
 
     fenced = np.zeros((m_count, n), dtype=bool)  # the fence had the vehicle at its last tick
+    outages = any(m.target.sensor_outages for m in group.missions)
     sensed_position = np.zeros(m_count, dtype=complex)
     sensed_velocity = np.zeros(m_count, dtype=complex)
     sensed_stamp = np.zeros(m_count)
@@ -323,6 +354,10 @@ def _fly_group_numpy(
 
         if t + EPS_S >= next_sensor_s:  # some mission's sensor is due (a scalar test per step)
             sensing = t + EPS_S >= sensor_samples * sensor_period
+            if outages:  # (target.sensor_outages: the sample of a quiet instant is not sent)
+                sample_s = np.where(sensor_period > 0, sensor_samples * sensor_period, t)[:, None]
+                sensing = sensing & ~((group.outage_start_s <= sample_s) & (sample_s < group.outage_end_s)).any(axis=1)
+                sensor_samples += (t + EPS_S >= sensor_samples * sensor_period) & ~sensing
             sensed_position = np.where(sensing, true_target_position, sensed_position)
             sensed_velocity = np.where(sensing, target_velocity_all[target_index, k], sensed_velocity)
             sensed_stamp = np.where(sensing, t, sensed_stamp)
@@ -349,6 +384,18 @@ def _fly_group_numpy(
                 target_position = np.where(
                     predict, sensed_position + sensed_velocity * (t - sensed_stamp), sensed_position
                 )
+            law_target_velocity = sensed_velocity
+            if outages:  # the target-loss ladder, at each mission's ticks (as each agent's)
+                previous = group.ladder_step.copy()
+                new_step = ladder_steps(t - sensed_stamp, group.orbit_after_s, group.hold_after_s, group.rtl_after_s,
+                                        group.resume_after_hold, previous)
+                group.ladder_step = np.where(ticking, new_step, previous)
+                for i in np.flatnonzero(group.ladder_step != previous):
+                    group.ladder_events[i].append((t, Step(group.ladder_step[i]).name.lower()))
+                orbiting = group.ladder_step == Step.ORBIT  # the target held still at its estimate then
+                orbit_point = np.where(predict, sensed_position + sensed_velocity * group.orbit_after_s, sensed_position)
+                target_position = np.where(orbiting, orbit_point, target_position)
+                law_target_velocity = np.where(orbiting, 0j, sensed_velocity)
             new_command = turn_rate_command(
                 law,
                 own_index,
@@ -357,7 +404,7 @@ def _fly_group_numpy(
                 believed_position,
                 believed_heading,
                 target_position[:, None],
-                sensed_velocity[:, None],
+                law_target_velocity[:, None],
                 speed,
                 gains["K"],
                 gains["alpha"],
@@ -394,7 +441,14 @@ def _fly_group_numpy(
             recorded["running_J"].append(terms.J)
 
         if k < steps:
-            position, heading, turn_rate = step(position, heading, turn_rate, command, speed, lag)
+            flown = command
+            if outages and (group.ladder_step >= Step.HOLD).any():  # the autopilot's AUTO_LOITER / AUTO_RTL
+                ladder = group.ladder_step[:, None]
+                automatic = np.where(ladder == Step.RTL, orbit_turn_rate(position, heading, 0j, speed),
+                                     loiter_turn_rate(speed))
+                flown = np.where(ladder >= Step.HOLD, np.clip(automatic, -SITL_TURN_MAX_RAD_S, SITL_TURN_MAX_RAD_S),
+                                 command)
+            position, heading, turn_rate = step(position, heading, turn_rate, flown, speed, lag)
         if progress is not None and (k % progress_every == 0 or k == steps) and k > reported:
             progress(m_count * (k - reported))
             reported = k

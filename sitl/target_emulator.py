@@ -6,7 +6,8 @@ On the wire (MAVLink 2, sysid ``--sysid``, default 200, compid 1):
   (mission time t = 0, P, 2P, ...; a period of 0 means every 20 ms; a process started late, or
   stalled, skips the samples it missed rather than replaying them): the true position
   (lat/lon from the mission home, flat earth), NED velocity, ``est_capabilities`` = position |
-  velocity, and ``timestamp`` = the sample's mission time in milliseconds;
+  velocity, and ``timestamp`` = the sample's mission time in milliseconds; none in the
+  mission's ``target.sensor_outages`` (the sensor is quiet: ``samples_withheld_by_outages``);
 * ``HEARTBEAT`` (MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_INVALID) at 1 Hz and
   ``GLOBAL_POSITION_INT`` at 5 Hz, so that a ground station shows the target on its map;
   from mission time 0, ``SYSTEM_TIME`` at 1 Hz (its boot time is mission time, so a logger can
@@ -72,10 +73,11 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
     links = [open_link(text) for text in outs]
     encoder = MavlinkEncoder(sysid, 1)
     period = mission.target.sensor_period_s or CONTINUOUS_SENSOR_PERIOD_S
-    samples_sent = skipped = next_index = 0
+    samples_sent = skipped = withheld = next_index = 0
 
     def counters() -> dict:
         return {"sysid": sysid, "samples_sent": samples_sent, "samples_skipped": skipped,
+                "samples_withheld_by_outages": withheld,
                 "input": input_summary(link.stats for link in links),
                 "links": {str(link.endpoint): link.stats.totals() for link in links}}
 
@@ -116,10 +118,13 @@ def run_target(mission: Mission, outs: list[str], clock: MissionClock, sysid: in
                 if latest >= next_index:
                     # A sensor reports what is true now: a late loop skips samples, never replays them.
                     skipped += latest - next_index
-                    if prepared is None or prepared[0] != latest:
-                        prepared = (latest, follow_target_message(trajectory, mission, latest * period))
-                    broadcast(prepared[1])
-                    samples_sent += 1
+                    if not mission.target.sensing(latest * period):  # (target.sensor_outages)
+                        withheld += 1
+                    else:
+                        if prepared is None or prepared[0] != latest:
+                            prepared = (latest, follow_target_message(trajectory, mission, latest * period))
+                        broadcast(prepared[1])
+                        samples_sent += 1
                     next_index = latest + 1
             loop.write_stats_if_due()
             next_sample = next_index * period if now >= 0.0 else 0.0

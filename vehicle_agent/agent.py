@@ -92,6 +92,7 @@ from vehicle_agent.mission import Mission
 from vehicle_agent.neighbours import NeighbourTable, estimate_target
 from vehicle_agent.process import ProcessLoop
 from vehicle_agent.fence import fence_turn_rate_one
+from vehicle_agent.target_loss import Step, ladder_step
 from vehicle_agent.profiles import Profile, TurnRateRatio, autopilot_fence
 from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S, SafeStop
 from vehicle_agent.signing import SigningKey
@@ -126,6 +127,8 @@ AUTOPILOT_HANDLERS = {
     "LOCAL_POSITION_NED": "_on_local_position_ned",
     "GLOBAL_POSITION_INT": "_on_global_position_int",
 }
+#: Where the target-loss ladder is climbed (at control ticks from mission time 0).
+LADDER_PHASES = frozenset({Phase.FLYING, Phase.TARGET_LOST_HOLD, Phase.TARGET_LOST_RTL})
 #: The soft fence's event line (log, STATUSTEXT) at most this often (mission s); each take-over counts.
 FENCE_ANNOUNCE_PERIOD_S = 10.0
 #: Telemetry stamped by the autopilot's boot clock: ignored (``no_clock_yet``) until SYSTEM_TIME placed it.
@@ -312,6 +315,15 @@ class Agent:
         #: The stop under way or done (:meth:`begin_stop`); None while the agent flies.
         self.safe_stop: SafeStop | None = None
         self._fencing = False  # the soft fence had the vehicle at the last tick
+        #: Flying alone (every peer silent, :meth:`_peers_changed`): since when (mission s), and the
+        #: seconds alone before that.
+        self.alone_since_s: float | None = None
+        self.alone_s = 0.0
+        #: The target-loss ladder (``vehicle_agent.target_loss``): the step, its changes, and the
+        #: mode request of its hold or RTL.
+        self.ladder_step = Step.TRACK
+        self.ladder_events: list[dict] = []
+        self.ladder_request: SafeStop | None = None
         self._fence_announced_s = -math.inf
 
     # ------------------------------------------------------------ links
@@ -354,6 +366,17 @@ class Agent:
         return ignored("unused_type")
 
     def _on_heartbeat(self, msg, now_s: float) -> None:
+        request = self.ladder_request
+        if request is not None and self.status.phase in (Phase.TARGET_LOST_HOLD, Phase.TARGET_LOST_RTL):
+            was_confirmed = request.confirmed
+            if request.heartbeat(msg.custom_mode, now_s):
+                self._say(mavlink2.MAV_SEVERITY_NOTICE, f"{request.stop_mode.name} confirmed")
+            elif was_confirmed and msg.custom_mode != request.stop_mode.custom_mode:
+                self.ladder_request = None  # a mode we did not ask for: the pilot's (never fight it)
+                self.startup.take(msg, now_s)
+                self.startup.yield_to_pilot(now_s, "while the target was lost")
+                self._autopilot_heard_s = now_s
+                return
         if self.safe_stop is not None:  # (stopping: the mode changes are ours, not a pilot's)
             self._autopilot_heard_s = now_s
             if self.safe_stop.heartbeat(msg.custom_mode, now_s):
@@ -512,10 +535,15 @@ class Agent:
             self._peers_changed(set(sysids) - {self.config.sysid}, now_s)
         if law == "klein" and len(sysids) != 3:
             law = "beacon"  # Klein's term needs all three; without them, fall back (and say so once)
-        target = estimate_target(self.target_sample, now_s, self.control.estimator)
+        sample = self.target_sample
+        if self.ladder_step == Step.ORBIT:  # the target held still where it was last believed to be
+            orbit_s = sample.stamp_s + self.mission.safety.target_lost.orbit_after_s
+            target, target_velocity = estimate_target(sample, orbit_s, self.control.estimator), 0j
+        else:
+            target, target_velocity = estimate_target(sample, now_s, self.control.estimator), sample.velocity_m_s
         control = self.control
         return turn_rate_command_one(law, own_index, own.position_m, own.heading_rad, position_sum, direction_sum,
-                                     len(sysids), headings, target, self.target_sample.velocity_m_s, self.speed_m_s,
+                                     len(sysids), headings, target, target_velocity, self.speed_m_s,
                                      control.K, control.alpha, control.omega0, control.Ks)
 
     def _peers_changed(self, peers: set[int], now_s: float) -> None:
@@ -529,7 +557,20 @@ class Agent:
             self.status.counters.peers_rejoined += 1
             self._peer_event(back, "rejoined", now_s)
             log.warning("agent %d: peer %d heard again, back in the centroid", self.config.sysid, back)
+        if self.mission.vehicle_count > 1:
+            if not peers and self.active_peers:
+                self.alone_since_s = now_s
+                self._say(mavlink2.MAV_SEVERITY_WARNING, "flying alone: every peer silent (the law for one)")
+            elif peers and not self.active_peers and self.alone_since_s is not None:
+                self.alone_s += now_s - self.alone_since_s
+                self.alone_since_s = None
+                self._say(mavlink2.MAV_SEVERITY_NOTICE, f"back with the team: {len(peers)} of "
+                          f"{self.mission.vehicle_count - 1} peers heard")
         self.active_peers = peers
+
+    def alone_total_s(self, now_s: float) -> float:
+        """Mission seconds flown alone (every peer silent) so far."""
+        return self.alone_s + (0.0 if self.alone_since_s is None else max(now_s - self.alone_since_s, 0.0))
 
     def _peer_event(self, sysid: int, event: str, now_s: float) -> None:
         self.peer_events.append({"peer": sysid, "event": event, "mission_s": round(now_s, 3)})
@@ -595,10 +636,14 @@ class Agent:
             fresh_inputs += self._read_swarm(now)
         if readable_fds is None or self.target_link.fileno() in readable_fds:
             fresh_inputs += self._read_target(now)
-        if self.status.phase not in (Phase.WAITING_FOR_AUTOPILOT, Phase.FLYING, Phase.LINK_LOST, Phase.PILOT):
+        if self.status.phase not in (Phase.WAITING_FOR_AUTOPILOT, Phase.FLYING, Phase.LINK_LOST, Phase.PILOT,
+                                     Phase.TARGET_LOST_HOLD, Phase.TARGET_LOST_RTL):
             self.startup.advance(now)
             if self.status.phase == Phase.FLYING and self.flying_since_s is None:
                 self.flying_since_s = now  # the first time (not again after a lost autopilot link)
+        if self.ladder_request is not None and (request := self.ladder_request.request_due(now)) is not None:
+            self._send(self.autopilot, request)
+            self.status.counters.commands_sent += 1
         if self.fix.origin_m is None and self.status.phase not in (Phase.WAITING_FOR_AUTOPILOT, Phase.LINK_LOST):
             self._request_origin(now)
         self._broadcast_due(now)
@@ -648,6 +693,7 @@ class Agent:
         skipped = ("--on-stop none" if action == "none"
                    else f"{self.config.profile.name} has no {action} mode" if stop_mode is None
                    else "the pilot has the vehicle" if self.status.phase == Phase.PILOT
+                   else "returning to launch (target lost)" if self.status.phase == Phase.TARGET_LOST_RTL
                    else "disarmed" if not self.status.armed
                    else None)
         self.safe_stop = SafeStop(action, stop_mode, self.config.sysid, now, self.clock.wall_delay_s,
@@ -678,8 +724,37 @@ class Agent:
         period = self.mission.comms.period_s
         return self.broadcasts * period if period > 0 else self.next_tick_s
 
+    def _climb_ladder(self, now_s: float) -> None:
+        """The target-loss ladder (``vehicle_agent.target_loss``) at a control tick: its step for
+        the time since the last target sample, and what a change of step does."""
+        ladder = self.mission.safety.target_lost
+        lost_s = now_s - self.target_sample.stamp_s
+        step = ladder_step(lost_s, ladder, self.ladder_step, alone=self.alone_since_s is not None)
+        if step == self.ladder_step:
+            return
+        before, self.ladder_step = self.ladder_step, step
+        self.ladder_events.append({"step": step.name.lower(), "mission_s": round(now_s, 3), "lost_s": round(lost_s, 3)})
+        if step == Step.ORBIT:
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"target lost {lost_s:.0f} s: orbiting its last estimate")
+        elif step == Step.TRACK:
+            self._say(mavlink2.MAV_SEVERITY_NOTICE, "target back: tracking")
+            if before >= Step.HOLD:  # (resume_after_hold) the guided mode again, through the start-up
+                self.ladder_request = None
+                self.startup.resume_at_mode(now_s)
+        else:
+            action = "hold" if step == Step.HOLD else "rtl"
+            stop_mode = self.config.profile.stop_modes.get(action)
+            self.ladder_request = SafeStop(action, stop_mode, self.config.sysid, now_s, self.clock.wall_delay_s,
+                                           self.config.stop_timeout_wall_s)
+            self.status.phase = Phase.TARGET_LOST_HOLD if step == Step.HOLD else Phase.TARGET_LOST_RTL
+            alone = " and the team" if self.alone_since_s is not None else ""
+            self._say(mavlink2.MAV_SEVERITY_WARNING, f"target{alone} lost {lost_s:.0f} s: "
+                      f"{stop_mode.name if stop_mode else action}")
+
     def _control(self, now_s: float, revision: bool) -> None:
         """Compute the turn-rate command from the state at ``now_s`` and send the setpoint."""
+        if not revision and now_s >= 0.0 and self.status.phase in LADDER_PHASES:
+            self._climb_ladder(now_s)
         own = self.own_state(now_s)
         if own is not None:
             if revision:
@@ -794,6 +869,9 @@ class Agent:
                 **self.tick_timing.counters(), "first_setpoint_s": self.first_setpoint_s,
                 "flying_since_s": self.flying_since_s, "pilot_since_s": self.startup.pilot_since_s,
                 "stop": None if self.safe_stop is None else self.safe_stop.result(),
+                "alone_s": round(self.alone_total_s(self.clock.now_s()), 3), "alone_since_s": self.alone_since_s,
+                "target_lost": {"step": self.ladder_step.name.lower(), "events": list(self.ladder_events),
+                                "mode": None if self.ladder_request is None else self.ladder_request.result()},
                 "turn_rate_ratio": self.turn_ratio.ratio if self.turn_ratio else None,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
                 "peer_events": list(self.peer_events),

@@ -22,6 +22,7 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
       heading_rad: 0.0          # counter-clockwise from east
       turns: []                 # [{start_s, end_s, rate_rad_s}], piecewise-constant turn rate
       sensor_period_s: 1.0      # onboard target sensor; 0 = continuous
+      sensor_outages: []        # [{start_s, end_s}]: the sensor sends nothing then (tests, studies)
     vehicles:
       speed_m_s: 1.0
       steering_tau_s: 1.0       # first-order steering lag (31); 0 = ideal unicycle (1)
@@ -64,6 +65,11 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
       ceiling_m: 120.0          # highest flight altitude above home: the team's altitude stack must
       floor_m: 5.0              # fit between floor and ceiling, or the mission is refused
       min_separation_m: 2.0     # the summary counts each pass of two vehicles closer than this (3D)
+      target_lost:              # the target-loss ladder (vehicle_agent.target_loss), each step a
+        orbit_after_s: 10.0     # time since the last target sample: orbit the last estimate,
+        hold_after_s: 60.0      # then the autopilot's hold, then (null: never) return to launch;
+        rtl_after_s: null       # samples back resume tracking from the orbit, and from hold or RTL
+        resume_after_hold: false  # only with this; null instead of the mapping: no ladder
 """
 
 from __future__ import annotations
@@ -182,6 +188,12 @@ def optional_number(minimum: float | None = None, **bounds: bool) -> Parser:
     return parse
 
 
+def boolean(value: Any, source: str, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise MissionError(source, key, f"must be true or false, got {describe(value)}")
+    return value
+
+
 def optional_section(cls: type) -> Parser:
     """A section, or None (YAML ``null``): ``{}`` is the section with every default."""
 
@@ -256,12 +268,23 @@ class TurnSegment:
 
 
 @dataclass(frozen=True)
+class Outage:
+    start_s: float = spec(number(0.0), doc="the sensor goes quiet, mission time")
+    end_s: float = spec(number(0.0), doc="and speaks again")
+
+
+@dataclass(frozen=True)
 class Target:
     start_m: tuple[float, float] = spec(xy, (5.0, 5.0), "initial position, mission frame")
     speed_m_s: float = spec(number(0.0), 0.3, "ground speed")
     heading_rad: float = spec(number(), 0.0, "initial heading, CCW from east")
     turns: tuple[TurnSegment, ...] = spec(list_of(TurnSegment), (), "turn-rate segments")
     sensor_period_s: float = spec(number(0.0), 1.0, "onboard target sensor period; 0 = continuous")
+    sensor_outages: tuple[Outage, ...] = spec(list_of(Outage), (), "windows in which the sensor sends nothing")
+
+    def sensing(self, time_s: float) -> bool:
+        """Whether the sensor reports at ``time_s`` (outside every outage, ``[start_s, end_s)``)."""
+        return not any(o.start_s <= time_s < o.end_s for o in self.sensor_outages)
 
 
 @dataclass(frozen=True)
@@ -354,6 +377,19 @@ class Fence:
 
 
 @dataclass(frozen=True)
+class TargetLost:
+    """The target-loss ladder (``vehicle_agent.target_loss``): each step a time since the last
+    usable target sample; null = never that step."""
+
+    orbit_after_s: float | None = spec(optional_number(0.0, exclusive_minimum=True), 10.0,
+                                       "orbit the last estimate (the target held still there)")
+    hold_after_s: float | None = spec(optional_number(0.0, exclusive_minimum=True), 60.0,
+                                      "hand the vehicle to its autopilot's hold")
+    rtl_after_s: float | None = spec(optional_number(0.0, exclusive_minimum=True), None, "then return to launch")
+    resume_after_hold: bool = spec(boolean, False, "take the vehicle back from hold or RTL when samples return")
+
+
+@dataclass(frozen=True)
 class Safety:
     """Where the team may fly (``docs/safety.md``): checked before anything starts, and set on real
     autopilots as their own fence (``vehicle_agent.profiles.Profile.fence_params``)."""
@@ -362,6 +398,8 @@ class Safety:
     ceiling_m: float = spec(number(0.0, exclusive_minimum=True), 120.0, "highest flight altitude above home")
     floor_m: float = spec(number(0.0), 5.0, "lowest flight altitude above home (once airborne)")
     min_separation_m: float = spec(number(0.0), 2.0, "two vehicles closer than this (3D) count as a pass too close")
+    target_lost: TargetLost | None = spec(optional_section(TargetLost), TargetLost(),
+                                          "the target-loss ladder; null = track the last estimate for good")
 
 
 @dataclass(frozen=True)
@@ -441,6 +479,9 @@ def _check_consistency(mission: Mission) -> None:
     for i, turn in enumerate(mission.target.turns):
         if turn.end_s <= turn.start_s:
             raise MissionError(src, f"target.turns[{i}]", "end_s must be after start_s")
+    for i, outage in enumerate(mission.target.sensor_outages):
+        if outage.end_s <= outage.start_s:
+            raise MissionError(src, f"target.sensor_outages[{i}]", "end_s must be after start_s")
     _check_safety(mission)
     if mission.dt_s > mission.duration_s:
         raise MissionError(src, "dt_s", f"must not exceed duration_s ({mission.duration_s:g})")
@@ -454,6 +495,18 @@ def _check_safety(mission: Mission) -> None:
     """The safety section against itself and the starts: a ceiling above the floor, every start
     inside the fence (a random draw's whole disc)."""
     src, safety = mission.source, mission.safety
+    ladder = safety.target_lost
+    if ladder is not None:
+        steps = [(name, getattr(ladder, name)) for name in ("orbit_after_s", "hold_after_s", "rtl_after_s")
+                 if getattr(ladder, name) is not None]
+        for (before, earlier), (name, later) in zip(steps, steps[1:]):
+            if later <= earlier:
+                raise MissionError(src, f"safety.target_lost.{name}", f"must come after {before} ({earlier:g} s), "
+                                   f"got {later:g} s")
+        period = mission.target.sensor_period_s
+        if steps and steps[0][1] <= period:
+            raise MissionError(src, f"safety.target_lost.{steps[0][0]}", f"must exceed target.sensor_period_s "
+                               f"({period:g} s): every gap between samples would be a loss")
     if safety.ceiling_m <= safety.floor_m:
         raise MissionError(src, "safety.ceiling_m", f"must be above safety.floor_m ({safety.floor_m:g} m), "
                            f"got {safety.ceiling_m:g} m")

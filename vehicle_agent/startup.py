@@ -98,6 +98,8 @@ class Phase(StrEnum):
     FLYING = "flying"
     PILOT = "pilot in charge"  # someone else took the vehicle: setpoints stopped
     LINK_LOST = "autopilot link lost"  # no HEARTBEAT for --autopilot-timeout-s: setpoints withheld
+    TARGET_LOST_HOLD = "holding: target lost"  # the target-loss ladder's hold (vehicle_agent.target_loss)
+    TARGET_LOST_RTL = "returning: target lost"  # and its return to launch
 
 
 PILOT = Phase.PILOT
@@ -507,6 +509,14 @@ class Startup:
         self.last_setpoint_s = now_s
 
     # ---------------------------------------------------------- in flight: the pilot stays in charge
+
+    def resume_at_mode(self, now_s: float) -> None:
+        """Back to the mode step (and what follows it): the agent takes the vehicle again."""
+        self._enter(self.index_of[Phase.MODE], now_s)
+
+    def yield_to_pilot(self, now_s: float, when: str = "") -> None:
+        """Someone else has the vehicle (a mode we did not ask for): setpoints stop, the pilot's now."""
+        self._yield(now_s, when)
 
     def _yield(self, now_s: float, when: str = "") -> None:
         view = self.view

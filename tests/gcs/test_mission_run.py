@@ -305,3 +305,38 @@ def test_a_fenced_team_stays_inside_and_the_stack_agrees_with_the_simulator(miss
     assert summary["J"] == pytest.approx(expected.J, rel=0.02)
     texts = [f.message.text for f in read_tlog(out / "mission.tlog") if f.message.get_type() == "STATUSTEXT"]
     assert any(text.startswith("fence: turning back at") for text in texts)  # (the recording's events)
+
+
+def test_a_target_outage_climbs_the_ladder_as_the_simulator_does(mission_runs, tmp_path):
+    """``missions/safety/target-outage.yaml``: the sensor is quiet from 20 to 50 s.  Every agent
+    orbits 5 s after the last sample (19 s), hands its vehicle to AUTO_LOITER at 15 s and sends it
+    home (AUTO_RTL) at 25 s, at the simulator's instants; the vehicles' own HEARTBEATs in the
+    logger's tlog show the modes, the STATUSTEXTs say each step, and J is the simulator's."""
+    path = REPO / "missions" / "safety" / "target-outage.yaml"
+    out = tmp_path / "run"
+    runner = mission_runs(path, out, "--speedup", "4", "--json")
+    stdout, stderr = runner.reap()
+    assert runner.returncode == 0, stderr
+    summary = json.loads(stdout)
+    (expected,) = simulate([load_mission(path)], record=False, engine="numpy")
+    simulated = [(e["step"], e["mission_s"]) for e in expected.extra["target_lost"]]
+    assert simulated == [("orbit", 24.0), ("hold", 34.0), ("rtl", 44.0)]
+    for name, agent in summary["agents"].items():
+        flown = [(e["step"], e["mission_s"]) for e in agent["target_lost"]["events"]]
+        assert [s for s, _ in flown] == [s for s, _ in simulated], (name, flown)
+        assert all(abs(t - t_sim) <= 0.05 for (_, t), (_, t_sim) in zip(flown, simulated)), (name, flown)
+        assert agent["target_lost"]["mode"]["confirmed"] and agent["phase"] == "returning: target lost"
+    print(f"J stack {summary['J']:.4f}, sim {expected.J:.4f}")
+    assert summary["J"] == pytest.approx(expected.J, rel=0.02)
+    target = json.loads((out / "processes" / "target.json").read_text())
+    assert target["samples_withheld_by_outages"] == 30  # the samples of 20 .. 49 s
+    epoch = runner.children()["epoch_unix_s"]
+    records = [(r.timestamp_us / 1e6 - epoch, r.message) for r in read_tlog(out / "mission.tlog")]
+    for k in (1, 2, 3):
+        modes = [(t, m.custom_mode) for t, m in records if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == k
+                 and m.get_srcComponent() == 1 and 0.0 <= t <= 80.0]
+        assert {mode for t, mode in modes if 36.0 <= t <= 43.0} == {HOLD}, (k, modes)
+        assert {mode for t, mode in modes if 46.0 <= t <= 80.0} == {RTL}, (k, modes)
+        texts = [m.text for t, m in records if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == k]
+        assert any(text.startswith("target lost 5 s: orbiting") for text in texts), texts
+        assert any(text.startswith("target lost 25 s: AUTO_RTL") for text in texts), texts

@@ -27,12 +27,21 @@ def test_the_defaults_are_no_fence_a_120_m_ceiling_and_a_5_m_floor():
 @pytest.mark.parametrize("safety, initial, message", [
     ({"fence": {"radius_m": -5}}, None, "m.yaml: safety.fence.radius_m: must be > 0, got -5"),
     ({"ceiling_m": 20, "floor_m": 30}, None, "m.yaml: safety.ceiling_m: must be above safety.floor_m (30 m), got 20 m"),
-    ({"fence": {"radius_m": 5}}, None, "m.yaml: vehicles.initial[2].position_m: starts 6.0 m from home, outside "
+    ({"fence": {"radius_m": 5, "margin_m": 1}}, None, "m.yaml: vehicles.initial[2].position_m: starts 6.0 m from home, outside "
                                        "safety.fence.radius_m (5 m)"),
-    ({"fence": {"radius_m": 4}}, {"random": {"count": 3, "within_m": 5}},
+    ({"fence": {"radius_m": 4, "margin_m": 1}}, {"random": {"count": 3, "within_m": 5}},
      "m.yaml: vehicles.initial.random.within_m: 5 m reaches outside safety.fence.radius_m (4 m)"),
     ({"fence": {"raduis_m": 4}}, None, "m.yaml: safety.fence.raduis_m: unknown key; did you mean 'radius_m'?"),
     ({"ceiling": 100}, None, "m.yaml: safety.ceiling: unknown key; did you mean 'ceiling_m'?"),
+    ({"fence": {"radius_m": 8}}, None, "m.yaml: safety.fence.margin_m: must be less than safety.fence.radius_m "
+                                        "(8 m), got 10 m"),
+    ({"target_lost": {"orbit_after_s": 20, "hold_after_s": 15}}, None,
+     "m.yaml: safety.target_lost.hold_after_s: must come after orbit_after_s (20 s), got 15 s"),
+    ({"target_lost": {"orbit_after_s": 0.5}}, None,
+     "m.yaml: safety.target_lost.orbit_after_s: must exceed target.sensor_period_s (1 s): every gap between "
+     "samples would be a loss"),
+    ({"target_lost": {"resume_after_hold": "yes"}}, None,
+     "m.yaml: safety.target_lost.resume_after_hold: must be true or false, got 'yes'"),
 ])
 def test_a_bad_safety_section_is_one_line(safety, initial, message):
     with pytest.raises(MissionError) as error:

@@ -42,8 +42,9 @@ RESTART_TO_WORKING_S = 6.0 * SPEEDUP
 def _fly(mission_runs, tmp_path: Path, duration_s: float, fault, *flags: str,
          comms: str | None = None, status: int = 0) -> tuple[dict, dict, list]:
     """Fly the team mission with ``fault(runner)`` played once agent 1 flies; ``(summary, what
-    fault returned, the tlog's records)``.  The mission must complete with exit status ``status``
-    (0; 3 where the fault leaves a gap in the truth that J is computed from)."""
+    fault returned, the tlog's records up to the mission's end)``.  The mission must complete with
+    exit status ``status`` (0; 3 where the fault leaves a gap in the truth that J is computed from).
+    (After the end the team stop puts every vehicle in hold: ``tests/gcs/test_mission_run.py``.)"""
     mission = write_team_mission(tmp_path / "mission.yaml", duration_s, *([comms] if comms else []))
     out = tmp_path / "run"
     runner = mission_runs(mission, out, "--speedup", f"{SPEEDUP:g}", "--json", *flags)
@@ -57,7 +58,7 @@ def _fly(mission_runs, tmp_path: Path, duration_s: float, fault, *flags: str,
     assert math.isfinite(summary["J"]), summary["cost"]
     epoch = runner.children()["epoch_unix_s"]
     records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
-    return summary, played, records
+    return summary, played, [(t, m) for t, m in records if t <= duration_s]
 
 
 def _kill(name: str, at_s: float):
@@ -154,6 +155,16 @@ def test_the_relay_killed_the_agents_fly_on_what_they_know_then_resume(mission_r
             # later (a run with the record 0.54 s after the kill failed 5 - 1 <= 10.505 - 6.537)
             assert SILENCE_TIMEOUT_S - PERIOD_S <= dropped - kill_s <= SILENCE_TIMEOUT_S + PERIOD_S, (agent, peer)
             assert restarted < rejoined <= restarted + RESTART_TO_WORKING_S, (agent, peer, rejoined)
+        # The peer-loss ladder: with both peers dropped it said it flew alone, and when they came back
+        # that it was back with the team; the summary has the time alone (from the last drop to the
+        # first rejoin).
+        texts = [text for _, text in _texts(records, k, 192)]  # (the agent's reports to the logger)
+        assert any(text.startswith("flying alone: every peer silent") for text in texts), (agent, texts)
+        assert any(text.startswith("back with the team: 1 of 2 peers heard") or text.startswith("back with the team: 2 of 2")
+                   for text in texts), (agent, texts)
+        last_drop = max(_events(summary, agent, peer, "dropped", kill_s)[0] for peer in {1, 2, 3} - {k})
+        first_back = min(_events(summary, agent, peer, "rejoined", kill_s)[0] for peer in {1, 2, 3} - {k})
+        assert summary["agents"][agent]["alone_s"] == pytest.approx(first_back - last_drop, abs=0.05), agent
     first_life = json.loads(Path(death["stats"]).read_text())["totals"]
     second_life = summary["relay"]["totals"]
     assert first_life["delivered"] > 0 and second_life["delivered"] > 0
