@@ -88,6 +88,8 @@ PREFLIGHT_WALL_S = 2.5  # ... and this long after every child is loaded (a lost 
 PREFLIGHT_PER_VEHICLE_WALL_S = 0.05  # plus this per vehicle: 2 N + 3 processes then open their links at once
 READY_TIMEOUT_S = 90.0  # children not loaded by then: the mission starts without waiting for them
 STOP_GRACE_S = 5.0
+#: After the agents' team stop, the world runs on this long (wall s) before it is stopped.
+STOP_SETTLE_S = 1.5
 LOGGER_STOP_GRACE_S = 65.0  # the logger first logs what is queued for it (up to 60 s: gcs.logger_process)
 ORPHAN_SLACK_S = 30.0
 #: SCHED_FIFO priorities (each falls back to normal scheduling, with a warning, where not allowed).
@@ -586,6 +588,10 @@ class MissionRun:
         logger = [c for c in children if c.name == "logger"]
         for group, grace_s in ((agents, self.plan.stop_timeout_s + STOP_GRACE_S), (world, STOP_GRACE_S),
                                (logger, LOGGER_STOP_GRACE_S)):
+            if group is world and agents:
+                # A HEARTBEAT more (1 Hz) from every vehicle after its agent's stop, to the logger:
+                # the tlog then shows each vehicle's mode after the stop, not only the agent's report.
+                time.sleep(STOP_SETTLE_S)
             for child in group:
                 if child.process is not None and child.process.poll() is None:
                     try:

@@ -85,6 +85,8 @@ def copters(tmp_path_factory):
         for flight in flights.values():
             if isinstance(flight, AgentFlight):
                 flight.stop()
+                if flight.sitl not in started:  # (an instance a test started in place of a killed one)
+                    flight.sitl.stop()
         for sitl in started:
             sitl.stop()
 
@@ -269,8 +271,10 @@ def test_a_restarted_autopilot_is_flown_again(copters):
         heartbeats = [m for t, m in flight.observer.get("HEARTBEAT") if t > restarted_at]
         assert any(not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED for m in heartbeats)  # (it came back on the ground)
         assert heartbeats[-1].custom_mode == PX4_OFFBOARD and heartbeats[-1].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    finally:
+    except BaseException:
         fresh.stop()
+        raise
+    flight.sitl = fresh  # (flown on by the tests after this one; the module's fixture stops it)
 
 
 #: The autopilot's own fence the agent sets from the solo mission (ceiling 120 m, fence 300 m about
