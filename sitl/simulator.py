@@ -414,7 +414,7 @@ def _fly_group_numpy(
             )
             if group.fence_radius_m is not None:
                 new_command, fencing = fence_turn_rate(new_command, position, heading, group.fence_radius_m,
-                                                       group.fence_margin_m, speed)
+                                                       group.fence_margin_m, speed, fenced)
                 group.fence_turns += ticking[:, None] & fencing & ~fenced
                 fenced = np.where(ticking[:, None], fencing, fenced)
             command = np.where(ticking[:, None], new_command, command)

@@ -314,7 +314,8 @@ class Agent:
         self._autopilot_handlers = {kind: getattr(self, name) for kind, name in AUTOPILOT_HANDLERS.items()}
         #: The stop under way or done (:meth:`begin_stop`); None while the agent flies.
         self.safe_stop: SafeStop | None = None
-        self._fencing = False  # the soft fence had the vehicle at the last tick
+        self._fencing = False  # the soft fence had the vehicle at the last command
+        self._fenced_last_tick = False  # and at the tick before this one
         #: Flying alone (every peer silent, :meth:`_peers_changed`): since when (mission s), and the
         #: seconds alone before that.
         self.alone_since_s: float | None = None
@@ -764,8 +765,10 @@ class Agent:
             command = self.compute_command(now_s, own)
             fence = self.mission.safety.fence
             if fence is not None and self.config.soft_fence:
+                if not revision:  # (a revision recomputes the same tick: from the same previous state)
+                    self._fenced_last_tick = self._fencing
                 command, fencing = fence_turn_rate_one(command, own.position_m, own.heading_rad, fence.radius_m,
-                                                       fence.margin_m, self.speed_m_s)
+                                                       fence.margin_m, self.speed_m_s, self._fenced_last_tick)
                 self._fence_event(fencing, own, now_s)
             if math.isfinite(command):
                 self.command_rad_s = command

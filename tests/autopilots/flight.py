@@ -27,7 +27,8 @@ from tests.processes import REPO, free_udp_port
 OBSERVER_SYSID = 245  # a ground station's own system id (not a vehicle of the mission)
 #: A beacon mission at V = 1 m/s whose last vehicle is the one flown (its sysid is the SITL's; the
 #: others never speak and drop out after the silence timeout): the law's command sweeps about
-#: -0.6..0 rad/s as the vehicle circles the target, so the yaw rate is checked over a range.
+#: -0.6..0 rad/s as the vehicle circles the target, so the yaw rate is checked over a range.  No
+#: target sensor feeds these agents (they fly on the mission file's target): no target-loss ladder.
 SOLO_MISSION = """
 name: autopilot-solo
 duration_s: 600.0
@@ -39,13 +40,16 @@ vehicles:
   initial: [{initial}]
 control: {{law: beacon, rate_hz: 20}}
 comms: {{period_s: 1.0}}
-safety: {{fence: {{radius_m: 300.0}}}}
+safety: {{fence: {{radius_m: 300.0}}, target_lost: null}}
 """
 
 
-def solo_mission(sitl: SitlInstance, speed_m_s: float) -> str:
+def solo_mission(sitl: SitlInstance, speed_m_s: float, extra_yaml: str = "") -> str:
+    """``SOLO_MISSION`` for ``sitl``'s home and sysid; ``extra_yaml`` replaces or adds top-level
+    sections (later keys win in YAML)."""
     initial = ", ".join(f"{{position_m: [{-3.0 * k:.1f}, 0.0], heading_rad: 1.5708}}" for k in range(sitl.sysid))
-    return SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s, initial=initial)
+    text = SOLO_MISSION.format(lat=sitl.home.lat_deg, lon=sitl.home.lon_deg, speed=speed_m_s, initial=initial)
+    return text + extra_yaml
 
 
 @dataclass
@@ -151,15 +155,16 @@ class Observer:
 
 class AgentFlight:
     """``swarmtrack agent --profile PROFILE`` on ``sitl`` (sysid = the instance's), with the solo
-    mission at ``speed_m_s``, watched by an :class:`Observer`; :meth:`stop` ends the agent by pid."""
+    mission at ``speed_m_s`` (or ``mission_text``), watched by an :class:`Observer`; :meth:`stop`
+    ends the agent by pid."""
 
     def __init__(self, sitl: SitlInstance, profile: str, folder: Path, alt_m: float = 10.0, speed_m_s: float = 1.0,
-                 extra: tuple[str, ...] = ()) -> None:
+                 extra: tuple[str, ...] = (), mission_text: str | None = None) -> None:
         self.sitl = sitl
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
         self.mission = folder / "mission.yaml"
-        self.mission.write_text(solo_mission(sitl, speed_m_s))
+        self.mission.write_text(mission_text if mission_text is not None else solo_mission(sitl, speed_m_s))
         self.stats_path = folder / "stats.json"
         self.log_path = folder / "agent.log"
         self.epoch_unix_s = time.time()

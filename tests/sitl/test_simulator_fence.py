@@ -30,7 +30,7 @@ def test_a_fenced_team_stays_inside_where_the_unfenced_one_follows_the_target_ou
     assert free_far > 70.0  # (the target drives 75 m in 150 s)
     assert (fenced_far < radius_m).all() and (fenced_far > radius_m - margin_m).all()
     assert np.allclose(b.extra["fence"]["farthest_m"], fenced_far, atol=1e-9)
-    assert all(turns > 10 for turns in b.extra["fence"]["turns"])
+    assert all(turns >= 3 for turns in b.extra["fence"]["turns"])
     assert "fence" not in a.extra and again.J == a.J  # (an unfenced mission of the batch, untouched)
     assert b.J > a.J  # kept home, it tracks worse: the fence costs J, as it should
 
