@@ -665,6 +665,7 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
     armed, mode = False, 0  # STABILIZE
     commands = []  # (command, params, armed, mode) in arrival order
     setpoints_after_arming = 0
+    params_set: dict[str, tuple[float, bool]] = {}  # name -> (value, armed when set)
     armed_at = None
     deadline = time.time() + 8.0
     next_heartbeat = 0.0
@@ -694,6 +695,10 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
                 for msg in parser.parse_buffer(data) or ():
                     if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and armed:
                         setpoints_after_arming += 1
+                    if msg.get_type() == "PARAM_SET":  # (its own fence, before arming: echoed as ArduPilot does)
+                        params_set[msg.param_id] = (msg.param_value, armed)
+                        sock.sendto(encoder.pack(mavlink2.MAVLink_param_value_message(
+                            msg.param_id.encode(), msg.param_value, msg.param_type, 1, 0)), sender)
                     if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
                         continue
                     params = _command_params(msg)
@@ -715,6 +720,10 @@ def test_ardupilot_copter_profile_takes_off_before_flying(processes, tmp_path): 
     kinds = [c for c, *_ in commands]
     assert mavlink.MAV_CMD_DO_SET_MODE in kinds and mavlink.MAV_CMD_COMPONENT_ARM_DISARM in kinds, kinds
     assert mode == 4 and armed  # GUIDED, armed: the agent got that far
+    # its own fence (vehicle_agent.profiles.autopilot_fence): the mission's 120 m ceiling + 10 m, RTL, set disarmed
+    assert {name: value for name, (value, _) in params_set.items()} == {
+        "FENCE_ALT_MAX": 130.0, "FENCE_TYPE": 1.0, "FENCE_ACTION": 1.0, "FENCE_ENABLE": 1.0}, params_set
+    assert not any(was_armed for _, was_armed in params_set.values())
     takeoffs = [(p, was_armed, was_mode) for c, p, was_armed, was_mode in commands if c == mavlink.MAV_CMD_NAV_TAKEOFF]
     assert takeoffs, (f"no MAV_CMD_NAV_TAKEOFF: commands {kinds}, then {setpoints_after_arming} velocity setpoints "
                       "on the ground")
