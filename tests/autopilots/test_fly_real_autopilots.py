@@ -278,7 +278,8 @@ def test_a_restarted_autopilot_is_flown_again(copters):
 
 
 #: The autopilot's own fence the agent sets from the solo mission (ceiling 120 m, fence 300 m about
-#: home, the vehicle's start at home): 10 m beyond each, RTL on a breach (``profiles.autopilot_fence``).
+#: home): 10 m beyond each, RTL on a breach (``profiles.autopilot_fence``); the circle also grows by
+#: the vehicle's start's distance from home (the solo mission starts sysid k 3 (k - 1) m out).
 OWN_FENCE = {"ardupilot-copter": {"FENCE_ALT_MAX": 130.0, "FENCE_RADIUS": 310.0, "FENCE_TYPE": 3, "FENCE_ACTION": 1,
                                   "FENCE_ENABLE": 1},
              "px4-copter": {"GF_MAX_VER_DIST": 130.0, "GF_MAX_HOR_DIST": 310.0, "GF_ACTION": 3}}
@@ -307,7 +308,10 @@ def test_the_autopilots_own_fence_is_set_from_the_mission(copters, profile):
             got[name] = value
     got = {name: got[name] for name in OWN_FENCE[profile] if name in got}
     print(f"{profile}: its own fence, read back: {got}")
-    assert got == pytest.approx(OWN_FENCE[profile]), (got, flight.log_text()[-1500:])
+    start_m = 3.0 * (flight.sitl.sysid - 1)
+    expected = {name: value + (start_m if name in ("FENCE_RADIUS", "GF_MAX_HOR_DIST") else 0.0)
+                for name, value in OWN_FENCE[profile].items()}
+    assert got == pytest.approx(expected), (got, flight.log_text()[-1500:])
 
 
 #: The hold each profile's stop asks for (``Profile.stop_modes["hold"]``), as HEARTBEAT shows it.
