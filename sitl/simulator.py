@@ -393,7 +393,8 @@ def _fly_group_numpy(
                 for i in np.flatnonzero(group.ladder_step != previous):
                     group.ladder_events[i].append((t, Step(group.ladder_step[i]).name.lower()))
                 orbiting = group.ladder_step == Step.ORBIT  # the target held still at its estimate then
-                orbit_point = np.where(predict, sensed_position + sensed_velocity * group.orbit_after_s, sensed_position)
+                lead_s = np.where(orbiting, group.orbit_after_s, 0.0)  # (inf where a mission has no orbit step)
+                orbit_point = np.where(predict, sensed_position + sensed_velocity * lead_s, sensed_position)
                 target_position = np.where(orbiting, orbit_point, target_position)
                 law_target_velocity = np.where(orbiting, 0j, sensed_velocity)
             new_command = turn_rate_command(

@@ -47,3 +47,19 @@ def test_the_compiled_engine_refuses_outages():
         pytest.skip(simulator_kernel.engine_problem())
     with pytest.raises(RuntimeError, match=r"^sensor outages \(target.sensor_outages\) run on the numpy engine only"):
         simulate([load_mission(OUTAGE)], engine="numba", record=False)
+
+
+def test_a_batch_with_and_without_a_ladder_flies_each_as_alone_and_warns_of_nothing():
+    """A mission without the ladder (``target_lost: null``) in a group with one: its threshold is
+    inf, which must not leak into any arithmetic (the predict estimator's orbit point)."""
+    import warnings
+
+    mission = load_mission(OUTAGE)
+    predict = dataclasses.replace(mission, control=dataclasses.replace(mission.control, estimator="predict"))
+    no_ladder = dataclasses.replace(predict, safety=dataclasses.replace(predict.safety, target_lost=None))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        both = simulate([predict, no_ladder], engine="numpy", record=False)
+    alone = [simulate([m], engine="numpy", record=False)[0] for m in (predict, no_ladder)]
+    assert [r.J for r in both] == [r.J for r in alone]
+    assert both[0].extra["target_lost"][0] == {"mission_s": 24.0, "step": "orbit"} and "target_lost" not in both[1].extra
