@@ -735,6 +735,7 @@ class Agent:
             return
         before, self.ladder_step = self.ladder_step, step
         self.ladder_events.append({"step": step.name.lower(), "mission_s": round(now_s, 3), "lost_s": round(lost_s, 3)})
+        del self.ladder_events[:-PEER_EVENTS_KEPT]  # (a sensor that flaps for hours: the latest kept)
         if step == Step.ORBIT:
             self._say(mavlink2.MAV_SEVERITY_WARNING, f"target lost {lost_s:.0f} s: orbiting its last estimate")
         elif step == Step.TRACK:
