@@ -353,15 +353,15 @@ def _fly_group_numpy(
         network.deliver(t)
 
         if t + EPS_S >= next_sensor_s:  # some mission's sensor is due (a scalar test per step)
-            sensing = t + EPS_S >= sensor_samples * sensor_period
-            if outages:  # (target.sensor_outages: the sample of a quiet instant is not sent)
+            due = t + EPS_S >= sensor_samples * sensor_period
+            sensing = due
+            if outages:  # (target.sensor_outages: the sample of a quiet instant is due but not sent)
                 sample_s = np.where(sensor_period > 0, sensor_samples * sensor_period, t)[:, None]
-                sensing = sensing & ~((group.outage_start_s <= sample_s) & (sample_s < group.outage_end_s)).any(axis=1)
-                sensor_samples += (t + EPS_S >= sensor_samples * sensor_period) & ~sensing
+                sensing = due & ~((group.outage_start_s <= sample_s) & (sample_s < group.outage_end_s)).any(axis=1)
             sensed_position = np.where(sensing, true_target_position, sensed_position)
             sensed_velocity = np.where(sensing, target_velocity_all[target_index, k], sensed_velocity)
             sensed_stamp = np.where(sensing, t, sensed_stamp)
-            sensor_samples += sensing
+            sensor_samples += due
             next_sensor_s = float(np.min(sensor_samples * sensor_period))
 
         if t + EPS_S >= next_tick_s:  # some mission's control loop is due

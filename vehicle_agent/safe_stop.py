@@ -57,7 +57,7 @@ class SafeStop:
         self.began_s = began_s
         self.wall_s = wall_s
         self.timeout_wall_s = timeout_wall_s
-        self.skipped = skipped if stop_mode is not None or skipped else "no such mode"
+        self.skipped = skipped if skipped is not None or stop_mode is not None else "no such mode"
         self.requests = 0
         self.refusals: list[str] = []
         self.confirmed_s: float | None = None
