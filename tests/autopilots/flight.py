@@ -44,6 +44,17 @@ safety: {{fence: {{radius_m: 300.0}}, target_lost: null}}
 """
 
 
+def pair_mission(path: Path, duration_s: float, extra_yaml: str = "") -> Path:
+    """The shipped copter team (``missions/autopilots/copter-team.yaml``, copter scale), two
+    vehicles, ``duration_s``, written to ``path``; ``extra_yaml`` replaces or adds top-level
+    sections (later keys win in YAML)."""
+    text = (REPO / "missions" / "autopilots" / "copter-team.yaml").read_text()
+    text = text.replace("duration_s: 150.0", f"duration_s: {duration_s}").replace("name: copter-team", "name: pair")
+    text = "\n".join(line for line in text.splitlines() if "[0.0, 6.0]" not in line)  # two vehicles
+    path.write_text(text + "\n" + extra_yaml)
+    return path
+
+
 def solo_mission(sitl: SitlInstance, speed_m_s: float, extra_yaml: str = "") -> str:
     """``SOLO_MISSION`` for ``sitl``'s home and sysid; ``extra_yaml`` replaces or adds top-level
     sections (later keys win in YAML)."""

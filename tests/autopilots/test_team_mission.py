@@ -11,31 +11,21 @@ import json
 import math
 import os
 import signal
-from pathlib import Path
 
 import pytest
 
 from gcs.tlog import mission_time_s, read_tlog
+from tests.autopilots.flight import pair_mission
 from vehicle_agent.conventions import AGENT_REPORT_COMPID
 
-REPO = Path(__file__).resolve().parents[2]
 DURATION_S = 25.0
 PX4_OFFBOARD = 6 << 16  # HEARTBEAT custom_mode: PX4 main mode 6 (OFFBOARD) in the second byte
 PX4_AUTO_LOITER = (4 << 16) | (3 << 24)  # AUTO (4), sub mode LOITER (3): the team stop's hold
 
 
-def _pair_mission(path: Path, duration_s: float = DURATION_S) -> Path:
-    """The shipped copter team at copter scale, two vehicles, ``duration_s``."""
-    text = (REPO / "missions" / "autopilots" / "copter-team.yaml").read_text()
-    text = text.replace("duration_s: 150.0", f"duration_s: {duration_s}").replace("name: copter-team", "name: pair")
-    text = "\n".join(line for line in text.splitlines() if "[0.0, 6.0]" not in line)  # two vehicles
-    path.write_text(text)
-    return path
-
-
 def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_dir, mission_runs, tmp_path):
     out = tmp_path / "run"
-    runner = mission_runs(_pair_mission(tmp_path / "pair.yaml"), out, "--autopilot", "px4-copter", "--json")
+    runner = mission_runs(pair_mission(tmp_path / "pair.yaml", DURATION_S), out, "--autopilot", "px4-copter", "--json")
     stdout, stderr = runner.reap(timeout_s=240.0)
     assert runner.returncode == 0, (runner.returncode, stderr[-3000:], stdout[-3000:])
     summary = json.loads(stdout)
@@ -93,7 +83,7 @@ def test_a_px4_instance_killed_and_restarted_the_agent_says_so_and_flies_it_agai
     a gap), exit status 3."""
     duration_s = 45.0
     out = tmp_path / "run"
-    runner = mission_runs(_pair_mission(tmp_path / "pair.yaml", duration_s), out, "--autopilot", "px4-copter",
+    runner = mission_runs(pair_mission(tmp_path / "pair.yaml", duration_s), out, "--autopilot", "px4-copter",
                           "--restart-after-s", "9", "--json")
     kill_s = runner.wait_until(8.0, timeout_s=120.0)
     os.kill(runner.pid_of("vehicle2"), signal.SIGKILL)
