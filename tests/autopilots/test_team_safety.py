@@ -137,5 +137,5 @@ def test_an_arducopter_pair_flies_alone_without_the_relay_and_ctrl_c_leaves_both
         t_last, mode_last, armed_last = modes[-1]
         assert mode_last == ARDUCOPTER_LOITER and armed_last and t_last > interrupted_s, (k, modes[-5:])
         print(f"vehicle {k}: peer dropped {dropped - kill_s:.2f} s after the relay's kill, alone "
-              f"{agent['alone_s']:.1f} s, stop confirmed {agent['stop']['after_wall_s']:.3f} s after it was asked")
+              f"{agent['alone_s']:.1f} s, stop confirmed {team['vehicles'][f'agent{k}']['after_wall_s']:.3f} s after it was asked")
     print(f"team stop: {team}")

@@ -23,7 +23,7 @@ import pytest
 from gcs.mission_runner import EXIT_J_INCOMPLETE, POLL_S
 from gcs.tlog import mission_time_s, read_tlog
 from tests.processes import write_team_mission
-from vehicle_agent.conventions import AGENT_REPORT_COMPID
+from vehicle_agent.conventions import AGENT_REPORT_COMPID, EXIT_CHILD_DOWN
 from vehicle_agent.flight_modes import PX4_AUTO_LOITER as LOITER, PX4_OFFBOARD as OFFBOARD
 
 SPEEDUP = 3.0
@@ -171,6 +171,46 @@ def test_the_relay_killed_the_agents_fly_on_what_they_know_then_resume(mission_r
     drops = {k: _events(summary, f"agent{k}", 1 + k % 3, "dropped", kill_s) for k in (1, 2, 3)}
     print(f"\nrelay killed at {played['kill_s']:.2f} s, restarted at {restarted:.2f} s; first life delivered "
           f"{first_life['delivered']}, second {second_life['delivered']}; peer drops {drops}; J = {summary['J']:.3f}")
+
+
+def test_with_the_team_and_the_target_lost_every_vehicle_holds(mission_runs, tmp_path):
+    """The peer-loss ladder's last rung (docs/safety.md, "Flying alone"): ``kill -9`` of the relay at
+    6 s, not restarted (``--keep-going``), so every agent flies alone from about 11 s; the target
+    sensor quiet from 16 s (its last sample at 15 s), with the ladder's orbit at 3 s and hold at 20 s
+    (the mission then ends with the relay down: exit status 1).
+    Alone, an agent skips the orbit: it hands its vehicle to AUTO_LOITER at 18 s (15 + 3), not 35 s,
+    and says "target and the team lost"; the vehicles' own HEARTBEATs in the tlog say AUTO_LOITER."""
+    duration_s = 30.0
+    mission = write_team_mission(tmp_path / "mission.yaml", duration_s)
+    mission.write_text(mission.read_text().replace("  sensor_period_s: 1.0\n", "  sensor_period_s: 1.0\n"
+                                                   "  sensor_outages: [{start_s: 16.0, end_s: 60.0}]\n")
+                       + "safety: {target_lost: {orbit_after_s: 3.0, hold_after_s: 20.0, rtl_after_s: null}}\n")
+    out = tmp_path / "run"
+    runner = mission_runs(mission, out, "--speedup", f"{SPEEDUP:g}", "--json", "--keep-going")
+    runner.wait_for_log("agent1", "flying")
+    kill_s = _kill("relay", 6.0)(runner)["kill_s"]
+    stdout, stderr = runner.reap()
+    # (a child down at the mission's end is an error, exit 1, naming it; the summary is complete)
+    assert runner.returncode == EXIT_CHILD_DOWN and "relay died (exit -9)" in stderr, stderr
+    summary = json.loads(stdout)
+    assert [d["process"] for d in summary["died"]] == ["relay"] and summary["down_at_end"] == ["relay"]
+    epoch = runner.children()["epoch_unix_s"]
+    records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
+    for k in (1, 2, 3):
+        agent = summary["agents"][f"agent{k}"]
+        said = _texts(records, k, AGENT_REPORT_COMPID)
+        alone_s = _first(said, "flying alone: every peer silent")
+        assert SILENCE_TIMEOUT_S - PERIOD_S <= alone_s - kill_s <= SILENCE_TIMEOUT_S + PERIOD_S, (k, alone_s)
+        events = [(e["step"], e["mission_s"]) for e in agent["target_lost"]["events"]]
+        assert [step for step, _ in events] == ["hold"] and events[0][1] == pytest.approx(18.0, abs=0.1), (k, events)
+        assert _first(said, "target and the team lost 3 s: AUTO_LOITER") == pytest.approx(18.0, abs=0.5)
+        modes = _modes(records, k)
+        assert {mode for t, mode, _ in modes if 0.0 <= t < 17.5} == {OFFBOARD}, (k, modes)
+        assert {mode for t, mode, _ in modes if 19.0 <= t <= duration_s} == {LOITER}, (k, modes)
+        assert agent["alone_s"] == pytest.approx(duration_s - alone_s, abs=1.0), agent
+    print(f"\nrelay killed at {kill_s:.2f} s; alone from "
+          f"{[_first(_texts(records, k, AGENT_REPORT_COMPID), 'flying alone') for k in (1, 2, 3)]}; "
+          f"hold at {[summary['agents'][f'agent{k}']['target_lost']['events'][0]['mission_s'] for k in (1, 2, 3)]}")
 
 
 def test_the_autopilot_link_lost_the_agent_stops_says_so_and_starts_again_when_it_returns(mission_runs, tmp_path):
