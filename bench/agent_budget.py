@@ -48,7 +48,7 @@ from machine import StealMeter
 from realtime_scale import profile_top
 from relay_delay import cpu_seconds, stop_process
 from sim_scale import large_team_mission
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from sitl.simulator import simulate
 from vehicle_agent.links import MavlinkEncoder
 from vehicle_agent.mission import Mission, with_overrides

@@ -26,7 +26,7 @@ import time
 from pymavlink.dialects.v20 import common as mavlink2
 
 from agent_budget import budget_mission
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from vehicle_agent.agent import Agent, AgentConfig, open_agent_links
 from vehicle_agent.clock import ManualClock
 from vehicle_agent.links import MavlinkEncoder

@@ -37,7 +37,7 @@ from machine import StealMeter
 from relay_delay import cpu_seconds, stat_cpu_seconds, stop_process
 
 from gcs.tlog import frame_source, read_tlog
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 
 REPO = Path(__file__).resolve().parents[1]
 LEAD_S = 3.0  # wall seconds for the logger to start before the first frame is due

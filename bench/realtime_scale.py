@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gcs.mission_runner as mission_runner
+from gcs.mission_plan import stats_path
 from arguments import comma_separated
 from fidelity import fly
 from machine import StealMeter
@@ -201,7 +202,7 @@ def agent_stats(out_dir: Path, vehicles: int) -> list[dict]:
     stats = []
     for k in range(1, vehicles + 1):
         try:
-            stats.append(json.loads(mission_runner.stats_path(out_dir, f"agent{k}").read_text()))
+            stats.append(json.loads(stats_path(out_dir, f"agent{k}").read_text()))
         except (OSError, ValueError):
             stats.append({})
     return stats
@@ -289,7 +290,7 @@ def run_one(vehicles: int, duration_s: float, speedup: float, out_dir: Path, pro
     load_before = os.getloadavg()
     sampler = ProcessSampler()
     steal = StealMeter().start()
-    original_plan = mission_runner.plan_mission
+    original_plan = mission_runner.plan_mission  # (patched where run_mission looks it up)
     if profile:
         mission_runner.plan_mission = profiled(original_plan, profile)
     sampler.start()

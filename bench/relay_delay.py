@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from vehicle_agent.links import SO_TIMESTAMPNS, enable_receive_metadata, receive_metadata
 
 REPO = Path(__file__).resolve().parents[1]

@@ -51,7 +51,7 @@ from arguments import comma_separated  # noqa: E402
 from machine import StealMeter  # noqa: E402
 from relay_delay import AgentSocket, cpu_seconds, error_summary_ms, stop_process  # noqa: E402
 
-from gcs.mission_runner import free_udp_ports  # noqa: E402
+from gcs.ports import free_udp_ports  # noqa: E402
 from tests.fuzz import (CATEGORIES, PymavlinkDatagrams, autopilot_templates, build_corpus, follow_target_templates,  # noqa: E402
                         odometry_templates, vehicle_templates)
 from vehicle_agent.links import FrameDecoder, LinkStats  # noqa: E402

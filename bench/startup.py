@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import gcs.mission_runner as mission_runner
+from gcs.mission_plan import STARTUP_WALL_S
 from fidelity import fly
 from realtime_scale import TEAM_SIZES, QuietWaiter, parse_team_sizes, agent_stats, load_text, scale_mission
 
@@ -61,7 +61,7 @@ def _latest(times_s: list[float]) -> float:
     return math.nan if any(math.isnan(t) for t in times_s) else max(times_s)
 
 
-def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = mission_runner.STARTUP_WALL_S,
+def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = STARTUP_WALL_S,
         duration_s: float = 5.0, quiet_load: float = 1.5, max_wait_s: float = 600.0) -> list[dict]:
     waiter = QuietWaiter(quiet_load, max_wait_s)
     print(f"start-up: beacon missions of {duration_s:g} s, least lead {lead_s:g} s; wall seconds after run_mission() "
@@ -92,7 +92,7 @@ def run(team_sizes: tuple[int, ...] = TEAM_SIZES, lead_s: float = mission_runner
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vehicles", type=parse_team_sizes, default=TEAM_SIZES, help="team sizes (default: 3,10,20,40)")
-    parser.add_argument("--lead-s", type=float, default=mission_runner.STARTUP_WALL_S,
+    parser.add_argument("--lead-s", type=float, default=STARTUP_WALL_S,
                         help="least wall seconds from launch to mission time 0 (default: the runner's, %(default)s)")
     parser.add_argument("--duration-s", type=float, default=5.0, help="mission time flown (default: %(default)s)")
     parser.add_argument("--quiet-load", type=float, default=1.5, help="wait for a load average below this first")

@@ -30,7 +30,7 @@ from vehicle_agent.mission import MissionError, load_mission
 from vehicle_agent.process import enable_stack_dumps
 from vehicle_agent.conventions import EXIT_INTERRUPTED, EXIT_USAGE
 
-#: ``mission run --autopilot`` (gcs.mission_runner.AUTOPILOTS, without importing it here).
+#: ``mission run --autopilot`` (gcs.mission_plan.AUTOPILOTS, without importing it here).
 AUTOPILOT_CHOICES = ("kinematic", "ardupilot-copter", "ardupilot-plane", "px4-copter", "px4-plane")
 
 
@@ -159,7 +159,8 @@ def _at_least_one(text: str) -> int:
 
 
 def _cmd_mission_run(args: argparse.Namespace) -> int:
-    from gcs.mission_runner import run_mission, with_signing_key
+    from gcs.mission_plan import with_signing_key
+    from gcs.mission_runner import run_mission
 
     mission = with_signing_key(load_mission(args.mission), args.signing_key)  # a bad key stops here, exit 2
     out = Path(args.out) if args.out else Path("logs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -3,7 +3,7 @@ and how far each went from home, from the vehicles' own telemetry (their GLOBAL_
 position and altitude above home).
 
 The laws of *Target Tracking Control with Limited Communication and Steering Dynamics* do not avoid
-collisions (our missions keep vehicles apart by altitude, ``gcs.mission_runner.altitude_stack_m``):
+collisions (our missions keep vehicles apart by altitude, ``gcs.mission_plan.altitude_stack_m``):
 this says what that was worth.  It is measured at the cost samples (``gcs.cost_sampler``, 10 Hz by
 default), each vehicle's position there as the cost uses it and its altitude its latest report:
 between two samples vehicles at 1 m/s move 0.1 m, which bounds how much closer a pair may have come.

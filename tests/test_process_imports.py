@@ -47,7 +47,7 @@ def _programs(mission: str, port: int) -> dict[str, list[str]]:
 
 
 def test_flight_processes_do_not_load_the_ground_station_libraries(tmp_path):
-    from gcs.mission_runner import free_udp_ports
+    from gcs.ports import free_udp_ports
 
     mission = write_team_mission(tmp_path / "m.yaml", 10.0)
     port = free_udp_ports(1)[0]

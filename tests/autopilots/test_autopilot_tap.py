@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from gcs.autopilot_tap import FORWARDED, TRUTH_RATE_HZ
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from sitl.real_autopilots import start_ardupilot, start_px4
 from vehicle_agent.links import open_link
 

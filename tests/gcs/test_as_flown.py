@@ -1,4 +1,4 @@
-"""The simulator on a real-autopilot mission as flown (``gcs.mission_runner.as_flown``) and the
+"""The simulator on a real-autopilot mission as flown (``gcs.mission_summary.as_flown``) and the
 spread of its J over starts scattered about the flown ones (``start_spread``): in-process, on the
 shipped copter team (the cost (29) of *Target Tracking Control with Limited Communication and
 Steering Dynamics*, J of eq. (30), from ``sitl.simulator``)."""
@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from gcs.mission_runner import FITTED_TAU_S, as_flown, start_spread
+from gcs.mission_summary import FITTED_TAU_S, as_flown, start_spread
 from sitl.simulator import simulate
 from tests.processes import REPO
 from vehicle_agent.mission import load_mission, with_overrides

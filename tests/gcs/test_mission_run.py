@@ -234,7 +234,7 @@ def test_a_signed_mission_flies_verifies_every_peer_frame_and_never_writes_the_k
 def test_a_recording_that_failed_on_messages_is_not_the_missions_j():
     # The logger keeps logging to the tlog when the recording fails on a message, and counts it
     # (cost.json's recording_errors); the summary must then not call J the mission's, and say why.
-    from gcs.mission_runner import data_warnings, j_complete
+    from gcs.mission_summary import data_warnings, j_complete
 
     clean = {"complete": True, "samples": 300, "gaps": [], "kernel_drops": 0, "recording_errors": 0}
     assert j_complete(clean) and data_warnings(clean) == []
@@ -252,7 +252,7 @@ def test_the_ports_of_a_team_of_100_and_beyond_are_planned_below_the_ephemeral_r
     # and a team of 100 stopped at start-up: "agent6 died (exit 2) ... Address already in use".
     import random
 
-    from gcs.mission_runner import PLANNED_PORT_MIN, ephemeral_port_min, free_udp_ports
+    from gcs.ports import PLANNED_PORT_MIN, ephemeral_port_min, free_udp_ports
 
     top = ephemeral_port_min()
     if top is None:

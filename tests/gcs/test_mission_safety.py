@@ -1,12 +1,12 @@
 """The mission file's ``safety`` section (``vehicle_agent.mission.Safety``, docs/safety.md) and
 what ``mission run`` checks with it before anything starts: starts inside the fence, the team's
-altitude stack between floor and ceiling (``gcs.mission_runner.altitude_stack_m``)."""
+altitude stack between floor and ceiling (``gcs.mission_plan.altitude_stack_m``)."""
 
 from __future__ import annotations
 
 import pytest
 
-from gcs.mission_runner import altitude_stack_m, check_runnable
+from gcs.mission_plan import altitude_stack_m, check_runnable
 from vehicle_agent.mission import MissionError, mission_from_dict
 
 

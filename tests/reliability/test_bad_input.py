@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from tests.processes import REPO, write_team_mission
 from vehicle_agent.links import open_link
 

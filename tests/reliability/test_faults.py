@@ -20,10 +20,10 @@ from pathlib import Path
 
 import pytest
 
-from gcs.mission_runner import EXIT_J_INCOMPLETE, POLL_S
+from gcs.mission_runner import POLL_S
 from gcs.tlog import mission_time_s, read_tlog
 from tests.processes import write_team_mission
-from vehicle_agent.conventions import AGENT_REPORT_COMPID, EXIT_CHILD_DOWN
+from vehicle_agent.conventions import AGENT_REPORT_COMPID, EXIT_CHILD_DOWN, EXIT_J_INCOMPLETE
 from vehicle_agent.flight_modes import PX4_AUTO_LOITER as LOITER, PX4_OFFBOARD as OFFBOARD
 
 SPEEDUP = 3.0

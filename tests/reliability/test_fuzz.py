@@ -23,7 +23,7 @@ import pytest
 import yaml
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from sitl.target import TargetTrajectory
 from sitl.target_emulator import follow_target_message
 from tests.fuzz import (DECODABLE, DEFAULT_WEIGHTS, autopilot_templates, build_corpus, follow_target_templates,
@@ -270,7 +270,7 @@ def test_relay_forwards_through_a_fuzz_flood_on_time_and_keeps_its_peers(process
     stats_path = tmp_path / "relay.json"
     (port,) = free_udp_ports(1)
     relay_address = ("127.0.0.1", port)
-    # SCHED_FIFO 10 where permitted, as in a mission (gcs/mission_runner.py; test_relay.py does the same).
+    # SCHED_FIFO 10 where permitted, as in a mission (gcs/mission_plan.py; test_relay.py does the same).
     child = processes.start("sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{port}", "--mission", str(mission_path),
                             "--delay-s", str(RELAY_DELAY_S), "--stats-file", str(stats_path), "--rt-priority", "10",
                             "-v")

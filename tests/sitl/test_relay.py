@@ -134,7 +134,7 @@ def paced_send(agent: Agent, frames: list[bytes], period_s: float, receivers) ->
 
 class Relay:
     """A ``python -m sitl.relay_cli`` child with a stats file; :meth:`stop` sends a signal.  It runs
-    at SCHED_FIFO 10, as in a mission (``gcs/mission_runner.py``), where allowed: the delay checks
+    at SCHED_FIFO 10, as in a mission (``gcs/mission_plan.py``), where allowed: the delay checks
     are about the relay, not about how busy the shared test machine is."""
 
     def __init__(self, processes, tmp_path: Path, *flags: str, mission: str | Path = MISSION) -> None:

@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl.target import TargetTrajectory
 from sitl.target_emulator import follow_target_message
-from gcs.mission_runner import PROCESS_RT_PRIORITY, TICK_RT_PRIORITY
+from gcs.mission_plan import PROCESS_RT_PRIORITY, TICK_RT_PRIORITY
 from tests.processes import ChildProcesses, free_udp_port
 from tests.sitl.conftest import Client, mavlink
 from vehicle_agent import frames

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tests.vehicle_agent.test_agent_process import in_process_agent
 from vehicle_agent.state_codec import decode_neighbour_ages
-from gcs.mission_runner import free_udp_ports
+from gcs.ports import free_udp_ports
 from sitl.kinematic_autopilot import LinkSession
 from sitl.vehicle_process import VehicleChannel
 from vehicle_agent.clock import MissionClock

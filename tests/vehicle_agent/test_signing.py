@@ -14,7 +14,7 @@ import yaml
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs.cli import main as swarmtrack
-from gcs.mission_runner import plan_mission, signing_summary, with_signing_key
+from gcs.mission_plan import plan_mission, signing_summary, with_signing_key
 from tests.vehicle_agent.test_agent_process import MISSION_YAML
 from vehicle_agent.links import FrameDecoder, LinkStats, MavlinkEncoder, ignored
 from vehicle_agent.mission import load_mission

@@ -1,0 +1,257 @@
+"""The summary of a finished ``swarmtrack mission run``: ``summary.json`` and what it prints.
+
+It holds J and its terms, message counts, achieved delay, each process's exit, restarts and
+``input``: what it received and dropped, from the ``--stats-file`` each child writes
+(``OUT/processes/NAME.json``, the relay's ``OUT/relay.json``); each death with its times; each
+agent's peer drops and rejoins, autopilot link losses, time alone, target-loss ladder and team
+stop, and for a dead agent when the others dropped it and took it back (the gap); whether J is the
+mission's (``data_warnings``), and for a real-autopilot mission the simulator on the mission as
+flown (``as_flown``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from vehicle_agent.mission import Mission
+from sitl.radio import frames_airtime_s
+from gcs.mission_plan import MissionPlan, stats_path
+
+if TYPE_CHECKING:  # (the runner imports this module)
+    from gcs.mission_runner import MissionRun
+
+#: The first-order steering lag tau (eq. (31)) fitted to each airframe's turn-rate step response
+#: (``bench/autopilot_turn_response.py``), for the simulation of a real-autopilot mission as
+#: flown; an airframe not measured yet keeps the mission file's tau (the summary says which).
+#: The course rate's fit with no dead time (eq. (31) as written: the direction of motion is what
+#: the laws' heading is), 2026-12-18, ``docs/performance.md``: ArduCopter 0.81 +- 0.16 s, ArduPlane
+#: 0.28 +- 0.09 s (not first-order: it overshoots and rings), PX4 quad 1.45 +- 0.25 s (its course
+#: wanders about its yaw), PX4 plane 0.39 +- 0.04 s.
+FITTED_TAU_S: dict[str, float] = {"ardupilot-copter": 0.81, "ardupilot-plane": 0.28, "px4-copter": 1.45,
+                                  "px4-plane": 0.39}
+AGENT_COUNTERS = ("phase", "flying_since_s", "pilot_takeovers", "peers_dropped", "peers_rejoined", "peer_events", "autopilot_link_losses",
+                  "autopilot_link_recoveries", "setpoints_withheld", "own_sysid_heard", "fence_turns",
+                  "alone_s", "target_lost")
+
+
+def read_json(path: Path) -> dict:
+    """A child's JSON file (stats, cost, relay), or {} where it is missing or unreadable (a child
+    that died before its first write)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def peer_gap(agents: dict[str, dict], sysid: int, after_s: float) -> dict:
+    """When the other agents dropped peer ``sysid`` from their centroid after mission time
+    ``after_s`` and when they took it back (first events; mission seconds, per observer)."""
+    dropped, rejoined = {}, {}
+    for name, counters in agents.items():
+        for event in counters.get("peer_events") or ():
+            if event["peer"] != sysid or event["mission_s"] < after_s:
+                continue
+            if event["event"] == "dropped" and name not in dropped:
+                dropped[name] = event["mission_s"]
+            elif event["event"] == "rejoined" and name in dropped and name not in rejoined:
+                rejoined[name] = event["mission_s"]
+    return {"dropped_by_peers_mission_s": dropped, "rejoined_peers_mission_s": rejoined}
+
+
+def j_complete(cost: dict) -> bool:
+    """Whether J is the mission's (the logger's ``cost.json``): the recording holds all of it
+    (``gcs.cost_sampler.CostSummary``), and the logger recorded every message it logged to the tlog."""
+    return bool(cost.get("complete")) and not cost.get("recording_errors")
+
+
+def data_warnings(cost: dict) -> list[str]:
+    """What is missing from the recording that J and the plots come from (the logger's
+    ``cost.json``): cost samples not taken or taken across gaps, datagrams lost in the kernel, and
+    messages the recording failed on."""
+    if not cost:
+        return ["the logger wrote no cost.json: no J"]
+    warnings = list(cost.get("gaps") or [])
+    if cost.get("samples") == 0:
+        warnings.append("no cost sample: not every vehicle and the target were heard by the logger")
+    drops = cost.get("kernel_drops") or 0
+    if drops:
+        warnings.append(f"the logger lost {drops} datagrams in the kernel (it fell behind): the recording has gaps")
+    errors = cost.get("recording_errors") or 0
+    if errors:
+        warnings.append(f"the recording failed on {errors} messages (the logger's log says on what; they are in "
+                        "the tlog, which `swarmtrack replay` reads): J and the plots may miss them")
+    return warnings
+
+
+#: The scatter of the start states a real-autopilot team flies from (the simulator's ensemble on
+#: the mission as flown): three PX4 SIH quadcopters hovering over their take-off points started
+#: 0.1-0.9 m and 0.02-0.04 rad from the file's in two runs, and the law's J on the copter team moved
+#: from 3.9 to 10.3 between those two sets of starts.
+START_SPREAD_POSITION_SIGMA_M = 0.5
+START_SPREAD_HEADING_SIGMA_RAD = 0.05
+START_SPREAD_SAMPLES = 64
+
+
+def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMPLES,
+                 position_sigma_m: float = START_SPREAD_POSITION_SIGMA_M,
+                 heading_sigma_rad: float = START_SPREAD_HEADING_SIGMA_RAD) -> dict:
+    """The simulator's J over ``samples`` missions like ``flown`` whose start states are moved by
+    Gaussian noise (``position_sigma_m`` on each axis, ``heading_sigma_rad`` on the heading;
+    seeded): how much J depends on where exactly a team starts.  Returns the 5th, 50th and 95th
+    percentiles with the noise used."""
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    rng = np.random.default_rng(seed)
+    positions, headings = flown.initial_states()
+    missions = []
+    for _ in range(samples):
+        moved = positions + position_sigma_m * (rng.standard_normal(positions.shape)
+                                                + 1j * rng.standard_normal(positions.shape))
+        turned = headings + heading_sigma_rad * rng.standard_normal(headings.shape)
+        missions.append(with_overrides(flown, {"vehicles.initial": [
+            {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h)} for p, h in zip(moved, turned)]}))
+    js = np.array([r.summary()["J"] for r in simulate(missions, record=False)])
+    p5, p50, p95 = (float(v) for v in np.percentile(js, [5, 50, 95]))
+    return {"samples": samples, "position_sigma_m": position_sigma_m,
+            "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}
+
+
+def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
+    """The in-process simulator on the mission as a real-autopilot team flew it: from where every
+    vehicle really was at the first cost sample (position, heading), with the airframe's fitted
+    steering lag, at the mission's speed; its J beside the stack's, and the mission file's; and the
+    spread of its J over starts scattered about those (:func:`start_spread`), with whether the
+    stack's J falls within its 5-95 % range.  None without every vehicle's start state."""
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    starts = cost.get("start_states") or {}
+    if len(starts) != mission.vehicle_count:
+        return None
+    _, headings = mission.initial_states()
+    initial = []
+    for k in range(1, mission.vehicle_count + 1):
+        start = starts[f"vehicle_{k}"]
+        heading = start["heading_rad"] if start["heading_rad"] is not None else float(np.atleast_1d(headings)[k - 1])
+        initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
+    tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
+    flown = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s})
+    flown_file_tau = with_overrides(mission, {"vehicles.initial": initial})
+    sim_flown, sim_flown_file_tau, sim_file = (r.summary() for r in simulate([flown, flown_file_tau, mission],
+                                                                                record=False))
+    j_stack = cost.get("J")
+    spread = start_spread(flown)
+    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
+            "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
+            "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
+            "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
+            "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"],
+            "J_sim_start_spread": spread,
+            "J_within_start_spread": None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])}
+
+
+def late_flyers(agents: dict[str, dict]) -> list[str]:
+    """The agents that were not flying their guided mode by mission time 0 (their vehicles then
+    did not start the mission where the simulator's mission file says)."""
+    late = []
+    for name, counters in sorted(agents.items()):
+        flying_s = counters.get("flying_since_s")
+        if flying_s is None:
+            late.append(f"{name} never flew (phase {counters.get('phase')!r} at the end)")
+        elif flying_s > 0.0:
+            late.append(f"{name} flew only from mission time {flying_s:.1f} s, not from 0")
+    return late
+
+
+def swarm_link_figures(mission: Mission, relay: dict) -> dict:
+    """What went on the swarm link from mission time 0 (the relay's counts; start-up traffic left
+    out, as the simulator counts), over the mission's duration: bytes/s each vehicle handed to it
+    (``offered_bytes_per_s``, by sysid, and their mean), the state message, and with
+    ``comms.radio`` the channel's share of airtime those frames asked for (over 1: saturated), the
+    frames its full buffers dropped and the copies lost to range (start-up included: the channel
+    is idle then), and the longest wait for the channel."""
+    by_sysid = {key: value for key, value in (relay.get("by_sysid") or {}).items() if key.isdigit()}
+    offered = {key: round(value.get("bytes_from_t0", 0) / mission.duration_s, 1) for key, value in by_sysid.items()}
+    figures = {"state_message": mission.comms.state_message, "offered_bytes_per_s": offered,
+               "mean_offered_bytes_per_s": round(sum(offered.values()) / len(offered), 1) if offered else None,
+               "radio": None}
+    channel = relay.get("radio")
+    if channel:
+        offered_airtime_s = frames_airtime_s(mission.comms.radio,
+                                             sum(value.get("received_from_t0", 0) for value in by_sysid.values()),
+                                             sum(value.get("bytes_from_t0", 0) for value in by_sysid.values()))
+        figures["radio"] = {"offered_airtime_share": round(offered_airtime_s / mission.duration_s, 4),
+                            "frames": channel["frames"], "dropped_queue": channel["dropped_queue"],
+                            "dropped_range": (relay.get("totals") or {}).get("dropped_range", 0),
+                            "max_wait_s": channel["max_wait_s"]}
+    return figures
+
+
+def team_stop(stops: dict[str, dict | None]) -> dict:
+    """The team stop as each agent reported it (its stats' ``stop``, ``vehicle_agent.safe_stop``):
+    per agent what it asked for and whether its autopilot's HEARTBEAT confirmed it, and for the
+    team how many confirmed, how many were left alone (a pilot's, disarmed, ``none``) and the
+    slowest confirmation (wall s).  An agent with no report died or was killed before its stop."""
+    vehicles = {name: stop for name, stop in sorted(stops.items(), key=lambda kv: int(kv[0][len("agent"):]))}
+    reported = [stop for stop in vehicles.values() if stop]
+    confirmed = [stop for stop in reported if stop.get("confirmed")]
+    return {"vehicles": vehicles, "confirmed": len(confirmed),
+            "skipped": sum(1 for stop in reported if stop.get("skipped")),
+            "unconfirmed": sum(1 for stop in reported if not stop.get("confirmed") and not stop.get("skipped")),
+            "no_report": len(vehicles) - len(reported),
+            "slowest_wall_s": max((stop["after_wall_s"] for stop in confirmed), default=None),
+            "actions": sorted({stop["action"] for stop in reported})}
+
+
+def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
+                  run: MissionRun) -> dict:
+    cost = read_json(out_dir / "cost.json")
+    relay = read_json(out_dir / "relay.json")
+    stats = {c.name: read_json(stats_path(out_dir, c.name)) for c in plan.children}
+    agents = {name: {key: s.get(key) for key in AGENT_COUNTERS} for name, s in stats.items()
+              if name.startswith("agent")}
+    deaths = []
+    for death in run.deaths:
+        entry = death.to_dict()
+        if death.process.startswith("agent"):
+            entry.update(peer_gap(agents, int(death.process[len("agent"):]), death.died_mission_s))
+        deaths.append(entry)
+    return {
+        "name": mission.name,
+        "mission": str(plan.mission_path),
+        "vehicles": mission.vehicle_count,
+        "law": mission.control.law,
+        "estimator": mission.control.estimator,
+        "speedup": plan.speedup,
+        "wall_time_s": round(wall_s, 2),
+        "completed": not interrupted and run.fatal is None,
+        "interrupted": interrupted,
+        "died": deaths,
+        "down_at_end": run.down(),
+        "J": cost.get("J"),
+        "J_complete": j_complete(cost),
+        "warnings": data_warnings(cost) + late_flyers(agents),
+        "autopilot": plan.autopilot,
+        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),
+        "J_centroid": cost.get("J_centroid"),
+        "J_vehicles": cost.get("J_vehicles"),
+        "cost": cost,
+        "relay": relay,
+        "swarm_link": swarm_link_figures(mission, relay),
+        "signing": plan.signing,
+        "agents": agents,
+        "separation": cost.get("separation"),
+        "team_stop": team_stop({name: s.get("stop") for name, s in stats.items() if name.startswith("agent")}),
+        "startup": plan.startup,
+        "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
+                               "restarts": c.restarts, "input": stats[c.name].get("input")}
+                      for c in plan.children},
+        "ports": plan.ports,
+        "files": {name: str(out_dir / name)
+                  for name in ("mission.rrd", "mission.tlog", "summary.json", "mission.yaml", "processes.json")},
+    }
