@@ -29,7 +29,10 @@ PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper"
 
 def fly(mission: Mission, speedup: float, out_dir: Path, **run_options) -> tuple[dict, int]:
     """Fly ``mission`` on the multi-process stack (``gcs.mission_runner.run_mission``, no progress
-    bar) into ``out_dir``: ``(summary, exit status)``.  ``run_options``: more of its keywords."""
+    bar) into ``out_dir``: ``(summary, exit status)``.  ``run_options``: more of its keywords.  A
+    bench measures what the machine does, so a team over its CPU budget is flown, not refused
+    (``over_budget``, unless given)."""
+    run_options.setdefault("over_budget", True)
     return run_mission(mission, out_dir / "mission.yaml", out_dir, speedup=speedup, progress=False, **run_options)
 
 

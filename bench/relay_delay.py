@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs.budget import process_cpu_s as cpu_seconds, stat_cpu_seconds  # noqa: F401 (the benches' CPU meter)
 from gcs.ports import free_udp_ports
 from vehicle_agent.links import SO_TIMESTAMPNS, enable_receive_metadata, receive_metadata
 
@@ -49,21 +50,6 @@ def odometry_frame(mav, stamp_us: int) -> bytes:
         stamp_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, 12.5, -3.25, -50.0,
         [0.92, 0.0, 0.0, 0.39], 1.0, 0.0, 0.0, 0.0, 0.0, -0.2, NAN_COVARIANCE, NAN_COVARIANCE, 0,
         mavlink2.MAV_ESTIMATOR_TYPE_GPS, 100).pack(mav)
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of a process (Linux /proc), NaN elsewhere."""
-    try:
-        return stat_cpu_seconds(Path(f"/proc/{pid}/stat").read_text())
-    except (OSError, IndexError, ValueError):
-        return math.nan
-
-
-def stat_cpu_seconds(stat_text: str) -> float:
-    """User + system CPU seconds in a ``/proc/.../stat`` line (a process's or a thread's);
-    IndexError or ValueError if it is not one."""
-    fields = stat_text.rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def error_summary_ms(values_s: np.ndarray) -> dict:

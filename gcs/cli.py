@@ -167,7 +167,7 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
                                   keep_going=args.keep_going, restart_after_s=args.restart_after_s,
                                   autopilot=args.autopilot, sitl=args.sitl, on_stop=args.on_stop,
-                                  stop_timeout_s=args.stop_timeout_s)
+                                  stop_timeout_s=args.stop_timeout_s, over_budget=args.over_budget)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -216,6 +216,7 @@ def format_summary(summary: dict) -> str:
         *_separation_lines(summary),
         *_ladder_lines(summary),
         *_team_stop_lines(summary),
+        *_budget_lines(summary),
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
     return "\n".join(lines)
@@ -284,6 +285,20 @@ def _separation_lines(summary: dict) -> list[str]:
             f"apart horizontally, at t = {closest['time_s']:.1f} s); {passes} pass{'es' if passes != 1 else ''} below "
             f"safety.min_separation_m {separation['min_separation_m']:g} m"
             + ("" if not passes else " (collision avoidance is not part of the laws: docs/safety.md)")]
+
+
+def _budget_lines(summary: dict) -> list[str]:
+    """CPU: predicted before the start (``gcs.budget``) beside what the processes used in flight."""
+    budget = summary.get("budget")
+    if not budget:
+        return []
+    measured = budget.get("measured_cores")
+    line = (f"  CPU: predicted {budget['predicted_cores']:.2f} of {budget['cores']} cores"
+            + ("" if budget["complete"] else " (the autopilots' SITL not counted)")
+            + ("" if measured is None else f", used {measured:.2f} in flight"))
+    if not budget["fits"] and budget["complete"]:
+        line += f" (OVER the {budget['fit_cores']:g} a team fits in: flown with --over-budget)"
+    return [line]
 
 
 def _team_stop_lines(summary: dict) -> list[str]:
@@ -428,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what flies the vehicles: kinematic (our SITL, default), or real autopilot SITL: "
                      "ardupilot-copter, ardupilot-plane (SWARMTRACK_ARDUPILOT_DIR), px4-copter, px4-plane "
                      "(SWARMTRACK_PX4_DIR); one instance per vehicle, started at its initial state, in real time")
+    run.add_argument("--over-budget", action="store_true",
+                     help="fly a team even if its predicted CPU does not fit this machine's cores (without it, such a "
+                     "team is refused before anything starts, with what would fit: docs/performance.md)")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_signing_key_flag(run)

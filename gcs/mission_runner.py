@@ -38,6 +38,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +54,7 @@ from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WA
 from vehicle_agent.conventions import EXIT_CHILD_DOWN, EXIT_INTERRUPTED, EXIT_J_INCOMPLETE
 from gcs.mission_plan import AUTOPILOTS, REAL_PREFLIGHT_WALL_S, SITL_LAYOUTS, STARTUP_WALL_S, Child, \
     MissionPlan, check_runnable, plan_mission, stats_path
+from gcs.budget import Costs, Prediction, process_cpu_s, refusal, tight_warning, what_would_fit
 from gcs.mission_summary import build_summary, read_json, team_stop
 
 #: Mission time 0 at least ``STARTUP_WALL_S`` (``gcs.mission_plan``) after launch, and this long after every
@@ -110,6 +112,9 @@ class MissionRun:
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self._preexec = die_with_parent(signal.SIGTERM, os.getpid())
         self.epoch_released = False
+        #: Every child's ``(wall s, CPU s)`` at mission time 0 and at the mission's end (gcs.budget).
+        self.cpu_at_start: dict[str, tuple[float, float]] | None = None
+        self.cpu_at_end: dict[str, tuple[float, float]] | None = None
 
     def start(self) -> None:
         for stale in self.plan.out_dir.glob(f"{self.plan.epoch_file.name}*"):
@@ -217,6 +222,11 @@ class MissionRun:
                                       f"(restart {child.restarts}) ---\n")
         death.restarted_mission_s, death.new_pid = now_s, child.process.pid
 
+    def read_cpu(self) -> dict[str, tuple[float, float]]:
+        """Every live child's ``(monotonic wall s, CPU s so far)`` (``gcs.budget.process_cpu_s``)."""
+        return {c.name: (time.monotonic(), process_cpu_s(c.process.pid)) for c in self.plan.children
+                if c.process is not None and c.process.poll() is None}
+
     def down(self) -> list[str]:
         """Children dead now (not restarted)."""
         return [c.name for c in self.plan.children if c.died]
@@ -318,12 +328,13 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
                 progress: bool = True, startup_wall_s: float | None = None, keep_going: bool = False,
                 restart_after_s: float | None = None, autopilot: str = "kinematic",
                 sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
-                stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S) -> tuple[dict, int]:
+                stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, over_budget: bool = False) -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  ``sitl``: ``processes`` (one ``sitl vehicle``
     per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  ``on_stop``, ``stop_timeout_s``:
     the team stop (:meth:`MissionRun.stop`, ``vehicle_agent.safe_stop``).  A mission it cannot run
-    raises :class:`MissionError` before any child starts."""
+    raises :class:`MissionError` before any child starts; so does a team this machine's cores
+    cannot hold (``gcs.budget``), unless ``over_budget``."""
     if autopilot in AUTOPILOTS:
         profile = get_profile("kinematic" if AUTOPILOTS[autopilot] is None else AUTOPILOTS[autopilot][2])
         if on_stop != "none" and on_stop not in profile.stop_modes:
@@ -336,6 +347,7 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
         raise MissionError("--sitl", "", f"a fleet flies our kinematic SITL; --autopilot {autopilot} starts its own")
     if sitl == "fleet" and restart_after_s is not None:
         raise MissionError("--restart-after-s", "", "restarts one vehicle's process: not with --sitl fleet")
+    budget = check_budget(mission, sitl, speedup, autopilot, over_budget)
     if startup_wall_s is None:
         startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
     resolved = out_dir / "mission.yaml"
@@ -362,6 +374,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
                 bar.set_status(startup_status([read_json(stats_path(out_dir, c.name)).get("phase")
                                                for c in plan.children if c.name.startswith("agent")]))
                 next_status_s = time.monotonic() + STATUS_POLL_S
+            if now >= 0.0 and run.cpu_at_start is None:
+                run.cpu_at_start = run.read_cpu()
             if run.watch(now) or now >= mission.duration_s:
                 break
             time.sleep(POLL_S)
@@ -370,9 +384,11 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     finally:
         if bar is not None:
             bar.close()
+        if run.cpu_at_start is not None:
+            run.cpu_at_end = run.read_cpu()
         run.stop()
         signal.signal(signal.SIGTERM, previous_handler)
-    summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, run)
+    summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, run, budget)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     if interrupted:
         status = EXIT_INTERRUPTED
@@ -381,6 +397,26 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     else:
         status = EXIT_J_INCOMPLETE if not summary["J_complete"] else 0
     return summary, status
+
+
+def check_budget(mission: Mission, sitl: str, speedup: float, autopilot: str, over_budget: bool) -> Prediction | None:
+    """The mission's predicted CPU on this machine (``gcs.budget``; None, with a warning, if the
+    measured costs cannot be read); a kinematic team that does not fit is refused
+    (:class:`MissionError`, one line saying what would fit) unless ``over_budget``, which warns."""
+    try:
+        costs = Costs.load()
+    except (OSError, ValueError, KeyError) as error:
+        print(f"swarmtrack: warning: no CPU budget: cannot read the measured costs ({error})", file=sys.stderr)
+        return None
+    prediction = costs.predict(mission, sitl, speedup, autopilot)
+    if prediction.complete and not prediction.fits:
+        line = refusal(prediction, what_would_fit(costs, mission, sitl, speedup, prediction.cores))
+        if not over_budget:
+            raise MissionError(mission.source, "vehicles", line)
+        print(f"swarmtrack: warning: --over-budget: {line.split('; --over-budget')[0]}", file=sys.stderr)
+    elif prediction.complete and prediction.tight:
+        print(f"swarmtrack: warning: {tight_warning(prediction)}", file=sys.stderr)
+    return prediction
 
 
 def startup_status(phases: list[str | None]) -> str:

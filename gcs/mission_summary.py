@@ -19,6 +19,7 @@ import numpy as np
 
 from vehicle_agent.mission import Mission
 from sitl.radio import frames_airtime_s
+from gcs.budget import Prediction, measured_cores
 from gcs.mission_plan import MissionPlan, stats_path
 
 if TYPE_CHECKING:  # (the runner imports this module)
@@ -208,8 +209,20 @@ def team_stop(stops: dict[str, dict | None]) -> dict:
             "actions": sorted({stop["action"] for stop in reported})}
 
 
+def budget_figures(prediction: Prediction | None, run: MissionRun) -> dict | None:
+    """The CPU prediction made before the start (``gcs.budget``) beside what the processes used
+    from mission time 0 to the end (cores per kind; None where not measured)."""
+    if prediction is None:
+        return None
+    measured = None if run.cpu_at_start is None or run.cpu_at_end is None else \
+        measured_cores(run.cpu_at_start, run.cpu_at_end)
+    return {**prediction.to_dict(),
+            "measured_cores": None if measured is None else round(sum(measured.values()), 3),
+            "measured_cores_by_kind": None if measured is None else {k: round(v, 3) for k, v in measured.items()}}
+
+
 def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: float, interrupted: bool,
-                  run: MissionRun) -> dict:
+                  run: MissionRun, budget: Prediction | None = None) -> dict:
     cost = read_json(out_dir / "cost.json")
     relay = read_json(out_dir / "relay.json")
     stats = {c.name: read_json(stats_path(out_dir, c.name)) for c in plan.children}
@@ -248,6 +261,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "separation": cost.get("separation"),
         "team_stop": team_stop({name: s.get("stop") for name, s in stats.items() if name.startswith("agent")}),
         "startup": plan.startup,
+        "budget": budget_figures(budget, run),
         "processes": {c.name: {"pid": c.process.pid if c.process else None, "exit_code": c.exit_code,
                                "restarts": c.restarts, "input": stats[c.name].get("input")}
                       for c in plan.children},
