@@ -3,8 +3,8 @@ of ``gcs.budget`` (issue 24, goal 3), and how well the model predicts whole miss
 
 Each run flies the benchmark's beacon mission (``bench/realtime_scale.scale_mission``: the paper's
 configuration 4, 1 s broadcasts, 0.5 s delay, random starts within 5 m) with ``gcs.mission_runner``
-in real time, as ``LAYOUT:N:RATE_HZ`` says (``processes`` or ``fleet``, N vehicles, control at
-RATE_HZ), and reads what every process used in flight from the summary (``budget``: the runner
+for ``--duration-s`` of wall time, as ``LAYOUT:N:RATE_HZ[:SPEEDUP]`` says (``processes`` or
+``fleet``, N vehicles, control at RATE_HZ, at SPEEDUP, default 1), and reads what every process used in flight from the summary (``budget``: the runner
 reads each child's CPU time from ``/proc`` at mission time 0 and at the end).  Then, per process
 kind, the model's coefficients by least squares over the ``--fit`` runs, and for every run the
 model's prediction against what it used (the ``--check`` runs are not in the fit).  The load
@@ -36,35 +36,36 @@ from gcs.budget import COSTS_FILE, FEATURES, FIT_FRACTION, Costs, available_core
 from vehicle_agent.mission import with_overrides
 
 #: Runs that vary what the model's features depend on: team size, control rate, layout.
-FIT_RUNS = ("processes:3:50", "processes:12:50", "processes:12:20", "processes:20:50", "fleet:12:50", "fleet:24:20",
-            "fleet:40:20")
-CHECK_RUNS = ("processes:10:50", "fleet:20:50", "fleet:40:50", "fleet:100:20")
+FIT_RUNS = ("processes:3:50", "processes:3:50:4", "processes:3:50:8", "processes:12:50", "processes:12:20",
+            "processes:20:50", "fleet:12:50", "fleet:24:20", "fleet:40:20")
+CHECK_RUNS = ("processes:3:50:10", "processes:10:50", "fleet:20:50", "fleet:40:50", "fleet:100:20")
 
 
-def parse_run(text: str) -> tuple[str, int, float]:
-    """``LAYOUT:N:RATE_HZ`` -> ``(layout, N, rate_hz)``; ValueError if it is not one."""
-    layout, n, rate = text.split(":")
-    if layout not in ("processes", "fleet"):
-        raise ValueError(layout)
-    return layout, int(n), float(rate)
+def parse_run(text: str) -> tuple[str, int, float, float]:
+    """``LAYOUT:N:RATE_HZ[:SPEEDUP]`` -> ``(layout, N, rate_hz, speedup)``; ValueError if it is not one."""
+    layout, n, rate, *speedup = text.split(":")
+    if layout not in ("processes", "fleet") or len(speedup) > 1:
+        raise ValueError(text)
+    return layout, int(n), float(rate), float(speedup[0]) if speedup else 1.0
 
 
-RUNS = comma_separated(parse_run, "runs LAYOUT:N:RATE_HZ (LAYOUT processes or fleet)",
-                       lambda run: run[1] >= 1 and run[2] > 0, "at least 1 vehicle at a positive rate")
+RUNS = comma_separated(parse_run, "runs LAYOUT:N:RATE_HZ[:SPEEDUP] (LAYOUT processes or fleet)",
+                       lambda run: run[1] >= 1 and run[2] > 0 and run[3] > 0, "at least 1 vehicle at a positive rate")
 
 
-def fly_one(layout: str, n: int, rate_hz: float, duration_s: float, folder: Path, waiter: QuietWaiter) -> dict:
-    """One mission; its row: the run's parameters, the per-process per cent of one core of each
-    kind, the cores it used, the load and the steal."""
+def fly_one(layout: str, n: int, rate_hz: float, speedup: float, duration_s: float, folder: Path,
+            waiter: QuietWaiter) -> dict:
+    """One mission (``duration_s`` of mission time at ``speedup``); its row: the run's parameters,
+    the per-process per cent of one core of each kind, the cores it used, the load and the steal."""
     load_before = waiter.wait()
-    mission = with_overrides(scale_mission(n, duration_s), {"control.rate_hz": rate_hz})
+    mission = with_overrides(scale_mission(n, duration_s * speedup), {"control.rate_hz": rate_hz})
     steal = StealMeter().start()
-    summary, status = fly(mission, 1.0, folder / f"{layout}-{n}-{rate_hz:g}", sitl=layout)
+    summary, status = fly(mission, speedup, folder / f"{layout}-{n}-{rate_hz:g}-x{speedup:g}", sitl=layout)
     budget = summary.get("budget") or {}
     used = budget.get("measured_cores_by_kind") or {}
     counts = process_counts(n, layout)
     percent = {kind: 100.0 * used[kind] / counts[kind] for kind in counts if kind in used}
-    return {"layout": layout, "vehicles": n, "rate_hz": rate_hz, "period_s": mission.comms.period_s, "speedup": 1.0,
+    return {"layout": layout, "vehicles": n, "rate_hz": rate_hz, "period_s": mission.comms.period_s, "speedup": speedup,
             "status": status, "percent": percent, "measured_cores": budget.get("measured_cores"),
             "load_before": load_before, "load_after": os.getloadavg(), "steal_percent": steal.percent()}
 
@@ -83,7 +84,8 @@ def print_rows(costs: Costs, rows: list[dict], title: str) -> None:
         used = row["measured_cores"]
         kinds = " ".join(f"{kind} {row['percent'][kind]:.2f}" for kind in FEATURES if kind in row["percent"])
         ratio = f"{model / used:10.2f}" if used else f"{'n/a':>10s}"
-        print(f"{row['layout'] + ':' + str(row['vehicles']) + ':' + format(row['rate_hz'], 'g'):>18s} {row['status']:4d} "
+        name = f"{row['layout']}:{row['vehicles']}:{row['rate_hz']:g}" + (f":{row['speedup']:g}" if row["speedup"] != 1 else "")
+        print(f"{name:>18s} {row['status']:4d} "
               f"{used or float('nan'):6.2f} {model:6.2f} {ratio}  {kinds}   {load_text(row['load_before'])} -> "
               f"{load_text(row['load_after'])}, steal {row['steal_percent']:.1f} %")
 
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cores = available_cores()
     print(f"budget costs: {cores} cores ({platform.processor() or platform.machine()}), beacon missions of "
-          f"{args.duration_s:g} s in real time; a team fits in {FIT_FRACTION:.0%} of the cores")
+          f"{args.duration_s:g} s of wall time; a team fits in {FIT_FRACTION:.0%} of the cores")
     waiter = QuietWaiter(args.quiet_load)
     with tempfile.TemporaryDirectory(prefix="budget-costs-") as folder:
         fitted_rows = [fly_one(*run, args.duration_s, Path(folder), waiter) for run in args.fit]

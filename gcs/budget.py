@@ -2,16 +2,15 @@
 
 A multi-process mission on our kinematic SITL is ``N`` agents, ``N`` SITL vehicles (or one
 ``sitl fleet``), the relay, the target emulator and the logger.  Each kind of process costs, in
-per cent of one core at ``--speedup`` 1, a linear function of what the mission file makes it do:
+per cent of one core, a linear function of what the mission file makes it do, at ``--speedup`` s
+(mission time runs s times faster, so the work per wall second does too):
 
-    agent     a0 + a1 rate_hz + a2 (N - 1) / period_s       its control ticks, its peers' states
-    vehicle   v0 + v1 rate_hz                               its steps and telemetry, the setpoints
-    fleet     f0 + f1 N + f2 N rate_hz                      the same for N vehicles in one process
-    relay     r0 + r1 N (N - 1) / period_s                  the copies it delivers
-    target    t0 + t1 N                                     a sensor feed per agent
-    logger    l0 + l1 N + l2 N rate_hz                      every vehicle's telemetry, every agent's reports
-
-and everything scales with ``--speedup`` (mission time runs that much faster).  The coefficients
+    agent     a0 + s (a1 rate_hz + a2 (N - 1) / period_s)    its control ticks, its peers' states
+    vehicle   v0 + s v1 rate_hz                              its steps and telemetry, the setpoints
+    fleet     f0 + s (f1 N + f2 N rate_hz)                   the same for N vehicles in one process
+    relay     r0 + s r1 N (N - 1) / period_s                 the copies it delivers
+    target    t0 + s t1 N                                    a sensor feed per agent
+    logger    l0 + s (l1 N + l2 N rate_hz)                   every vehicle's telemetry, every agent's reports  The coefficients
 are measured, not guessed: ``bench/budget_costs.py`` flies missions of several sizes and rates,
 reads what each process used (``mission run`` reads every child's CPU time from ``/proc`` at
 mission time 0 and at the end: the summary's ``budget.measured_cores_by_kind``), fits the model and writes ``gcs/budget_costs.json``,
@@ -51,17 +50,19 @@ FIT_FRACTION = 0.9
 #: ... and above this fraction it is tight: its agents may miss ticks in the broadcast bursts.
 TIGHT_FRACTION = 0.6
 #: The process kinds of a kinematic mission, and the model's features of each: ``(name, feature)``
-#: with ``feature(n, rate_hz, period_s)`` the multiplier of that coefficient (per cent of a core).
+#: with ``feature(n, rate_hz, period_s, speedup)`` the multiplier of that coefficient (per cent of
+#: a core).  ``base`` is per wall second (a loop's wake-ups and timers); the rest is work per
+#: mission second, so it scales with the speedup.
 FEATURES: dict[str, tuple[tuple[str, object], ...]] = {
-    "agent": (("base", lambda n, r, p: 1.0), ("per_tick_hz", lambda n, r, p: r),
-              ("per_peer_state_hz", lambda n, r, p: (n - 1) / p)),
-    "vehicle": (("base", lambda n, r, p: 1.0), ("per_setpoint_hz", lambda n, r, p: r)),
-    "fleet": (("base", lambda n, r, p: 1.0), ("per_vehicle", lambda n, r, p: n),
-              ("per_setpoint_hz", lambda n, r, p: n * r)),
-    "relay": (("base", lambda n, r, p: 1.0), ("per_copy_hz", lambda n, r, p: n * (n - 1) / p)),
-    "target": (("base", lambda n, r, p: 1.0), ("per_vehicle", lambda n, r, p: n)),
-    "logger": (("base", lambda n, r, p: 1.0), ("per_vehicle", lambda n, r, p: n),
-               ("per_report_hz", lambda n, r, p: n * r)),
+    "agent": (("base", lambda n, r, p, s: 1.0), ("per_tick_hz", lambda n, r, p, s: s * r),
+              ("per_peer_state_hz", lambda n, r, p, s: s * (n - 1) / p)),
+    "vehicle": (("base", lambda n, r, p, s: 1.0), ("per_setpoint_hz", lambda n, r, p, s: s * r)),
+    "fleet": (("base", lambda n, r, p, s: 1.0), ("per_vehicle", lambda n, r, p, s: s * n),
+              ("per_setpoint_hz", lambda n, r, p, s: s * n * r)),
+    "relay": (("base", lambda n, r, p, s: 1.0), ("per_copy_hz", lambda n, r, p, s: s * n * (n - 1) / p)),
+    "target": (("base", lambda n, r, p, s: 1.0), ("per_vehicle", lambda n, r, p, s: s * n)),
+    "logger": (("base", lambda n, r, p, s: 1.0), ("per_vehicle", lambda n, r, p, s: s * n),
+               ("per_report_hz", lambda n, r, p, s: s * n * r)),
 }
 
 
@@ -132,10 +133,11 @@ class Costs:
         data = json.loads(path.read_text(encoding="utf-8"))
         return cls(data["coefficients"], data.get("measured", ""))
 
-    def percent_per_process(self, kind: str, n: int, rate_hz: float, period_s: float) -> float:
-        """One process of ``kind``, per cent of one core at speedup 1."""
+    def percent_per_process(self, kind: str, n: int, rate_hz: float, period_s: float, speedup: float = 1.0) -> float:
+        """One process of ``kind``, per cent of one core."""
         coefficients = self.coefficients.get(kind, {})
-        return sum(coefficients.get(name, 0.0) * feature(n, rate_hz, period_s) for name, feature in FEATURES[kind])
+        return sum(coefficients.get(name, 0.0) * feature(n, rate_hz, period_s, speedup)
+                   for name, feature in FEATURES[kind])
 
     def predict(self, mission: Mission, sitl: str = "processes", speedup: float = 1.0,
                 autopilot: str = "kinematic", cores: int | None = None, vehicles: int | None = None,
@@ -145,7 +147,7 @@ class Costs:
         n, mission_rate_hz, period_s = mission_rates(mission)
         n = n if vehicles is None else vehicles
         rate_hz = mission_rate_hz if rate_hz is None else rate_hz
-        by_kind = {kind: count * speedup * self.percent_per_process(kind, n, rate_hz, period_s) / 100.0
+        by_kind = {kind: count * self.percent_per_process(kind, n, rate_hz, period_s, speedup) / 100.0
                    for kind, count in process_counts(n, sitl, autopilot).items()}
         return Prediction(by_kind, available_cores() if cores is None else cores, autopilot == "kinematic")
 
@@ -176,10 +178,10 @@ def what_would_fit(costs: Costs, mission: Mission, sitl: str, speedup: float, co
     most = max((k for k in range(1, n) if costs.predict(mission, sitl, speedup, cores=cores, vehicles=k).fits), default=0)
     if most:
         options.append(f"at most {most} vehicles")
-    if speedup > 1.0:  # (the work scales with the speedup)
-        total_at_1 = costs.predict(mission, sitl, 1.0, cores=cores).total_cores
-        fastest = math.floor(10.0 * FIT_FRACTION * cores / total_at_1) / 10.0 if total_at_1 > 0 else speedup
-        if 1.0 <= fastest < speedup:
+    if speedup > 1.0:
+        fastest = max((k / 2.0 for k in range(2, int(2 * speedup))
+                       if costs.predict(mission, sitl, k / 2.0, cores=cores).fits), default=None)
+        if fastest is not None:
             options.append(f"--speedup {fastest:g}")
     return options
 
@@ -188,13 +190,14 @@ def refusal(prediction: Prediction, options: list[str]) -> str:
     """The one line ``mission run`` refuses an over-budget team with."""
     would = "; it would fit with " + ", or ".join(options) if options else ""
     return (f"this team needs {prediction.text()}, over the {FIT_FRACTION * prediction.cores:.2f} it fits in "
-            f"({FIT_FRACTION:.0%}: its processes would fall behind and lose data){would}; --over-budget flies it anyway")
+            f"({FIT_FRACTION:.0%}: its processes would fall behind: missed ticks, late messages, lost data){would}; "
+            f"--over-budget flies it anyway")
 
 
 def tight_warning(prediction: Prediction) -> str:
     """The line ``mission run`` warns with for a team that fits but is tight."""
-    return (f"this team needs {prediction.text()}, over {TIGHT_FRACTION:.0%} of them: its agents may miss control "
-            f"ticks when the team's broadcasts arrive together (docs/performance.md)")
+    return (f"this team needs {prediction.text()}, over {TIGHT_FRACTION:.0%} of them: on a machine busy with other "
+            f"work, or with many vehicles, its agents may miss control ticks (docs/performance.md)")
 
 
 def fit(rows: list[dict], kinds: tuple[str, ...] = tuple(FEATURES)) -> dict[str, dict[str, float]]:
@@ -208,9 +211,9 @@ def fit(rows: list[dict], kinds: tuple[str, ...] = tuple(FEATURES)) -> dict[str,
         if not samples:
             continue
         names = [name for name, _ in FEATURES[kind]]
-        a = np.array([[feature(r["vehicles"], r["rate_hz"], r["period_s"]) for _, feature in FEATURES[kind]]
+        a = np.array([[feature(r["vehicles"], r["rate_hz"], r["period_s"], r["speedup"]) for _, feature in FEATURES[kind]]
                       for r in samples])
-        b = np.array([r["percent"][kind] / r["speedup"] for r in samples])
+        b = np.array([r["percent"][kind] for r in samples])
         keep = list(range(len(names)))
         while keep:
             solution, *_ = np.linalg.lstsq(a[:, keep], b, rcond=None)

@@ -39,7 +39,11 @@ def test_a_team_costs_what_its_processes_do(tmp_path):
     # relay 0.3 + 0.004 * 90 = 0.66 %; target 0.3 %; logger 2 + 4 + 0.5 = 6.5 %
     assert one.cores_by_kind == pytest.approx({"agent": 0.177, "vehicle": 0.19, "relay": 0.0066, "target": 0.003,
                                                "logger": 0.065})
-    assert costs.predict(mission, "processes", 3.0, cores=2).total_cores == pytest.approx(3.0 * one.total_cores)
+    # at speedup 3 the work per mission second comes 3 times as fast; the loops' base cost does not
+    base = sum(n * KNOWN[k]["base"] for k, n in (("agent", 10), ("vehicle", 10), ("relay", 1), ("target", 1),
+                                                ("logger", 1))) / 100.0
+    assert costs.predict(mission, "processes", 3.0, cores=2).total_cores == pytest.approx(
+        base + 3.0 * (one.total_cores - base))
     fleet = costs.predict(mission, "fleet", 1.0, cores=2)
     assert fleet.cores_by_kind["fleet"] == pytest.approx((1.0 + 0.2 * 10 + 0.02 * 10 * 50) / 100.0)
     assert "vehicle" not in fleet.cores_by_kind
@@ -53,7 +57,7 @@ def test_the_fit_recovers_the_coefficients_of_runs_that_follow_the_model():
     for layout, n, rate_hz, speedup in (("processes", 3, 50.0, 1.0), ("processes", 12, 50.0, 2.0),
                                         ("processes", 12, 20.0, 1.0), ("processes", 20, 50.0, 1.0),
                                         ("fleet", 12, 50.0, 1.0), ("fleet", 24, 20.0, 1.0), ("fleet", 40, 20.0, 1.0)):
-        percent = {kind: speedup * costs.percent_per_process(kind, n, rate_hz, 1.0)
+        percent = {kind: costs.percent_per_process(kind, n, rate_hz, 1.0, speedup)
                    for kind in ("agent", "relay", "target", "logger", "vehicle" if layout == "processes" else "fleet")}
         rows.append({"vehicles": n, "rate_hz": rate_hz, "period_s": 1.0, "speedup": speedup, "percent": percent})
     fitted = fit(rows)
