@@ -79,8 +79,9 @@ def test_a_px4_pair_climbs_the_target_loss_ladder_at_the_simulators_instants(px4
     assert runner.returncode == 0, (runner.returncode, stderr[-3000:], stdout[-3000:])
     summary = json.loads(stdout)
     target = json.loads((out / "processes" / "target.json").read_text())
-    # 8 .. 13 s and 20 .. 37 s of the mission, and those of the 1.5 s the world runs on after the agents stop
-    assert 6 + 18 <= target["samples_withheld_by_outages"] <= 6 + 20, target
+    # 8 .. 13 s and 20 .. 37 s of the mission, and those of the team stop's seconds after it: the target
+    # runs on while the agents confirm their stop (here 1.0 s) and STOP_SETTLE_S after (withheld 25-27 here)
+    assert 6 + 18 <= target["samples_withheld_by_outages"] <= 6 + 18 + 8, target
     records = _records(out)
     hold_s = dict(simulated[3:])["hold"]
     for k in (1, 2):
