@@ -207,7 +207,9 @@ def test_with_the_team_and_the_target_lost_every_vehicle_holds(mission_runs, tmp
         modes = _modes(records, k)
         assert {mode for t, mode, _ in modes if 0.0 <= t < 17.5} == {OFFBOARD}, (k, modes)
         assert {mode for t, mode, _ in modes if 19.0 <= t <= duration_s} == {LOITER}, (k, modes)
-        assert agent["alone_s"] == pytest.approx(duration_s - alone_s, abs=1.0), agent
+        # alone to its stop: the mission's end and then its team stop, confirmed by the next HEARTBEAT
+        # (1 Hz of wall time: up to SPEEDUP mission s; 19.5 + 1.2 s in a clean-clone run)
+        assert -0.5 <= agent["alone_s"] - (duration_s - alone_s) <= 1.5 * SPEEDUP, (agent["alone_s"], alone_s)
     print(f"\nrelay killed at {kill_s:.2f} s; alone from "
           f"{[_first(_texts(records, k, AGENT_REPORT_COMPID), 'flying alone') for k in (1, 2, 3)]}; "
           f"hold at {[summary['agents'][f'agent{k}']['target_lost']['events'][0]['mission_s'] for k in (1, 2, 3)]}")
