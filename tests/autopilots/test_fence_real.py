@@ -19,6 +19,7 @@ docs/safety.md), with a target that drives out of a 25 m fence at 0.6 m/s:
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -67,6 +68,11 @@ safety: {fence: {radius_m: 25.0, margin_m: 15.0}, target_lost: null}
 """
 
 
+def _keep_figures(tmp_path, **figures) -> None:
+    """What the test measured, as ``figures.json`` in its folder (read after a CI run, without ``-s``)."""
+    (tmp_path / "figures.json").write_text(json.dumps(figures))
+
+
 def _distances_m(flight: AgentFlight, after_s: float) -> list[tuple[float, float]]:
     """``(mission s, horizontal distance from home in m)`` from the autopilot's own LOCAL_POSITION_NED."""
     return [(t, math.hypot(m.x, m.y)) for t, m in flight.observer.get("LOCAL_POSITION_NED") if t >= after_s]
@@ -97,6 +103,7 @@ def test_the_soft_fence_keeps_a_quad_inside_and_its_own_fence_never_fires(autopi
         modes = {m.custom_mode for t, m in flight.observer.get("HEARTBEAT") if t >= start}
         stats = flight.stats()
         farthest = max(d for _, d in distances)
+        _keep_figures(tmp_path, farthest_m=farthest, fence_turns=stats.get("fence_turns"), modes=sorted(modes))
         print(f"{autopilot.profile} soft fence: farthest {farthest:.1f} m from home (fence 25 m), fence turns {stats['fence_turns']}, "
               f"HEARTBEAT modes {sorted(modes)}")
         assert stats["fence_turns"] >= 2, flight.log_text()[-2000:]
@@ -156,6 +163,8 @@ def test_without_the_soft_fence_the_autopilots_own_fence_fires_and_brings_it_bac
             time.sleep(1.0)
         home = [(t, d) for t, d in _distances_m(flight, fired) if d <= 5.0]
         stats = flight.stats()
+        _keep_figures(tmp_path, return_mission_s=fired, at_return_m=at_fire, stood_m=stand and stand[1:],
+                      home_after_s=home[0][0] - fired if home else None, fence_turns=stats.get("fence_turns"))
         print(f"{autopilot.profile} own fence: its return at mission time {fired:.1f} s, {at_fire:.1f} m from home (35 m fence); "
               f"back within 5 m of home {home[0][0] - fired:.0f} s later; agent phase {stats.get('phase')!r}, "
               f"fence turns {stats.get('fence_turns')}" if home else f"own fence: its return at {fired:.1f} s, not back")
