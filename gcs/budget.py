@@ -227,19 +227,22 @@ def fit(rows: list[dict], kinds: tuple[str, ...] = tuple(FEATURES)) -> dict[str,
     return out
 
 
-def measured_cores(start: dict[str, tuple[float, float]], end: dict[str, tuple[float, float]]) -> dict[str, float]:
+def measured_cores(start: dict[str, tuple[float, float, int]],
+                   end: dict[str, tuple[float, float, int]]) -> dict[str, float]:
     """Cores each kind of process used between two readings of the children, ``{name: (wall s,
-    CPU s)}`` at mission time 0 and at the mission's end (:func:`process_cpu_s`; a child read
-    once, or not at all, is left out)."""
+    CPU s, pid)}`` at mission time 0 and at the mission's end (:func:`process_cpu_s`).  A child
+    read once, or not at all, or restarted in between (another pid: its CPU time began again),
+    is left out."""
     out: dict[str, float] = {}
-    for name, (wall_s, cpu_s) in end.items():
-        if name not in start or not math.isfinite(cpu_s) or not math.isfinite(start[name][1]):
+    for name, (wall_s, cpu_s, pid) in end.items():
+        if name not in start or start[name][2] != pid or not math.isfinite(cpu_s) or not math.isfinite(start[name][1]):
             continue
         span_s = wall_s - start[name][0]
         if span_s > 0.0:
             kind = process_kind(name)
             out[kind] = out.get(kind, 0.0) + (cpu_s - start[name][1]) / span_s
     return out
+
 
 def process_cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process so far (Linux ``/proc/PID/stat``), NaN elsewhere or

@@ -112,9 +112,9 @@ class MissionRun:
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self._preexec = die_with_parent(signal.SIGTERM, os.getpid())
         self.epoch_released = False
-        #: Every child's ``(wall s, CPU s)`` at mission time 0 and at the mission's end (gcs.budget).
-        self.cpu_at_start: dict[str, tuple[float, float]] | None = None
-        self.cpu_at_end: dict[str, tuple[float, float]] | None = None
+        #: Every child's ``(wall s, CPU s, pid)`` at mission time 0 and at the mission's end (gcs.budget).
+        self.cpu_at_start: dict[str, tuple[float, float, int]] | None = None
+        self.cpu_at_end: dict[str, tuple[float, float, int]] | None = None
 
     def start(self) -> None:
         for stale in self.plan.out_dir.glob(f"{self.plan.epoch_file.name}*"):
@@ -222,9 +222,9 @@ class MissionRun:
                                       f"(restart {child.restarts}) ---\n")
         death.restarted_mission_s, death.new_pid = now_s, child.process.pid
 
-    def read_cpu(self) -> dict[str, tuple[float, float]]:
-        """Every live child's ``(monotonic wall s, CPU s so far)`` (``gcs.budget.process_cpu_s``)."""
-        return {c.name: (time.monotonic(), process_cpu_s(c.process.pid)) for c in self.plan.children
+    def read_cpu(self) -> dict[str, tuple[float, float, int]]:
+        """Every live child's ``(monotonic wall s, CPU s so far, pid)`` (``gcs.budget.process_cpu_s``)."""
+        return {c.name: (time.monotonic(), process_cpu_s(c.process.pid), c.process.pid) for c in self.plan.children
                 if c.process is not None and c.process.poll() is None}
 
     def down(self) -> list[str]:

@@ -97,9 +97,11 @@ def test_the_cores_a_process_used_come_from_proc():
         busy.kill()
         busy.wait()
     assert math.isnan(process_cpu_s(busy.pid))  # (gone)
-    start = {"agent1": (10.0, 1.0), "agent2": (10.0, 2.0), "relay": (10.0, 0.5)}
-    end = {"agent1": (12.0, 1.5), "agent2": (12.0, 2.5), "relay": (12.0, math.nan), "logger": (12.0, 3.0)}
-    # two agents at 0.25 cores each; the relay gone before the end and the logger read once: left out
+    start = {"agent1": (10.0, 1.0, 101), "agent2": (10.0, 2.0, 102), "relay": (10.0, 0.5, 103), "vehicle1": (10.0, 4.0, 104)}
+    end = {"agent1": (12.0, 1.5, 101), "agent2": (12.0, 2.5, 102), "relay": (12.0, math.nan, 103),
+           "logger": (12.0, 3.0, 105), "vehicle1": (12.0, 0.2, 106)}
+    # two agents at 0.25 cores each; the relay gone before the end, the logger read once and the
+    # vehicle restarted in between (another pid, its CPU time from 0 again): left out
     assert measured_cores(start, end) == {"agent": pytest.approx(0.5)}
     assert process_kind("agent12") == "agent" and process_kind("fleet") == "fleet"
 
