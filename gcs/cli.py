@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from gcs.hosts import HOST_LAYOUTS, SWARM_LINKS
 from gcs.progress import Progress
 from sitl.cli import add_sitl_commands
 from vehicle_agent.command_line import OneLineParser
@@ -167,7 +168,8 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
     summary, status = run_mission(mission, Path(args.mission), out, speedup=args.speedup, progress=not args.quiet,
                                   keep_going=args.keep_going, restart_after_s=args.restart_after_s,
                                   autopilot=args.autopilot, sitl=args.sitl, on_stop=args.on_stop,
-                                  stop_timeout_s=args.stop_timeout_s, over_budget=args.over_budget)
+                                  stop_timeout_s=args.stop_timeout_s, over_budget=args.over_budget,
+                                  hosts=args.hosts, swarm_link=args.swarm_link)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -446,6 +448,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--over-budget", action="store_true",
                      help="fly a team even if its predicted CPU does not fit this machine's cores (without it, such a "
                      "team is refused before anything starts, with what would fit: docs/performance.md)")
+    run.add_argument("--hosts", choices=HOST_LAYOUTS, default="one",
+                     help="one: every process on this machine (default); netns: each vehicle (its autopilot and "
+                     "agent) on a host of its own, the logger and target on a ground host, joined by a bridge, as "
+                     "companion computers on one network (Linux network namespaces, root only; removed at the end)")
+    run.add_argument("--swarm-link", choices=SWARM_LINKS, default="relay",
+                     help="relay: the agents send through the relay, which applies the mission's delay and loss "
+                     "(default); broadcast, multicast (netns only): no relay, each agent sends to the whole "
+                     "network (the mission's comms delay, jitter and loss must be 0)")
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_signing_key_flag(run)

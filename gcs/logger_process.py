@@ -155,10 +155,13 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                target_sysid: int = TARGET_SYSID, stats_file: str | Path | None = None,
                duration_s: float | None = None, stop: StopFlag | None = None, spawn: bool = False,
                connect_url: str | None = None, cost_rate_hz: float = DEFAULT_COST_RATE_HZ,
-               monotonic: Callable[[], float] = time.monotonic, vehicle_clocks: str = "mission") -> dict[str, Any]:
+               monotonic: Callable[[], float] = time.monotonic, vehicle_clocks: str = "mission",
+               swarm: str | None = None) -> dict[str, Any]:
     """Log until ``stop`` is set (or mission time passes ``duration_s``); returns the final stats.
 
-    ``listen``: a ``udpin:`` connection string.  ``out_dir`` must exist.  ``clock``: the
+    ``listen``: a ``udpin:`` connection string.  ``swarm``: a group link to record too (a team
+    with no relay: ``udpbcast:``/``mcast:``, which the agents' broadcasts reach as they reach
+    each other).  ``out_dir`` must exist.  ``clock``: the
     mission clock (its epoch stamps the tlog).  ``monotonic``: wall seconds for the flush and
     stats periods.
     """
@@ -170,9 +173,16 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             raise LoggerError(f"{folder}: no such folder")
     link = open_link(listen)
     try:
+        swarm_link = open_link(swarm) if swarm else None
+    except ConnectionStringError:
+        link.close()
+        raise
+    links = [link] if swarm_link is None else [link, swarm_link]
+    try:
         tlog = TlogWriter(tlog_path, flush_period_s=TLOG_FLUSH_PERIOD_S, monotonic=monotonic)
     except TlogError as error:
-        link.close()
+        for each in links:
+            each.close()
         raise LoggerError(str(error)) from None
     try:
         recording = MissionRecording(mission, rrd_path, target_sysid=target_sysid, cost_rate_hz=cost_rate_hz,
@@ -180,13 +190,14 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
                                      vehicle_clocks_on_mission_time=vehicle_clocks == "mission")
     except (OSError, RuntimeError, ValueError) as error:
         tlog.close()
-        link.close()
+        for each in links:
+            each.close()
         raise LoggerError(f"cannot record ({str(error).splitlines()[0]})") from None
     for warning in recording.warnings:
         log.warning("logger: %s", warning)
     warned = len(recording.warnings)
     counters = _Counters()
-    reader = StampedReader(link, clock)
+    readers = [StampedReader(each, clock) for each in links]
     started_s = clock.now_s()
 
     def stats(running: bool) -> dict[str, Any]:
@@ -199,9 +210,11 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             started_mission_time_s=round(started_s, 6), mission_time_s=round(clock.now_s(), 6),
             last_frame_mission_time_s=recording.last_time_s,
             frames=counters.frames, bad_frames=link.stats.bad_frames, datagrams=link.stats.datagrams_in,
-            kernel_drops=link.stats.kernel_drops,
+            kernel_drops=sum(each.stats.kernel_drops for each in links),
+            swarm=None if swarm_link is None else {"link": str(swarm_link.endpoint), **{
+                name: getattr(swarm_link.stats, name) for name in ("datagrams_in", "bad_frames", "kernel_drops")}},
             recording_errors=counters.recording_errors,
-            bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=reader.stamped,
+            bytes=link.stats.bytes_in, tlog_bytes=tlog.bytes, kernel_stamped=sum(r.stamped for r in readers),
             by_type=dict(sorted(counters.by_type.items())), by_sysid=dict(sorted(counters.by_sysid.items(), key=lambda kv: int(kv[0]))),
             warnings=list(recording.warnings),
             separation=recording.separation.to_dict(),
@@ -233,16 +246,18 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
             try:
                 recording.close()
             finally:
-                reader.close()
-                link.close()
+                for each in (*readers, *links):
+                    each.close()
 
+    fds = [each.fileno() for each in links]
     with ProcessLoop("logger", lambda: stats(True), clock=clock, stats_file=stats_path, stop=stop,
                      duration_s=duration_s, close=close, final_counters=lambda: stats(False), timer=monotonic,
                      log=log, dumps=_pretty_json, exit_line=False) as loop:
         while loop.running():
-            if select.select([link.fileno()], [], [], IDLE_WAIT_S)[0]:
+            if select.select(fds, [], [], IDLE_WAIT_S)[0]:
                 time.sleep(BATCH_WAIT_S)
-            take(reader.read())
+            for each in readers:
+                take(each.read())
             tlog.maybe_flush()
             if loop.stats.due():
                 recording.flush()  # to the file itself: rerun's file sink buffers until told
@@ -250,8 +265,9 @@ def run_logger(mission: Mission, listen: str, out_dir: str | Path, clock: Missio
         # What arrived before the stop is part of the mission: a logger short of CPU during the
         # flight (normal scheduling, under the others' SCHED_FIFO) is behind, not done.
         drain_until = monotonic() + DRAIN_BUDGET_S
-        while monotonic() < drain_until and (batch := reader.read()):
-            take(batch)
+        for each in readers:
+            while monotonic() < drain_until and (batch := each.read()):
+                take(batch)
     final = loop.final
     for warning in recording.warnings[warned:]:
         log.warning("logger: %s", warning)
@@ -273,6 +289,14 @@ def _listen_endpoint(text: str) -> Endpoint:
     endpoint = parse_connection(text)
     if endpoint.kind != "udpin":
         raise ConnectionStringError(f"the logger listens: expected udpin:HOST:PORT, got {text!r}")
+    return endpoint
+
+
+def _group_endpoint(text: str) -> Endpoint:
+    """``--swarm``: a group connection string (``vehicle_agent.links.group``)."""
+    endpoint = parse_connection(text)
+    if endpoint.kind not in ("udpbcast", "mcast"):
+        raise ConnectionStringError(f"the logger hears a group swarm link: expected udpbcast: or mcast:, got {text!r}")
     return endpoint
 
 
@@ -303,6 +327,9 @@ def add_recording_flags(parser: argparse.ArgumentParser) -> None:
 def add_logger_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", type=arguments.connection_of(_listen_endpoint), default=DEFAULT_LISTEN, metavar="CONNECTION",
                         help="where the mission's MAVLink arrives (default: %(default)s)")
+    parser.add_argument("--swarm", type=arguments.connection_of(_group_endpoint), default=None, metavar="CONNECTION",
+                        help="also record this group swarm link (a team with no relay: udpbcast:ADDRESS:PORT "
+                        "or mcast:GROUP:PORT)")
     parser.add_argument("--mission", required=True, metavar="FILE",
                         help="mission file: home, team size, rho_t0 and duration of the cost")
     parser.add_argument("--out", default=None, metavar="DIR",
@@ -329,7 +356,8 @@ def _cmd_logger(args: argparse.Namespace) -> int:
         stop = enter_loop(args, "logger")
         run_logger(mission, args.listen, out, clock, target_sysid=args.target_sysid,
                    stats_file=args.stats_file, duration_s=args.duration_s, stop=stop, spawn=args.spawn,
-                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks)
+                   connect_url=args.connect, cost_rate_hz=args.cost_rate_hz, vehicle_clocks=args.vehicle_clocks,
+                   swarm=args.swarm)
     except (LoggerError, TlogError) as error:
         print(f"{args.error_prog}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

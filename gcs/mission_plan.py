@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.hosts import GROUND, RADIO, HostLayout, vehicle_host
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.mission import Mission, MissionError
 from sitl.real_autopilots import instance_connections
@@ -157,6 +158,8 @@ class Child:
     current_argv: list[str] = field(default_factory=list)
     #: Says when it is loaded and waits for the epoch (``--epoch @FILE``); a real autopilot does not.
     epoch_aware: bool = True
+    #: The host it runs on (``gcs.hosts``: ``ground``, ``radio``, ``v1`` ...; all one machine by default).
+    host: str = "ground"
 
 
 @dataclass
@@ -175,6 +178,7 @@ class MissionPlan:
     autopilot: str = "kinematic"  # what flies the vehicles (AUTOPILOTS)
     sitl: str = "processes"  # our SITL vehicles: one process each, or one ``sitl fleet`` (SITL_LAYOUTS)
     stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S  # each agent's wait for its vehicle's safe mode, wall s
+    layout: HostLayout | None = None  # where each child runs and the swarm link (gcs.hosts)
 
     def mission_time_s(self) -> float:
         """The mission clock now (as every child reads it)."""
@@ -222,28 +226,43 @@ def real_homes(mission: Mission, alt_m: float = 0.0):
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
                  startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable,
                  autopilot: str = "kinematic", sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
-                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S) -> MissionPlan:
+                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, layout: HostLayout | None = None) -> MissionPlan:
+    """Every child of the mission, its command line and the host it runs on (``layout``,
+    ``gcs.hosts``: by default every process here, on 127.0.0.1, through the relay)."""
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
+    layout = layout or HostLayout("one", "relay")
+    at = layout.address
+    ground = at(GROUND)
     base_m, step_m = altitude_stack_m(mission, autopilot)
     ports = free_udp_ports(2 + 2 * n)
-    log_port, relay_port = ports[0], ports[1]
+    log_port, relay_port = ports[0], ports[1]  # (without the relay, its port is the swarm group's)
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
+    group = layout.swarm(relay_port)
     epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
     clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
-                       ports={"logger": log_port, "relay": relay_port}, signing=signing_summary(mission),
-                       epoch_file=epoch_file, autopilot=autopilot, sitl=sitl, stop_timeout_s=stop_timeout_s)
-    add = plan.children.append
-    add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:127.0.0.1:{log_port}",
+                       ports={"logger": log_port, ("relay" if group is None else "swarm"): relay_port},
+                       signing=signing_summary(mission), epoch_file=epoch_file, autopilot=autopilot, sitl=sitl,
+                       stop_timeout_s=stop_timeout_s, layout=layout)
+
+    def add(child: Child) -> None:
+        child.argv = layout.command(child.host, child.argv)
+        plan.children.append(child)
+
+    add(Child("logger", [python, "-m", "gcs.logger_process", "--listen", f"udpin:{ground}:{log_port}",
+                         *([] if group is None else ["--swarm", group]),
                          "--mission", m, "--out", str(out_dir), *clock, "-v",
-                         *([] if real is None else ["--vehicle-clocks", "arrival"])]))
-    add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:127.0.0.1:{relay_port}", "--mission", m,
-                        "--tap", f"udpout:127.0.0.1:{log_port}", "--stats-file", str(stats_path(out_dir, "relay")),
-                        # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
-                        "--rt-priority", str(RELAY_RT_PRIORITY), *clock, "-v"]))
+                         *([] if real is None else ["--vehicle-clocks", "arrival"])], host=GROUND))
+    if group is None:
+        add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:{at(RADIO)}:{relay_port}",
+                            "--mission", m, "--tap", f"udpout:{ground}:{log_port}",
+                            "--stats-file", str(stats_path(out_dir, "relay")),
+                            # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
+                            "--rt-priority", str(RELAY_RT_PRIORITY), *clock, "-v"],
+                  host=RADIO if layout.network is not None else GROUND))
     def stats_file(name: str) -> list[str]:
         # and SCHED_FIFO below the relay's for the light, timing-critical processes (not the logger):
         # on a loaded machine their wake-ups are otherwise late by milliseconds, which moves J.
@@ -252,7 +271,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
 
     key_file = mission.comms.signing_key_file
     signing = ["--signing-key", key_file] if key_file is not None else []  # the path, never the key
-    agent_links = [f"udpin:127.0.0.1:{p}" for p in autopilot_ports]
+    agent_links = [f"udpin:127.0.0.1:{p}" for p in autopilot_ports]  # on each vehicle's own host
     agent_flags: list[list[str]] = [[] for _ in range(n)]
     if real is not None:
         kind, vehicle, profile = real
@@ -264,35 +283,38 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
             add(Child(f"vehicle{k}", [python, "-m", "sitl.real_autopilots", kind, vehicle, "--instance", str(instance),
                                       "--sysid", str(k), "--run-dir", str(run_dir),
                                       "--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r},{home.heading_deg!r}"],
-                      epoch_aware=False))
+                      epoch_aware=False, host=vehicle_host(k)))
             agent_links[k - 1], (observer, *_) = instance_connections(kind, instance)
             add(Child(f"tap{k}", [python, "-m", "gcs.autopilot_tap", "--from", observer, "--to",
-                                  f"udpout:127.0.0.1:{log_port}", *clock, "--stats-file", str(stats_path(out_dir, f"tap{k}")),
-                                  "-v"]))
+                                  f"udpout:{ground}:{log_port}", *clock, "--stats-file", str(stats_path(out_dir, f"tap{k}")),
+                                  "-v"], host=vehicle_host(k)))
             altitude_m = base_m + step_m * (k - 1)
             agent_flags[k - 1] = ["--profile", profile, "--alt-m", f"{altitude_m:g}"]
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
                                 "--autopilot", agent_links[k - 1], *agent_flags[k - 1],
-                                "--swarm", f"udpout:127.0.0.1:{relay_port}",
-                                "--target", f"udpin:127.0.0.1:{sensor_ports[k - 1]}",
-                                "--log", f"udpout:127.0.0.1:{log_port}", "--on-stop", on_stop,
-                                "--stop-timeout-s", repr(stop_timeout_s), *clock, *stats_file(f"agent{k}"), "-v"]))
+                                "--swarm", group or f"udpout:{at(RADIO if layout.network is not None else GROUND)}:{relay_port}",
+                                "--target", f"udpin:{at(vehicle_host(k)) if layout.network is not None else ground}:{sensor_ports[k - 1]}",
+                                "--log", f"udpout:{ground}:{log_port}", "--on-stop", on_stop,
+                                "--stop-timeout-s", repr(stop_timeout_s), *clock, *stats_file(f"agent{k}"), "-v"],
+                  host=vehicle_host(k)))
     if real is None and sitl == "fleet":
         add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,
                             "--agent-ports", ",".join(str(p) for p in autopilot_ports),
-                            "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
+                            "--out", f"udpout:{ground}:{log_port}", "--out", f"udpout:{ground}:{GCS_PORT}",
                             "--alt-m", repr(base_m - step_m), "--alt-step-m", repr(step_m),
                             "--stats-dir", str(out_dir / "processes"),
-                            "--rt-priority", str(PROCESS_RT_PRIORITY), *clock, "-v"]))
+                            "--rt-priority", str(PROCESS_RT_PRIORITY), *clock, "-v"], host=GROUND))
     for k in range(1, n + 1 if real is None and sitl == "processes" else 1):
         add(Child(f"vehicle{k}", [python, "-m", "sitl", "vehicle", "--mission", m, "--vehicle", str(k),
                                   "--out", f"udpout:127.0.0.1:{autopilot_ports[k - 1]}",
-                                  "--out", f"udpout:127.0.0.1:{log_port}", "--out", f"udpout:127.0.0.1:{GCS_PORT}",
-                                  "--alt-m", repr(base_m + step_m * (k - 1)), *clock, *stats_file(f"vehicle{k}"), "-v"]))
+                                  "--out", f"udpout:{ground}:{log_port}", "--out", f"udpout:{ground}:{GCS_PORT}",
+                                  "--alt-m", repr(base_m + step_m * (k - 1)), *clock, *stats_file(f"vehicle{k}"), "-v"],
+                  host=vehicle_host(k)))
+    target_to = [at(vehicle_host(k)) if layout.network is not None else ground for k in range(1, n + 1)]
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
-                         *[a for p in sensor_ports for a in ("--out", f"udpout:127.0.0.1:{p}")],
-                         "--out", f"udpout:127.0.0.1:{log_port}", *clock, *stats_file("target"), "-v"]))
+                         *[a for host, p in zip(target_to, sensor_ports) for a in ("--out", f"udpout:{host}:{p}")],
+                         "--out", f"udpout:{ground}:{log_port}", *clock, *stats_file("target"), "-v"], host=GROUND))
     for k, link in enumerate(agent_links, 1):
         plan.ports[f"autopilot{k}"] = int(link.rsplit(":", 1)[1])
     for k, p in enumerate(sensor_ports, 1):

@@ -45,7 +45,9 @@ from pathlib import Path
 
 import yaml
 
+from gcs.hosts import host_layout
 from gcs.progress import Progress
+from sitl.netns import NetnsError
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
 from vehicle_agent.process import die_with_parent, write_stats_file
@@ -328,13 +330,16 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
                 progress: bool = True, startup_wall_s: float | None = None, keep_going: bool = False,
                 restart_after_s: float | None = None, autopilot: str = "kinematic",
                 sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
-                stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, over_budget: bool = False) -> tuple[dict, int]:
+                stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, over_budget: bool = False,
+                hosts: str = "one", swarm_link: str = "relay") -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  ``sitl``: ``processes`` (one ``sitl vehicle``
     per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  ``on_stop``, ``stop_timeout_s``:
     the team stop (:meth:`MissionRun.stop`, ``vehicle_agent.safe_stop``).  A mission it cannot run
     raises :class:`MissionError` before any child starts; so does a team this machine's cores
-    cannot hold (``gcs.budget``), unless ``over_budget``."""
+    cannot hold (``gcs.budget``), unless ``over_budget``.  ``hosts``, ``swarm_link``: where the
+    processes run and how the agents reach each other (``gcs.hosts``); a ``netns`` layout's
+    namespaces are made before the first child starts and removed after the last has stopped."""
     if autopilot in AUTOPILOTS:
         profile = get_profile("kinematic" if AUTOPILOTS[autopilot] is None else AUTOPILOTS[autopilot][2])
         if on_stop != "none" and on_stop not in profile.stop_modes:
@@ -347,14 +352,19 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
         raise MissionError("--sitl", "", f"a fleet flies our kinematic SITL; --autopilot {autopilot} starts its own")
     if sitl == "fleet" and restart_after_s is not None:
         raise MissionError("--restart-after-s", "", "restarts one vehicle's process: not with --sitl fleet")
+    layout = host_layout(mission, hosts, swarm_link, sitl)
     budget = check_budget(mission, sitl, speedup, autopilot, over_budget)
     if startup_wall_s is None:
         startup_wall_s = REAL_PREFLIGHT_WALL_S.get(autopilot, STARTUP_WALL_S)
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
     plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot, sitl=sitl,
-                        on_stop=on_stop, stop_timeout_s=stop_timeout_s)
+                        on_stop=on_stop, stop_timeout_s=stop_timeout_s, layout=layout)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
+    try:
+        layout.create()  # (removed again by itself if it fails half-way)
+    except NetnsError as error:
+        raise MissionError("--hosts", "", str(error)) from None
     interrupted = False
     previous_handler = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
@@ -386,7 +396,10 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
             bar.close()
         if run.cpu_at_start is not None:
             run.cpu_at_end = run.read_cpu()
-        run.stop()
+        try:
+            run.stop()
+        finally:
+            layout.remove()
         signal.signal(signal.SIGTERM, previous_handler)
     summary = build_summary(mission, plan, out_dir, time.time() - started, interrupted, run, budget)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")

@@ -47,7 +47,8 @@ class LinkStats:
     ``bad_frames`` undecodable byte runs (``bad_by_reason``: prefix, crc, length, truncated,
     unknown_id, incompat_flags, payload), dropped.  Messages: ``used + ignored +
     rejected`` as the process counted them (``LinkStats.count``), with reasons.  ``other_senders``
-    (udpin): datagrams from a sender other than the live remote, which kept its place."""
+    (udpin): datagrams from a sender other than the live remote, which kept its place.  ``echoes``
+    (broadcast and multicast links): our own datagrams heard back, dropped undecoded."""
 
     datagrams_in: int = 0
     bytes_in: int = 0
@@ -55,6 +56,7 @@ class LinkStats:
     oversized: int = 0
     kernel_drops: int = 0
     other_senders: int = 0
+    echoes: int = 0
     messages_in: int = 0
     mavlink1_in: int = 0
     bad_frames: int = 0
@@ -94,7 +96,7 @@ class LinkStats:
 
 
 #: The receiving side of ``LinkStats`` (what ``input_summary`` adds up).
-INPUT_COUNTERS = ("datagrams_in", "datagrams_unusable", "oversized", "kernel_drops", "other_senders", "messages_in",
+INPUT_COUNTERS = ("datagrams_in", "datagrams_unusable", "oversized", "kernel_drops", "other_senders", "echoes", "messages_in",
                   "mavlink1_in", "bad_frames", "used", "ignored", "rejected")
 INPUT_REASONS = ("bad_by_reason", "ignored_by_reason", "rejected_by_reason")
 

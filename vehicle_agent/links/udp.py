@@ -128,9 +128,11 @@ class UdpLink:
     ``REMOTE_HOLD_S``, keeps its place, so a stranger cannot take the link over) or ``udpout``
     (fixed destination)."""
 
+    KINDS: tuple[str, ...] = ("udpin", "udpout")
+
     def __init__(self, endpoint: Endpoint, signing: SigningKey | None = None) -> None:
-        if endpoint.kind not in ("udpin", "udpout"):
-            raise ConnectionStringError(f"{endpoint} is not a UDP connection string")
+        if endpoint.kind not in self.KINDS:
+            raise ConnectionStringError(f"{endpoint} is not a {' or '.join(self.KINDS)} connection string")
         self.endpoint = endpoint
         self.stats = LinkStats()
         self._decoder = FrameDecoder(signing=signing)
@@ -142,12 +144,19 @@ class UdpLink:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self._reader = DatagramReader(self._sock, kernel_stamps=False)  # arrivals in UNIX s
         self._remote_heard_s = -float("inf")
+        #: The address our own sends come from, where the link hears them back (a group link's
+        #: own echoes); None: a point-to-point link, which never hears itself.
+        self.own_address: tuple[str, int] | None = None
+        self.remote: tuple[str, int] | None = None  # where sends go (udpin: the latest live sender)
+        self._open(endpoint)
+
+    def _open(self, endpoint: Endpoint) -> None:
+        """Bind (and for ``udpout`` aim) the socket; a one-line :class:`ConnectionStringError`."""
         try:
             if endpoint.kind == "udpin":
                 # No SO_REUSEADDR: on Linux it lets a second UDP socket bind a port in use and
                 # silently take its traffic; a port in use is an error ("Address already in use").
                 self._sock.bind((endpoint.host, endpoint.port))
-                self.remote: tuple[str, int] | None = None
             else:
                 self._sock.bind(("0.0.0.0" if endpoint.host != "127.0.0.1" else "127.0.0.1", 0))
                 self.remote = (socket.gethostbyname(endpoint.host), endpoint.port)
@@ -176,10 +185,14 @@ class UdpLink:
         return self._sock.fileno()
 
     def send_bytes(self, data: bytes, frames: int = 1) -> None:
+        self._send(self._sock, data, frames)
+
+    def _send(self, sock: socket.socket, data: bytes, frames: int) -> None:
+        """Send ``data`` (``frames`` frames) to ``remote`` from ``sock``, counting it (or the error)."""
         if self.remote is None:
             return  # udpin: nobody has spoken to us yet
         try:
-            self._sock.sendto(data, self.remote)
+            sock.sendto(data, self.remote)
             self.stats.messages_out += frames
             self.stats.datagrams_out += 1
         except OSError as error:
@@ -204,6 +217,9 @@ class UdpLink:
                 break
             data, sender, arrival_unix_s = datagram
             self.stats.kernel_drops = reader.kernel_drops
+            if sender == self.own_address:
+                self.stats.echoes += 1  # a group link hears its own sends: not decoded, not a message
+                continue
             decoded = self._decoder.decode_datagram(data, self.stats)
             if decoded and self.endpoint.kind == "udpin":
                 self._follow(sender)
