@@ -210,9 +210,7 @@ def format_summary(summary: dict) -> str:
         + ("" if summary.get("J_complete") else "  NOT the mission's J: the recording is incomplete"),
         *(f"  warning: {warning}" for warning in summary.get("warnings") or ()),
         *_as_flown_lines(summary),
-        f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
-        f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median {number(delay.get('median'))} ms, "
-        f"p99 {number(delay.get('p99'))} ms",
+        *_message_lines(summary, totals, delay, number),
         *_swarm_link_lines(summary),
         *_signing_lines(summary),
         *_separation_lines(summary),
@@ -222,6 +220,20 @@ def format_summary(summary: dict) -> str:
         f"  logs: {Path(summary['files']['summary.json']).parent}/ (mission.rrd, mission.tlog, summary.json, mission.yaml)",
     ]
     return "\n".join(lines)
+
+
+def _message_lines(summary: dict, totals: dict, delay: dict, number) -> list[str]:
+    """The relay's delivery figures, or with no relay what the agents' group link carried."""
+    group = summary.get("group_link")
+    if group:
+        hosts = (summary.get("hosts") or {}).get("layout", "one")
+        where = "a host per vehicle (netns)" if hosts == "netns" else "one host"
+        return [f"  messages: no relay, {group['link']} on {where}: {group['messages_out']} sent, "
+                f"{group['messages_in']} heard from peers ({group['used']} used, {group['rejected']} rejected), "
+                f"{group['echoes']} own echoes dropped"]
+    return [f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
+            f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median "
+            f"{number(delay.get('median'))} ms, p99 {number(delay.get('p99'))} ms"]
 
 
 def _swarm_link_lines(summary: dict) -> list[str]:

@@ -116,4 +116,9 @@ def host_layout(mission: Mission, hosts: str = "one", swarm_link: str = "relay",
 
     names = [GROUND, *([RADIO] if swarm_link == "relay" else []),
              *(vehicle_host(k) for k in range(1, mission.vehicle_count + 1))]
-    return HostLayout("netns", swarm_link, VirtualNetwork(tag or f"{os.getpid() % 10**8}", names))
+    return HostLayout("netns", swarm_link, VirtualNetwork(tag or runner_tag(os.getpid()), names))
+
+
+def runner_tag(pid: int) -> str:
+    """The network tag of the mission runner with ``pid`` (its namespaces: ``st-TAG-HOST``)."""
+    return f"{pid % 10**8}"

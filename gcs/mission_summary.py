@@ -169,6 +169,19 @@ def late_flyers(agents: dict[str, dict]) -> list[str]:
     return late
 
 
+def group_link_figures(plan: MissionPlan, stats: dict[str, dict]) -> dict | None:
+    """A team with no relay (``gcs.hosts``: broadcast or multicast): what the agents' group link
+    carried, summed over the agents (frames sent, own echoes dropped, peer frames heard and the
+    peer states used), or None with the relay."""
+    group = None if plan.layout is None else plan.layout.swarm(plan.ports.get("swarm", 0))
+    if group is None:
+        return None
+    links = [s.get("links", {}).get(group, {}) for name, s in stats.items() if name.startswith("agent")]
+    total = {name: sum(link.get(name, 0) for link in links)
+             for name in ("messages_out", "echoes", "messages_in", "used", "rejected", "bad_frames", "kernel_drops")}
+    return {"link": group, "agents_reporting": sum(bool(link) for link in links), **total}
+
+
 def swarm_link_figures(mission: Mission, relay: dict) -> dict:
     """What went on the swarm link from mission time 0 (the relay's counts; start-up traffic left
     out, as the simulator counts), over the mission's duration: bytes/s each vehicle handed to it
@@ -256,6 +269,8 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "cost": cost,
         "relay": relay,
         "swarm_link": swarm_link_figures(mission, relay),
+        "hosts": None if plan.layout is None else plan.layout.to_dict(),
+        "group_link": group_link_figures(plan, stats),
         "signing": plan.signing,
         "agents": agents,
         "separation": cost.get("separation"),

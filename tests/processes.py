@@ -202,3 +202,8 @@ class MissionRunner:
         for pid in self.pids:
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+        # A runner killed before its own cleanup leaves its network namespaces (--hosts netns):
+        # they are named after its pid (gcs.hosts, sitl.netns).
+        from sitl.netns import remove_stale
+
+        remove_stale(f"{self.process.pid % 10**8}-")
