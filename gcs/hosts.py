@@ -19,6 +19,9 @@ Swarm links (``SWARM_LINKS``):
                other (``udpbcast:``, ``vehicle_agent.links.group``); on one host, 127.255.255.255
     multicast  no relay: a multicast group (``mcast:``); netns only, so that the group never goes
                out on this machine's own network
+    serial-radio  no relay: a multipoint serial radio (``sitl.serial_radio``, its air shared at
+               64 kbit/s), each agent on a serial port of its own (``OUT/radio/memberK``); the
+               logger does not hear it (it hears the agents' own logs)
 
 Without the relay, nothing adds the mission's delay, jitter or loss: a mission that asks for any
 is refused (one line), since the run could not be what its file says.  The logger joins the group
@@ -34,7 +37,9 @@ from typing import Sequence
 from vehicle_agent.mission import Mission, MissionError
 
 HOST_LAYOUTS = ("one", "netns")
-SWARM_LINKS = ("relay", "broadcast", "multicast")
+SWARM_LINKS = ("relay", "broadcast", "multicast", "serial-radio")
+#: ``--swarm-link serial-radio``: each agent's port's baud (a pty takes any; what a SiK radio's serial side runs).
+SERIAL_RADIO_BAUD = 57600
 LOOPBACK = "127.0.0.1"
 LOOPBACK_BROADCAST = "127.255.255.255"
 #: The group of ``--swarm-link multicast`` (in the organisation-local scope 239.0.0.0/8).
@@ -64,7 +69,7 @@ class HostLayout:
         return list(argv) if self.network is None else self.network.command(host, argv)
 
     def swarm(self, port: int) -> str | None:
-        """The agents' (and the logger's) group link, or None for the relay."""
+        """The agents' (and the logger's) group link, or None for the relay or a serial radio."""
         if self.swarm_link == "broadcast":
             return f"udpbcast:{LOOPBACK_BROADCAST if self.network is None else self.network.broadcast}:{port}"
         if self.swarm_link == "multicast":

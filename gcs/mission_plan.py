@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.hosts import GROUND, RADIO, HostLayout, vehicle_host
+from gcs.hosts import GROUND, RADIO, SERIAL_RADIO_BAUD, HostLayout, vehicle_host
+from sitl.serial_radio import member_port
 from vehicle_agent.cli import signing_key_of
 from vehicle_agent.mission import Mission, MissionError
 from sitl.real_autopilots import instance_connections
@@ -160,6 +161,8 @@ class Child:
     epoch_aware: bool = True
     #: The host it runs on (``gcs.hosts``: ``ground``, ``radio``, ``v1`` ...; all one machine by default).
     host: str = "ground"
+    #: A path it makes once the others may start (the runner waits for it before the next child).
+    ready_path: Path | None = None
 
 
 @dataclass
@@ -239,12 +242,14 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     log_port, relay_port = ports[0], ports[1]  # (without the relay, its port is the swarm group's)
     autopilot_ports, sensor_ports = ports[2:2 + n], ports[2 + n:]
     group = layout.swarm(relay_port)
+    relay = layout.swarm_link == "relay"
+    radio_dir = out_dir.resolve() / "radio"  # --swarm-link serial-radio: the members' ports
     epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
     clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
-                       ports={"logger": log_port, ("relay" if group is None else "swarm"): relay_port},
+                       ports={"logger": log_port, ("relay" if relay else "swarm"): relay_port},
                        signing=signing_summary(mission), epoch_file=epoch_file, autopilot=autopilot, sitl=sitl,
                        stop_timeout_s=stop_timeout_s, layout=layout)
 
@@ -256,7 +261,12 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                          *([] if group is None else ["--swarm", group]),
                          "--mission", m, "--out", str(out_dir), *clock, "-v",
                          *([] if real is None else ["--vehicle-clocks", "arrival"])], host=GROUND))
-    if group is None:
+    if layout.swarm_link == "serial-radio":
+        add(Child("radio", [python, "-m", "sitl.serial_radio", "--members", str(n), "--links-dir", str(radio_dir),
+                            "--speedup", repr(speedup)],
+                  host=RADIO if layout.network is not None else GROUND, epoch_aware=False,
+                  ready_path=member_port(radio_dir, n)))
+    if relay:
         add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:{at(RADIO)}:{relay_port}",
                             "--mission", m, "--tap", f"udpout:{ground}:{log_port}",
                             "--stats-file", str(stats_path(out_dir, "relay")),
@@ -290,10 +300,17 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                   "-v"], host=vehicle_host(k)))
             altitude_m = base_m + step_m * (k - 1)
             agent_flags[k - 1] = ["--profile", profile, "--alt-m", f"{altitude_m:g}"]
+    def swarm_of(k: int) -> str:
+        if group is not None:
+            return group
+        if not relay:
+            return f"{member_port(radio_dir, k)},{SERIAL_RADIO_BAUD}"
+        return f"udpout:{at(RADIO if layout.network is not None else GROUND)}:{relay_port}"
+
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
                                 "--autopilot", agent_links[k - 1], *agent_flags[k - 1],
-                                "--swarm", group or f"udpout:{at(RADIO if layout.network is not None else GROUND)}:{relay_port}",
+                                "--swarm", swarm_of(k),
                                 "--target", f"udpin:{at(vehicle_host(k)) if layout.network is not None else ground}:{sensor_ports[k - 1]}",
                                 "--log", f"udpout:{ground}:{log_port}", "--on-stop", on_stop,
                                 "--stop-timeout-s", repr(stop_timeout_s), *clock, *stats_file(f"agent{k}"), "-v"],

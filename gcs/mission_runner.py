@@ -124,7 +124,16 @@ class MissionRun:
         for child in self.plan.children:
             child.log_path = self.plan.out_dir / "processes" / f"{child.name}.log"
             self._spawn(child, child.argv, "w")
+            if child.ready_path is not None:
+                self._wait_ready(child)
         self.write_processes()
+
+    def _wait_ready(self, child: Child, timeout_s: float = 20.0, poll_s: float = 0.02) -> None:
+        """Wait for ``child.ready_path`` (e.g. the serial radio's ports, which the agents open
+        as they start); a child that dies or is not ready in time is left to :meth:`watch`."""
+        deadline = time.monotonic() + timeout_s
+        while not os.path.lexists(child.ready_path) and child.process.poll() is None and time.monotonic() < deadline:
+            time.sleep(poll_s)
 
     def _spawn(self, child: Child, argv: list[str], log_mode: str, header: str = "") -> None:
         with open(child.log_path, log_mode, encoding="utf-8") as log_file:

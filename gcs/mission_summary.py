@@ -170,16 +170,20 @@ def late_flyers(agents: dict[str, dict]) -> list[str]:
 
 
 def group_link_figures(plan: MissionPlan, stats: dict[str, dict]) -> dict | None:
-    """A team with no relay (``gcs.hosts``: broadcast or multicast): what the agents' group link
-    carried, summed over the agents (frames sent, own echoes dropped, peer frames heard and the
-    peer states used), or None with the relay."""
-    group = None if plan.layout is None else plan.layout.swarm(plan.ports.get("swarm", 0))
-    if group is None:
+    """A team with no relay (``gcs.hosts``: broadcast, multicast or a serial radio): what the
+    agents' swarm links carried, summed over the agents (frames sent, own echoes dropped, peer
+    frames heard and the peer states used), or None with the relay."""
+    if plan.layout is None or plan.layout.swarm_link == "relay":
         return None
-    links = [s.get("links", {}).get(group, {}) for name, s in stats.items() if name.startswith("agent")]
+    links = []
+    for child in plan.children:
+        if child.name.startswith("agent"):
+            swarm = child.argv[child.argv.index("--swarm") + 1]
+            links.append(stats[child.name].get("links", {}).get(swarm, {}))
     total = {name: sum(link.get(name, 0) for link in links)
              for name in ("messages_out", "echoes", "messages_in", "used", "rejected", "bad_frames", "kernel_drops")}
-    return {"link": group, "agents_reporting": sum(bool(link) for link in links), **total}
+    shown = plan.layout.swarm(plan.ports.get("swarm", 0)) or plan.layout.swarm_link
+    return {"link": shown, "agents_reporting": sum(bool(link) for link in links), **total}
 
 
 def swarm_link_figures(mission: Mission, relay: dict) -> dict:

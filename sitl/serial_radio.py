@@ -9,10 +9,12 @@ carries falls behind and, past ``queue_limit_bytes`` waiting, loses whole writes
 :class:`SerialRadioCore` is that air without file descriptors; :func:`run_serial_radio` puts it
 between the pseudo-terminals.
 
-    python -m sitl.serial_radio --members 3 --paths-file radio.json   # then --swarm /dev/pts/N,57600
+    python -m sitl.serial_radio --members 3 --links-dir radio   # then --swarm radio/member1,57600
 
-The paths file (JSON ``{"ports": [...]}``, written atomically once every port exists) gives each
-member's device, in member order.  The radio stops on SIGINT/SIGTERM and prints its counters.
+``--links-dir DIR`` names each member's port DIR/member1, DIR/member2 ... (symbolic links to the
+pseudo-terminals, made once every port exists and removed at the end), so that a mission can
+name the ports before the radio runs; ``--paths-file`` writes ``{"ports": [...]}`` (JSON).  The
+radio stops on SIGINT/SIGTERM and prints its counters.
 """
 
 from __future__ import annotations
@@ -88,9 +90,14 @@ class SerialRadioCore:
         return self._queue[0][0] if self._queue else None
 
 
-def run_serial_radio(core: SerialRadioCore, paths_file: str | None, stop) -> dict:
-    """Open one pseudo-terminal per member, write ``paths_file``, carry bytes until ``stop``;
-    the counters."""
+def member_port(links_dir: str | os.PathLike, member: int) -> str:
+    """Member ``member``'s port (1-based) in a ``--links-dir``."""
+    return os.path.join(links_dir, f"member{member}")
+
+
+def run_serial_radio(core: SerialRadioCore, paths_file: str | None, stop, links_dir: str | None = None) -> dict:
+    """Open one pseudo-terminal per member, name them (``links_dir``, ``paths_file``), carry
+    bytes until ``stop``; the counters."""
     masters, ports = [], []
     for _ in range(core.members):
         master, slave = os.openpty()
@@ -103,6 +110,14 @@ def run_serial_radio(core: SerialRadioCore, paths_file: str | None, stop) -> dic
         from vehicle_agent.process import replace_file
 
         replace_file(paths_file, json.dumps({"ports": ports}))
+    named = []
+    if links_dir:
+        os.makedirs(links_dir, exist_ok=True)
+        for member, port in enumerate(ports, 1):
+            name = member_port(links_dir, member)
+            os.symlink(port, f"{name}.tmp")
+            os.replace(f"{name}.tmp", name)  # (atomic: a reader sees no link or the whole link)
+            named.append(name)
     print(json.dumps({"ports": ports}), flush=True)
     overflows = [0] * core.members
     bytes_out = [0] * core.members
@@ -131,14 +146,17 @@ def run_serial_radio(core: SerialRadioCore, paths_file: str | None, stop) -> dic
                     overflows[other] += 1  # that member does not read: its port's buffer is full
     for fd in masters:
         os.close(fd)
+    for name in named:
+        os.unlink(name)
     return {"ports": ports, "bytes_in": core.bytes_in, "bytes_out": bytes_out, "writes_dropped": core.writes_dropped,
             "bytes_dropped": core.bytes_dropped, "port_overflows": overflows}
 
 
 def _command(args: argparse.Namespace) -> int:
-    core = SerialRadioCore(args.members, args.air_rate_bytes_s, args.queue_limit_bytes)
+    # The air rate is per mission second: a mission flown faster than real time has a radio as fast.
+    core = SerialRadioCore(args.members, args.air_rate_bytes_s * args.speedup, args.queue_limit_bytes)
     stop = enter_loop(args, "serial radio")
-    stats = run_serial_radio(core, args.paths_file, stop)
+    stats = run_serial_radio(core, args.paths_file, stop, args.links_dir)
     print(json.dumps(stats), file=sys.stderr, flush=True)
     return 0
 
@@ -158,7 +176,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="air data rate shared by every member, bytes/s (default: 8000, SiK's 64 kbit/s)")
     parser.add_argument("--queue-limit-bytes", type=_count(1), default=DEFAULT_QUEUE_LIMIT_BYTES,
                         help="bytes waiting for the air beyond which a write is dropped (default: 16384)")
+    parser.add_argument("--speedup", type=arguments.positive, default=1.0,
+                        help="the mission's speed-up: the air carries AIR_RATE_BYTES_S per mission second (default: 1)")
     parser.add_argument("--paths-file", metavar="FILE", help="write {\"ports\": [device, ...]} here once open")
+    parser.add_argument("--links-dir", metavar="DIR", help="name the ports DIR/member1, DIR/member2 ... once open")
     parser.set_defaults(run=_command, error_prog=parser.prog)
     return run_command(parser.parse_args(argv), parser.prog)
 

@@ -20,7 +20,7 @@ from gcs.mission_plan import plan_mission
 from gcs.mission_summary import start_spread
 from sitl.netns import namespaces
 from tests.processes import REPO, write_team_mission
-from vehicle_agent.mission import MissionError, load_mission
+from vehicle_agent.mission import MissionError, load_mission, with_overrides
 
 NO_DELAY = "{period_s: 1.0, delay_s: 0.0}"
 #: The simulator's start spread (``gcs.mission_summary.start_spread``) of 1 cm and 2 mrad, widened
@@ -100,3 +100,28 @@ def test_a_team_with_no_relay_tracks_as_the_simulator_says(tmp_path, hosts, swar
         assert argv[:3] == ["ip", "netns", "exec"] and argv[3].endswith("-v2")
         assert hosts_figures["hosts"]["v2"] == "10.201.0.3"
     assert "messages: no relay" in done.stdout
+
+
+def test_a_team_on_a_serial_radio_tracks_within_the_simulator_spread_of_the_radio_s_delay(tmp_path):
+    """Each agent's swarm link a serial port of a multipoint radio (``sitl.serial_radio``, 64
+    kbit/s of air shared): nothing is lost, nobody hears itself, and J (eq. (29)) lies between
+    the simulator's for no delay and for 0.15 s, what the air takes for three state broadcasts
+    sent at once (measured 44, 75 and 108 ms on missions/no-relay.yaml)."""
+    mission_path = write_team_mission(tmp_path / "m.yaml", 30.0, NO_DELAY)
+    done, out = _fly(tmp_path, mission_path, "--swarm-link", "serial-radio")
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    group = summary["group_link"]
+    assert group["agents_reporting"] == 3 and group["echoes"] == 0
+    assert 0.95 * 2 * group["messages_out"] <= group["messages_in"] <= 2 * group["messages_out"]
+    assert group["rejected"] == group["bad_frames"] == 0
+    mission = load_mission(mission_path)
+    spreads = [start_spread(with_overrides(mission, {"comms.delay_s": delay_s}), position_sigma_m=SPREAD_POSITION_M,
+                            heading_sigma_rad=SPREAD_HEADING_RAD) for delay_s in (0.0, 0.15)]
+    low = min(s["J_p5"] for s in spreads) * (1 - J_MARGIN)
+    high = max(s["J_p95"] for s in spreads) * (1 + J_MARGIN)
+    assert summary["J_complete"] and low <= summary["J"] <= high, (summary["J"], spreads)
+    agent = json.loads((out / "processes" / "agent1.json").read_text())
+    delays_s = [entry["heard_s"] - entry["stamp_s"] for entry in agent["neighbours"].values()]
+    assert all(0.0 < d < 0.3 for d in delays_s), delays_s  # the air's delay, not the relay's
+    assert "messages: no relay, serial-radio" in done.stdout
