@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,8 @@ from sitl.cli import add_sitl_commands
 from vehicle_agent.command_line import OneLineParser
 from sitl.relay_cli import add_relay_command
 from vehicle_agent import arguments
-from vehicle_agent.cli import add_agent_command, add_keygen_command, add_on_stop_flags, add_signing_key_flag
+from vehicle_agent.cli import add_agent_command, add_keygen_command, add_mission_clock_flag, add_on_stop_flags, \
+    add_signing_key_flag
 from vehicle_agent.links import ConnectionStringError
 from vehicle_agent.mission import MissionError, load_mission
 from vehicle_agent.process import enable_stack_dumps
@@ -169,7 +171,8 @@ def _cmd_mission_run(args: argparse.Namespace) -> int:
                                   keep_going=args.keep_going, restart_after_s=args.restart_after_s,
                                   autopilot=args.autopilot, sitl=args.sitl, on_stop=args.on_stop,
                                   stop_timeout_s=args.stop_timeout_s, over_budget=args.over_budget,
-                                  hosts=args.hosts, swarm_link=args.swarm_link)
+                                  hosts=args.hosts, swarm_link=args.swarm_link, clock=args.clock,
+                                  clock_offsets_s=args.test_clock_offsets_s)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -212,6 +215,7 @@ def format_summary(summary: dict) -> str:
         *_as_flown_lines(summary),
         *_message_lines(summary, totals, delay, number),
         *_swarm_link_lines(summary),
+        *_clock_lines(summary),
         *_signing_lines(summary),
         *_separation_lines(summary),
         *_ladder_lines(summary),
@@ -234,6 +238,22 @@ def _message_lines(summary: dict, totals: dict, delay: dict, number) -> list[str
     return [f"  messages: received {totals.get('received', 'n/a')}, delivered {totals.get('delivered', 'n/a')}, "
             f"dropped by the radio's loss {totals.get('dropped_loss', 'n/a')}; delivery error median "
             f"{number(delay.get('median'))} ms, p99 {number(delay.get('p99'))} ms"]
+
+
+def _clock_lines(summary: dict) -> list[str]:
+    """The agents' mission clocks: where from, the corrections made, and the quickest a peer's
+    state came (its network delay plus how far the clocks disagree), when worth saying: a
+    correction or a deliberate host-clock error over 1 ms."""
+    clocks = {name: c for name, c in (summary.get("clocks") or {}).items() if c}
+    if not any(abs(c.get("correction_s") or 0.0) > 1e-3 or c.get("host_offset_s") for c in clocks.values()):
+        return []
+    parts = []
+    for name, c in sorted(clocks.items()):
+        delays = [v for v in (c.get("peer_delay_min_s") or {}).values()]
+        seen = f", peers' states >= {min(delays):.3f} s old" if delays else ""
+        fix = "as it is" if c.get("correction_s") is None else f"corrected by {c['correction_s']:+.3f} s"
+        parts.append(f"{name} {fix}{seen}")
+    return ["  clocks (from " + ", ".join(sorted({c['source'] for c in clocks.values()})) + "): " + "; ".join(parts)]
 
 
 def _swarm_link_lines(summary: dict) -> list[str]:
@@ -471,6 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print summary.json instead of the text summary")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_signing_key_flag(run)
+    add_mission_clock_flag(run)
+    run.add_argument("--test-clock-offsets-s", type=arguments.comma_separated(float, "seconds", math.isfinite, "finite"),
+                     default=(), help=argparse.SUPPRESS)  # (tests: agent k's host clock this wrong)
     add_on_stop_flags(run)
     run.set_defaults(run=_cmd_mission_run)
     stop = mission_sub.add_parser("stop", help="stop a running mission: its team first, then its processes",

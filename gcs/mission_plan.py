@@ -229,9 +229,12 @@ def real_homes(mission: Mission, alt_m: float = 0.0):
 def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: float,
                  startup_wall_s: float = STARTUP_WALL_S, python: str = sys.executable,
                  autopilot: str = "kinematic", sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
-                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, layout: HostLayout | None = None) -> MissionPlan:
+                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, layout: HostLayout | None = None,
+                 clock: str | None = None, clock_offsets_s: tuple[float, ...] = ()) -> MissionPlan:
     """Every child of the mission, its command line and the host it runs on (``layout``,
-    ``gcs.hosts``: by default every process here, on 127.0.0.1, through the relay)."""
+    ``gcs.hosts``: by default every process here, on 127.0.0.1, through the relay).  ``clock``:
+    the agents' ``--clock`` (None: each profile's); ``clock_offsets_s``: agent k's host clock
+    made wrong by the k-th (tests of companions whose clocks disagree)."""
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
     layout = layout or HostLayout("one", "relay")
@@ -246,6 +249,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     radio_dir = out_dir.resolve() / "radio"  # --swarm-link serial-radio: the members' ports
     epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
+    clock_flags = [*([] if clock is None else ["--clock", clock])]
     clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
@@ -313,7 +317,10 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                 "--swarm", swarm_of(k),
                                 "--target", f"udpin:{at(vehicle_host(k)) if layout.network is not None else ground}:{sensor_ports[k - 1]}",
                                 "--log", f"udpout:{ground}:{log_port}", "--on-stop", on_stop,
-                                "--stop-timeout-s", repr(stop_timeout_s), *clock, *stats_file(f"agent{k}"), "-v"],
+                                "--stop-timeout-s", repr(stop_timeout_s), *clock_flags,
+                                *(["--test-clock-offset-s", repr(clock_offsets_s[k - 1])]
+                                  if k <= len(clock_offsets_s) and clock_offsets_s[k - 1] else []),
+                                *clock, *stats_file(f"agent{k}"), "-v"],
                   host=vehicle_host(k)))
     if real is None and sitl == "fleet":
         add(Child("fleet", [python, "-m", "sitl", "fleet", "--mission", m,

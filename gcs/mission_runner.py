@@ -340,7 +340,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
                 restart_after_s: float | None = None, autopilot: str = "kinematic",
                 sitl: str = "processes", on_stop: str = DEFAULT_STOP_ACTION,
                 stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_WALL_S, over_budget: bool = False,
-                hosts: str = "one", swarm_link: str = "relay") -> tuple[dict, int]:
+                hosts: str = "one", swarm_link: str = "relay", clock: str | None = None,
+                clock_offsets_s: tuple[float, ...] = ()) -> tuple[dict, int]:
     """Fly the mission; returns ``(summary, exit_status)``.  ``keep_going`` and
     ``restart_after_s``: see :class:`MissionRun`.  ``sitl``: ``processes`` (one ``sitl vehicle``
     per vehicle) or ``fleet`` (one ``sitl fleet`` for all).  ``on_stop``, ``stop_timeout_s``:
@@ -348,7 +349,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     raises :class:`MissionError` before any child starts; so does a team this machine's cores
     cannot hold (``gcs.budget``), unless ``over_budget``.  ``hosts``, ``swarm_link``: where the
     processes run and how the agents reach each other (``gcs.hosts``); a ``netns`` layout's
-    namespaces are made before the first child starts and removed after the last has stopped."""
+    namespaces are made before the first child starts and removed after the last has stopped.
+    ``clock``, ``clock_offsets_s``: the agents' mission clocks (``plan_mission``)."""
     if autopilot in AUTOPILOTS:
         profile = get_profile("kinematic" if AUTOPILOTS[autopilot] is None else AUTOPILOTS[autopilot][2])
         if on_stop != "none" and on_stop not in profile.stop_modes:
@@ -368,7 +370,8 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
     resolved = out_dir / "mission.yaml"
     resolved.write_text(yaml.safe_dump(mission.to_dict(), sort_keys=False), encoding="utf-8")
     plan = plan_mission(mission, resolved, out_dir, speedup, startup_wall_s, autopilot=autopilot, sitl=sitl,
-                        on_stop=on_stop, stop_timeout_s=stop_timeout_s, layout=layout)
+                        on_stop=on_stop, stop_timeout_s=stop_timeout_s, layout=layout, clock=clock,
+                        clock_offsets_s=clock_offsets_s)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
     try:
         layout.create()  # (removed again by itself if it fails half-way)

@@ -169,6 +169,36 @@ def late_flyers(agents: dict[str, dict]) -> list[str]:
     return late
 
 
+#: A peer's quickest state more than this far (mission s) from the network's own delay: the
+#: team's clocks disagree (or the network is not what the mission says).
+CLOCK_DISAGREEMENT_S = 0.05
+
+
+def clock_warnings(mission: Mission, plan: MissionPlan, clocks: dict[str, dict | None]) -> list[str]:
+    """The agents whose peers' quickest states came sooner or later than the swarm link's own
+    delay allows (the relay's ``comms.delay_s``; a group link's none) by over
+    ``CLOCK_DISAGREEMENT_S``: their clocks and their peers' disagree, and the ages they gave the
+    peers' states were wrong by that much; and the agents that used no state of a peer at all.
+    (A serial radio's air delay is its own: only the peers never used are judged there.)"""
+    link = "relay" if plan.layout is None else plan.layout.swarm_link
+    expected_s = mission.comms.delay_s if link == "relay" else 0.0
+    out = []
+    for name, clock in sorted(clocks.items()):
+        if clock is None:
+            continue
+        heard = clock.get("peer_delay_min_s") or {}
+        never = [str(k) for k in sorted(mission.vehicle_sysids) if f"agent{k}" != name and str(k) not in heard]
+        if never and mission.vehicle_count > 1:
+            out.append(f"{name} used no state of peer{'s' if len(never) > 1 else ''} {', '.join(never)} (never heard, "
+                       "or every one refused: from the future or too old for its clock)")
+        for peer, delay_s in sorted(heard.items()):
+            if link != "serial-radio" and abs(delay_s - expected_s) > CLOCK_DISAGREEMENT_S:
+                out.append(f"{name}: the states of peer {peer} came at least {delay_s:.3f} s after their stamps, the "
+                           f"swarm link's delay is {expected_s:g} s: their clocks disagree by about "
+                           f"{delay_s - expected_s:+.3f} s of mission time")
+    return out
+
+
 def group_link_figures(plan: MissionPlan, stats: dict[str, dict]) -> dict | None:
     """A team with no relay (``gcs.hosts``: broadcast, multicast or a serial radio): what the
     agents' swarm links carried, summed over the agents (frames sent, own echoes dropped, peer
@@ -245,6 +275,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
     stats = {c.name: read_json(stats_path(out_dir, c.name)) for c in plan.children}
     agents = {name: {key: s.get(key) for key in AGENT_COUNTERS} for name, s in stats.items()
               if name.startswith("agent")}
+    clocks = {name: s.get("clock") for name, s in stats.items() if name.startswith("agent")}
     deaths = []
     for death in run.deaths:
         entry = death.to_dict()
@@ -265,7 +296,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "down_at_end": run.down(),
         "J": cost.get("J"),
         "J_complete": j_complete(cost),
-        "warnings": data_warnings(cost) + late_flyers(agents),
+        "warnings": data_warnings(cost) + late_flyers(agents) + clock_warnings(mission, plan, clocks),
         "autopilot": plan.autopilot,
         "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),
         "J_centroid": cost.get("J_centroid"),
@@ -275,6 +306,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "swarm_link": swarm_link_figures(mission, relay),
         "hosts": None if plan.layout is None else plan.layout.to_dict(),
         "group_link": group_link_figures(plan, stats),
+        "clocks": clocks,
         "signing": plan.signing,
         "agents": agents,
         "separation": cost.get("separation"),

@@ -84,7 +84,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_agent import frames
-from vehicle_agent.clock import MissionClock, wait_for_input_or
+from vehicle_agent.clock import CorrectedWall, MissionClock, wait_for_input_or
 from vehicle_agent.kinematics import propagate_arc_one
 from vehicle_agent.laws import turn_rate_command_one
 from vehicle_agent.links import USED, Link, MavlinkEncoder, Verdict, ignored, input_summary, open_link, rejected, send_frames
@@ -156,6 +156,11 @@ class AgentConfig:
     #: long (wall s) it waits for the autopilot's HEARTBEAT to confirm it.
     on_stop: str = DEFAULT_STOP_ACTION
     stop_timeout_wall_s: float = DEFAULT_STOP_TIMEOUT_WALL_S
+    #: Mission time from the autopilot's clock (``autopilot``: SYSTEM_TIME, GPS time on a real
+    #: vehicle) or the host's (``host``: NTP assumed); None: the profile's (``Profile.mission_clock``).
+    clock_source: str | None = None
+    #: A deliberate error of this host's clock (s; tests of a team whose companions disagree).
+    host_clock_offset_s: float = 0.0
     #: The soft fence of ``safety.fence`` (``vehicle_agent.fence``); off only to prove the
     #: autopilot's own fence in tests (``--no-soft-fence``, not in --help).
     soft_fence: bool = True
@@ -249,9 +254,16 @@ class Agent:
     """One vehicle's agent: state, control and protocol, driven by :meth:`step` on the links it is
     given (``links``; it closes them in :meth:`close`)."""
 
-    def __init__(self, config: AgentConfig, clock: MissionClock, links: AgentLinks) -> None:
+    def __init__(self, config: AgentConfig, clock: MissionClock, links: AgentLinks,
+                 clock_sync: CorrectedWall | None = None) -> None:
         self.config = config
         self.clock = clock
+        #: The wall ``clock`` runs on, corrected to the autopilot's time by its SYSTEM_TIME
+        #: (``--clock autopilot``); None: the host's clock as it is (NTP assumed).
+        self.clock_sync = clock_sync
+        #: Each peer's smallest (arrival - stamp) seen, mission s: the network's quickest delivery
+        #: plus how far that peer's clock is behind ours (the offsets the team's clocks show).
+        self.peer_delay_min_s: dict[int, float] = {}
         self.mission = config.mission
         self.control = config.mission.control
         self.speed_m_s = config.mission.vehicles.speed_m_s
@@ -262,8 +274,9 @@ class Agent:
         # One encoder a link: each link numbers its own frames (sequence numbers).
         self.encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID)  # the autopilot link
         self.log_encoder = MavlinkEncoder(config.sysid, AGENT_REPORT_COMPID)
+        # (signing timestamps from the mission's wall clock, corrected like it)
         self.swarm_encoder = MavlinkEncoder(config.sysid, AGENT_COMPONENT_ID, signing=config.signing_key,
-                                            link_id=config.sysid)
+                                            link_id=config.sysid, wall_clock=clock_sync or time.time)
         self.status = AgentStatus()
         self.fix = OwnFix()
         self.table = NeighbourTable(config.sysid, config.silence_timeout_s)
@@ -395,6 +408,13 @@ class Agent:
 
     def _on_system_time(self, msg, now_s: float) -> Verdict | None:
         fix = self.fix
+        if self.clock_sync is not None and msg.time_unix_usec:
+            # The autopilot's time as a wall clock (our SITL's SYSTEM_TIME is the mission clock:
+            # epoch + mission s; a real autopilot's is UTC, and flies at speed-up 1).
+            epoch_s = self.clock.epoch_unix_s
+            reference_s = epoch_s + (msg.time_unix_usec / 1e6 - epoch_s) / self.clock.speedup
+            self.clock_sync.observe(reference_s, self.clock_sync.host())
+            now_s = self.clock.now_s()
         if self.config.profile.clock_from_arrival:
             # The boot clock placed by arrival: the latest estimate that makes the link's
             # latency smallest (a real SITL's UTC is not a clock: ArduPilot's ran 0.66 s behind).
@@ -493,7 +513,9 @@ class Agent:
         if not self.table.update(state, now_s):
             return ignored("not_newer")
         self.status.counters.peer_states += 1
-        self._last_delay_s = now_s - state.stamp_s
+        self._last_delay_s = delay_s = now_s - state.stamp_s
+        if delay_s < self.peer_delay_min_s.get(state.sysid, math.inf):
+            self.peer_delay_min_s[state.sysid] = delay_s
         return USED
 
     def _read_target(self, now_s: float) -> int:
@@ -878,6 +900,7 @@ class Agent:
                                 "mode": None if self.ladder_request is None else self.ladder_request.result()},
                 "turn_rate_ratio": self.turn_ratio.ratio if self.turn_ratio else None,
                 "signing": {"key_file": key.path, "key_id": key.key_id} if key else None,
+                "clock": self.clock_report(),
                 "peer_events": list(self.peer_events),
                 "stale_peer_states": self.table.stale, "command_rad_s": self.command_rad_s,
                 "neighbours": {str(sysid): {"position_m": [entry.state.position_m.real, entry.state.position_m.imag],
@@ -892,6 +915,18 @@ class Agent:
                 "input": input_summary(link.stats for link in self.links()),
                 "links": {str(link.endpoint): link.stats.totals() for link in self.links()}}
 
+    def clock_report(self) -> dict:
+        """Where mission time comes from and what the clocks showed: ``source`` (autopilot: the
+        host's clock corrected to the autopilot's SYSTEM_TIME; host: as it is), ``correction_s``
+        (added to the host's clock, wall s) and the readings it came from, ``host_offset_s`` (a
+        test's deliberate error of this host's clock), and each peer's ``peer_delay_min_s``."""
+        sync = self.clock_sync
+        return {"source": "host" if sync is None else "autopilot",
+                "correction_s": None if sync is None else round(sync.offset_s, 6),
+                "readings": 0 if sync is None else sync.samples,
+                "host_offset_s": self.config.host_clock_offset_s,
+                "peer_delay_min_s": {str(k): round(v, 6) for k, v in sorted(self.peer_delay_min_s.items())}}
+
     def close(self) -> dict:
         """Close the links; the final counters."""
         for link in self.links():
@@ -900,9 +935,10 @@ class Agent:
 
 
 def run_agent(config: AgentConfig, clock: MissionClock, stop, duration_s: float | None = None,
-              stats_file: str | None = None) -> dict:
-    """Fly until ``stop.stopped`` (or mission time passes ``duration_s``); the final counters."""
-    agent = Agent(config, clock, open_agent_links(config))
+              stats_file: str | None = None, clock_sync: CorrectedWall | None = None) -> dict:
+    """Fly until ``stop.stopped`` (or mission time passes ``duration_s``); the final counters.
+    ``clock_sync``: the corrected wall ``clock`` runs on (``--clock autopilot``), or None."""
+    agent = Agent(config, clock, open_agent_links(config), clock_sync)
     key = config.signing_key
     with ProcessLoop(f"agent {config.sysid}", agent.counters, clock=clock, stats_file=stats_file, stop=stop,
                      duration_s=duration_s, close=agent.close, log=log) as loop:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from typing import Sequence
 
 from vehicle_agent import arguments
@@ -52,6 +53,8 @@ def add_agent_command(sub) -> None:
                        help="a message arriving this many ms of wall time after a control tick at t revises that "
                             "tick's command, so a message due at t is used at t (capped at a quarter of the control "
                             "period; default 1)")
+    add_mission_clock_flag(agent)
+    agent.add_argument("--test-clock-offset-s", type=float, default=0.0, help=argparse.SUPPRESS)  # (tests: a wrong host clock)
     add_signing_key_flag(agent)
     add_clock_flags(agent)
     add_stats_file_flag(agent)
@@ -73,6 +76,15 @@ def add_on_stop_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-timeout-s", type=arguments.positive, default=DEFAULT_STOP_TIMEOUT_WALL_S,
                         metavar="SECONDS", help="how long to wait for the autopilot to confirm that mode "
                         "(wall s, default: %(default)s)")
+
+
+def add_mission_clock_flag(parser: argparse.ArgumentParser) -> None:
+    """``--clock``: where agents take mission time from, for ``agent`` and ``mission run``."""
+    parser.add_argument("--clock", choices=("autopilot", "host"), default=None,
+                        help="mission time from the autopilot's clock (SYSTEM_TIME: GPS time on a real vehicle; our "
+                        "SITL's mission clock), so that companions whose own clocks disagree still fly one mission "
+                        "time, or from this host's clock as it is (NTP or chrony assumed) (default: autopilot for "
+                        "the kinematic profile, host for the real autopilots, whose SITL UTC lags the host's)")
 
 
 def add_signing_key_flag(parser: argparse.ArgumentParser) -> None:
@@ -111,29 +123,35 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 def _cmd_agent(args: argparse.Namespace) -> int:
     from vehicle_agent.agent import AgentConfig, run_agent
+    from vehicle_agent.clock import CorrectedWall
     from vehicle_agent.mission import load_mission
     from vehicle_agent.process import configure_logging
     from vehicle_agent.profiles import get_profile
 
-    clock = mission_clock(args)
+    profile = get_profile(args.profile)
+    source = args.clock or profile.mission_clock
+    host = (lambda: time.time() + args.test_clock_offset_s) if args.test_clock_offset_s else time.time
+    clock_sync = CorrectedWall(host) if source == "autopilot" else None
+    clock = mission_clock(args, wall=clock_sync or host)  # (waits for the epoch first, with @FILE)
     configure_logging(args.verbose)
     mission = load_mission(args.mission)
     if args.sysid > mission.vehicle_count:
         raise MissionError("--sysid", "", f"{args.mission} has {mission.vehicle_count} vehicles, got sysid {args.sysid}")
-    config = AgentConfig(sysid=args.sysid, mission=mission, profile=get_profile(args.profile), autopilot=args.autopilot,
+    config = AgentConfig(sysid=args.sysid, mission=mission, profile=profile, autopilot=args.autopilot,
                          swarm=args.swarm, target=args.target, log_link=args.log,
                          silence_timeout_s=args.silence_timeout_s, altitude_m=args.alt_m,
                          autopilot_timeout_wall_s=args.autopilot_timeout_s,
                          input_guard_wall_s=args.input_guard_ms / 1e3,
                          signing_key=signing_key_of(args.signing_key, mission),
                          retake_after_pilot_s=args.retake_after_pilot, on_stop=args.on_stop,
-                         stop_timeout_wall_s=args.stop_timeout_s, soft_fence=not args.no_soft_fence)
+                         stop_timeout_wall_s=args.stop_timeout_s, soft_fence=not args.no_soft_fence,
+                         clock_source=source, host_clock_offset_s=args.test_clock_offset_s)
     if args.on_stop != "none" and args.on_stop not in config.profile.stop_modes:
         raise MissionError("--on-stop", "", f"{config.profile.name} has no {args.on_stop} mode; "
                            f"choose one of {', '.join([*config.profile.stop_modes, 'none'])}")
     stop = enter_loop(args, f"agent {args.sysid}")
     run_agent(config, clock, stop, duration_s=args.duration_s,
-              stats_file=args.stats_file)
+              stats_file=args.stats_file, clock_sync=clock_sync)
     return 0
 
 

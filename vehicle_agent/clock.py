@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import select
 import time
+from collections import deque
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
@@ -59,6 +60,39 @@ def release_epoch(epoch_file: str | Path, epoch_unix_s: float) -> None:
     from vehicle_agent.process import replace_file
 
     replace_file(epoch_file, repr(epoch_unix_s))
+
+
+#: A corrected clock takes its offset from the latest this many readings of its reference.
+CLOCK_SYNC_WINDOW = 30
+
+
+class CorrectedWall:
+    """A host's clock corrected to a reference clock it hears: on a companion computer, its
+    autopilot's GPS time (SYSTEM_TIME), which every vehicle of a team shares to microseconds
+    whatever the companions' own clocks say (a companion without NTP is seconds off).
+
+    Called, it gives the corrected UNIX time: ``host() + offset_s``.  :meth:`observe` takes one
+    reading of the reference, ``reference_s`` as it was sent, and the host time it arrived at; the
+    reading is late by the link's latency, never early, so the offset is the largest of the last
+    ``window`` candidates ``reference - arrival`` (the reading that came quickest).  Until the first
+    reading the offset is 0: the host's own clock (NTP assumed).  ``host`` is the host's clock
+    (UNIX s)."""
+
+    def __init__(self, host: Callable[[], float] = time.time, window: int = CLOCK_SYNC_WINDOW) -> None:
+        self.host = host
+        self.offset_s = 0.0
+        self.samples = 0
+        self._candidates: deque[float] = deque(maxlen=window)
+
+    def __call__(self) -> float:
+        return self.host() + self.offset_s
+
+    def observe(self, reference_s: float, arrival_host_s: float) -> float:
+        """One reading of the reference clock; the offset now (s, added to the host's clock)."""
+        self._candidates.append(reference_s - arrival_host_s)
+        self.samples += 1
+        self.offset_s = max(self._candidates)
+        return self.offset_s
 
 
 class Clock(Protocol):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from typing import Callable, Sequence
 from dataclasses import dataclass
 
@@ -44,13 +45,14 @@ def _epoch(text: str) -> float | EpochFile:
         raise argparse.ArgumentTypeError(f"expected UNIX seconds or @FILE, got {text!r}") from None
 
 
-def mission_clock(args: argparse.Namespace) -> MissionClock:
-    """The mission clock of ``--epoch`` and ``--speedup``; with ``--epoch @FILE`` this waits for the
-    epoch (call it once the program's code is loaded, before it opens anything)."""
+def mission_clock(args: argparse.Namespace, wall: Callable[[], float] = time.time) -> MissionClock:
+    """The mission clock of ``--epoch`` and ``--speedup`` on ``wall`` (UNIX s: the host's clock,
+    or one corrected to a reference, ``vehicle_agent.clock.CorrectedWall``); with ``--epoch @FILE``
+    this waits for the epoch (call it once the program's code is loaded, before it opens anything)."""
     epoch = args.epoch
     if isinstance(epoch, EpochFile):
         epoch = wait_for_epoch(epoch.path)
-    return MissionClock(epoch, args.speedup)
+    return MissionClock(epoch, args.speedup, wall=wall)
 
 
 def add_clock_flags(parser: argparse.ArgumentParser) -> None:

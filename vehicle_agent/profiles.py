@@ -250,6 +250,12 @@ class Profile:
     #: rather than by its UTC: ArduPilot SITL's UTC ran 0.66 s behind the host's, and a real
     #: autopilot's UTC is unknown until its GPS has time.
     clock_from_arrival: bool = False
+    #: Where the agent takes mission time from by default (``--clock``): ``autopilot``, our SITL's
+    #: SYSTEM_TIME, which is the mission clock itself; ``host``, the companion's clock (NTP
+    #: assumed) for the real autopilots, whose SITL UTC lags the host's (ArduPilot's by 0.66 s)
+    #: while the ground side keeps the host's time.  On real vehicles, ``--clock autopilot``
+    #: takes their GPS time.
+    mission_clock: str = "autopilot"
     #: Request the turn rate through a :class:`TurnRateRatio` (an airframe that slips in turns).
     adapt_turn_ratio: bool = False
     #: The autopilot leaves the guided mode by itself when the setpoints stop (PX4's offboard-loss
@@ -330,6 +336,7 @@ class Px4Copter(Profile):
     mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
     body_rates = True
     clock_from_arrival = True
+    mission_clock = "host"
     leaves_mode_without_stream = True
     setpoint = staticmethod(_local_velocity_altitude_yaw_rate)
     hold_setpoint = staticmethod(_hover_at_altitude)
@@ -352,6 +359,7 @@ class ArduCopter(Profile):
     mode_params = set_mode_params(ARDUCOPTER_GUIDED)
     body_rates = True
     clock_from_arrival = True
+    mission_clock = "host"
     setpoint = staticmethod(_local_velocity_yaw_rate)
     stop_modes = {"hold": _ardupilot_stop_mode("LOITER", ARDUCOPTER_LOITER),
                   "rtl": _ardupilot_stop_mode("RTL", ARDUCOPTER_RTL),
@@ -375,6 +383,7 @@ class Px4Plane(Profile):
     mode_params = set_mode_params(PX4_MAIN_OFFBOARD)
     body_rates = True
     clock_from_arrival = True
+    mission_clock = "host"
     adapt_turn_ratio = True
     leaves_mode_without_stream = True
     setpoint = staticmethod(_px4_plane_attitude)
@@ -398,6 +407,7 @@ class ArduPlane(Profile):
     max_telemetry_hz = 25.0
     body_rates = True
     clock_from_arrival = True
+    mission_clock = "host"
     adapt_turn_ratio = True
     setpoint = staticmethod(_bank_attitude)
     stop_modes = {"hold": _ardupilot_stop_mode("LOITER", ARDUPLANE_LOITER),

@@ -35,8 +35,9 @@ from __future__ import annotations
 import operator
 import re
 import struct
+import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -383,7 +384,7 @@ def bad_reason(text: str) -> str:
 
 class MavlinkEncoder:
     """Packs messages as one MAVLink 2 system/component; with a ``signing`` key, signs every
-    frame as link ``link_id`` (timestamps from the wall clock, ``vehicle_agent.signing``).
+    frame as link ``link_id`` (timestamps from ``wall_clock``, UNIX s, ``vehicle_agent.signing``).
 
     Each frame packed takes the encoder's next sequence number (0, 1, ... 255, 0, ...), as
     pymavlink's ``MAVLink.send`` numbers what it sends: ground stations count a link's loss from
@@ -391,14 +392,16 @@ class MavlinkEncoder:
     link quality).  So one encoder serves one sender on one link, and a frame packed is a frame
     sent."""
 
-    def __init__(self, system_id: int, component_id: int, signing: SigningKey | None = None, link_id: int = 0) -> None:
+    def __init__(self, system_id: int, component_id: int, signing: SigningKey | None = None, link_id: int = 0,
+                 wall_clock: Callable[[], float] = time.time) -> None:
         self.system_id = system_id
         self.component_id = component_id
         self.signed = signing is not None
         if signing is None:
             self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         else:
-            self._mav = SigningMAVLink(signing, link_id, srcSystem=system_id, srcComponent=component_id)
+            self._mav = SigningMAVLink(signing, link_id, srcSystem=system_id, srcComponent=component_id,
+                                       wall_clock=wall_clock)
 
     def pack(self, message) -> bytes:
         """The frame of ``message``, with the next sequence number."""
