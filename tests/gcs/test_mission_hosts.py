@@ -125,3 +125,27 @@ def test_a_team_on_a_serial_radio_tracks_within_the_simulator_spread_of_the_radi
     delays_s = [entry["heard_s"] - entry["stamp_s"] for entry in agent["neighbours"].values()]
     assert all(0.0 < d < 0.3 for d in delays_s), delays_s  # the air's delay, not the relay's
     assert "messages: no relay, serial-radio" in done.stdout
+
+
+@root_only
+def test_a_team_across_hosts_through_the_relay_on_a_radio_host(tmp_path):
+    """``--hosts netns --swarm-link relay``: the relay on a host of its own, between the vehicles'
+    hosts, with the mission's 0.5 s delay; J (eq. (29)) inside the simulator's 1 cm start spread
+    of the same file (widened 1 %), and the relay's delivery as on one host."""
+    mission_path = write_team_mission(tmp_path / "m.yaml", 30.0)  # (TEAM_COMMS: delay 0.5 s)
+    before = set(namespaces())
+    done, out = _fly(tmp_path, mission_path, "--hosts", "netns", "--swarm-link", "relay")
+    assert set(namespaces()) <= before, "the run left network namespaces behind"
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    children = json.loads((out / "processes.json").read_text())["children"]
+    assert children["relay"]["argv"][3].endswith("-radio")
+    assert summary["hosts"]["hosts"]["radio"] == "10.201.0.2" and summary["group_link"] is None
+    spread = start_spread(load_mission(mission_path), position_sigma_m=SPREAD_POSITION_M,
+                          heading_sigma_rad=SPREAD_HEADING_RAD)
+    assert summary["J_complete"] and summary["warnings"] == [], summary["warnings"]
+    assert spread["J_p5"] * (1 - J_MARGIN) <= summary["J"] <= spread["J_p95"] * (1 + J_MARGIN), (summary["J"], spread)
+    totals = summary["relay"]["totals"]
+    # every frame to both other agents, but for the first few: the relay learns an agent's address
+    # from its first frame (417 of 420 measured)
+    assert 2 * totals["received"] - 6 <= totals["delivered"] <= 2 * totals["received"] and totals["received"] > 0
