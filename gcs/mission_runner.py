@@ -47,7 +47,7 @@ import yaml
 
 from gcs.hosts import host_layout
 from gcs.progress import Progress
-from sitl.netns import NetnsError
+from sitl.netns import NetnsError, remove_orphans
 from vehicle_agent.clock import ready_marker, release_epoch
 from vehicle_agent.mission import Mission, MissionError
 from vehicle_agent.process import die_with_parent, write_stats_file
@@ -373,6 +373,9 @@ def run_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: fl
                         on_stop=on_stop, stop_timeout_s=stop_timeout_s, layout=layout, clock=clock,
                         clock_offsets_s=clock_offsets_s)
     run = MissionRun(plan, keep_going=keep_going, restart_after_s=restart_after_s)
+    if layout.network is not None and (orphans := remove_orphans()):
+        print(f"swarmtrack: removed {len(orphans)} network namespaces of runs that were killed: "
+              f"{', '.join(orphans)}", file=sys.stderr)
     try:
         layout.create()  # (removed again by itself if it fails half-way)
     except NetnsError as error:

@@ -16,6 +16,7 @@ on the network is the relay's job (``sitl.relay``), run on a host of its own.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 from typing import Sequence
@@ -48,6 +49,18 @@ def remove_stale(tag: str = "") -> list[str]:
     gone = [name for name in namespaces() if name.startswith(PREFIX + tag)]
     for name in gone:
         subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    return gone
+
+
+def remove_orphans() -> list[str]:
+    """Remove the namespaces of mission runners that are gone (``PREFIX + PID + "-" ...``, the
+    runner's pid no longer a process: killed before it could clean up); their names."""
+    gone = []
+    for name in namespaces():
+        tag = name[len(PREFIX):].split("-", 1)[0]
+        if name.startswith(PREFIX) and tag.isdigit() and not os.path.exists(f"/proc/{int(tag)}"):
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+            gone.append(name)
     return gone
 
 

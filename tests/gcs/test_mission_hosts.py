@@ -149,3 +149,22 @@ def test_a_team_across_hosts_through_the_relay_on_a_radio_host(tmp_path):
     # every frame to both other agents, but for the first few: the relay learns an agent's address
     # from its first frame (417 of 420 measured)
     assert 2 * totals["received"] - 6 <= totals["delivered"] <= 2 * totals["received"] and totals["received"] > 0
+
+
+@root_only
+def test_the_namespaces_of_a_killed_runner_are_removed_by_the_next_netns_run(tmp_path):
+    """A runner killed by SIGKILL cannot remove its namespaces; they are named after its pid, and
+    the next ``--hosts netns`` mission removes those whose runner is gone (``remove_orphans``)."""
+    from sitl.netns import VirtualNetwork, remove_orphans
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid that no longer runs (and is not reused within the test)
+    orphan = VirtualNetwork(str(dead.pid), ["ground", "v1"]).create()
+    alive = VirtualNetwork(str(os.getpid()), ["ground"]).create()  # this test's own: left alone
+    try:
+        removed = remove_orphans()
+        assert set(removed) == {orphan.namespace("ground"), orphan.namespace("v1"), orphan.switch}
+        assert alive.namespace("ground") in namespaces()
+    finally:
+        orphan.remove()
+        alive.remove()
