@@ -1,19 +1,12 @@
 """docs/deploy.md keeps its promise: every shell block is run by a test, which runs its text, or
-says why it is not run here; and the two sections that other work writes are left to it."""
+says why it is not run here."""
 
 from __future__ import annotations
 
 import re
 
-from tests.deploy.guide import GUIDE, shell_blocks
+from tests.deploy.guide import shell_blocks
 from tests.processes import REPO
-
-#: Sections of the guide that are written with other items of issue 23: only their placeholder.
-PLACEHOLDERS = {
-    "The swarm link between companions": "(Written with issue 23 item 1: broadcast, multicast and serial-radio swarm links.)",
-    "Clocks": "(Written with issue 23 item 3.)",
-}
-
 
 def test_every_shell_block_is_run_by_a_test_or_says_why_not():
     blocks = shell_blocks()
@@ -34,10 +27,3 @@ def test_every_shell_block_is_run_by_a_test_or_says_why_not():
         elif not any(f'"{block.block_id}"' in (REPO / test).read_text() for test in tests):
             problems.append(f"{where}: none of {tests} runs block {block.block_id!r}")
     assert not problems, "\n".join(problems)
-
-
-def test_the_swarm_link_and_clock_sections_are_left_to_their_items():
-    text = GUIDE.read_text(encoding="utf-8")
-    sections = dict(re.findall(r"^## ([^\n]+)\n(.*?)(?=^## |\Z)", text, re.S | re.M))
-    for title, line in PLACEHOLDERS.items():
-        assert sections.get(title, "").strip() == line, f"section {title!r}: {sections.get(title)!r}"
