@@ -264,6 +264,7 @@ class Agent:
         #: Each peer's smallest (arrival - stamp) seen, mission s: the network's quickest delivery
         #: plus how far that peer's clock is behind ours (the offsets the team's clocks show).
         self.peer_delay_min_s: dict[int, float] = {}
+        self._other_autopilot_warned = False  # (an autopilot of another sysid heard: said once)
         self.mission = config.mission
         self.control = config.mission.control
         self.speed_m_s = config.mission.vehicles.speed_m_s
@@ -358,6 +359,12 @@ class Agent:
         """Take one message from the autopilot link; what was done with it (its handler in
         ``AUTOPILOT_HANDLERS``, a message of the start-up's ``Startup.TAKES``, or ignored)."""
         if msg.get_srcSystem() != self.config.sysid or msg.get_srcComponent() != 1:
+            if (not self._other_autopilot_warned and msg.get_srcComponent() == 1 and msg.get_type() == "HEARTBEAT"
+                    and msg.type != mavlink2.MAV_TYPE_GCS and self.status.phase == Phase.WAITING_FOR_AUTOPILOT):
+                self._other_autopilot_warned = True
+                log.warning("agent %d: the autopilot link carries the autopilot of system %d, not %d: --sysid must be "
+                            "its SYSID_THISMAV (ArduPilot) or MAV_SYS_ID (PX4); waiting for system %d",
+                            self.config.sysid, msg.get_srcSystem(), self.config.sysid, self.config.sysid)
             return ignored("other_system")
         kind = msg.get_type()
         if kind == "COMMAND_ACK" and self.safe_stop is not None:

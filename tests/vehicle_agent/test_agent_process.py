@@ -793,3 +793,37 @@ def test_agent_asks_for_its_position_and_attitude_at_the_control_rate_and_the_gl
                          mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1e6 / GLOBAL_POSITION_RATE_HZ,
                          mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000}
     assert GLOBAL_POSITION_RATE_HZ == 5.0
+
+
+def test_an_autopilot_of_another_sysid_is_said_once_and_not_taken(tmp_path, caplog):
+    """An agent whose ``--sysid`` is not its autopilot's (SYSID_THISMAV / MAV_SYS_ID) waits for its
+    own, and says once what it hears instead: otherwise the only sign is a counter."""
+    from vehicle_agent.agent import Agent, AgentConfig, open_agent_links
+    from vehicle_agent.clock import ManualClock
+    from vehicle_agent.profiles import get_profile
+
+    mission_path = tmp_path / "m.yaml"
+    mission_path.write_text(MISSION_YAML)
+    port = free_udp_port()
+    config = AgentConfig(sysid=1, mission=load_mission(mission_path), profile=get_profile("kinematic"),
+                         autopilot=f"udpin:127.0.0.1:{port}", swarm=f"udpout:127.0.0.1:{free_udp_port()}",
+                         target=f"udpin:127.0.0.1:{free_udp_port()}")
+    agent = Agent(config, ManualClock(start_s=-5.0), open_agent_links(config))
+    other = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    heartbeat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 3, 3)
+    ground = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle, caplog.at_level("WARNING", "swarmtrack.agent"):
+        try:
+            for _ in range(3):
+                vehicle.sendto(heartbeat.pack(other), ("127.0.0.1", port))
+                vehicle.sendto(ground.pack(gcs), ("127.0.0.1", port))
+                time.sleep(0.05)
+                agent.step()
+        finally:
+            agent.close()
+    said = [r.getMessage() for r in caplog.records if "autopilot of system" in r.getMessage()]
+    assert said == ["agent 1: the autopilot link carries the autopilot of system 2, not 1: --sysid must be its "
+                    "SYSID_THISMAV (ArduPilot) or MAV_SYS_ID (PX4); waiting for system 1"]
+    assert agent.status.phase == "waiting for autopilot"
+    assert agent.autopilot.stats.ignored_by_reason["other_system"] == 6
