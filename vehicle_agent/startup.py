@@ -323,7 +323,13 @@ class Startup:
         self.last_setpoint_s = -math.inf
         self.pilot_since_s: float | None = None
         self.pilot_mode: int | None = None
-        self._resume_check = False
+        # A vehicle found armed, at start, in a mode the agent did not ask for is someone else's
+        # (the agent was restarted while a pilot had it, or after a team stop): it yields.  Except
+        # where the autopilot leaves the guided mode by itself when the setpoints stop (PX4's
+        # offboard-loss failsafe, our SITL's loiter): there a restarted agent cannot tell the
+        # failsafe's mode from a pilot's, and takes the vehicle back.
+        self._resume_check = not profile.leaves_mode_without_stream
+        self._link_came_back = False
 
     # ---------------------------------------------------------- commands
 
@@ -449,6 +455,7 @@ class Startup:
         autopilot found armed in a mode we did not ask for is the pilot's: the agent yields
         instead of asking for its mode again."""
         self._resume_check = was_flying
+        self._link_came_back = True
         self.heartbeat = None
         self.view = AutopilotView()
         self.configured = False
@@ -480,7 +487,7 @@ class Startup:
         if self._resume_check and self.heartbeat is not None:
             self._resume_check = False
             if self.view.armed and self.view.custom_mode != self.profile.custom_mode:
-                self._yield(now_s, "after the link came back")
+                self._yield(now_s, "after the link came back" if self._link_came_back else "before the agent started")
                 return
         for earlier in range(index):
             holds = self.steps[earlier].holds
@@ -512,6 +519,7 @@ class Startup:
 
     def resume_at_mode(self, now_s: float) -> None:
         """Back to the mode step (and what follows it): the agent takes the vehicle again."""
+        self._resume_check = False  # (deliberately: the pilot's mode has lasted retake_after_pilot_s)
         self._enter(self.index_of[Phase.MODE], now_s)
 
     def yield_to_pilot(self, now_s: float, when: str = "") -> None:
@@ -519,6 +527,7 @@ class Startup:
         self._yield(now_s, when)
 
     def _yield(self, now_s: float, when: str = "") -> None:
+        self._resume_check = False
         view = self.view
         self.status.phase = PILOT
         self.pilot_since_s = now_s

@@ -204,3 +204,21 @@ def test_ardupilot_fence_parameters_are_its_fence_type_bits_and_rtl():
     assert circle == {"FENCE_ALT_MAX": 210.0, "FENCE_RADIUS": 540.0, "FENCE_TYPE": 3, "FENCE_ACTION": 1,
                       "FENCE_ENABLE": 1}
     assert autopilot_fence(get_profile("kinematic"), Safety(fence=Fence(radius_m=50.0)), 0.0) == ()  # (no fence in our SITL)
+
+
+def test_an_agent_started_beside_a_vehicle_armed_in_the_pilots_mode_leaves_it_to_the_pilot():
+    """A companion must not fight the pilot, also when its agent (re)starts mid-flight (systemd's
+    Restart=, a reboot): on ArduPilot, whose GUIDED stays without setpoints, an armed vehicle in
+    another mode was put there by someone else, and the agent yields at once.  On PX4, whose
+    offboard-loss failsafe leaves OFFBOARD by itself, the same sight may be that failsafe, and a
+    restarted agent takes the vehicle back (docs/deploy.md: stop the unit before taking a vehicle)."""
+    copter = Bench("ardupilot-copter")
+    assert copter.feed(heartbeat(LOITER, True)) == PILOT
+    assert not copter.commands(mavlink2.MAV_CMD_DO_SET_MODE)
+    assert copter.said[-1][0].startswith("pilot took over") and "before the agent started" in copter.said[-1][0]
+    disarmed = Bench("ardupilot-copter")  # the usual start: on the ground, disarmed
+    assert disarmed.feed(heartbeat(LOITER, False)) != PILOT
+    in_guided = Bench("ardupilot-copter")  # restarted while flying its mode: it goes on
+    assert in_guided.feed(heartbeat(GUIDED, True)) != PILOT
+    px4 = Bench("px4-copter")
+    assert px4.feed(heartbeat(PX4_POSCTL, True)) != PILOT and px4.status.counters.pilot_takeovers == 0
