@@ -165,6 +165,12 @@ class VehicleSettings:
         write_settings(self.env_file, values)
         return read_environment_file(self.env_file)
 
+    def write_kinematic(self, autopilot: str, swarm: str, target: str, epoch_unix_s: float) -> dict[str, str]:
+        """The settings of an agent flying our SITL vehicle: this folder's mission and key, the
+        kinematic profile, these links and epoch."""
+        return self.write(MISSION=str(self.etc / "mission.yaml"), PROFILE="kinematic", AUTOPILOT=autopilot,
+                          SWARM=swarm, TARGET=target, SIGNING_KEY=str(self.etc / "team.key"), EPOCH=str(epoch_unix_s))
+
 
 @pytest.fixture
 def vehicle1(board, team_key):

@@ -48,10 +48,8 @@ def test_a_ground_station_shares_the_link_through_mavproxy_and_keeps_charge(agen
     gcs = Client()
     router = None
     epoch = round(time.time() + 2.0)
-    settings = vehicle1.write(MISSION=str(vehicle1.etc / "mission.yaml"), PROFILE="kinematic",
-                              AUTOPILOT=f"udpin:127.0.0.1:{agent_port}", SWARM=f"udpout:127.0.0.1:{free_udp_port()}",
-                              TARGET=f"udpin:127.0.0.1:{free_udp_port()}", SIGNING_KEY=str(vehicle1.etc / "team.key"),
-                              EPOCH=str(epoch))
+    settings = vehicle1.write_kinematic(f"udpin:127.0.0.1:{agent_port}", f"udpout:127.0.0.1:{free_udp_port()}",
+                                        f"udpin:127.0.0.1:{free_udp_port()}", epoch)
     stats = vehicle1.run / "swarmtrack" / INSTANCE / "stats.json"
     journal = vehicle1.run / "journal.log"
     try:

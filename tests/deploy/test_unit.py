@@ -108,10 +108,8 @@ def test_the_unit_flies_its_vehicle_comes_back_after_a_crash_and_stops_it_in_hol
     swarm.bind(("127.0.0.1", 0))
     swarm.settimeout(5.0)
     target_port = free_udp_port()
-    settings = vehicle1.write(MISSION=str(vehicle1.etc / "mission.yaml"), PROFILE="kinematic",
-                              AUTOPILOT=f"{bridge.device},921600", SWARM=f"udpout:127.0.0.1:{swarm.getsockname()[1]}",
-                              TARGET=f"udpin:127.0.0.1:{target_port}", SIGNING_KEY=str(vehicle1.etc / "team.key"),
-                              EPOCH=str(epoch))
+    settings = vehicle1.write_kinematic(f"{bridge.device},921600", f"udpout:127.0.0.1:{swarm.getsockname()[1]}",
+                                        f"udpin:127.0.0.1:{target_port}", epoch)
     stats = vehicle1.run / "swarmtrack" / INSTANCE / "stats.json"
     journal = vehicle1.run / "journal.log"
     mission = str(vehicle1.etc / "mission.yaml")
