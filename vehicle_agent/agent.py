@@ -925,12 +925,14 @@ class Agent:
     def clock_report(self) -> dict:
         """Where mission time comes from and what the clocks showed: ``source`` (autopilot: the
         host's clock corrected to the autopilot's SYSTEM_TIME; host: as it is), ``correction_s``
-        (added to the host's clock, wall s) and the readings it came from, ``host_offset_s`` (a
+        (added to the host's clock, wall s), the readings it followed and refused and whether it
+        locked (``vehicle_agent.clock.CorrectedWall``), ``host_offset_s`` (a
         test's deliberate error of this host's clock), and each peer's ``peer_delay_min_s``."""
         sync = self.clock_sync
         return {"source": "host" if sync is None else "autopilot",
                 "correction_s": None if sync is None else round(sync.offset_s, 6),
                 "readings": 0 if sync is None else sync.samples,
+                "refused": 0 if sync is None else sync.refused, "locked": None if sync is None else sync.locked,
                 "host_offset_s": self.config.host_clock_offset_s,
                 "peer_delay_min_s": {str(k): round(v, 6) for k, v in sorted(self.peer_delay_min_s.items())}}
 

@@ -14,6 +14,7 @@ starts when the slowest process can take part, whatever the team size or the mac
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import time
@@ -62,8 +63,16 @@ def release_epoch(epoch_file: str | Path, epoch_unix_s: float) -> None:
     replace_file(epoch_file, repr(epoch_unix_s))
 
 
-#: A corrected clock takes its offset from the latest this many readings of its reference.
+#: A corrected clock takes its offset from the latest this many readings of its reference ...
 CLOCK_SYNC_WINDOW = 30
+#: ... once this many of them agree to within ``CLOCK_AGREEMENT_S`` (wall s): locked.  Locked, a
+#: reading more than ``CLOCK_GATE_S`` from the offset is refused (counted), never followed: one
+#: absurd or forged SYSTEM_TIME must not move a team's mission clock, nor many of them in flight.
+CLOCK_LOCK_READINGS = 3
+CLOCK_AGREEMENT_S = 0.05
+CLOCK_GATE_S = 0.05
+#: A reference reading outside these UNIX times (2015 .. 2100) is no clock's.
+PLAUSIBLE_UNIX_S = (1.42e9, 4.1e9)
 
 
 class CorrectedWall:
@@ -73,26 +82,45 @@ class CorrectedWall:
 
     Called, it gives the corrected UNIX time: ``host() + offset_s``.  :meth:`observe` takes one
     reading of the reference, ``reference_s`` as it was sent, and the host time it arrived at; the
-    reading is late by the link's latency, never early, so the offset is the largest of the last
-    ``window`` candidates ``reference - arrival`` (the reading that came quickest).  Until the first
-    reading the offset is 0: the host's own clock (NTP assumed).  ``host`` is the host's clock
-    (UNIX s)."""
+    reading is late by the link's latency, never early, so the offset is the largest candidate
+    ``reference - arrival`` of the last ``window`` readings.  It locks (``locked``) once
+    ``CLOCK_LOCK_READINGS`` candidates agree to ``CLOCK_AGREEMENT_S``; until then the offset is
+    0, the host's own clock (NTP assumed).  Locked, it follows only readings within
+    ``CLOCK_GATE_S`` of its offset (it slews, never steps: the lock comes in the pre-flight);
+    the others are counted in ``refused``, as are implausible ones.  ``host``: the host's clock,
+    UNIX s."""
 
     def __init__(self, host: Callable[[], float] = time.time, window: int = CLOCK_SYNC_WINDOW) -> None:
         self.host = host
         self.offset_s = 0.0
-        self.samples = 0
+        self.samples = 0  # readings followed
+        self.refused = 0  # readings refused: implausible, or (locked) outside the gate
+        self.locked = False
         self._candidates: deque[float] = deque(maxlen=window)
 
     def __call__(self) -> float:
         return self.host() + self.offset_s
 
-    def observe(self, reference_s: float, arrival_host_s: float) -> float:
-        """One reading of the reference clock; the offset now (s, added to the host's clock)."""
-        self._candidates.append(reference_s - arrival_host_s)
+    def observe(self, reference_s: float, arrival_host_s: float) -> bool:
+        """One reading of the reference clock; whether it was followed."""
+        low, high = PLAUSIBLE_UNIX_S
+        candidate = reference_s - arrival_host_s
+        if not (low <= reference_s <= high and math.isfinite(candidate)):
+            self.refused += 1
+            return False
+        if self.locked and abs(candidate - self.offset_s) > CLOCK_GATE_S:
+            self.refused += 1
+            return False
+        self._candidates.append(candidate)
         self.samples += 1
+        if not self.locked:
+            agreeing = [c for c in self._candidates if abs(c - candidate) <= CLOCK_AGREEMENT_S]
+            if len(agreeing) < CLOCK_LOCK_READINGS:
+                return True
+            self.locked = True
+            self._candidates = deque(agreeing, maxlen=self._candidates.maxlen)
         self.offset_s = max(self._candidates)
-        return self.offset_s
+        return True
 
 
 class Clock(Protocol):

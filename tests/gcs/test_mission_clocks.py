@@ -8,6 +8,7 @@ and the summary says why."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -24,17 +25,37 @@ SPEEDUP = 3.0
 DELAY_S = 0.5  # the relay's (TEAM_COMMS)
 
 
-def test_a_corrected_wall_takes_the_quickest_reading_of_its_reference():
-    host_s = [100.0]
-    wall = CorrectedWall(lambda: host_s[0], window=3)
-    assert wall() == 100.0 and wall.samples == 0  # the host's clock until the first reading
+def test_a_corrected_wall_locks_on_agreeing_readings_and_takes_the_quickest():
+    host_s = [1.7e9]
+    wall = CorrectedWall(lambda: host_s[0], window=5)
+    assert wall() == 1.7e9 and not wall.locked  # the host's clock until it locks
     # The reference is 2 s behind the host; readings arrive 5, 1 and 3 ms after they were sent.
     for latency_s in (0.005, 0.001, 0.003):
-        wall.observe(reference_s=host_s[0] - 2.0 - latency_s, arrival_host_s=host_s[0])
-    assert wall.offset_s == pytest.approx(-2.001) and wall() == pytest.approx(97.999)
-    for latency_s in (0.004, 0.004, 0.004):  # the 1 ms reading falls out of the window
+        assert wall.observe(reference_s=host_s[0] - 2.0 - latency_s, arrival_host_s=host_s[0])
+    assert wall.locked and wall.offset_s == pytest.approx(-2.001) and wall() == pytest.approx(1.7e9 - 2.001)
+    for latency_s in (0.004,) * 5:  # the 1 ms reading falls out of the window
         wall.observe(host_s[0] - 2.0 - latency_s, host_s[0])
-    assert wall.offset_s == pytest.approx(-2.004) and wall.samples == 6
+    assert wall.offset_s == pytest.approx(-2.004) and wall.samples == 8
+
+
+def test_absurd_or_forged_readings_never_move_a_corrected_wall():
+    """What the fuzz test sends on the autopilot link (``tests/fuzz.py``): SYSTEM_TIME 1e9 s
+    ahead, 1e6 s behind, 2**63 us; before the lock they cannot make one (they disagree with each
+    other), after it they are outside the gate."""
+    host_s = 1.7e9
+    wall = CorrectedWall(lambda: host_s)
+    absurd = (host_s + 1e9, host_s - 1e6, 2 ** 63 / 1e6, math.nan, 0.0)
+    for reference_s in absurd:
+        wall.observe(reference_s, host_s)
+    assert not wall.locked and wall.offset_s == 0.0
+    for _ in range(3):
+        wall.observe(host_s + 0.25, host_s)  # the autopilot's clock, 0.25 s ahead
+    assert wall.locked and wall.offset_s == pytest.approx(0.25)
+    refused = wall.refused
+    for _ in range(1000):  # a flood of one forged reading, in flight
+        for reference_s in absurd + (host_s + 0.4,):
+            assert not wall.observe(reference_s, host_s)
+    assert wall.offset_s == pytest.approx(0.25) and wall.refused == refused + 6000
 
 
 def _fly(tmp_path, *flags):
