@@ -243,9 +243,9 @@ def _message_lines(summary: dict, totals: dict, delay: dict, number) -> list[str
 def _clock_lines(summary: dict) -> list[str]:
     """The agents' mission clocks: where from, the corrections made, and the quickest a peer's
     state came (its network delay plus how far the clocks disagree), when worth saying: a
-    correction or a deliberate host-clock error over 1 ms."""
+    correction over 10 ms (more than our SITL's own SYSTEM_TIME step), or a deliberate host-clock error."""
     clocks = {name: c for name, c in (summary.get("clocks") or {}).items() if c}
-    if not any(abs(c.get("correction_s") or 0.0) > 1e-3 or c.get("host_offset_s") for c in clocks.values()):
+    if not any(abs(c.get("correction_s") or 0.0) > 0.01 or c.get("host_offset_s") for c in clocks.values()):
         return []
     parts = []
     for name, c in sorted(clocks.items()):
