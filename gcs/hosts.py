@@ -56,9 +56,13 @@ class HostLayout:
     """The hosts of one mission and their addresses; ``network`` is the ``sitl.netns``
     network of a ``netns`` layout (made by :meth:`create`, removed by :meth:`remove`)."""
 
-    kind: str
     swarm_link: str
     network: object | None = None  # sitl.netns.VirtualNetwork
+
+    @property
+    def kind(self) -> str:
+        """``one`` or ``netns`` (``HOST_LAYOUTS``): whether there is a network of hosts."""
+        return "one" if self.network is None else "netns"
 
     def address(self, host: str) -> str:
         """Where the other hosts reach ``host``."""
@@ -112,7 +116,7 @@ def host_layout(mission: Mission, hosts: str = "one", swarm_link: str = "relay",
         if swarm_link == "multicast":
             raise MissionError("--swarm-link", "", "multicast on one host would go out on this machine's own "
                                "network; use --hosts netns, or --swarm-link broadcast")
-        return HostLayout("one", swarm_link)
+        return HostLayout(swarm_link)
     if os.geteuid() != 0:
         raise MissionError("--hosts", "", "netns makes network namespaces: it needs root")
     if sitl != "processes":
@@ -121,7 +125,7 @@ def host_layout(mission: Mission, hosts: str = "one", swarm_link: str = "relay",
 
     names = [GROUND, *([RADIO] if swarm_link == "relay" else []),
              *(vehicle_host(k) for k in range(1, mission.vehicle_count + 1))]
-    return HostLayout("netns", swarm_link, VirtualNetwork(tag or runner_tag(os.getpid()), names))
+    return HostLayout(swarm_link, VirtualNetwork(tag or runner_tag(os.getpid()), names))
 
 
 def runner_tag(pid: int) -> str:

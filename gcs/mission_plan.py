@@ -237,8 +237,8 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     made wrong by the k-th (tests of companions whose clocks disagree)."""
     n = mission.vehicle_count
     real = AUTOPILOTS[autopilot]
-    layout = layout or HostLayout("one", "relay")
-    at = layout.address
+    layout = layout or HostLayout("relay")
+    at = layout.address  # (on one host every host's address is 127.0.0.1, and hosts only name processes)
     ground = at(GROUND)
     base_m, step_m = altitude_stack_m(mission, autopilot)
     ports = free_udp_ports(2 + 2 * n)
@@ -249,7 +249,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     radio_dir = out_dir.resolve() / "radio"  # --swarm-link serial-radio: the members' ports
     epoch_file = out_dir / "epoch"
     # Every child also stops by itself shortly after the end, should the runner itself be killed.
-    clock_flags = [*([] if clock is None else ["--clock", clock])]
+    clock_flags = [] if clock is None else ["--clock", clock]
     clock = ["--epoch", f"@{epoch_file}", "--speedup", repr(speedup), "--duration-s", repr(mission.duration_s + ORPHAN_SLACK_S)]
     m = str(mission_path)
     plan = MissionPlan(mission_path, out_dir, speedup, time.time() + startup_wall_s,
@@ -268,15 +268,14 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
     if layout.swarm_link == "serial-radio":
         add(Child("radio", [python, "-m", "sitl.serial_radio", "--members", str(n), "--links-dir", str(radio_dir),
                             "--speedup", repr(speedup)],
-                  host=RADIO if layout.network is not None else GROUND, epoch_aware=False,
+                  host=RADIO, epoch_aware=False,
                   ready_path=member_port(radio_dir, n)))
     if relay:
         add(Child("relay", [python, "-m", "sitl.relay_cli", "--listen", f"udpin:{at(RADIO)}:{relay_port}",
                             "--mission", m, "--tap", f"udpout:{ground}:{log_port}",
                             "--stats-file", str(stats_path(out_dir, "relay")),
                             # SCHED_FIFO keeps delivery within 1 ms on a loaded machine (falls back if not allowed).
-                            "--rt-priority", str(RELAY_RT_PRIORITY), *clock, "-v"],
-                  host=RADIO if layout.network is not None else GROUND))
+                            "--rt-priority", str(RELAY_RT_PRIORITY), *clock, "-v"], host=RADIO))
     def stats_file(name: str) -> list[str]:
         # and SCHED_FIFO below the relay's for the light, timing-critical processes (not the logger):
         # on a loaded machine their wake-ups are otherwise late by milliseconds, which moves J.
@@ -309,13 +308,13 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
             return group
         if not relay:
             return f"{member_port(radio_dir, k)},{SERIAL_RADIO_BAUD}"
-        return f"udpout:{at(RADIO if layout.network is not None else GROUND)}:{relay_port}"
+        return f"udpout:{at(RADIO)}:{relay_port}"
 
     for k in range(1, n + 1):
         add(Child(f"agent{k}", [python, "-m", "vehicle_agent", "--sysid", str(k), "--mission", m, *signing,
                                 "--autopilot", agent_links[k - 1], *agent_flags[k - 1],
                                 "--swarm", swarm_of(k),
-                                "--target", f"udpin:{at(vehicle_host(k)) if layout.network is not None else ground}:{sensor_ports[k - 1]}",
+                                "--target", f"udpin:{at(vehicle_host(k))}:{sensor_ports[k - 1]}",
                                 "--log", f"udpout:{ground}:{log_port}", "--on-stop", on_stop,
                                 "--stop-timeout-s", repr(stop_timeout_s), *clock_flags,
                                 *(["--test-clock-offset-s", repr(clock_offsets_s[k - 1])]
@@ -335,7 +334,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
                                   "--out", f"udpout:{ground}:{log_port}", "--out", f"udpout:{ground}:{GCS_PORT}",
                                   "--alt-m", repr(base_m + step_m * (k - 1)), *clock, *stats_file(f"vehicle{k}"), "-v"],
                   host=vehicle_host(k)))
-    target_to = [at(vehicle_host(k)) if layout.network is not None else ground for k in range(1, n + 1)]
+    target_to = [at(vehicle_host(k)) for k in range(1, n + 1)]
     add(Child("target", [python, "-m", "sitl", "target", "--mission", m, "--sysid", str(TARGET_SYSID),
                          *[a for host, p in zip(target_to, sensor_ports) for a in ("--out", f"udpout:{host}:{p}")],
                          "--out", f"udpout:{ground}:{log_port}", *clock, *stats_file("target"), "-v"], host=GROUND))
