@@ -221,7 +221,22 @@ class _Group:
             missions, lambda m: 1.0 / m.control.rate_hz if m.control.rate_hz > 0 else 0.0
         )
         self.sensor_period_s = _per_mission(missions, lambda m: m.target.sensor_period_s)
-        self.lag = LagCoefficients(_per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
+        self.calibrated = any(m.vehicles.calibration for m in missions)
+        calibration = [[m.vehicles.calibration_of(k) for k in range(1, n + 1)] for m in missions]
+
+        def per_vehicle(name: str) -> NDArray:
+            return np.array([[getattr(c, name) for c in row] for row in calibration], dtype=float)  # (M, N)
+
+        self.lag = LagCoefficients(per_vehicle("steering_tau_s") if self.calibrated else
+                                   _per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
+        #: What each vehicle flies for its command u (``vehicles.calibration``): gain u(t - d) + bias
+        #: at its own speed, (M, N) each; d in whole steps, and the command history it reads, (M, N, L).
+        self.turn_rate_gain = per_vehicle("turn_rate_gain")
+        self.turn_rate_bias_rad_s = per_vehicle("turn_rate_bias_rad_s")
+        self.dead_steps = np.rint(per_vehicle("dead_time_s") / dt).astype(np.int64)
+        self.command_history = np.zeros((m_count, n, int(self.dead_steps.max(initial=0)) + 1))
+        self.flown_speed_m_s = per_vehicle("speed_m_s") if self.calibrated else self.speed_m_s
+        self.speed_ramp = _speed_ramp(per_vehicle("speed_ramp_tau_s"), dt, self.steps)
 
         initial = [m.initial_states() for m in missions]
         self.position_m = np.array([p for p, _ in initial])  # (M, N) complex
@@ -314,6 +329,31 @@ class _Group:
                 )
             )
         return results
+
+
+def _speed_ramp(ramp_tau_s: NDArray, dt_s: float, steps: int) -> NDArray:
+    """The speed ramp from rest, ``1 - exp(-t / tau)`` averaged over each step ``[k dt, (k+1) dt]``:
+    (R, M, N) for the first R steps, until every vehicle's factor is 1 (after it, every speed is
+    its own); (0, M, N) when no vehicle ramps.  Both engines read this table, so they agree."""
+    if not (ramp_tau_s > 0).any():
+        return np.zeros((0, *ramp_tau_s.shape))
+    tau = np.where(ramp_tau_s > 0, ramp_tau_s, 1.0)
+    rows = min(steps, int(math.ceil(40.0 * float(ramp_tau_s.max()) / dt_s)) + 1)
+    start = (np.arange(rows) * dt_s)[:, None, None]
+    factor = 1.0 - tau / dt_s * np.exp(-start / tau) * -np.expm1(-dt_s / tau)
+    return np.where(ramp_tau_s > 0, factor, 1.0)
+
+
+def _flown_command(group: _Group, k: int, command: NDArray) -> NDArray:
+    """What the vehicles fly at step ``k`` for their agents' ``command`` (M, N) under
+    ``vehicles.calibration``: gain times the command of ``dead_steps`` steps ago (0 before t = 0)
+    plus bias."""
+    history = group.command_history
+    length = history.shape[2]
+    history[:, :, k % length] = command
+    delayed = np.take_along_axis(history, ((k - group.dead_steps) % length)[:, :, None], axis=2)[:, :, 0]
+    delayed = np.where(k >= group.dead_steps, delayed, 0.0)
+    return group.turn_rate_gain * delayed + group.turn_rate_bias_rad_s
 
 
 def _fly_group_numpy(
@@ -442,14 +482,17 @@ def _fly_group_numpy(
             recorded["running_J"].append(terms.J)
 
         if k < steps:
-            flown = command
+            flown = _flown_command(group, k, command) if group.calibrated else command
+            flown_speed = group.flown_speed_m_s
+            if k < len(group.speed_ramp):
+                flown_speed = flown_speed * group.speed_ramp[k]
             if outages and (group.ladder_step >= Step.HOLD).any():  # the autopilot's AUTO_LOITER / AUTO_RTL
                 ladder = group.ladder_step[:, None]
                 automatic = np.where(ladder == Step.RTL, orbit_turn_rate(position, heading, 0j, speed),
                                      loiter_turn_rate(speed))
                 flown = np.where(ladder >= Step.HOLD, np.clip(automatic, -SITL_TURN_MAX_RAD_S, SITL_TURN_MAX_RAD_S),
-                                 command)
-            position, heading, turn_rate = step(position, heading, turn_rate, flown, speed, lag)
+                                 flown)
+            position, heading, turn_rate = step(position, heading, turn_rate, flown, flown_speed, lag)
         if progress is not None and (k % progress_every == 0 or k == steps) and k > reported:
             progress(m_count * (k - reported))
             reported = k
@@ -484,12 +527,17 @@ def _fly_group_compiled(
     def per_mission(values: NDArray) -> NDArray:
         return np.ascontiguousarray(np.broadcast_to(values, (m_count, 1))[:, 0], dtype=values.dtype)
 
+    def per_vehicle(values: NDArray, dtype=float) -> NDArray:
+        return np.ascontiguousarray(np.broadcast_to(values, (m_count, n)), dtype=dtype)
+
     vehicles = (group.position_m, group.heading_rad, group.turn_rate_rad_s, group.command_rad_s)
     params = (
         per_mission(group.speed_m_s), *(per_mission(group.gains[name]) for name in ("K", "alpha", "omega0", "Ks")),
         per_mission(group.use_klein), group.predict,
-        per_mission(lag.decay), per_mission(lag.heading_gain_s), per_mission(lag.curvature_s2), cost.rho_t0_m,
+        per_vehicle(lag.decay), per_vehicle(lag.heading_gain_s), per_vehicle(lag.curvature_s2), cost.rho_t0_m,
     )
+    flight = (group.calibrated, per_vehicle(group.flown_speed_m_s), group.turn_rate_gain, group.turn_rate_bias_rad_s,
+              group.dead_steps, group.command_history, group.speed_ramp)
     radio_params = (network.period_s, network.delay_s, network.jitter_s, network.loss, network.continuous,
                     network.has_draws)
     draw_cursor = np.zeros(m_count, dtype=np.int64)
@@ -534,7 +582,7 @@ def _fly_group_compiled(
                  network.sent, network.delivered, network.lost, network.stale, draws, draw_cursor)
         simulator_kernel.advance(k_start, k_limit, overran, steps, dt, EPS_S, ZERO_DISTANCE, expm1, vehicles, params,
                                  radio_params, radio, tables.as_tuple(), target, loop, scratch, sums, record,
-                                 record_every, rec)
+                                 record_every, rec, flight)
         if overran.any():
             raise RuntimeError("broadcast model overran its in-flight slots")  # a bug, not input
         if progress is not None:

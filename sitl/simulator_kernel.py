@@ -246,7 +246,7 @@ def broadcasts_due(broadcasts, period_s, continuous, k_start, k_stop, dt_s, eps_
 
 
 def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1, vehicles, params, radio_params,
-             radio, tables, target, loop, scratch, cost, record, record_every, rec):
+             radio, tables, target, loop, scratch, cost, record, record_every, rec, flight):
     """Fly steps ``k_start..k_limit - 1`` of every mission of the batch.
 
     Within a step the order is :func:`sitl.simulator.simulate`'s: broadcasts at t, deliveries
@@ -266,7 +266,10 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
     its closed-form positions and velocities per step); ``loop`` (the sensed target, sensor and
     control counters and periods); ``scratch`` the control tick's intermediates and, with
     ``predict``, each believer's table propagated to the tick; ``cost`` the sums of (29); ``rec`` the recorded samples
-    (R, M[, N]).
+    (R, M[, N]); ``flight`` what each vehicle flies for its command (``vehicles.calibration``,
+    ``sitl.simulator._flown_command``): whether any mission is calibrated, speed, gain, bias, dead
+    time in steps (M, N) each, the command history (M, N, L) and the speed ramp (R, M, N).  The
+    lag's coefficients are per vehicle (M, N).
     """
     loop_function, loop_data, loop_args, loop_dimensions, loop_steps, minus_alpha_distance, weight = expm1
     position, heading, turn_rate, command = vehicles
@@ -283,6 +286,9 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
     centroid_sum, vehicle_sum = cost
     (rec_time, rec_position, rec_heading, rec_turn_rate, rec_command, rec_target_position, rec_target_velocity,
      rec_centroid, rec_J) = rec
+    calibrated, flown_speed, turn_rate_gain, turn_rate_bias, dead_steps, command_history, speed_ramp = flight
+    history_length = command_history.shape[2]
+    ramp_steps = speed_ramp.shape[0]
     m_count, n = position.shape
     slots = arrival_s.shape[1]
 
@@ -464,14 +470,24 @@ def _advance(k_start, k_limit, overran, steps, dt_s, eps_s, zero_distance, expm1
             if kk < steps:  # sitl.dynamics.step, with the command held
                 for i in range(n):
                     u = command[m, i]
+                    flown_v = v
+                    if calibrated:  # sitl.simulator._flown_command and the speed ramp
+                        command_history[m, i, kk % history_length] = u
+                        delayed = 0.0
+                        if kk >= dead_steps[m, i]:
+                            delayed = command_history[m, i, (kk - dead_steps[m, i]) % history_length]
+                        u = turn_rate_gain[m, i] * delayed + turn_rate_bias[m, i]
+                        flown_v = flown_speed[m, i]
+                    if kk < ramp_steps:
+                        flown_v = flown_v * speed_ramp[kk, m, i]
                     error = turn_rate[m, i] - u
-                    heading_end = heading[m, i] + u * dt_s + error * heading_gain_s[m]
+                    heading_end = heading[m, i] + u * dt_s + error * heading_gain_s[m, i]
                     half_turn = 0.5 * (heading_end - heading[m, i])
                     chord = _multiply(_unit(heading[m, i] + half_turn),
-                                      complex(dt_s * _sin_ratio(half_turn), error * curvature_s2[m]))
-                    position[m, i] = position[m, i] + _scale(chord, v)
+                                      complex(dt_s * _sin_ratio(half_turn), error * curvature_s2[m, i]))
+                    position[m, i] = position[m, i] + _scale(chord, flown_v)
                     heading[m, i] = heading_end
-                    turn_rate[m, i] = u + error * decay[m]
+                    turn_rate[m, i] = u + error * decay[m, i]
 
 
 advance = numba.njit(cache=True, nogil=True, parallel=True)(_advance) if AVAILABLE else _advance

@@ -29,6 +29,17 @@ Key reference (units in the names; frames as in ``vehicle_agent.frames``)::
       initial: REQUIRED         # [{position_m: [x, y], heading_rad}] or
                                 # {random: {count: N, within_m: 5.0}} (uniform in a disc about
                                 # the origin, uniform headings, drawn from seed)
+      calibration: []           # per vehicle, how it really flies (the simulator's dynamics;
+                                # `swarmtrack calibrate RUN` fits it from a flight, gcs.calibration);
+                                # each entry's keys left out (or null) keep the mission's model:
+        - sysid: 1              #   the vehicle (1..N), at most one entry each
+          steering_tau_s: null  #   its lag (31), s (null: vehicles.steering_tau_s)
+          turn_rate_gain: 1.0   #   K: it flies K u (+ bias) for the command u
+          turn_rate_bias_rad_s: 0.0  # b, rad/s, added to what it flies
+          dead_time_s: 0.0      #   d: it answers u(t - d); the simulator rounds d to whole dt_s
+          speed_m_s: null       #   its ground speed, m/s (null: vehicles.speed_m_s; the laws still
+                                #   run at vehicles.speed_m_s, as each agent does)
+          speed_ramp_tau_s: 0.0 #   > 0: from rest at t = 0, speed V (1 - exp(-t / this)) (a hover start)
     control:
       law: REQUIRED             # klein (three vehicles only) | beacon
       K: 0.5                    # centroid matching gain, (4) and (14)
@@ -320,10 +331,37 @@ def initial_states(value: Any, source: str, key: str) -> tuple[InitialState, ...
 
 
 @dataclass(frozen=True)
+class VehicleCalibration:
+    """How one vehicle really flies, for the simulator (``gcs.calibration`` fits it from a flight's
+    tlog): it turns at ``omega`` with ``steering_tau_s * d(omega)/dt = turn_rate_gain *
+    u(t - dead_time_s) + turn_rate_bias_rad_s - omega`` for its agent's command ``u``, at
+    ``speed_m_s`` (ramped up from rest with ``speed_ramp_tau_s``).  A key left out or null keeps
+    the mission's model (``vehicles.steering_tau_s``, ``vehicles.speed_m_s``)."""
+
+    sysid: int = spec(integer(1), doc="the vehicle (1..N)")
+    steering_tau_s: float | None = spec(optional_number(0.0), None, "its steering lag (31), s; null = the mission's")
+    turn_rate_gain: float = spec(number(0.0, exclusive_minimum=True), 1.0, "flown / commanded turn rate")
+    turn_rate_bias_rad_s: float = spec(number(), 0.0, "turn rate flown at zero command, rad/s")
+    dead_time_s: float = spec(number(0.0), 0.0, "delay before it answers a command, s (whole dt_s steps)")
+    speed_m_s: float | None = spec(optional_number(0.0, exclusive_minimum=True), None,
+                                   "its ground speed, m/s; null = the mission's")
+    speed_ramp_tau_s: float = spec(number(0.0), 0.0, "> 0: speed V (1 - exp(-t / this)) from rest at t = 0")
+
+
+@dataclass(frozen=True)
 class Vehicles:
     initial: tuple[InitialState, ...] | RandomInitial = spec(initial_states, doc="initial states")
     speed_m_s: float = spec(number(0.0, exclusive_minimum=True), 1.0, "constant airspeed")
     steering_tau_s: float = spec(number(0.0), 1.0, "steering lag (31); 0 = ideal unicycle")
+    calibration: tuple[VehicleCalibration, ...] = spec(list_of(VehicleCalibration), (),
+                                                       "per vehicle, how it really flies (simulator only)")
+
+    def calibration_of(self, sysid: int) -> VehicleCalibration:
+        """Vehicle ``sysid``'s calibration with the mission's values filled in (the defaults: the
+        mission's model, unchanged, for a vehicle without an entry)."""
+        entry = next((c for c in self.calibration if c.sysid == sysid), VehicleCalibration(sysid=sysid))
+        return replace(entry, steering_tau_s=self.steering_tau_s if entry.steering_tau_s is None else entry.steering_tau_s,
+                       speed_m_s=self.speed_m_s if entry.speed_m_s is None else entry.speed_m_s)
 
 
 @dataclass(frozen=True)
@@ -476,6 +514,13 @@ def _check_consistency(mission: Mission) -> None:
         )
     if comms.period_s == 0.0 and comms.radio is not None:
         raise MissionError(src, "comms.radio", "needs broadcasts (comms.period_s > 0); continuous knowledge has no radio")
+    seen: set[int] = set()
+    for i, entry in enumerate(mission.vehicles.calibration):
+        if entry.sysid > n:
+            raise MissionError(src, f"vehicles.calibration[{i}].sysid", f"is {entry.sysid}, the team has vehicles 1..{n}")
+        if entry.sysid in seen:
+            raise MissionError(src, f"vehicles.calibration[{i}].sysid", f"vehicle {entry.sysid} is calibrated twice")
+        seen.add(entry.sysid)
     for i, turn in enumerate(mission.target.turns):
         if turn.end_s <= turn.start_s:
             raise MissionError(src, f"target.turns[{i}]", "end_s must be after start_s")
