@@ -6,7 +6,7 @@ This bench measures which ``tau`` fits real autopilots: it starts each SITL with
 ``sitl.real_autopilots`` (binaries from ``SWARMTRACK_ARDUPILOT_DIR`` / ``SWARMTRACK_PX4_DIR``), takes
 the vehicle to flight in its guided/offboard mode, holds straight flight, then commands turn-rate
 steps (``0 -> +a -> -a -> 0 -> -a -> +a -> 0`` rad/s, ``--step-s`` each) at the vehicle's natural
-speed, and fits a first-order lag with gain and dead time (``bench/first_order_fit.py``) to the
+speed, and fits a first-order lag with gain and dead time (``sitl/response_fit.py``) to the
 turn rate flown, measured as the derivative of the heading (ATTITUDE.yaw) and, separately, of the
 ground course (LOCAL_POSITION_NED velocity): never ATTITUDE.yawspeed, a body rate that reads
 cos(bank) of the heading rate in a banked turn.
@@ -61,7 +61,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from arguments import comma_separated  # noqa: E402
-from first_order_fit import Fit, fit_first_order, step_metrics  # noqa: E402
+from sitl.response_fit import Fit, fit_first_order, step_metrics  # noqa: E402
 from relay_delay import cpu_seconds  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
@@ -594,7 +594,7 @@ def _plot(flight: Flight, fits: dict[str, Fit], windows: dict[str, int], out_dir
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from first_order_fit import central_difference, model_rate
+    from sitl.response_fit import central_difference, model_rate
 
     fig, ax = plt.subplots(figsize=(10, 4.5))
     t0 = flight.switch_s[0]

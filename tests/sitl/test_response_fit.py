@@ -1,4 +1,4 @@
-"""The turn-response bench's fit (bench/first_order_fit.py) recovers a known first-order lag.
+"""The turn-response fit (``sitl.response_fit``: the bench's steps and a mission's commands) recovers a known first-order lag.
 
 The data are not made with the fit's own closed form: a first-order lag with dead time, eq. (31) of
 *Target Tracking Control with Limited Communication and Steering Dynamics* with a gain,
@@ -8,15 +8,10 @@ integrated from it, sampled at 50 Hz with white noise, as the bench records ATTI
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-
-from first_order_fit import fit_first_order  # noqa: E402
+from sitl.response_fit import fit_first_order
 
 SWITCH_S = np.array([8.0, 16.0, 24.0, 32.0, 40.0, 48.0])
 LEVELS_RAD_S = np.array([0.2, -0.2, 0.0, -0.2, 0.2, 0.0])
@@ -63,3 +58,43 @@ def test_too_short_a_record_is_refused():
     t, heading = _heading_record(1.0, 0.4, 0.0, noise_rad=0.0, seed=0)
     with pytest.raises(ValueError, match="too few samples"):
         fit_first_order(t[:10], heading[:10], SWITCH_S, LEVELS_RAD_S)
+
+
+def _mission_record(gain: float, tau_s: float, dead_time_s: float, bias: float, noise_rad: float, seed: int):
+    """A smooth law-like command at 20 Hz ticks over 60 s, the lag integrated by explicit Euler at
+    1 ms (not the fit's closed form), the heading sampled at 10 Hz with noise."""
+    rng = np.random.default_rng(seed)
+    ticks = np.arange(0.0, 60.0, 0.05)
+    command = 0.3 * np.sin(2 * np.pi * ticks / 17.0) + 0.15 * np.sin(2 * np.pi * ticks / 5.3 + 1.0)
+    dt = 1e-3
+    t = np.arange(0.0, 60.0, dt)
+    index = np.searchsorted(ticks, t - dead_time_s, side="right") - 1
+    u = np.where(index >= 0, command[np.clip(index, 0, None)], 0.0)
+    omega = np.zeros_like(t)
+    for i in range(len(t) - 1):
+        omega[i + 1] = omega[i] + dt * (gain * u[i] + bias - omega[i]) / tau_s
+    heading = np.concatenate([[0.0], np.cumsum(omega[:-1] * dt)])
+    samples = np.arange(0, len(t), 100)
+    return ticks, command, t[samples], heading[samples] + noise_rad * rng.standard_normal(len(samples))
+
+
+@pytest.mark.parametrize("gain, tau_s, dead_time_s, bias", [(1.0, 0.8, 0.0, 0.0), (0.85, 1.45, 0.2, 0.01),
+                                                             (1.1, 0.3, 0.1, -0.005)])
+def test_a_missions_commands_give_back_the_lag_gain_dead_time_and_bias(gain, tau_s, dead_time_s, bias):
+    from sitl.response_fit import fit_ticked_commands
+
+    ticks, command, t, heading = _mission_record(gain, tau_s, dead_time_s, bias, 0.002, 0)
+    fit = fit_ticked_commands(ticks, command, t, heading)
+    assert fit.tau_s == pytest.approx(tau_s, rel=0.06, abs=0.03)
+    assert fit.gain == pytest.approx(gain, rel=0.02)
+    assert fit.dead_time_s == pytest.approx(dead_time_s, abs=0.03)
+    assert fit.bias_rad_s == pytest.approx(bias, abs=2e-3)
+    assert fit.rms_rad_s < 0.2 * fit.rate_rms_rad_s
+
+
+def test_too_few_valid_samples_is_a_one_line_error():
+    from sitl.response_fit import fit_ticked_commands
+
+    ticks, command, t, heading = _mission_record(1.0, 0.5, 0.0, 0.0, 0.0, 0)
+    with pytest.raises(ValueError, match="too few samples"):
+        fit_ticked_commands(ticks, command, t, heading, valid=t < 1.5)

@@ -1,4 +1,6 @@
-"""Fit a first-order lag with dead time to a measured turn-rate response.
+"""Fit a first-order lag with dead time to a measured turn-rate response: to the steps of
+``bench/autopilot_turn_response.py`` (:func:`fit_first_order`) and to a mission's own commands
+(:func:`fit_ticked_commands`, which ``gcs.calibration`` uses on a flight's tlog).
 
 The paper's steering dynamics, eq. (31) of *Target Tracking Control with Limited Communication and
 Steering Dynamics*, are a first-order lag ``tau * d(omega)/dt = u - omega`` between the commanded
@@ -7,13 +9,19 @@ u) and a dead time ``d``, so the model fitted here is
 
     tau * d(omega)/dt = K * u(t - d) - omega,      measured rate = omega + b
 
-with ``u`` piecewise constant (the bench's steps) and ``b`` a constant rate offset.
+with ``u`` piecewise constant (the bench's steps, or a mission's control ticks) and ``b`` a
+constant rate offset.
 
 The measured rate is never differentiated from noisy samples point by point: it is the central
 difference of the unwrapped heading over ``2 h`` (``h`` a few samples), and the model is put
 through the *same* operator (the difference of its closed-form integral), so the window's
 smoothing does not bias ``tau``. ``K`` and ``b`` enter linearly (least squares for each
 ``(tau, d)``); ``tau`` and ``d`` come from a grid refined twice. Only numpy.
+
+On a mission the command changes at every control tick (thousands of switches): there the
+model's turn rate and heading are carried tick to tick by the exact recursion of (31) for a
+command held over a tick (all ``tau`` of the grid at once), and the heading at any sample time
+``t - d`` is the closed form from the tick before it; ``d`` only moves where it is read.
 """
 
 from __future__ import annotations
@@ -221,3 +229,107 @@ def step_metrics(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, le
         out.append(StepMetrics(_first_time(progress, times, 0.632), _first_time(progress, times, 0.9),
                                max(float(np.max(progress)) - 1.0, 0.0)))
     return out
+
+
+@dataclass(frozen=True)
+class TickedFit:
+    """A response fitted to a mission's commands: rates rad/s, times s; ``samples`` the measured
+    rates fitted (each the central difference over ``2 h`` samples, :func:`central_difference`)."""
+
+    gain: float
+    tau_s: float
+    dead_time_s: float
+    bias_rad_s: float
+    rms_rad_s: float
+    samples: int
+    #: the rms of the measured rate about its mean: ``rms_rad_s`` against it says how much the model explains
+    rate_rms_rad_s: float
+
+
+def _ticked_integrals(tick_s: NDArray[np.float64], command: NDArray[np.float64], taus: NDArray[np.float64]):
+    """The unit-gain response to ``command[j]`` held over ``[tick_s[j], tick_s[j+1])`` from rest at
+    ``tick_s[0]``, for each tau (T,): its turn rate and heading integral at every tick, (T, J) each."""
+    dt = np.diff(tick_s)
+    decay = np.exp(-dt[None, :] / taus[:, None])  # (T, J - 1)
+    gain_s = taus[:, None] * (1.0 - decay)
+    omega = np.zeros((len(taus), len(tick_s)))
+    for j in range(len(dt)):
+        omega[:, j + 1] = command[j] + (omega[:, j] - command[j]) * decay[:, j]
+    increments = command[None, :-1] * dt[None, :] + (omega[:, :-1] - command[None, :-1]) * gain_s
+    integral = np.concatenate([np.zeros((len(taus), 1)), np.cumsum(increments, axis=1)], axis=1)
+    return omega, integral
+
+
+def _integral_at(at_s, tick_s, command, taus, omega, integral):
+    """The heading integral (T, n) at times ``at_s`` (n,): the closed form of (31) from the tick
+    before each (0 before the first tick; the last tick's command held after it)."""
+    j = np.clip(np.searchsorted(tick_s, at_s, side="right") - 1, 0, len(tick_s) - 1)
+    since = np.maximum(at_s - tick_s[j], 0.0)[None, :]
+    u = command[j][None, :]
+    tau = taus[:, None]
+    value = integral[:, j] + u * since + (omega[:, j] - u) * tau * (1.0 - np.exp(-since / tau))
+    return np.where((at_s >= tick_s[0])[None, :], value, 0.0)
+
+
+def _ticked_grid(tick_s, command, t_plus, t_minus, y, taus, deads):
+    """Best ``(rss, tau, d, K, b)`` over ``taus`` x ``deads`` for rates ``y`` measured over the
+    windows ``[t_minus, t_plus]``."""
+    omega, integral = _ticked_integrals(tick_s, command, taus)
+    ym = y.mean()
+    best = (np.inf, 0.0, 0.0, 0.0, 0.0)
+    span = t_plus - t_minus
+    for d in deads:
+        x = (_integral_at(t_plus - d, tick_s, command, taus, omega, integral)
+             - _integral_at(t_minus - d, tick_s, command, taus, omega, integral)) / span
+        xm = x.mean(axis=1)
+        xc = x - xm[:, None]
+        sxx = (xc ** 2).sum(axis=1)
+        k = np.where(sxx > 0, (xc @ (y - ym)) / np.where(sxx > 0, sxx, 1.0), 0.0)
+        b = ym - k * xm
+        rss = ((y[None, :] - (k[:, None] * x + b[:, None])) ** 2).sum(axis=1)
+        i = int(np.argmin(rss))
+        if rss[i] < best[0]:
+            best = (float(rss[i]), float(taus[i]), float(d), float(k[i]), float(b[i]))
+    return best
+
+
+def fit_ticked_commands(tick_s: ArrayLike, command_rad_s: ArrayLike, t_s: ArrayLike, heading_rad: ArrayLike,
+                        valid: ArrayLike | None = None, half_window_samples: int = 3,
+                        max_dead_time_s: float = 1.0, min_dead_time_s: float = -0.1,
+                        dead_time_s: float | None = None, min_samples: int = 20) -> TickedFit:
+    """Fit ``K, tau, d, b`` to a heading record flown on a mission's commands.
+
+    ``tick_s`` (J,) the control ticks (increasing) and ``command_rad_s`` (J,) the command held from
+    each; the response starts from rest at ``tick_s[0]``.  ``t_s`` (n,) and ``heading_rad`` (n,)
+    the measured heading (counter-clockwise positive, unwrapped here; for the laws' heading, the
+    course: the direction of motion), on the same clock; ``valid`` (n,) marks the samples that may
+    be used (e.g. moving fast enough for a course): a rate is fitted where its whole window is
+    valid and at or after the first tick.  ``dead_time_s`` given fixes d.  ``ValueError`` with
+    fewer than ``min_samples`` rates.
+    """
+    ticks = np.asarray(tick_s, dtype=float)
+    command = np.asarray(command_rad_s, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    ok = np.ones(len(t), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    heading = np.unwrap(np.asarray(heading_rad, dtype=float))
+    h = half_window_samples
+    rate = central_difference(t, heading, h)
+    window_ok = np.zeros(len(t), dtype=bool)
+    if len(t) > 2 * h:
+        run = np.convolve(ok.astype(float), np.ones(2 * h + 1), mode="valid") == 2 * h + 1  # (n - 2h,)
+        window_ok[h:-h] = run
+    mask = np.isfinite(rate) & window_ok
+    index = np.flatnonzero(mask)
+    index = index[t[index - h] >= ticks[0]] if len(index) else index
+    if len(index) < min_samples:
+        raise ValueError(f"too few samples to fit ({len(index)}, at least {min_samples} needed)")
+    t_plus, t_minus, y = t[index + h], t[index - h], rate[index]
+    if dead_time_s is not None:
+        min_dead_time_s = max_dead_time_s = dead_time_s
+    deads = np.arange(min_dead_time_s, max_dead_time_s + 1e-9, 0.04)
+    rss, tau, d, k, b = _ticked_grid(ticks, command, t_plus, t_minus, y, np.geomspace(0.02, 8.0, 40), deads)
+    for span_tau, span_d, n in ((1.25, 0.05, 15), (1.04, 0.01, 13)):
+        taus = np.geomspace(tau / span_tau, tau * span_tau, n)
+        deads = np.unique(np.clip(np.linspace(d - span_d, d + span_d, n), min_dead_time_s, max_dead_time_s))
+        rss, tau, d, k, b = _ticked_grid(ticks, command, t_plus, t_minus, y, taus, deads)
+    return TickedFit(k, tau, d, b, float(np.sqrt(rss / len(y))), int(len(y)), float(np.std(y)))
