@@ -122,15 +122,10 @@ def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMP
             "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}
 
 
-def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
-    """The in-process simulator on the mission as a real-autopilot team flew it: from where every
-    vehicle really was at the first cost sample (position, heading), with the airframe's fitted
-    steering lag, at the mission's speed; its J beside the stack's, and the mission file's; and the
-    spread of its J over starts scattered about those (:func:`start_spread`), with whether the
-    stack's J falls within its 5-95 % range.  None without every vehicle's start state."""
-    from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
-
+def flown_starts(mission: Mission, cost: dict) -> list[dict] | None:
+    """``vehicles.initial`` as the team really started (the logger's ``cost.json`` start states:
+    each vehicle at the first cost sample; the file's heading where none was reported), or None
+    without every vehicle's."""
     starts = cost.get("start_states") or {}
     if len(starts) != mission.vehicle_count:
         return None
@@ -140,17 +135,60 @@ def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
         start = starts[f"vehicle_{k}"]
         heading = start["heading_rad"] if start["heading_rad"] is not None else float(np.atleast_1d(headings)[k - 1])
         initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
-    tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
-    flown = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s})
+    return initial
+
+
+def as_flown(mission: Mission, cost: dict, autopilot: str, tlog: Path | None = None) -> dict | None:
+    """The in-process simulator on the mission as a real-autopilot team flew it: from where every
+    vehicle really was at the first cost sample (position, heading), at the mission's speed, with
+    the dynamics fitted from this run's own ``tlog`` (``gcs.calibration``: per vehicle its lag,
+    turn-rate gain, dead time, speed and hover-start ramp, as ``vehicles.calibration``) when every
+    vehicle's fit succeeds, else with the airframe's steering lag fitted to its step response
+    (``FITTED_TAU_S``), else the mission file's; ``dynamics_from`` says which (``calibration`` the
+    block used, ``calibration_problems`` why not).  Its J beside the stack's, the mission file's,
+    the file's lag's (``J_sim_file_tau``) and the table's (``J_sim_table_tau``); and the spread of
+    its J over starts scattered about those (:func:`start_spread`), with whether the stack's J
+    falls within its 5-95 % range.  None without every vehicle's start state."""
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    starts = cost.get("start_states") or {}
+    initial = flown_starts(mission, cost)
+    if initial is None:
+        return None
+    table_tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
+    flown_table = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": table_tau_s})
     flown_file_tau = with_overrides(mission, {"vehicles.initial": initial})
-    sim_flown, sim_flown_file_tau, sim_file = (r.summary() for r in simulate([flown, flown_file_tau, mission],
-                                                                                record=False))
+    block, problems = None, {}
+    if tlog is not None:
+        from gcs.calibration import CalibrationError, calibrate, calibration_block
+
+        try:
+            _, fits, problems = calibrate(Path(tlog), mission=mission)
+        except (CalibrationError, OSError, ValueError) as error:
+            fits, problems = {}, {"run": str(error)}
+        if fits and not problems:
+            block = calibration_block(fits)
+    if block is not None:
+        flown = with_overrides(flown_file_tau, {"vehicles.calibration": block})
+        dynamics_from = "calibration fitted from this run's tlog"
+    else:
+        flown = flown_table
+        dynamics_from = "fitted step response (FITTED_TAU_S)" if autopilot in FITTED_TAU_S else \
+            "the mission file (not fitted yet)"
+    sim_flown, sim_flown_file_tau, sim_table, sim_file = (
+        r.summary() for r in simulate([flown, flown_file_tau, flown_table, mission], record=False))
     j_stack = cost.get("J")
     spread = start_spread(flown)
-    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
-            "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
+    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"),
+            "steering_tau_s": table_tau_s if block is None else
+            round(float(np.mean([entry["steering_tau_s"] for entry in block])), 3),
+            "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S or block else "the mission file (not fitted yet)",
+            "dynamics_from": dynamics_from, "calibration": block,
+            "calibration_problems": {str(k): v for k, v in problems.items()},
             "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
             "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
+            "J_sim_table_tau": sim_table["J"], "table_steering_tau_s": table_tau_s,
             "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"],
             "J_sim_start_spread": spread,
             "J_within_start_spread": None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])}
@@ -298,7 +336,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J_complete": j_complete(cost),
         "warnings": data_warnings(cost) + late_flyers(agents) + clock_warnings(mission, plan, clocks),
         "autopilot": plan.autopilot,
-        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),
+        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot, out_dir / "mission.tlog"),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,

@@ -1,0 +1,57 @@
+"""Which calibrated parameters move J: the simulator on runs as flown, with each parameter of the
+fit (``gcs.calibration``) added in turn and each left out of the full set, beside the stack's J.
+
+    python bench/calibration_terms.py RUN_DIR [RUN_DIR ...]
+
+For each run (a ``swarmtrack mission run`` folder: its tlog, mission.yaml, cost.json and
+summary.json) it prints the fit table, then J of the simulator from the run's own start states
+(``gcs.mission_summary.flown_starts``) with: the file's lag, the airframe's table lag
+(``FITTED_TAU_S``), the fitted lag alone, then +dead time, +gain, +speed, +ramp, +bias
+(cumulative), and the full set less each one; each with its ratio to the stack's J.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gcs.calibration import calibrate, calibration_block, table  # noqa: E402
+from gcs.mission_summary import FITTED_TAU_S, flown_starts  # noqa: E402
+from sitl.simulator import simulate  # noqa: E402
+from vehicle_agent.mission import with_overrides  # noqa: E402
+
+ORDER = ("steering_tau_s", "dead_time_s", "turn_rate_gain", "speed_m_s", "speed_ramp_tau_s", "turn_rate_bias_rad_s")
+
+
+def main(runs: list[str]) -> int:
+    for run in map(Path, runs):
+        mission, fits, problems = calibrate(run)
+        summary = json.loads((run / "summary.json").read_text())
+        cost = json.loads((run / "cost.json").read_text())
+        j_stack = summary["J"]
+        print(f"{run}: {summary.get('autopilot')}, {mission.vehicle_count} vehicles, {mission.duration_s:g} s, "
+              f"stack J {j_stack:.3f}")
+        print(table(fits, problems))
+        if problems:
+            continue
+        start = with_overrides(mission, {"vehicles.initial": flown_starts(mission, cost)})
+        cases = {"file lag": start,
+                 f"table lag {FITTED_TAU_S.get(summary.get('autopilot'), mission.vehicles.steering_tau_s)}":
+                 with_overrides(start, {"vehicles.steering_tau_s":
+                                        FITTED_TAU_S.get(summary.get("autopilot"), mission.vehicles.steering_tau_s)})}
+        for i in range(1, len(ORDER) + 1):
+            cases["+".join(ORDER[:i])] = with_overrides(start, {"vehicles.calibration":
+                                                                calibration_block(fits, ORDER[:i])})
+        for left_out in ORDER:
+            keys = tuple(k for k in ORDER if k != left_out)
+            cases[f"all but {left_out}"] = with_overrides(start, {"vehicles.calibration": calibration_block(fits, keys)})
+        for (name, _), result in zip(cases.items(), simulate(list(cases.values()), record=False)):
+            print(f"  {name:80s} J {result.J:7.3f}  stack/sim {j_stack / result.J:6.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
