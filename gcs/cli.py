@@ -6,6 +6,7 @@
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
     swarmtrack keygen FILE                                 a fresh MAVLink 2 signing key (mode 0600)
     swarmtrack view RUN [--headless --screenshot F.png]    open a run's recording in the rerun viewer
+    swarmtrack calibrate RUN_DIR [--out FILE]              fit each vehicle's response from a run's tlog
 
 Errors in mission files or flags print one line and exit with status 2; Ctrl-C exits 130.
 """
@@ -105,6 +106,58 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       f"{radio['frames']} frames dropped by full buffers, {radio['lost_range']} copies lost to range, "
                       f"longest wait {radio['max_wait_s']:.2f} s")
     return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import yaml
+
+    from gcs.calibration import CalibrationError, calibrate, calibrated_mission, calibration_block, table, to_dict
+
+    path = Path(args.run_path)
+    try:
+        mission, fits, problems = calibrate(path, Path(args.mission) if args.mission else None)
+    except CalibrationError as error:
+        print(f"swarmtrack: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    if not fits:
+        print(f"swarmtrack: error: {path}: no vehicle could be fitted: {next(iter(problems.values()))}", file=sys.stderr)
+        return EXIT_USAGE
+    comparison = _calibrated_j(path, mission, fits)
+    if args.whole_mission:
+        text = yaml.safe_dump(calibrated_mission(mission, fits).to_dict(), sort_keys=False)
+    else:
+        text = yaml.safe_dump({"vehicles": {"calibration": calibration_block(fits)}}, sort_keys=False)
+    if args.out:
+        Path(args.out).write_text(text, encoding="utf-8")
+    if args.json:
+        print(json.dumps({**to_dict(fits, problems), "calibration": calibration_block(fits), "J": comparison,
+                          "out": args.out}, indent=2))
+    else:
+        print(table(fits, problems))
+        if comparison:
+            print(f"simulator as flown (the run's start states): J {comparison['J_sim_file']:.3f} with the file's "
+                  f"dynamics, {comparison['J_sim_calibrated']:.3f} calibrated; the run's J {comparison['J_run']:.3f}")
+        print(f"wrote {args.out}" if args.out else text, end="\n" if args.out else "")
+    for problem in problems.values():
+        print(f"swarmtrack: {problem}", file=sys.stderr)
+    return 1 if problems else 0
+
+
+def _calibrated_j(path: Path, mission, fits) -> dict | None:
+    """The simulator from a run folder's own start states (``cost.json``), with the file's dynamics
+    and calibrated, beside the run's J; None without them."""
+    from gcs.calibration import calibrated_mission
+    from gcs.mission_summary import flown_starts, read_json
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    cost = read_json(path / "cost.json") if path.is_dir() else {}
+    initial = flown_starts(mission, cost) if cost.get("J") is not None else None
+    if initial is None:
+        return None
+    start = with_overrides(mission, {"vehicles.initial": initial})
+    plain, calibrated = simulate([start, calibrated_mission(start, fits)], record=False)
+    return {"J_run": cost["J"], "J_sim_file": plain.J, "J_sim_calibrated": calibrated.J}
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -437,6 +490,21 @@ def build_parser() -> argparse.ArgumentParser:
                        help="validate and expand the spec, print the count, run nothing")
     sweep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(run=_cmd_sweep)
+
+    calibrate = sub.add_parser(
+        "calibrate", help="fit each vehicle's response from a run's tlog: a vehicles.calibration block",
+        description="From a run folder's mission.tlog (or a .tlog with --mission), fit per vehicle how it answered its "
+        "agent: the course rate against the commanded turn rate (steering lag tau of eq. (31), gain, dead time, bias) "
+        "and its ground speed (mean, and the ramp from a hover start); print the table and the simulator's J on the "
+        "run's starts with and without it, and write the mission file's vehicles.calibration block (docs/fidelity.md). "
+        "Exit status 1 if a vehicle could not be fitted (the others are written), 2 if none could.")
+    calibrate.add_argument("run_path", metavar="RUN_DIR|FILE.tlog", help="a `mission run` folder, or a tlog")
+    calibrate.add_argument("--mission", metavar="FILE", help="the mission flown (default: mission.yaml beside the tlog)")
+    calibrate.add_argument("--out", metavar="FILE", help="write the YAML here (default: print it)")
+    calibrate.add_argument("--whole-mission", action="store_true",
+                           help="write the whole resolved mission with the block added, not the block alone")
+    calibrate.add_argument("--json", action="store_true", help="print the fits as JSON")
+    calibrate.set_defaults(run=_cmd_calibrate)
 
     add_agent_command(sub)
     add_relay_command(sub)
