@@ -7,7 +7,8 @@ For each run (a ``swarmtrack mission run`` folder: its tlog, mission.yaml, cost.
 summary.json) it prints the fit table, then J of the simulator from the run's own start states
 (``gcs.mission_summary.flown_starts``) with: the file's lag, the airframe's table lag
 (``FITTED_TAU_S``), the fitted lag alone, then +dead time, +gain, +speed, +ramp, +bias
-(cumulative), and the full set less each one; each with its ratio to the stack's J.
+(cumulative), then the block ``calibrate`` writes (``BLOCK_KEYS``) and it without each of its
+keys or with each other; each with its ratio to the stack's J.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gcs.calibration import calibrate, calibration_block, table  # noqa: E402
+from gcs.calibration import BLOCK_KEYS, calibrate, calibration_block, table  # noqa: E402
 from gcs.mission_summary import FITTED_TAU_S, flown_starts  # noqa: E402
 from sitl.simulator import simulate  # noqa: E402
 from vehicle_agent.mission import with_overrides  # noqa: E402
@@ -45,9 +46,12 @@ def main(runs: list[str]) -> int:
         for i in range(1, len(ORDER) + 1):
             cases["+".join(ORDER[:i])] = with_overrides(start, {"vehicles.calibration":
                                                                 calibration_block(fits, ORDER[:i])})
-        for left_out in ORDER:
-            keys = tuple(k for k in ORDER if k != left_out)
-            cases[f"all but {left_out}"] = with_overrides(start, {"vehicles.calibration": calibration_block(fits, keys)})
+        cases[f"the block ({', '.join(BLOCK_KEYS)})"] = with_overrides(
+            start, {"vehicles.calibration": calibration_block(fits, BLOCK_KEYS)})
+        for key in ORDER:
+            keys = tuple(k for k in BLOCK_KEYS if k != key) if key in BLOCK_KEYS else BLOCK_KEYS + (key,)
+            cases[f"the block {'without' if key in BLOCK_KEYS else 'with'} {key}"] = with_overrides(
+                start, {"vehicles.calibration": calibration_block(fits, keys)})
         for (name, _), result in zip(cases.items(), simulate(list(cases.values()), record=False)):
             print(f"  {name:80s} J {result.J:7.3f}  stack/sim {j_stack / result.J:6.3f}")
     return 0

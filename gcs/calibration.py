@@ -46,8 +46,10 @@ HOVER_START_FRACTION = 0.5
 COURSE_SPEED_FRACTION = 0.5
 #: Fewest course rates a fit needs (at 10 Hz of telemetry: 3 s of flight).
 MIN_RATE_SAMPLES = 30
-#: What :func:`calibration_block` writes (the rest is printed, not simulated).
-BLOCK_KEYS = ("steering_tau_s", "turn_rate_gain", "dead_time_s", "speed_m_s", "speed_ramp_tau_s")
+#: What :func:`calibration_block` writes: what moved J on the runs measured (`bench/calibration_terms.py`,
+#: docs/fidelity.md): the gain (0.99-1.02 on copters) and the bias moved it by 0.2 % or less, and are
+#: printed, not simulated.
+BLOCK_KEYS = ("steering_tau_s", "dead_time_s", "speed_m_s", "speed_ramp_tau_s")
 
 
 class CalibrationError(ValueError):
@@ -71,10 +73,14 @@ class VehicleFit:
     start_speed_m_s: float
 
     def block(self, keys: tuple[str, ...] = BLOCK_KEYS) -> dict:
-        """This vehicle's entry of ``vehicles.calibration``, rounded for a file."""
+        """This vehicle's entry of ``vehicles.calibration``, rounded for a file (a dead time fitted
+        below 0, which the clocks' small disagreement can give, as 0)."""
         digits = {"steering_tau_s": 3, "turn_rate_gain": 3, "dead_time_s": 3, "turn_rate_bias_rad_s": 4,
                   "speed_m_s": 3, "speed_ramp_tau_s": 3}
-        return {"sysid": self.sysid, **{key: round(float(getattr(self, key)), digits[key]) for key in keys}}
+        value = {key: round(float(getattr(self, key)), digits[key]) for key in keys}
+        if "dead_time_s" in value:
+            value["dead_time_s"] = max(value["dead_time_s"], 0.0)
+        return {"sysid": self.sysid, **value}
 
 
 @dataclass
