@@ -328,10 +328,15 @@ def _as_flown_lines(summary: dict) -> list[str]:
     if not flown:
         return []
     ratio = flown["J_ratio"]
-    return [f"  simulator on the mission as flown (start states at t = {flown['first_sample_s']:g} s, steering lag "
-            f"{flown['steering_tau_s']:g} s from {flown['steering_tau_from']}): J = {flown['J_sim']:.3f}"
-            + (f", stack/sim {ratio:.3f}" if ratio else "")
-            + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f});"
+    if flown.get("calibration"):
+        dynamics = f"dynamics {flown['dynamics_from']}, mean lag {flown['steering_tau_s']:g} s"
+        table = f", with the airframe's table lag {flown['table_steering_tau_s']:g} s: {flown['J_sim_table_tau']:.3f}"
+    else:
+        dynamics = f"steering lag {flown['steering_tau_s']:g} s from {flown['steering_tau_from']}"
+        table = ""
+    return [f"  simulator on the mission as flown (start states at t = {flown['first_sample_s']:g} s, {dynamics}): "
+            f"J = {flown['J_sim']:.3f}" + (f", stack/sim {ratio:.3f}" if ratio else "")
+            + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f}{table});"
             f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"] + _spread_lines(summary)
 
 

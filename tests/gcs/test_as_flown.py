@@ -55,3 +55,19 @@ def test_as_flown_judges_the_stacks_j_by_the_spread():
     outside = as_flown(mission, {"start_states": starts, "first_sample_s": 0.0,
                                  "J": 10.0 * inside["J_sim_start_spread"]["J_p95"]}, "px4-copter")
     assert outside["J_within_start_spread"] is False
+
+
+def test_as_flown_says_which_dynamics_it_used_and_why_not_the_runs_own():
+    """Without a tlog, or with one that cannot be fitted, the airframe's table lag (and why); the
+    table's J is reported beside it either way."""
+    mission = _team()
+    positions, headings = mission.initial_states()
+    starts = {f"vehicle_{k + 1}": {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h), "time_s": 0.0}
+              for k, (p, h) in enumerate(zip(positions, headings))}
+    cost = {"start_states": starts, "first_sample_s": 0.0, "J": 5.0}
+    plain = as_flown(mission, cost, "ardupilot-copter")
+    assert plain["dynamics_from"] == "fitted step response (FITTED_TAU_S)" and plain["calibration"] is None
+    assert plain["J_sim"] == plain["J_sim_table_tau"] and plain["table_steering_tau_s"] == FITTED_TAU_S["ardupilot-copter"]
+    missing = as_flown(mission, cost, "ardupilot-copter", tlog=REPO / "no-such-run" / "mission.tlog")
+    assert missing["dynamics_from"] == plain["dynamics_from"] and missing["J_sim"] == plain["J_sim"]
+    assert "no such file" in missing["calibration_problems"]["run"]
