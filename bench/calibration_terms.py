@@ -8,7 +8,10 @@ summary.json) it prints the fit table, then J of the simulator from the run's ow
 (``gcs.mission_summary.flown_starts``) with: the file's lag, the airframe's table lag
 (``FITTED_TAU_S``), the fitted lag alone, then +dead time, +gain, +speed, +ramp, +bias
 (cumulative), then the block ``calibrate`` writes (``BLOCK_KEYS``) and it without each of its
-keys or with each other; each with its ratio to the stack's J.
+keys or with each other; each with its ratio to the stack's J.  Then how far (mean over the
+vehicles, m) the simulator's vehicles are from where the stack's were (its ``mission.rrd``) at
+``TRACK_TIMES_S`` with the file's lag, the table's and calibrated: on a long mission J is chaotic
+(a 0.1 % change of one gain moves it by 25 % on the 150 s copter team), the first seconds are not.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from gcs.mission_summary import FITTED_TAU_S, flown_starts  # noqa: E402
 from sitl.simulator import simulate  # noqa: E402
 from vehicle_agent.mission import with_overrides  # noqa: E402
 
+TRACK_TIMES_S = (2.0, 5.0, 10.0, 20.0, 30.0)
 ORDER = ("steering_tau_s", "dead_time_s", "turn_rate_gain", "speed_m_s", "speed_ramp_tau_s", "turn_rate_bias_rad_s")
 
 
@@ -52,9 +56,33 @@ def main(runs: list[str]) -> int:
             keys = tuple(k for k in BLOCK_KEYS if k != key) if key in BLOCK_KEYS else BLOCK_KEYS + (key,)
             cases[f"the block {'without' if key in BLOCK_KEYS else 'with'} {key}"] = with_overrides(
                 start, {"vehicles.calibration": calibration_block(fits, keys)})
-        for (name, _), result in zip(cases.items(), simulate(list(cases.values()), record=False)):
+        results = simulate(list(cases.values()), record_period_s=0.1)
+        for (name, _), result in zip(cases.items(), results):
             print(f"  {name:80s} J {result.J:7.3f}  stack/sim {j_stack / result.J:6.3f}")
+        _tracks(run / "mission.rrd", mission, {"file lag": results[0], "table lag": results[1],
+                                               "calibrated": results[len(ORDER) + 2]})
     return 0
+
+
+def _tracks(recording_path: Path, mission, results: dict) -> None:
+    """Mean distance (m) between the stack's vehicles (the recording's positions) and each
+    simulation's, at ``TRACK_TIMES_S``."""
+    import numpy as np
+
+    from gcs.recording_reader import read_recording
+
+    recording = read_recording(recording_path)
+    for t in (t for t in TRACK_TIMES_S if t <= mission.duration_s):
+        distances = {}
+        for name, result in results.items():
+            k = np.searchsorted(result.time_s, t - 1e-6)
+            errors = []
+            for v in range(mission.vehicle_count):
+                entity = recording[f"/map/vehicles/{v + 1}/position"]
+                i = min(np.searchsorted(entity.times_s, t - 1e-6), len(entity.times_s) - 1)
+                errors.append(abs(complex(*entity.columns["Points2D:positions"][i][0]) - result.position_m[k, v]))
+            distances[name] = float(np.mean(errors))
+        print(f"  t {t:5.1f} s: stack-sim distance " + ", ".join(f"{n} {d:.2f} m" for n, d in distances.items()))
 
 
 if __name__ == "__main__":
