@@ -11,7 +11,12 @@ Each mission is flown exactly as the multi-process stack flies it, but in lock-s
   control tick) and the estimate is held (``estimator: hold``) or propagated to the control
   time with the reported velocity (``estimator: predict``, which also propagates each held
   neighbour state along the arc of its reported turn rate);
-* the cost (29) is sampled at every integration step, t = 0 and t = duration included.
+* the cost (29) is sampled at every integration step, t = 0 and t = duration included;
+* with ``vehicles.calibration`` each vehicle flies its own response (``_flown_command``): its lag,
+  ``gain * u(t - d) + bias`` for its agent's command ``u`` (d in whole steps, 0 before t = 0), at
+  its own speed, ramped up from rest if it has a ramp; its agent's law still runs at the mission's
+  ``vehicles.speed_m_s``.  Without the block (or with every value the mission's) the numbers are
+  the uncalibrated ones bit for bit.
 
 Within one step at time t the order is: broadcasts at t, deliveries due by t, sensor sample,
 control, cost sample, integration to t + dt.  Missions with the same ``dt_s``,
