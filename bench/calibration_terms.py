@@ -10,7 +10,7 @@ summary.json) it prints the fit table, then J of the simulator from the run's ow
 (cumulative), then the block ``calibrate`` writes (``BLOCK_KEYS``) and it without each of its
 keys or with each other; each with its ratio to the stack's J.  Then how far (mean over the
 vehicles, m) the simulator's vehicles are from where the stack's were (its ``mission.rrd``) at
-``TRACK_TIMES_S`` with the file's lag, the table's and calibrated: on a long mission J is chaotic
+``TRACK_TIMES_S`` with the file's lag, the table's, calibrated, and calibrated with or without the gain: on a long mission J is chaotic
 (a 0.1 % change of one gain moves it by 25 % on the 150 s copter team), the first seconds are not.
 """
 
@@ -59,8 +59,12 @@ def main(runs: list[str]) -> int:
         results = simulate(list(cases.values()), record_period_s=0.1)
         for (name, _), result in zip(cases.items(), results):
             print(f"  {name:80s} J {result.J:7.3f}  stack/sim {j_stack / result.J:6.3f}")
+        by_name = dict(zip(cases, results))
+        block_name = f"the block ({', '.join(BLOCK_KEYS)})"
         _tracks(run / "mission.rrd", mission, {"file lag": results[0], "table lag": results[1],
-                                               "calibrated": results[len(ORDER) + 2]})
+                                               "calibrated": by_name[block_name],
+                                               **{name[len("the block "):]: result for name, result in by_name.items()
+                                                  if name.endswith(" turn_rate_gain") and name.startswith("the block ")}})
     return 0
 
 

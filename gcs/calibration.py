@@ -46,10 +46,11 @@ HOVER_START_FRACTION = 0.5
 COURSE_SPEED_FRACTION = 0.5
 #: Fewest course rates a fit needs (at 10 Hz of telemetry: 3 s of flight).
 MIN_RATE_SAMPLES = 30
-#: What :func:`calibration_block` writes: what moved J on the runs measured (`bench/calibration_terms.py`,
-#: docs/fidelity.md): the gain (0.99-1.02 on copters) and the bias moved it by 0.2 % or less, and are
-#: printed, not simulated.
-BLOCK_KEYS = ("steering_tau_s", "dead_time_s", "speed_m_s", "speed_ramp_tau_s")
+#: What :func:`calibration_block` writes: what moved the simulator toward the stack on the runs
+#: measured (``bench/calibration_terms.py``, docs/fidelity.md).  The gain is neutral where it is 1
+#: (ArduCopter 0.99-1.02) and brings PX4 quads (0.86-0.96) closer; the bias (a few mrad/s) moved J
+#: the wrong way, and is printed, not simulated.
+BLOCK_KEYS = ("steering_tau_s", "turn_rate_gain", "dead_time_s", "speed_m_s", "speed_ramp_tau_s")
 
 
 class CalibrationError(ValueError):
