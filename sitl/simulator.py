@@ -50,7 +50,7 @@ from sitl.kinematic_autopilot import VehicleConfig
 from vehicle_agent.fence import fence_turn_rate
 from vehicle_agent.target_loss import Step, ladder_steps
 from vehicle_agent.laws import ZERO_DISTANCE, check_klein_team, turn_rate_command
-from vehicle_agent.mission import Mission
+from vehicle_agent.mission import Mission, VehicleCalibration
 from vehicle_agent.state_codec import swarm_frame_bytes
 
 ProgressCallback = Callable[[int], None]
@@ -227,10 +227,14 @@ class _Group:
         )
         self.sensor_period_s = _per_mission(missions, lambda m: m.target.sensor_period_s)
         self.calibrated = any(m.vehicles.calibration for m in missions)
-        calibration = [[m.vehicles.calibration_of(k) for k in range(1, n + 1)] for m in missions]
+        calibration = [[m.vehicles.calibration_of(k) for k in range(1, n + 1)] for m in missions] \
+            if self.calibrated else None
+        uncalibrated = VehicleCalibration(sysid=1)
 
-        def per_vehicle(name: str) -> NDArray:
-            return np.array([[getattr(c, name) for c in row] for row in calibration], dtype=float)  # (M, N)
+        def per_vehicle(name: str) -> NDArray:  # (M, N)
+            if calibration is None:
+                return np.full((m_count, n), float(getattr(uncalibrated, name)))
+            return np.array([[getattr(c, name) for c in row] for row in calibration], dtype=float)
 
         self.lag = LagCoefficients(per_vehicle("steering_tau_s") if self.calibrated else
                                    _per_mission(missions, lambda m: m.vehicles.steering_tau_s)[:, None], dt)
