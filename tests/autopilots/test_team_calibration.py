@@ -4,8 +4,8 @@ summary's as-flown simulation uses the fit from the run's tlog.  The fit must be
 of eq. (31) of *Target Tracking Control with Limited Communication and Steering Dynamics* and a
 dead time of a fraction of a second, the mission's speed reached after a hover start) and the
 calibrated simulator's J must be closer to the stack's than the table lag's.  (Measured on
-ArduCopter pairs: tau 0.28-0.33 s, d 0.39-0.42 s, ramp 0.79-0.89 s; stack/sim 0.997-0.998
-calibrated against 1.072-1.073 with the table lag, ``docs/fidelity.md``.)"""
+ArduCopter pairs: tau 0.28-0.33 s, d 0.39-0.48 s, ramp 0.86-0.88 s; stack/sim 0.997-0.999
+calibrated against 1.073-1.078 with the table lag; 127 s wall, ``docs/fidelity.md``.)"""
 
 from __future__ import annotations
 
