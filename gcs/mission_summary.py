@@ -27,7 +27,8 @@ if TYPE_CHECKING:  # (the runner imports this module)
 
 #: The first-order steering lag tau (eq. (31)) fitted to each airframe's turn-rate step response
 #: (``bench/autopilot_turn_response.py``), for the simulation of a real-autopilot mission as
-#: flown; an airframe not measured yet keeps the mission file's tau (the summary says which).
+#: flown when the run's own calibration (``gcs.calibration``) cannot be fitted; an airframe not
+#: measured yet keeps the mission file's tau (the summary says which).
 #: The course rate's fit with no dead time (eq. (31) as written: the direction of motion is what
 #: the laws' heading is), 2026-12-18, ``docs/performance.md``: ArduCopter 0.81 +- 0.16 s, ArduPlane
 #: 0.28 +- 0.09 s (not first-order: it overshoots and rings), PX4 quad 1.45 +- 0.25 s (its course
