@@ -91,22 +91,29 @@ def _grid_fit(t_s, rate, mask, switch_s, levels, h, taus, deads):
     t_plus, t_minus = t_s[index + h], t_s[index - h]
     ends = np.concatenate([t_plus, t_minus])
     y = rate[mask]
-    ym = y.mean()
     best = (np.inf, 0.0, 0.0, 0.0, 0.0)
     for d in deads:
         sp = np.maximum(ends[:, None] - (switch_s[None, :] + d), 0.0)[None]              # (1, 2n, m)
         integral = (steps * (sp - taus * (1.0 - np.exp(-sp / taus)))).sum(axis=2)          # (T, 2n)
         x = (integral[:, :len(index)] - integral[:, len(index):]) / (t_plus - t_minus)    # (T, n)
-        xm = x.mean(axis=1)
-        xc = x - xm[:, None]
-        sxx = (xc ** 2).sum(axis=1)
-        k = np.where(sxx > 0, (xc @ (y - ym)) / np.where(sxx > 0, sxx, 1.0), 0.0)
-        b = ym - k * xm
-        rss = ((y[None, :] - (k[:, None] * x + b[:, None])) ** 2).sum(axis=1)
-        i = int(np.argmin(rss))
-        if rss[i] < best[0]:
-            best = (float(rss[i]), float(taus[i, 0, 0]), float(d), float(k[i]), float(b[i]))
+        rss, i, k, b = _gain_and_bias(x, y)
+        if rss < best[0]:
+            best = (rss, float(taus[i, 0, 0]), float(d), k, b)
     return best
+
+
+def _gain_and_bias(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float, int, float, float]:
+    """The least-squares ``y ~ K x[i] + b`` of each unit-gain model ``x[i]`` (T, n) and the best
+    one: ``(rss, i, K, b)``."""
+    ym = y.mean()
+    xm = x.mean(axis=1)
+    xc = x - xm[:, None]
+    sxx = (xc ** 2).sum(axis=1)
+    k = np.where(sxx > 0, (xc @ (y - ym)) / np.where(sxx > 0, sxx, 1.0), 0.0)
+    b = ym - k * xm
+    rss = ((y[None, :] - (k[:, None] * x + b[:, None])) ** 2).sum(axis=1)
+    i = int(np.argmin(rss))
+    return float(rss[i]), i, float(k[i]), float(b[i])
 
 
 def fit_first_order(t_s: ArrayLike, heading_rad: ArrayLike, switch_s: ArrayLike, levels: ArrayLike,
@@ -275,21 +282,14 @@ def _ticked_grid(tick_s, command, t_plus, t_minus, y, taus, deads):
     """Best ``(rss, tau, d, K, b)`` over ``taus`` x ``deads`` for rates ``y`` measured over the
     windows ``[t_minus, t_plus]``."""
     omega, integral = _ticked_integrals(tick_s, command, taus)
-    ym = y.mean()
     best = (np.inf, 0.0, 0.0, 0.0, 0.0)
     span = t_plus - t_minus
     for d in deads:
         x = (_integral_at(t_plus - d, tick_s, command, taus, omega, integral)
              - _integral_at(t_minus - d, tick_s, command, taus, omega, integral)) / span
-        xm = x.mean(axis=1)
-        xc = x - xm[:, None]
-        sxx = (xc ** 2).sum(axis=1)
-        k = np.where(sxx > 0, (xc @ (y - ym)) / np.where(sxx > 0, sxx, 1.0), 0.0)
-        b = ym - k * xm
-        rss = ((y[None, :] - (k[:, None] * x + b[:, None])) ** 2).sum(axis=1)
-        i = int(np.argmin(rss))
-        if rss[i] < best[0]:
-            best = (float(rss[i]), float(taus[i]), float(d), float(k[i]), float(b[i]))
+        rss, i, k, b = _gain_and_bias(x, y)
+        if rss < best[0]:
+            best = (rss, float(taus[i]), float(d), k, b)
     return best
 
 
