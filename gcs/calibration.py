@@ -15,7 +15,9 @@ agent from mission time 0 to the end:
   hovering at t = 0, under ``HOVER_START_FRACTION`` of its speed) the time constant of a
   first-order ramp with the same distance lost to it (``speed_ramp_tau_s``: the integral of
   ``1 - v/V`` up to 90 % of V, over 0.9);
-* the fit's quality: rms residual against the measured rate's own rms, samples used.
+* the fit's quality: rms residual against the measured rate's own rms (the share of its variance
+  explained: under ``FIRST_ORDER_EXPLAINED`` the table says the response is not first-order, and
+  only tau + d is determined), samples used.
 
 The vehicles' timestamps are their boot clocks placed on mission time by the lower envelope of
 (reception - stamp): the logger's arrival times less their jitter.
@@ -46,6 +48,10 @@ HOVER_START_FRACTION = 0.5
 COURSE_SPEED_FRACTION = 0.5
 #: Fewest course rates a fit needs (at 10 Hz of telemetry: 3 s of flight).
 MIN_RATE_SAMPLES = 30
+#: Below this share of the course rate's variance explained, the table says the response is not
+#: first-order: its tau and dead time are then not separately determined (their sum is).  Measured:
+#: our SITL 0.995-0.998, ArduCopter 0.992-0.999, ArduPlane 0.972-0.978 (it rings), PX4 quads 0.43-0.72.
+FIRST_ORDER_EXPLAINED = 0.98
 #: What :func:`calibration_block` writes: what moved the simulator toward the stack on the runs
 #: measured (``bench/calibration_terms.py``, docs/fidelity.md).  The gain is neutral where it is 1
 #: (ArduCopter 0.99-1.02) and brings PX4 quads (0.86-0.96) closer; the bias (a few mrad/s) moved J
@@ -72,6 +78,11 @@ class VehicleFit:
     speed_m_s: float
     speed_ramp_tau_s: float
     start_speed_m_s: float
+
+    @property
+    def explained(self) -> float:
+        """The share of the course rate's variance the fitted model explains (1 - (rms / rate rms)^2)."""
+        return 1.0 - (self.rms_rad_s / self.rate_rms_rad_s) ** 2 if self.rate_rms_rad_s > 0 else 0.0
 
     def block(self, keys: tuple[str, ...] = BLOCK_KEYS) -> dict:
         """This vehicle's entry of ``vehicles.calibration``, rounded for a file (a dead time fitted
@@ -248,15 +259,17 @@ def calibrated_mission(mission: Mission, fits: dict[int, VehicleFit], keys: tupl
 
 def table(fits: dict[int, VehicleFit], problems: dict[int, str]) -> str:
     """The fits as a text table, one line per vehicle (and each problem)."""
-    lines = ["sysid  tau_s  gain   dead_s  bias_rad_s  rms/rate_rms  samples  speed_m_s  ramp_tau_s  start_m_s"]
+    lines = ["sysid  tau_s  gain   dead_s  bias_rad_s  rms/rate_rms  explained  samples  speed_m_s  ramp_tau_s  start_m_s"]
     for k in sorted(set(fits) | set(problems)):
         if k in problems:
             lines.append(f"{k:5d}  not fitted: {problems[k]}")
             continue
         f = fits[k]
         lines.append(f"{k:5d}  {f.steering_tau_s:5.3f}  {f.turn_rate_gain:5.3f}  {f.dead_time_s:6.3f}  "
-                     f"{f.turn_rate_bias_rad_s:10.4f}  {f.rms_rad_s:.4f}/{f.rate_rms_rad_s:.4f}  {f.samples:7d}  "
-                     f"{f.speed_m_s:9.3f}  {f.speed_ramp_tau_s:10.3f}  {f.start_speed_m_s:9.3f}")
+                     f"{f.turn_rate_bias_rad_s:10.4f}  {f.rms_rad_s:.4f}/{f.rate_rms_rad_s:.4f}  {100 * f.explained:8.1f}%  "
+                     f"{f.samples:7d}  {f.speed_m_s:9.3f}  {f.speed_ramp_tau_s:10.3f}  {f.start_speed_m_s:9.3f}"
+                     + ("" if f.explained >= FIRST_ORDER_EXPLAINED else
+                        f"  (not first-order: tau + dead time {f.steering_tau_s + f.dead_time_s:.2f} s is, each alone is not)"))
     return "\n".join(lines)
 
 
