@@ -3,6 +3,7 @@
     swarmtrack sim MISSION.yaml [MORE.yaml ...] [--json]   fly missions in-process, print J
     swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
     swarmtrack sweep SPEC.yaml [--scheduler ADDRESS]       a parameter sweep on Dask
+    swarmtrack campaign SPEC.yaml [--scheduler ADDRESS]    many multi-process missions on Dask
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
     swarmtrack keygen FILE                                 a fresh MAVLink 2 signing key (mode 0600)
     swarmtrack view RUN [--headless --screenshot F.png]    open a run's recording in the rerun viewer
@@ -153,6 +154,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     return sweep_command(args.spec, out=args.out, scheduler=args.scheduler, workers=args.workers,
                          batch_missions=args.batch_missions, dry_run=args.dry_run, progress=not args.quiet)
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from gcs.campaign import campaign_command
+
+    return campaign_command(args.spec, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                            dry_run=args.dry_run, progress=not args.quiet)
 
 
 def _at_least_one(text: str) -> int:
@@ -369,6 +377,7 @@ def _signing_lines(summary: dict) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     from gcs.paper import DEFAULT_MISSIONS_DIR
     from gcs.radio_study import PERIOD_TEAM, PERIODS_S, TEAM_SIZES
+    from gcs.campaign import CAMPAIGN_DESCRIPTION, CAMPAIGN_EXAMPLE
     from gcs.sweep import SPEC_EXAMPLE, SWEEP_DESCRIPTION
 
     parser = OneLineParser(
@@ -437,6 +446,23 @@ def build_parser() -> argparse.ArgumentParser:
                        help="validate and expand the spec, print the count, run nothing")
     sweep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(run=_cmd_sweep)
+
+    campaign = sub.add_parser("campaign", help="many multi-process missions (repeats, perturbed starts, real "
+                              "autopilots) on a Dask cluster, beside the simulator",
+                              description=CAMPAIGN_DESCRIPTION, epilog=CAMPAIGN_EXAMPLE,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    campaign.add_argument("spec", metavar="SPEC.yaml", help="campaign spec file")
+    campaign.add_argument("--out", metavar="DIR", help="output folder, also where a campaign resumes "
+                          "(default: logs/campaign-<name>)")
+    campaign.add_argument("--scheduler", metavar="ADDRESS",
+                          help="run on this Dask scheduler, e.g. tcp://HOST:8786, whose workers were started with "
+                          "--nthreads 1 --resources mission=1 and see OUT at the same path; default: a local cluster")
+    campaign.add_argument("--workers", type=_at_least_one, metavar="N",
+                          help="local cluster size: missions flown at once (default: every core)")
+    campaign.add_argument("--dry-run", action="store_true",
+                          help="validate the spec, print the runs and how many are already done, fly nothing")
+    campaign.add_argument("-q", "--quiet", action="store_true", help="no progress line per finished run")
+    campaign.set_defaults(run=_cmd_campaign)
 
     add_agent_command(sub)
     add_relay_command(sub)

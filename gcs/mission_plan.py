@@ -16,8 +16,9 @@ file is checked before anything starts (a one-line error, exit 2) and each agent
 ``summary.json`` the path and the key id.  The relay and the logger do not need the key: the
 relay forwards signed frames byte for byte, the logger stores them as they are in the tlog.
 
-Ports come from ``gcs.ports``; vehicles also send to 14550 so that a ground station
-(QGroundControl, MAVProxy) started there sees the whole team.
+Ports come from ``gcs.ports`` (from ``SWARMTRACK_PORT_RANGE`` when set, and real autopilots'
+instances from ``SWARMTRACK_FIRST_INSTANCE``: a campaign's slot); vehicles also send to 14550 so
+that a ground station (QGroundControl, MAVProxy) started there sees the whole team.
 
 Before anything starts, the mission is checked for what only a multi-process run needs (vehicle
 k is sysid k and the target 200: at most 199 vehicles; ``--out`` must be a folder it can make; a
@@ -44,7 +45,7 @@ from sitl.real_autopilots import instance_connections
 from sitl.vehicle_process import SITL_ALTITUDE_STEP_M, SITL_BASE_ALTITUDE_M
 from vehicle_agent.safe_stop import DEFAULT_STOP_ACTION, DEFAULT_STOP_TIMEOUT_WALL_S
 from vehicle_agent.conventions import GCS_PORT, TARGET_SYSID
-from gcs.ports import free_udp_ports
+from gcs.ports import FIRST_INSTANCE_VARIABLE, first_instance, free_udp_ports, port_range_from_environment
 
 STARTUP_WALL_S = 4.0   # mission time 0 at least this long after launch (each child's --epoch wait)
 #: A child still running this long after the mission's end stops by itself (its --duration-s has this slack).
@@ -116,6 +117,7 @@ def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic"
     if autopilot not in AUTOPILOTS:
         raise MissionError("--autopilot", "", f"unknown autopilot {autopilot!r}; expected one of {', '.join(AUTOPILOTS)}")
     altitude_stack_m(mission, autopilot)  # (the mission file's own limits first)
+    port_range_from_environment()  # (a bad SWARMTRACK_PORT_RANGE: one line, before anything starts)
     real = AUTOPILOTS[autopilot]
     if real is not None:
         from sitl.real_autopilots import ARDUPILOT_DIR_VARIABLE, PX4_DIR_VARIABLE, SitlNotFound, sitl_directory
@@ -125,6 +127,9 @@ def check_runnable(mission: Mission, out_dir: Path, autopilot: str = "kinematic"
         if n > MAX_REAL_VEHICLES[real[0]]:
             raise MissionError(mission.source, "vehicles.initial", f"{n} vehicles, but at most "
                                f"{MAX_REAL_VEHICLES[real[0]]} {real[0]} SITL instances fit their port layout")
+        if (first := first_instance()) + n > MAX_REAL_VEHICLES[real[0]]:
+            raise MissionError(FIRST_INSTANCE_VARIABLE, "", f"instances {first}..{first + n - 1}, but {real[0]}'s "
+                               f"port layout has {MAX_REAL_VEHICLES[real[0]]} (0..{MAX_REAL_VEHICLES[real[0]] - 1})")
         try:
             if real[0] == "ardupilot":
                 sitl_directory(ARDUPILOT_DIR_VARIABLE, needs=("ardu" + real[1],))
@@ -290,7 +295,7 @@ def plan_mission(mission: Mission, mission_path: Path, out_dir: Path, speedup: f
         kind, vehicle, profile = real
         homes = real_homes(mission)
         for k in range(1, n + 1):
-            instance = k - 1
+            instance = first_instance() + k - 1  # (SWARMTRACK_FIRST_INSTANCE: a campaign slot's)
             run_dir = out_dir.resolve() / "processes" / f"vehicle{k}"
             home = homes[k - 1]
             add(Child(f"vehicle{k}", [python, "-m", "sitl.real_autopilots", kind, vehicle, "--instance", str(instance),

@@ -104,19 +104,10 @@ def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMP
     Gaussian noise (``position_sigma_m`` on each axis, ``heading_sigma_rad`` on the heading;
     seeded): how much J depends on where exactly a team starts.  Returns the 5th, 50th and 95th
     percentiles with the noise used."""
-    from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
+    from gcs.fidelity import simulated_js
 
-    rng = np.random.default_rng(seed)
-    positions, headings = flown.initial_states()
-    missions = []
-    for _ in range(samples):
-        moved = positions + position_sigma_m * (rng.standard_normal(positions.shape)
-                                                + 1j * rng.standard_normal(positions.shape))
-        turned = headings + heading_sigma_rad * rng.standard_normal(headings.shape)
-        missions.append(with_overrides(flown, {"vehicles.initial": [
-            {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h)} for p, h in zip(moved, turned)]}))
-    js = np.array([r.summary()["J"] for r in simulate(missions, record=False)])
+    js = simulated_js(flown, position_sigma_m=position_sigma_m, heading_sigma_rad=heading_sigma_rad,
+                      samples=samples, seed=seed)
     p5, p50, p95 = (float(v) for v in np.percentile(js, [5, 50, 95]))
     return {"samples": samples, "position_sigma_m": position_sigma_m,
             "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}

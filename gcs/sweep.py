@@ -537,7 +537,8 @@ def write_csv(rows: Sequence[dict], columns: Sequence[str], path: Path) -> None:
 
 
 def write_parquet(rows: Sequence[dict], columns: Sequence[str], path: Path) -> bool:
-    """Write the table as Parquet if pyarrow is installed (the ``parquet`` extra); say whether."""
+    """Write the table as Parquet if pyarrow is installed (the ``parquet`` extra); say whether.
+    None is a null (the CSV's empty cell)."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -546,9 +547,10 @@ def write_parquet(rows: Sequence[dict], columns: Sequence[str], path: Path) -> b
     data = {}
     for column in columns:
         values = [row[column] for row in rows]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values) and \
-                len({type(v) for v in values}) > 1:
-            values = [str(v) for v in values]  # a column of mixed kinds: text, as in the CSV
+        given = [v for v in values if v is not None]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in given) and \
+                len({type(v) for v in given}) > 1:
+            values = [None if v is None else str(v) for v in values]  # a column of mixed kinds: text, as in the CSV
         data[column] = values
     pq.write_table(pa.table(data), path)
     return True
