@@ -410,6 +410,11 @@ def _progress_line(done: int, total: int, row: dict) -> str:
             + (f" ({wall:.1f} s)" if isinstance(wall, (int, float)) else ""))
 
 
+def _mission_slots(client: Any) -> int:
+    """How many missions the cluster flies at once: its workers' ``mission`` resources."""
+    return int(sum(w.get("resources", {}).get("mission", 0) for w in client.scheduler_info()["workers"].values()))
+
+
 def run_campaign(tasks: Sequence[RunTask], *, scheduler: str | None = None, workers: int | None = None,
                  progress: bool = True) -> CampaignRun:
     """Fly the ``tasks`` that have no row yet as Dask tasks (on ``Client(scheduler)``, whose
@@ -438,8 +443,7 @@ def run_campaign(tasks: Sequence[RunTask], *, scheduler: str | None = None, work
                 client = stack.enter_context(Client(scheduler, timeout=10))
             except (OSError, TimeoutError, ValueError) as error:
                 raise MissionError("--scheduler", "", f"cannot connect to {scheduler!r}: {error}") from None
-            offering = [w for w in client.scheduler_info()["workers"].values() if w.get("resources", {}).get("mission")]
-            if not offering:
+            if not _mission_slots(client):
                 raise MissionError("--scheduler", "", f"no worker of {scheduler} offers the resource mission: start "
                                    "them with `dask worker ... --nthreads 1 --resources mission=1`")
         else:
@@ -453,13 +457,27 @@ def run_campaign(tasks: Sequence[RunTask], *, scheduler: str | None = None, work
             client.run(resume_missions)
         run.startup_s = time.perf_counter() - started
         submitted = time.perf_counter()
-        # (priority: the spec's order, first run first)
-        futures = {client.submit(fly_run, task, resources={"mission": 1}, pure=False, key=f"campaign-{task.run}-"
-                                 f"{os.getpid()}-{time.time_ns()}", priority=-i): task
-                   for i, task in enumerate(pending)}
+        # At most as many runs submitted as the cluster has mission slots, the next one as one
+        # finishes: Dask places resource-bound tasks on a worker when they are submitted and
+        # does not move them, so submitting all at once left one worker idle while the other
+        # flew the rest (measured: 59 s instead of 37 s for the CI campaign).
+        queue = list(pending)
+        futures: dict[Any, RunTask] = {}
+        completed = as_completed()
+
+        def submit_more() -> None:
+            capacity = max(1, _mission_slots(client))
+            while queue and sum(not f.done() for f in futures) < capacity:
+                task = queue.pop(0)
+                future = client.submit(fly_run, task, resources={"mission": 1}, pure=False,
+                                       key=f"campaign-{task.run}-{time.time_ns()}")
+                futures[future] = task
+                completed.add(future)
+
         total, done = len(tasks), len(run.rows)
         try:
-            for future in as_completed(futures):
+            submit_more()
+            for future in completed:
                 task = futures[future]
                 if future.status == "finished":
                     row = future.result()
@@ -471,6 +489,7 @@ def run_campaign(tasks: Sequence[RunTask], *, scheduler: str | None = None, work
                 done += 1
                 if progress:
                     print(_progress_line(done, total, row), file=sys.stderr, flush=True)
+                submit_more()
         except KeyboardInterrupt:
             run.interrupted = True
             _quiet_interrupted_logs()
