@@ -59,7 +59,7 @@ from gcs.sweep import _quiet_dask_logs, _quiet_interrupted_logs, _sigint_ignored
     write_parquet
 from vehicle_agent.conventions import EXIT_INTERRUPTED
 from vehicle_agent.mission import MissionError, Mission, describe, integer, list_of, load_mission, number, \
-    optional_section, read_yaml, section, spec, text, choice
+    optional_section, read_yaml, mission_from_dict, section, spec, text, choice
 from vehicle_agent.process import die_with_parent, replace_file
 
 #: Flags of ``mission run`` that the campaign sets itself (an entry's ``args`` may not).
@@ -67,7 +67,7 @@ RESERVED_FLAGS = ("--out", "--json", "-q", "--quiet", "--speedup", "--autopilot"
 #: The columns of results.csv, in order.
 COLUMNS = ("run", "entry", "run_index", "mission", "autopilot", "speedup", "status", "exit_code", "J", "J_complete",
            "J_centroid", "J_vehicles", "warnings", "wall_s", "worker", "host", "slot", "start_position_sigma_m",
-           "start_heading_sigma_rad", "fidelity_position_sigma_m", "fidelity_heading_sigma_rad",
+           "start_heading_sigma_rad", "J_sim", "J_ratio", "fidelity_position_sigma_m", "fidelity_heading_sigma_rad",
            "fidelity_measured_from", "fidelity_samples", "fidelity_J_sim_p5", "fidelity_J_sim_median",
            "fidelity_J_sim_p95", "fidelity_J_within", "reason")
 #: How long the runners have to stop after Ctrl-C (their team stop included), wall seconds.
@@ -545,6 +545,14 @@ def simulator_perturbation(entry: Entry, rows: Sequence[dict]) -> dict[str, Any]
     return used
 
 
+def same_starts_js(tasks: Sequence[RunTask]) -> list[float]:
+    """The simulator's J on each run's own mission (its starts moved as the run's were)."""
+    from sitl.simulator import simulate
+
+    missions = [mission_from_dict(yaml.safe_load(t.mission_yaml), t.run) for t in tasks]
+    return [float(r.J) for r in simulate(missions, record=False)] if missions else []
+
+
 def entry_summary(entry: Entry, rows: Sequence[dict], sim_js: np.ndarray, perturbation: dict) -> dict[str, Any]:
     """The entry's figures: runs, completed, failed, the stack's and the simulator's J, overlap."""
     stack = np.array([r["J"] for r in rows if r["status"] == "ok" and isinstance(r.get("J"), (int, float))])
@@ -558,6 +566,7 @@ def entry_summary(entry: Entry, rows: Sequence[dict], sim_js: np.ndarray, pertur
                      "p95": float(np.percentile(stack, 95))} if len(stack) else None),
         "simulator_J": {"samples": len(sim_js), "p5": sim_p5, "median": sim_median, "p95": sim_p95},
         "simulator_perturbation": perturbation,
+        "J_ratio_median": _median([r.get("J_ratio") for r in rows]),
         "inside_simulator_p5_p95": inside,
         "fraction_inside": inside / len(stack) if len(stack) else None,
         "ks_statistic": ks_statistic(stack, sim_js) if len(stack) else None,
@@ -610,7 +619,11 @@ def write_outputs(campaign: CampaignSpec, tasks: Sequence[RunTask], run: Campaig
     """results.csv (and .parquet), the simulator's distributions, campaign.png and
     campaign.json; returns campaign.json's content."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [run.rows[t.run] for t in tasks if t.run in run.rows]
+    flown = [t for t in tasks if t.run in run.rows]
+    rows = [run.rows[t.run] for t in flown]
+    for row, sim in zip(rows, same_starts_js(flown)):  # (the simulator on each run's own starts)
+        j = row.get("J") if row["status"] == "ok" else None
+        row.update(J_sim=sim, J_ratio=j / sim if isinstance(j, (int, float)) and sim else None)
     files = ["results.csv"]
     write_csv(rows, COLUMNS, out_dir / "results.csv")
     if rows and write_parquet(rows, COLUMNS, out_dir / "results.parquet"):
@@ -655,13 +668,16 @@ def format_summary(summary: dict, out_dir: Path) -> str:
              f"{summary['wall_s']:.1f} s on {summary['workers'] or 'no'} workers"
              + (" (interrupted)" if summary["interrupted"] else "")]
     header = f"  {'entry':<20} {'autopilot':<16} {'ok':>5} {'stack J median':>14} {'simulator p5..p95':>20} " \
-             f"{'inside':>7} {'KS':>5}"
+             f"{'inside':>7} {'KS':>5} {'stack/sim':>9}"
     lines.append(header)
     for e in summary["entries"]:
         stack, sim = e["stack_J"] or {}, e["simulator_J"]
         lines.append(f"  {e['entry']:<20} {e['autopilot']:<16} {e['completed']:>2}/{e['runs']:<2} "
                      f"{_number(stack.get('median')):>14} {_number(sim['p5']) + '..' + _number(sim['p95']):>20} "
-                     f"{e['inside_simulator_p5_p95']:>3}/{e['completed']:<3} {_number(e['ks_statistic'], '{:.2f}'):>5}")
+                     f"{e['inside_simulator_p5_p95']:>3}/{e['completed']:<3} {_number(e['ks_statistic'], '{:.2f}'):>5} "
+                     f"{_number(e['J_ratio_median'], '{:.4f}'):>9}")
+    lines.append("  (inside: ok runs within the simulator's 5-95 % range; KS: Kolmogorov-Smirnov statistic of the two "
+                 "samples; stack/sim: median of each run's J over the simulator's on that run's starts)")
     lines.append(f"  written to {out_dir}/: {', '.join(summary['files'])} and runs/")
     return "\n".join(lines)
 
