@@ -104,15 +104,26 @@ def test_the_ci_campaign_on_two_workers_every_row_then_a_resume_flies_only_what_
     assert [r["run"] for r in read_csv(out / "results.csv")] == [r["run"] for r in rows]
 
 
-def test_a_run_that_cannot_fly_is_a_row_with_its_reason(tmp_path):
+@pytest.fixture
+def external_cluster(tmp_path, monkeypatch):
+    """A cluster the campaign did not start (``--scheduler``), as ``dask worker --resources
+    mission=1`` makes one, its workers without any ArduPilot build."""
+    from distributed import LocalCluster
+
+    monkeypatch.setenv("SWARMTRACK_ARDUPILOT_DIR", str(tmp_path / "no-ardupilot"))  # (the workers inherit it)
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=None,
+                      resources={"mission": 1}) as local:
+        yield local
+
+
+def test_a_run_that_cannot_fly_is_a_row_with_its_reason(tmp_path, external_cluster):
     spec = tmp_path / "spec.yaml"
     spec.write_text(yaml.safe_dump({"name": "failing", "simulator_samples": 4, "missions": [
         {"mission": str(SHORT), "name": "copter", "autopilot": "ardupilot-copter"},
         {"mission": str(SHORT), "name": "bad-flag", "speedup": 3, "args": ["--sitl", "nonsense"]},
     ]}))
     out = tmp_path / "out"
-    done = campaign(str(spec), "--out", str(out), "--workers", "1",
-                    env={"SWARMTRACK_ARDUPILOT_DIR": str(tmp_path / "no-ardupilot")}, timeout_s=120)
+    done = campaign(str(spec), "--out", str(out), "--scheduler", external_cluster.scheduler_address, timeout_s=120)
     assert done.returncode == 1, done.stderr[-4000:]
     rows = {r["run"]: r for r in read_csv(out / "results.csv")}
     assert set(rows) == {"copter-0", "bad-flag-0"}
@@ -125,6 +136,21 @@ def test_a_run_that_cannot_fly_is_a_row_with_its_reason(tmp_path):
     summary = json.loads((out / "campaign.json").read_text())
     assert [e["failed"] for e in summary["entries"]] == [1, 1] and summary["not_ok"] == 2
     assert (out / "campaign.png").is_file()
+    assert external_cluster.scheduler_info["workers"]  # (still up: the campaign only left it)
+
+
+def test_a_scheduler_whose_workers_offer_no_mission_slot_is_refused_in_one_line(tmp_path):
+    from distributed import LocalCluster
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"missions": [{"mission": str(SHORT)}]}))
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=None) as local:
+        done = campaign(str(spec), "--out", str(tmp_path / "out"), "--scheduler", local.scheduler_address,
+                        timeout_s=60)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == (f"swarmtrack: error: --scheduler: no worker of {local.scheduler_address} offers the "
+                                   "resource mission: start them with `dask worker ... --nthreads 1 --resources "
+                                   "mission=1`"), done.stderr
 
 
 def test_ctrl_c_stops_the_missions_keeps_nothing_half_flown_and_exits_130(tmp_path):
