@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import signal
 import socket
@@ -55,8 +56,7 @@ import yaml
 from gcs.fidelity import perturbed_mission, simulated_js
 from gcs.mission_plan import AUTOPILOTS
 from gcs.ports import claim_slot, slot_environment
-from gcs.sweep import _quiet_dask_logs, _quiet_interrupted_logs, _sigint_ignored, local_cores, write_csv, \
-    write_parquet
+from gcs.sweep import _quiet_dask_logs, _quiet_interrupted_logs, open_client, write_csv, write_parquet
 from vehicle_agent.conventions import EXIT_INTERRUPTED
 from vehicle_agent.mission import MissionError, Mission, describe, integer, list_of, load_mission, number, \
     optional_section, read_yaml, mission_from_dict, section, spec, text, choice
@@ -432,26 +432,16 @@ def run_campaign(tasks: Sequence[RunTask], *, scheduler: str | None = None, work
             run.reused.append(task.run)
     if not pending:
         return run
-    from distributed import Client, LocalCluster, as_completed, wait
+    from distributed import as_completed, wait
 
-    dask_log = __import__("logging").getLogger("distributed")
+    dask_log = logging.getLogger("distributed")
     started = time.perf_counter()
     with ExitStack() as stack:
         stack.callback(dask_log.setLevel, dask_log.level)
-        if scheduler:
-            try:
-                client = stack.enter_context(Client(scheduler, timeout=10))
-            except (OSError, TimeoutError, ValueError) as error:
-                raise MissionError("--scheduler", "", f"cannot connect to {scheduler!r}: {error}") from None
-            if not _mission_slots(client):
-                raise MissionError("--scheduler", "", f"no worker of {scheduler} offers the resource mission: start "
-                                   "them with `dask worker ... --nthreads 1 --resources mission=1`")
-        else:
-            with _sigint_ignored():  # the workers inherit it: Ctrl-C is the campaign's to handle
-                cluster = stack.enter_context(LocalCluster(n_workers=workers or local_cores(), threads_per_worker=1,
-                                                           processes=True, dashboard_address=None,
-                                                           resources={"mission": 1}))
-            client = stack.enter_context(Client(cluster))
+        client = open_client(stack, scheduler, workers, resources={"mission": 1})
+        if scheduler and not _mission_slots(client):
+            raise MissionError("--scheduler", "", f"no worker of {scheduler} offers the resource mission: start "
+                               "them with `dask worker ... --nthreads 1 --resources mission=1`")
         run.workers = len(client.scheduler_info()["workers"])
         if scheduler:
             client.run(resume_missions)

@@ -453,6 +453,23 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+def open_client(stack: ExitStack, scheduler: str | None, workers: int | None, resources: dict | None = None) -> Any:
+    """A Dask client, closed with ``stack``: on ``scheduler`` (a one-line error when it cannot
+    be reached), or on a local cluster of ``workers`` processes (default: every core), one thread
+    and ``resources`` each, that ignore SIGINT (Ctrl-C is this process's to handle)."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return stack.enter_context(Client(scheduler, timeout=10))
+        except (OSError, TimeoutError, ValueError) as error:
+            raise MissionError("--scheduler", "", f"cannot connect to {scheduler!r}: {error}") from None
+    with _sigint_ignored():  # the workers inherit it: Ctrl-C is the parent's to handle
+        cluster = stack.enter_context(LocalCluster(n_workers=workers or local_cores(), threads_per_worker=1,
+                                                   processes=True, dashboard_address=None, resources=resources))
+    return stack.enter_context(Client(cluster))
+
+
 def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, workers: int | None = None,
                batch_missions: int = 0, progress: bool = True) -> SweepRun:
     """Fly ``points`` as Dask tasks: on ``Client(scheduler)``, or on a local cluster of
@@ -461,7 +478,7 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
     Ctrl-C cancels what is pending and returns what finished (``interrupted``); a task that
     raises cancels the rest and returns what finished with ``error`` set.
     """
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
 
     run = SweepRun()
     missions = [p.mission for p in points]
@@ -469,16 +486,7 @@ def run_points(points: Sequence[SweepPoint], *, scheduler: str | None = None, wo
     started = time.perf_counter()
     with ExitStack() as stack:
         stack.callback(dask_log.setLevel, dask_log.level)  # last out: after the cluster closed
-        if scheduler:
-            try:
-                client = stack.enter_context(Client(scheduler, timeout=10))
-            except (OSError, TimeoutError, ValueError) as error:
-                raise MissionError("--scheduler", "", f"cannot connect to {scheduler!r}: {error}") from None
-        else:
-            with _sigint_ignored():  # the workers inherit it: Ctrl-C is the parent's to handle
-                cluster = stack.enter_context(LocalCluster(n_workers=workers or local_cores(), threads_per_worker=1,
-                                                           processes=True, dashboard_address=None))
-            client = stack.enter_context(Client(cluster))
+        client = open_client(stack, scheduler, workers)
         run.workers = len(client.scheduler_info()["workers"])
         run.startup_s = time.perf_counter() - started
         batches = plan_batches(missions, run.workers, batch_missions)
