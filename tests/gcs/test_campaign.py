@@ -258,3 +258,17 @@ def test_a_bad_port_range_is_one_line(monkeypatch, value):
     monkeypatch.setenv(PORT_RANGE_VARIABLE, value)
     with pytest.raises(MissionError, match=f"{PORT_RANGE_VARIABLE}: expected LO-HI"):
         free_udp_ports(2)
+
+
+def test_a_real_teams_instances_start_at_the_slots_first_and_must_fit_the_port_layout(tmp_path, monkeypatch):
+    from gcs.mission_plan import check_runnable, plan_mission
+
+    copters = load_mission(REPO / "missions" / "autopilots" / "copter-team.yaml")
+    monkeypatch.setenv(FIRST_INSTANCE_VARIABLE, "6")
+    plan = plan_mission(copters, REPO / "missions" / "autopilots" / "copter-team.yaml", tmp_path, 1.0,
+                        autopilot="ardupilot-copter")
+    instances = [c.argv[c.argv.index("--instance") + 1] for c in plan.children if c.name.startswith("vehicle")]
+    assert instances == ["6", "7", "8"]
+    monkeypatch.setenv(FIRST_INSTANCE_VARIABLE, "8")  # PX4 has instances 0-9: 8, 9, 10 do not fit
+    with pytest.raises(MissionError, match=f"{FIRST_INSTANCE_VARIABLE}: instances 8..10, but px4's port layout has 10"):
+        check_runnable(copters, tmp_path / "out", "px4-copter")
