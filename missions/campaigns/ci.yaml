@@ -1,5 +1,5 @@
 # The campaign CI flies (tests/gcs/test_campaign.py): 2 entries x 2 runs of the 15 s mission at
-# speedup 3, one SITL process per vehicle and then one fleet process; about a minute on 2 workers.
+# speedup 3, one SITL process per vehicle and then one fleet process; about 40 s on 2 workers.
 #   swarmtrack campaign missions/campaigns/ci.yaml --out logs/campaign-ci
 # The format is the docstring of gcs/campaign.py and docs/campaigns.md.
 name: ci
