@@ -272,3 +272,23 @@ def test_a_real_teams_instances_start_at_the_slots_first_and_must_fit_the_port_l
     monkeypatch.setenv(FIRST_INSTANCE_VARIABLE, "8")  # PX4 has instances 0-9: 8, 9, 10 do not fit
     with pytest.raises(MissionError, match=f"{FIRST_INSTANCE_VARIABLE}: instances 8..10, but px4's port layout has 10"):
         check_runnable(copters, tmp_path / "out", "px4-copter")
+
+
+def test_a_runs_fidelity_block_is_in_its_row_and_the_larger_perturbation_is_the_simulators(tmp_path):
+    from gcs.campaign import _summary_fields, simulator_perturbation
+
+    summary = {"J": 7.3, "J_complete": True, "warnings": ["a"], "fidelity": {
+        "perturbation": {"position_sigma_m": 0.3, "heading_sigma_rad": 0.001, "measured_from": "start states"},
+        "samples": 64, "J_sim_p5": 7.0, "J_sim_median": 7.2, "J_sim_p95": 7.4, "J_within": True}}
+    row = _summary_fields(summary)
+    assert row["warnings"] == 1 and row["fidelity_position_sigma_m"] == 0.3 and row["fidelity_J_within"] is True
+    assert row["fidelity_measured_from"] == "start states" and row["fidelity_J_sim_p95"] == 7.4
+    assert _summary_fields({"J": None})["fidelity_samples"] is None  # (a run that flew no fidelity block)
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"missions": [
+        {"mission": str(SHORT), "perturb_starts": {"position_sigma_m": 0.1, "heading_sigma_rad": 0.01}}]}))
+    entry = load_campaign(spec).entries[0]
+    rows = [{**row, "fidelity_position_sigma_m": sigma} for sigma in (0.2, 0.3, 0.5)]
+    used = simulator_perturbation(entry, rows)
+    assert used["position_sigma_m"] == 0.3 and used["position_sigma_m_from"].startswith("runs")  # the median, larger
+    assert used["heading_sigma_rad"] == 0.01 and used["heading_sigma_rad_from"] == "spec perturb_starts"
