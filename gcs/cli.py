@@ -213,6 +213,7 @@ def format_summary(summary: dict) -> str:
         + ("" if summary.get("J_complete") else "  NOT the mission's J: the recording is incomplete"),
         *(f"  warning: {warning}" for warning in summary.get("warnings") or ()),
         *_as_flown_lines(summary),
+        *_fidelity_lines(summary),
         *_message_lines(summary, totals, delay, number),
         *_swarm_link_lines(summary),
         *_clock_lines(summary),
@@ -279,20 +280,21 @@ def _as_flown_lines(summary: dict) -> list[str]:
             f"{flown['steering_tau_s']:g} s from {flown['steering_tau_from']}): J = {flown['J_sim']:.3f}"
             + (f", stack/sim {ratio:.3f}" if ratio else "")
             + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f});"
-            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"] + _spread_lines(summary)
+            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
 
 
-def _spread_lines(summary: dict) -> list[str]:
-    """How much the simulator's J moves with the start states: the range the stack's J is judged by."""
-    flown = summary["as_flown"]
-    spread = flown.get("J_sim_start_spread")
-    if not spread:
+def _fidelity_lines(summary: dict) -> list[str]:
+    """The run judged by a distribution (``gcs.fidelity``): the simulator's J from starts moved as
+    much as this run moved them, and whether the stack's J is inside its 5-95 % range."""
+    fid = summary.get("fidelity")
+    if not fid:
         return []
-    within = flown.get("J_within_start_spread")
-    verdict = "" if within is None else ("; the stack's J is within it" if within else "; the stack's J is OUTSIDE it")
-    return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
-            f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
-            f"{spread['J_median']:.3f}{verdict}"]
+    moved = fid["perturbation"]
+    verdict = {True: "inside it", False: "OUTSIDE it", None: "no J to judge"}[fid["J_within"]]
+    return [f"  fidelity: the simulator from {fid['samples']} starts moved as this run moved them "
+            f"({1000 * moved['position_sigma_m']:.1f} mm, {1000 * moved['heading_sigma_rad']:.1f} mrad: measured over "
+            f"its first {moved['early_window_s']:g} s): J {fid['J_sim_p5']:.3f} .. {fid['J_sim_p95']:.3f} (5-95 %), "
+            f"median {fid['J_sim_median']:.3f}; the stack's J is {verdict}"]
 
 
 def _ladder_lines(summary: dict) -> list[str]:

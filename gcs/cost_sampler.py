@@ -41,6 +41,11 @@ STALE_S = 3.0
 MAX_SUPPORT_GAP_S = 1.0
 #: Reports kept per system at most (a few seconds at 10 Hz are needed; this bounds a silent peer).
 MAX_TRACK_REPORTS = 600
+#: The summary keeps each vehicle's track over this long from the first cost sample (mission s):
+#: ``gcs.fidelity`` measures how far the stack strayed from the simulator over it.
+EARLY_TRACK_S = 3.0
+#: Below this ground speed (m/s) a report's course is not its velocity's direction but its heading.
+COURSE_MIN_SPEED_M_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,23 @@ class Track:
             return report.heading_rad
         return math.atan2(report.velocity_m_s.imag, report.velocity_m_s.real) if report.velocity_m_s else None
 
+    def course_at(self, time_s: float) -> float | None:
+        """The direction of motion (rad, mission frame: the laws' heading) at ``time_s``: that of
+        the velocity interpolated linearly between the reports either side (the nearest report's
+        outside them), or the reported heading when the vehicle is all but still."""
+        i = bisect.bisect_right(self.times, time_s)
+        if i == 0 or i == len(self.reports):
+            report = self.reports[min(i, len(self.reports) - 1)]
+            velocity = report.velocity_m_s
+        else:
+            a, b = self.reports[i - 1], self.reports[i]
+            share = (time_s - a.time_s) / (b.time_s - a.time_s) if b.time_s > a.time_s else 0.0
+            velocity = a.velocity_m_s + (b.velocity_m_s - a.velocity_m_s) * share
+            report = a if share < 0.5 else b
+        if abs(velocity) >= COURSE_MIN_SPEED_M_S:
+            return math.atan2(velocity.imag, velocity.real)
+        return report.heading_rad
+
     def support_gap_s(self, time_s: float) -> float:
         """How far the position at ``time_s`` is from the data: the span between the two reports
         it is interpolated from, or its distance from the one report it is taken or
@@ -156,6 +178,9 @@ class CostSummary:
     #: Where each vehicle really was at the first sample: ``{"vehicle_k": {"time_s", "position_m":
     #: [x, y], "heading_rad"}}`` (mission frame): the mission as flown starts there.
     start_states: dict[str, dict] = field(default_factory=dict)
+    #: Each vehicle's track over the first ``EARLY_TRACK_S`` from the first sample: ``{"vehicle_k":
+    #: [[time_s, x_m, y_m, course_rad or None], ...]}`` at every cost sample (mission frame).
+    early_track: dict[str, list] = field(default_factory=dict)
 
     def gaps(self) -> list[str]:
         """One line per way in which J falls short of the mission's (empty: it is the mission's J)."""
@@ -314,6 +339,10 @@ class CostSampler:
                 summary.start_states[self.who(k)] = {"time_s": time_s, "position_m": [float(positions[k - 1].real),
                                                                                       float(positions[k - 1].imag)],
                                                      "heading_rad": heading}
+        if time_s <= summary.start_states[self.who(1)]["time_s"] + EARLY_TRACK_S + 1e-9:
+            for k, track in enumerate(tracks[:-1], 1):
+                summary.early_track.setdefault(self.who(k), []).append(
+                    [time_s, float(positions[k - 1].real), float(positions[k - 1].imag), track.course_at(time_s)])
         target = tracks[-1].position_at(time_s)
         centroid = complex(positions.mean())
         centroid_distance = abs(centroid - target)
@@ -333,4 +362,4 @@ class CostSampler:
         s = self._summary
         return CostSummary(s.J, s.J_centroid, s.J_vehicles, dict(s.J_by_vehicle), s.samples, s.first_sample_s,
                            s.last_sample_s, s.expected_samples, dict(s.unsupported_samples), dict(s.largest_gap_s),
-                           dict(s.start_states))
+                           dict(s.start_states), {who: list(points) for who, points in s.early_track.items()})

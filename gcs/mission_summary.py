@@ -6,7 +6,8 @@ It holds J and its terms, message counts, achieved delay, each process's exit, r
 agent's peer drops and rejoins, autopilot link losses, time alone, target-loss ladder and team
 stop, and for a dead agent when the others dropped it and took it back (the gap); whether J is the
 mission's (``data_warnings``), and for a real-autopilot mission the simulator on the mission as
-flown (``as_flown``).
+flown (``as_flown``); and for every run the simulator's J distribution from starts perturbed as the
+run perturbed them, with whether the stack's J lies in it (``fidelity``, ``gcs.fidelity``).
 """
 
 from __future__ import annotations
@@ -15,9 +16,8 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from vehicle_agent.mission import Mission
+from vehicle_agent.mission import Mission, with_overrides
+from gcs.fidelity import fidelity, flown_starts
 from sitl.radio import frames_airtime_s
 from gcs.budget import Prediction, measured_cores
 from gcs.mission_plan import MissionPlan, stats_path
@@ -88,72 +88,43 @@ def data_warnings(cost: dict) -> list[str]:
     return warnings
 
 
-#: The scatter of the start states a real-autopilot team flies from (the simulator's ensemble on
-#: the mission as flown): three PX4 SIH quadcopters hovering over their take-off points started
-#: 0.1-0.9 m and 0.02-0.04 rad from the file's in two runs, and the law's J on the copter team moved
-#: from 3.9 to 10.3 between those two sets of starts.
-START_SPREAD_POSITION_SIGMA_M = 0.5
-START_SPREAD_HEADING_SIGMA_RAD = 0.05
-START_SPREAD_SAMPLES = 64
-
-
-def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMPLES,
-                 position_sigma_m: float = START_SPREAD_POSITION_SIGMA_M,
-                 heading_sigma_rad: float = START_SPREAD_HEADING_SIGMA_RAD) -> dict:
-    """The simulator's J over ``samples`` missions like ``flown`` whose start states are moved by
-    Gaussian noise (``position_sigma_m`` on each axis, ``heading_sigma_rad`` on the heading;
-    seeded): how much J depends on where exactly a team starts.  Returns the 5th, 50th and 95th
-    percentiles with the noise used."""
-    from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
-
-    rng = np.random.default_rng(seed)
-    positions, headings = flown.initial_states()
-    missions = []
-    for _ in range(samples):
-        moved = positions + position_sigma_m * (rng.standard_normal(positions.shape)
-                                                + 1j * rng.standard_normal(positions.shape))
-        turned = headings + heading_sigma_rad * rng.standard_normal(headings.shape)
-        missions.append(with_overrides(flown, {"vehicles.initial": [
-            {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h)} for p, h in zip(moved, turned)]}))
-    js = np.array([r.summary()["J"] for r in simulate(missions, record=False)])
-    p5, p50, p95 = (float(v) for v in np.percentile(js, [5, 50, 95]))
-    return {"samples": samples, "position_sigma_m": position_sigma_m,
-            "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}
-
-
 def as_flown(mission: Mission, cost: dict, autopilot: str) -> dict | None:
     """The in-process simulator on the mission as a real-autopilot team flew it: from where every
     vehicle really was at the first cost sample (position, heading), with the airframe's fitted
-    steering lag, at the mission's speed; its J beside the stack's, and the mission file's; and the
-    spread of its J over starts scattered about those (:func:`start_spread`), with whether the
-    stack's J falls within its 5-95 % range.  None without every vehicle's start state."""
+    steering lag, at the mission's speed; its J beside the stack's, and the mission file's, and
+    the overrides that make the mission as flown from the file (``mission_overrides``: the
+    reference the run's ``fidelity`` is judged by).  None without every vehicle's start state."""
     from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
 
-    starts = cost.get("start_states") or {}
-    if len(starts) != mission.vehicle_count:
+    initial = flown_starts(mission, cost)
+    if initial is None:
         return None
-    _, headings = mission.initial_states()
-    initial = []
-    for k in range(1, mission.vehicle_count + 1):
-        start = starts[f"vehicle_{k}"]
-        heading = start["heading_rad"] if start["heading_rad"] is not None else float(np.atleast_1d(headings)[k - 1])
-        initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
     tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
-    flown = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s})
+    overrides = {"vehicles.initial": initial, "vehicles.steering_tau_s": tau_s}
+    flown = with_overrides(mission, overrides)
     flown_file_tau = with_overrides(mission, {"vehicles.initial": initial})
     sim_flown, sim_flown_file_tau, sim_file = (r.summary() for r in simulate([flown, flown_file_tau, mission],
                                                                                 record=False))
     j_stack = cost.get("J")
-    spread = start_spread(flown)
-    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
+    return {"start_states": cost.get("start_states"), "first_sample_s": cost.get("first_sample_s"), "steering_tau_s": tau_s,
             "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S else "the mission file (not fitted yet)",
             "J_sim": sim_flown["J"], "J_sim_mission_file": sim_file["J"],
             "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
             "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"],
-            "J_sim_start_spread": spread,
-            "J_within_start_spread": None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])}
+            "mission_overrides": overrides}
+
+
+def run_fidelity(mission: Mission, cost: dict, flown: dict | None) -> dict | None:
+    """The run's ``fidelity`` (``gcs.fidelity``): judged against the mission as flown (``flown``,
+    from :func:`as_flown`, on real autopilots: they start where they hovered or loitered) or, on
+    our SITL, against the mission file, whose starts it starts on exactly (the logger's 10 Hz truth
+    straddles the start, where the vehicles leave their hold, and would put them up to a truth
+    period's travel off).  None without a J or without every vehicle's early track."""
+    if cost.get("J") is None:
+        return None
+    if flown is None:
+        return fidelity(mission, cost)
+    return fidelity(with_overrides(mission, flown["mission_overrides"]), cost, mission)
 
 
 def late_flyers(agents: dict[str, dict]) -> list[str]:
@@ -276,6 +247,7 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
     agents = {name: {key: s.get(key) for key in AGENT_COUNTERS} for name, s in stats.items()
               if name.startswith("agent")}
     clocks = {name: s.get("clock") for name, s in stats.items() if name.startswith("agent")}
+    flown = None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot)
     deaths = []
     for death in run.deaths:
         entry = death.to_dict()
@@ -298,7 +270,8 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J_complete": j_complete(cost),
         "warnings": data_warnings(cost) + late_flyers(agents) + clock_warnings(mission, plan, clocks),
         "autopilot": plan.autopilot,
-        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot),
+        "as_flown": flown,
+        "fidelity": run_fidelity(mission, cost, flown),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,

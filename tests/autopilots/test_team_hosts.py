@@ -43,5 +43,6 @@ def test_an_ardupilot_copter_pair_flies_across_hosts_with_no_relay(ardupilot_dir
     for k in (1, 2):
         assert summary["agents"][f"agent{k}"]["peers_dropped"] == 0
     # The stack's J (eq. (29)) inside the simulator's spread on the mission as flown (starts
-    # scattered 0.5 m and 0.05 rad about the flown ones): measured 8.360 in 7.218-8.667.
-    assert summary["as_flown"]["J_within_start_spread"] is True, summary["as_flown"]
+    # moved as much as the run moved them, gcs.fidelity): measured 8.360 in 7.218-8.667 with starts
+    # scattered 0.5 m and 0.05 rad before the perturbation was measured.
+    assert summary["fidelity"]["J_within"] is True, summary["fidelity"]

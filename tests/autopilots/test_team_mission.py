@@ -49,11 +49,13 @@ def test_two_px4_copters_fly_a_mission_and_the_summary_says_how_it_compares(px4_
         # (a zero-velocity hold without the point drifted 1-4.4 m in the 20-40 s before t = 0, once
         # nearer the other vehicle's start)
         assert math.hypot(px - x, py - y) < 1.5, (k, px, py)
-    # the stack's J beside the simulator's on the mission as flown (same starts): the same law
-    assert math.isfinite(summary["J"]) and 0.5 < flown["J_ratio"] < 2.0, flown
-    spread = flown["J_sim_start_spread"]  # (how much the simulator's J moves with starts scattered 0.5 m)
-    assert spread["samples"] == 64 and spread["J_p5"] <= spread["J_median"] <= spread["J_p95"]
-    assert isinstance(flown["J_within_start_spread"], bool)
+    # the stack's J beside the simulator's on the mission as flown (same starts): the same law,
+    # judged by the simulator's distribution from starts moved as much as this run moved them
+    # (gcs.fidelity: the start offsets from the file and the track's residual over its first 3 s)
+    assert math.isfinite(summary["J"]) and flown["J_ratio"] > 0, flown
+    fid = summary["fidelity"]
+    assert fid["samples"] == 64 and fid["perturbation"]["start_offset_m"] > 0.0, fid
+    assert fid["J_within"] is True, (fid, flown)
     epoch = json.loads((out / "processes.json").read_text())["epoch_unix_s"]
     records = [(mission_time_s(r.timestamp_us, epoch), r.message) for r in read_tlog(out / "mission.tlog")]
     for k in (1, 2):

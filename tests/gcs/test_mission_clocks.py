@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from gcs.mission_summary import start_spread
+from gcs.fidelity import start_spread
 from tests.processes import REPO, write_team_mission
 from vehicle_agent.clock import CorrectedWall
 from vehicle_agent.mission import load_mission

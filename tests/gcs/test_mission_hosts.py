@@ -17,7 +17,7 @@ import pytest
 
 from gcs.hosts import host_layout
 from gcs.mission_plan import plan_mission
-from gcs.mission_summary import start_spread
+from gcs.fidelity import start_spread
 from sitl.netns import namespaces
 from tests.processes import REPO, write_team_mission
 from vehicle_agent.mission import MissionError, load_mission, with_overrides

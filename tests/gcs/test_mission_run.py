@@ -51,6 +51,16 @@ def test_a_mission_runs_logs_everything_and_agrees_with_the_simulator(mission_fi
     (expected,) = simulate([load_mission(path)], record=False)
     print(f"J stack {summary['J']:.4f}, simulator {expected.J:.4f}: ratio {summary['J'] / expected.J:.4f}")
     assert summary["J"] == pytest.approx(expected.J, rel=0.02)
+    # Every run is judged by a distribution too (gcs.fidelity): the simulator from the file's
+    # starts moved as much as the stack moved its vehicles in its first 3 s, measured from the
+    # logger's track (2.1 mm and 2.2 mrad on the 150 s default mission: ties at ticks, the wire's
+    # grids), so neither nothing nor more than a few centimetres.
+    fid = summary["fidelity"]
+    moved = fid["perturbation"]
+    assert fid["samples"] == 64 and fid["J_sim_p5"] <= fid["J_sim_median"] <= fid["J_sim_p95"], fid
+    assert moved["start_offset_m"] == 0.0 and moved["early_samples"] == 3 * 30, moved
+    assert 1e-5 < moved["position_sigma_m"] < 0.05 and 1e-5 < moved["heading_sigma_rad"] < 0.02, moved
+    assert fid["J_stack"] == summary["J"] and fid["J_within"] == (fid["J_sim_p5"] <= summary["J"] <= fid["J_sim_p95"])
 
     relay = summary["relay"]["totals"]
     broadcasts = 3 * 41  # t = 0..40 s
