@@ -294,7 +294,10 @@ def _fidelity_lines(summary: dict) -> list[str]:
     return [f"  fidelity: the simulator from {fid['samples']} starts moved as this run moved them "
             f"({1000 * moved['position_sigma_m']:.1f} mm, {1000 * moved['heading_sigma_rad']:.1f} mrad: measured over "
             f"its first {moved['early_window_s']:g} s): J {fid['J_sim_p5']:.3f} .. {fid['J_sim_p95']:.3f} (5-95 %), "
-            f"median {fid['J_sim_median']:.3f}; the stack's J is {verdict}"]
+            f"median {fid['J_sim_median']:.3f}; the stack's J is {verdict}"
+            + ("" if not fid.get("dynamics_mismatch") else
+               f" (but the stack strayed {moved['early_residual_m']:.2f} m from the simulator in {moved['early_window_s']:g} s: "
+               "the simulator's dynamics are not this vehicle's, so the range is wide and says little)")]
 
 
 def _ladder_lines(summary: dict) -> list[str]:

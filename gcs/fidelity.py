@@ -36,6 +36,10 @@ from vehicle_agent.mission import Mission, with_overrides
 #: Simulator draws behind each run's distribution (its 5-95 % range moves by a few per cent of
 #: its width between seeds at this size).
 SPREAD_SAMPLES = 64
+#: An early residual over this (m, each axis) is not the stack's timing or the wire's grids but
+#: dynamics the simulator does not have (a hover start's acceleration, another lag): the spread
+#: it makes is wide and says little (the summary says so).
+DYNAMICS_MISMATCH_M = 0.1
 
 
 def moved_starts(mission: Mission, *, position_sigma_m: float, heading_sigma_rad: float, samples: int,
@@ -160,4 +164,5 @@ def fidelity(reference: Mission, cost: dict, file_mission: Mission | None = None
     within = None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])
     return {"perturbation": perturbation, "samples": samples, "J_sim_flown_starts": float(own.J),
             "J_sim_p5": spread["J_p5"], "J_sim_median": spread["J_median"], "J_sim_p95": spread["J_p95"],
-            "J_stack": j_stack, "J_within": within}
+            "J_stack": j_stack, "J_within": within,
+            "dynamics_mismatch": perturbation["early_residual_m"] > DYNAMICS_MISMATCH_M}

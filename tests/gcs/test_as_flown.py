@@ -5,7 +5,6 @@ Steering Dynamics*, J of eq. (30), from ``sitl.simulator``)."""
 
 from __future__ import annotations
 
-import math
 
 import pytest
 
