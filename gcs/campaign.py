@@ -37,6 +37,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -53,13 +54,14 @@ from typing import Any, Sequence
 import numpy as np
 import yaml
 
-from gcs.fidelity import perturbed_mission, simulated_js
+from gcs.fidelity import moved_starts, simulated_js
 from gcs.mission_plan import AUTOPILOTS
+from gcs.mission_summary import FITTED_TAU_S
 from gcs.ports import claim_slot, slot_environment
 from gcs.sweep import _quiet_dask_logs, _quiet_interrupted_logs, open_client, write_csv, write_parquet
 from vehicle_agent.conventions import EXIT_INTERRUPTED
 from vehicle_agent.mission import MissionError, Mission, describe, integer, list_of, load_mission, number, \
-    optional_section, read_yaml, mission_from_dict, section, spec, text, choice
+    optional_section, read_yaml, mission_from_dict, with_overrides, section, spec, text, choice
 from vehicle_agent.process import die_with_parent, replace_file
 
 #: Flags of ``mission run`` that the campaign sets itself (an entry's ``args`` may not).
@@ -68,8 +70,9 @@ RESERVED_FLAGS = ("--out", "--json", "-q", "--quiet", "--speedup", "--autopilot"
 COLUMNS = ("run", "entry", "run_index", "mission", "autopilot", "speedup", "status", "exit_code", "J", "J_complete",
            "J_centroid", "J_vehicles", "warnings", "wall_s", "worker", "host", "slot", "start_position_sigma_m",
            "start_heading_sigma_rad", "J_sim", "J_ratio", "fidelity_position_sigma_m", "fidelity_heading_sigma_rad",
-           "fidelity_measured_from", "fidelity_samples", "fidelity_J_sim_p5", "fidelity_J_sim_median",
-           "fidelity_J_sim_p95", "fidelity_J_within", "reason")
+           "fidelity_start_offset_m", "fidelity_early_residual_m", "fidelity_samples", "fidelity_J_sim_flown_starts",
+           "fidelity_J_sim_p5", "fidelity_J_sim_median", "fidelity_J_sim_p95", "fidelity_J_within",
+           "fidelity_dynamics_mismatch", "reason")
 #: How long the runners have to stop after Ctrl-C (their team stop included), wall seconds.
 STOP_WAIT_S = 120.0
 
@@ -244,7 +247,8 @@ def plan_runs(campaign: CampaignSpec, out_dir: Path) -> list[RunTask]:
             mission, sigma = entry.mission, None
             if entry.perturb_starts:
                 sigma = (entry.perturb_starts.position_sigma_m, entry.perturb_starts.heading_sigma_rad)
-                mission = perturbed_mission(mission, position_sigma_m=sigma[0], heading_sigma_rad=sigma[1], seed=k)
+                (mission,) = moved_starts(mission, position_sigma_m=sigma[0], heading_sigma_rad=sigma[1], samples=1,
+                                          seed=k)
             run = f"{entry.name}-{k}"
             runs.append(RunTask(run, entry.name, k, str(entry.mission_file),
                                 yaml.safe_dump(mission.to_dict(), sort_keys=False), mission.vehicle_count,
@@ -315,9 +319,11 @@ def _summary_fields(summary: dict) -> dict[str, Any]:
     perturbation = fidelity.get("perturbation") or {}
     values.update(fidelity_position_sigma_m=perturbation.get("position_sigma_m"),
                   fidelity_heading_sigma_rad=perturbation.get("heading_sigma_rad"),
-                  fidelity_measured_from=perturbation.get("measured_from"), fidelity_samples=fidelity.get("samples"),
-                  fidelity_J_sim_p5=fidelity.get("J_sim_p5"), fidelity_J_sim_median=fidelity.get("J_sim_median"),
-                  fidelity_J_sim_p95=fidelity.get("J_sim_p95"), fidelity_J_within=fidelity.get("J_within"))
+                  fidelity_start_offset_m=perturbation.get("start_offset_m"),
+                  fidelity_early_residual_m=perturbation.get("early_residual_m"),
+                  **{f"fidelity_{key}": fidelity.get(key) for key in (
+                      "samples", "J_sim_flown_starts", "J_sim_p5", "J_sim_median", "J_sim_p95", "J_within",
+                      "dynamics_mismatch")})
     return values
 
 
@@ -518,28 +524,37 @@ def _median(values: Sequence[Any]) -> float | None:
 
 
 def simulator_perturbation(entry: Entry, rows: Sequence[dict]) -> dict[str, Any]:
-    """The perturbation of the entry's simulator distribution: the median over its runs of
-    their summaries' measured ``fidelity.perturbation``, or the spec's ``perturb_starts`` where
-    that is larger; says which it used."""
+    """The perturbation of the entry's simulator distribution, each sigma the root sum of squares
+    of two independent noises: the spec's ``perturb_starts`` (what the campaign did to the runs'
+    starts, run by run) and the median over the entry's runs of what each run's own summary
+    measured (``fidelity.perturbation``: what the stack did to the starts it was given).  Not the
+    larger of the two: each run's measurement is taken against its own, already moved, starts,
+    so the two add.  Returns both parts and the sum; without either, zero."""
     spec_sigma = entry.perturb_starts or Perturbation()
     measured = {"position_sigma_m": _median([r.get("fidelity_position_sigma_m") for r in rows]),
                 "heading_sigma_rad": _median([r.get("fidelity_heading_sigma_rad") for r in rows])}
     used: dict[str, Any] = {}
     for key in ("position_sigma_m", "heading_sigma_rad"):
-        given = getattr(spec_sigma, key)
-        if measured[key] is not None and measured[key] > given:
-            used[key], used[f"{key}_from"] = measured[key], "runs (median of fidelity.perturbation)"
-        else:
-            used[key], used[f"{key}_from"] = given, "spec perturb_starts" if entry.perturb_starts else "none given"
-    used["measured"] = measured
+        used[key] = math.hypot(getattr(spec_sigma, key), measured[key] or 0.0)
+    used["from_spec"] = spec_sigma.to_plain() if entry.perturb_starts else None
+    used["measured_median"] = measured if any(v is not None for v in measured.values()) else None
+    used["measured_runs"] = sum(r.get("fidelity_position_sigma_m") is not None for r in rows)
     return used
+
+
+def as_simulated(mission: Mission, autopilot: str) -> Mission:
+    """``mission`` as the simulator judges a run of it on ``autopilot``: with the airframe's
+    fitted steering lag (``gcs.mission_summary.FITTED_TAU_S``, as the runs' own summaries do),
+    else as it is."""
+    tau_s = FITTED_TAU_S.get(autopilot)
+    return mission if tau_s is None else with_overrides(mission, {"vehicles.steering_tau_s": tau_s})
 
 
 def same_starts_js(tasks: Sequence[RunTask]) -> list[float]:
     """The simulator's J on each run's own mission (its starts moved as the run's were)."""
     from sitl.simulator import simulate
 
-    missions = [mission_from_dict(yaml.safe_load(t.mission_yaml), t.run) for t in tasks]
+    missions = [as_simulated(mission_from_dict(yaml.safe_load(t.mission_yaml), t.run), t.autopilot) for t in tasks]
     return [float(r.J) for r in simulate(missions, record=False)] if missions else []
 
 
@@ -622,7 +637,8 @@ def write_outputs(campaign: CampaignSpec, tasks: Sequence[RunTask], run: Campaig
     sims, entries = {}, []
     for entry in campaign.entries:
         perturbation = simulator_perturbation(entry, rows_of[entry.name])
-        sims[entry.name] = simulated_js(entry.mission, position_sigma_m=perturbation["position_sigma_m"],
+        perturbation["steering_tau_s"] = as_simulated(entry.mission, entry.autopilot).vehicles.steering_tau_s
+        sims[entry.name] = simulated_js(as_simulated(entry.mission, entry.autopilot), position_sigma_m=perturbation["position_sigma_m"],
                                         heading_sigma_rad=perturbation["heading_sigma_rad"],
                                         samples=campaign.simulator_samples, seed=campaign.simulator_seed)
         entries.append(entry_summary(entry, rows_of[entry.name], sims[entry.name], perturbation))

@@ -89,7 +89,8 @@ def test_the_ci_campaign_on_two_workers_every_row_then_a_resume_flies_only_what_
         assert entry["completed"] == 2 and entry["failed"] == 0
         sim = entry["simulator_J"]
         assert sim["samples"] == 32 and sim["p5"] < sim["median"] < sim["p95"]
-        assert entry["simulator_perturbation"]["position_sigma_m"] == 0.01
+        used = entry["simulator_perturbation"]  # the spec's 1 cm and what the runs measured, added
+        assert used["measured_runs"] == 2 and 0.01 < used["position_sigma_m"] < 0.05, used
         assert 0 <= entry["inside_simulator_p5_p95"] <= 2 and 0.0 <= entry["ks_statistic"] <= 1.0
 
     # Resume: one run's row gone, only that one is flown again.
@@ -274,21 +275,25 @@ def test_a_real_teams_instances_start_at_the_slots_first_and_must_fit_the_port_l
         check_runnable(copters, tmp_path / "out", "px4-copter")
 
 
-def test_a_runs_fidelity_block_is_in_its_row_and_the_larger_perturbation_is_the_simulators(tmp_path):
+def test_a_runs_fidelity_block_is_in_its_row_and_the_simulators_perturbation_adds_the_spec_and_the_runs(tmp_path):
     from gcs.campaign import _summary_fields, simulator_perturbation
 
     summary = {"J": 7.3, "J_complete": True, "warnings": ["a"], "fidelity": {
-        "perturbation": {"position_sigma_m": 0.3, "heading_sigma_rad": 0.001, "measured_from": "start states"},
-        "samples": 64, "J_sim_p5": 7.0, "J_sim_median": 7.2, "J_sim_p95": 7.4, "J_within": True}}
+        "perturbation": {"position_sigma_m": 0.3, "heading_sigma_rad": 0.001, "start_offset_m": 0.0,
+                         "early_residual_m": 0.3},
+        "samples": 64, "J_sim_flown_starts": 7.1, "J_sim_p5": 7.0, "J_sim_median": 7.2, "J_sim_p95": 7.4,
+        "J_within": True, "dynamics_mismatch": True}}
     row = _summary_fields(summary)
     assert row["warnings"] == 1 and row["fidelity_position_sigma_m"] == 0.3 and row["fidelity_J_within"] is True
-    assert row["fidelity_measured_from"] == "start states" and row["fidelity_J_sim_p95"] == 7.4
+    assert row["fidelity_early_residual_m"] == 0.3 and row["fidelity_J_sim_p95"] == 7.4
+    assert row["fidelity_dynamics_mismatch"] is True and row["fidelity_J_sim_flown_starts"] == 7.1
     assert _summary_fields({"J": None})["fidelity_samples"] is None  # (a run that flew no fidelity block)
     spec = tmp_path / "spec.yaml"
     spec.write_text(yaml.safe_dump({"missions": [
-        {"mission": str(SHORT), "perturb_starts": {"position_sigma_m": 0.1, "heading_sigma_rad": 0.01}}]}))
+        {"mission": str(SHORT), "perturb_starts": {"position_sigma_m": 0.4, "heading_sigma_rad": 0.01}}]}))
     entry = load_campaign(spec).entries[0]
-    rows = [{**row, "fidelity_position_sigma_m": sigma} for sigma in (0.2, 0.3, 0.5)]
+    rows = [{**row, "fidelity_position_sigma_m": sigma, "fidelity_heading_sigma_rad": None} for sigma in (0.2, 0.3, 0.5)]
     used = simulator_perturbation(entry, rows)
-    assert used["position_sigma_m"] == 0.3 and used["position_sigma_m_from"].startswith("runs")  # the median, larger
-    assert used["heading_sigma_rad"] == 0.01 and used["heading_sigma_rad_from"] == "spec perturb_starts"
+    assert used["position_sigma_m"] == pytest.approx(0.5)  # hypot(0.4, the runs' median 0.3)
+    assert used["heading_sigma_rad"] == 0.01 and used["measured_runs"] == 3
+    assert used["from_spec"] == {"position_sigma_m": 0.4, "heading_sigma_rad": 0.01}
