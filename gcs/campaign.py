@@ -58,7 +58,7 @@ from gcs.fidelity import moved_starts, simulated_js
 from gcs.mission_plan import AUTOPILOTS
 from gcs.mission_summary import FITTED_TAU_S
 from gcs.ports import claim_slot, slot_environment
-from gcs.sweep import _quiet_dask_logs, _quiet_interrupted_logs, open_client, write_csv, write_parquet
+from gcs.sweep import _key_mapping, _quiet_dask_logs, _quiet_interrupted_logs, open_client, write_csv, write_parquet
 from vehicle_agent.conventions import EXIT_INTERRUPTED
 from vehicle_agent.mission import MissionError, Mission, describe, integer, list_of, load_mission, number, \
     optional_section, read_yaml, mission_from_dict, with_overrides, section, spec, text, choice
@@ -125,6 +125,10 @@ class Perturbation:
         return {"position_sigma_m": self.position_sigma_m, "heading_sigma_rad": self.heading_sigma_rad}
 
 
+def _overrides(value: Any, source: str, key: str) -> dict[str, Any] | None:
+    return None if value is None else _key_mapping(value, source, key)
+
+
 @dataclass(frozen=True)
 class _EntryFile:
     mission: str = spec(text, doc="mission file, relative to the spec file")
@@ -134,6 +138,7 @@ class _EntryFile:
     autopilot: str = spec(choice(*AUTOPILOTS), "kinematic", "mission run --autopilot")
     args: tuple = spec(_flags, (), "more mission run flags")
     perturb_starts: Perturbation | None = spec(optional_section(Perturbation), None, "run k's starts moved (seed k)")
+    overrides: dict = spec(_overrides, None, "dotted mission keys set in every run (duration_s: 60 ...)")
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,7 @@ class Entry:
     autopilot: str
     args: tuple[str, ...]
     perturb_starts: Perturbation | None
+    overrides: dict | None = None
 
     def to_plain(self) -> dict[str, Any]:
         plain: dict[str, Any] = {"mission": str(self.mission_file), "name": self.name, "runs": self.runs,
@@ -164,6 +170,8 @@ class Entry:
             plain["args"] = list(self.args)
         if self.perturb_starts:
             plain["perturb_starts"] = self.perturb_starts.to_plain()
+        if self.overrides:
+            plain["overrides"] = dict(self.overrides)
         return plain
 
 
@@ -197,6 +205,11 @@ def load_campaign(path: str | Path) -> CampaignSpec:
             mission = load_mission(mission_path)
         except MissionError as error:
             raise MissionError(source, f"{where}.mission", str(error)) from None
+        if item.overrides:
+            try:
+                mission = with_overrides(mission, item.overrides)
+            except MissionError as error:
+                raise MissionError(source, f"{where}.overrides", str(error)) from None
         if AUTOPILOTS[item.autopilot] is not None and item.speedup != 1.0:
             raise MissionError(source, f"{where}.speedup", f"real autopilots fly in real time: 1 with {item.autopilot}")
         name = item.name or mission_path.stem
@@ -208,7 +221,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
             name = f"{name}-{i + 1}"
         names.add(name)
         entries.append(Entry(name, mission_path, mission, item.runs, item.speedup, item.autopilot, item.args,
-                             item.perturb_starts))
+                             item.perturb_starts, item.overrides))
     return CampaignSpec(source, raw.name or path.stem, tuple(entries), raw.simulator_samples, raw.simulator_seed)
 
 

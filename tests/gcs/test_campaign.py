@@ -195,6 +195,8 @@ def test_ctrl_c_stops_the_missions_keeps_nothing_half_flown_and_exits_130(tmp_pa
          "missions[0].speedup: real autopilots fly in real time"),
         ({"missions": [{"mission": str(SHORT), "name": "a"}, {"mission": str(SHORT), "name": "a"}]},
          "missions[1].name: 'a' names an earlier entry too"),
+        ({"missions": [{"mission": str(SHORT), "overrides": {"duration_z": 5}}]}, "missions[0].overrides: "),
+        ({"missions": [{"mission": str(SHORT), "overrides": {"duration_s": -5}}]}, "missions[0].overrides: "),
     ],
 )
 def test_a_bad_spec_is_one_line_naming_the_key(tmp_path, spec, expected):
@@ -203,6 +205,17 @@ def test_a_bad_spec_is_one_line_naming_the_key(tmp_path, spec, expected):
     with pytest.raises(MissionError) as error:
         load_campaign(path)
     assert str(error.value).startswith(f"{path}: ") and expected in str(error.value), str(error.value)
+
+
+def test_an_entrys_overrides_are_in_every_runs_mission(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"missions": [{"mission": str(SHORT), "runs": 2, "overrides": {"duration_s": 4.0,
+                                                                                                 "comms.delay_s": 0.25}}]}))
+    campaign = load_campaign(spec)
+    assert campaign.entries[0].to_plain()["overrides"] == {"duration_s": 4.0, "comms.delay_s": 0.25}
+    for task in plan_runs(campaign, tmp_path / "out"):
+        flown = yaml.safe_load(task.mission_yaml)
+        assert flown["duration_s"] == 4.0 and flown["comms"]["delay_s"] == 0.25
 
 
 def test_a_bad_spec_from_the_command_line_is_status_2_and_flies_nothing(tmp_path):
