@@ -5,7 +5,7 @@ fit (``gcs.calibration``) added in turn and each left out of the full set, besid
 
 For each run (a ``swarmtrack mission run`` folder: its tlog, mission.yaml, cost.json and
 summary.json) it prints the fit table, then J of the simulator from the run's own start states
-(``gcs.mission_summary.flown_starts``) with: the file's lag, the airframe's table lag
+(``gcs.fidelity.flown_starts``) with: the file's lag, the airframe's table lag
 (``FITTED_TAU_S``), the fitted lag alone, then +dead time, +gain, +speed, +ramp, +bias
 (cumulative), then the block ``calibrate`` writes (``BLOCK_KEYS``) and it without each of its
 keys or with each other; each with its ratio to the stack's J.  Then how far (mean over the
@@ -23,7 +23,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gcs.calibration import BLOCK_KEYS, calibrate, calibration_block, table  # noqa: E402
-from gcs.mission_summary import FITTED_TAU_S, flown_starts  # noqa: E402
+from gcs.fidelity import flown_starts  # noqa: E402
+from gcs.mission_summary import FITTED_TAU_S  # noqa: E402
 from sitl.simulator import simulate  # noqa: E402
 from vehicle_agent.mission import with_overrides  # noqa: E402
 

@@ -3,6 +3,7 @@
     swarmtrack sim MISSION.yaml [MORE.yaml ...] [--json]   fly missions in-process, print J
     swarmtrack paper [--out DIR] [--seeds N]               reproduce the paper's study
     swarmtrack sweep SPEC.yaml [--scheduler ADDRESS]       a parameter sweep on Dask
+    swarmtrack campaign SPEC.yaml [--scheduler ADDRESS]    many multi-process missions on Dask
     swarmtrack sitl vehicle|target ...                     the SITL processes (see sitl/cli.py)
     swarmtrack keygen FILE                                 a fresh MAVLink 2 signing key (mode 0600)
     swarmtrack view RUN [--headless --screenshot F.png]    open a run's recording in the rerun viewer
@@ -147,7 +148,8 @@ def _calibrated_j(path: Path, mission, fits) -> dict | None:
     """The simulator from a run folder's own start states (``cost.json``), with the file's dynamics
     and calibrated, beside the run's J; None without them."""
     from gcs.calibration import calibrated_mission
-    from gcs.mission_summary import flown_starts, read_json
+    from gcs.fidelity import flown_starts
+    from gcs.mission_summary import read_json
     from sitl.simulator import simulate
     from vehicle_agent.mission import with_overrides
 
@@ -208,6 +210,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                          batch_missions=args.batch_missions, dry_run=args.dry_run, progress=not args.quiet)
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from gcs.campaign import campaign_command
+
+    return campaign_command(args.spec, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                            dry_run=args.dry_run, progress=not args.quiet)
+
+
 def _at_least_one(text: str) -> int:
     if not text.isdigit() or int(text) < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
@@ -266,6 +275,7 @@ def format_summary(summary: dict) -> str:
         + ("" if summary.get("J_complete") else "  NOT the mission's J: the recording is incomplete"),
         *(f"  warning: {warning}" for warning in summary.get("warnings") or ()),
         *_as_flown_lines(summary),
+        *_fidelity_lines(summary),
         *_message_lines(summary, totals, delay, number),
         *_swarm_link_lines(summary),
         *_clock_lines(summary),
@@ -337,20 +347,24 @@ def _as_flown_lines(summary: dict) -> list[str]:
     return [f"  simulator on the mission as flown (start states at t = {flown['first_sample_s']:g} s, {dynamics}): "
             f"J = {flown['J_sim']:.3f}" + (f", stack/sim {ratio:.3f}" if ratio else "")
             + f" (with the file's lag {flown['file_steering_tau_s']:g} s: {flown['J_sim_file_tau']:.3f}{table});"
-            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"] + _spread_lines(summary)
+            f" on the mission file's starts J = {flown['J_sim_mission_file']:.3f}"]
 
 
-def _spread_lines(summary: dict) -> list[str]:
-    """How much the simulator's J moves with the start states: the range the stack's J is judged by."""
-    flown = summary["as_flown"]
-    spread = flown.get("J_sim_start_spread")
-    if not spread:
+def _fidelity_lines(summary: dict) -> list[str]:
+    """The run judged by a distribution (``gcs.fidelity``): the simulator's J from starts moved as
+    much as this run moved them, and whether the stack's J is inside its 5-95 % range."""
+    fid = summary.get("fidelity")
+    if not fid:
         return []
-    within = flown.get("J_within_start_spread")
-    verdict = "" if within is None else ("; the stack's J is within it" if within else "; the stack's J is OUTSIDE it")
-    return [f"  simulator from {spread['samples']} starts scattered about those (sigma {spread['position_sigma_m']:g} m, "
-            f"{spread['heading_sigma_rad']:g} rad): J {spread['J_p5']:.3f} .. {spread['J_p95']:.3f} (5-95 %), median "
-            f"{spread['J_median']:.3f}{verdict}"]
+    moved = fid["perturbation"]
+    verdict = {True: "inside it", False: "OUTSIDE it", None: "no J to judge"}[fid["J_within"]]
+    return [f"  fidelity: the simulator from {fid['samples']} starts moved as this run moved them "
+            f"({1000 * moved['position_sigma_m']:.1f} mm, {1000 * moved['heading_sigma_rad']:.1f} mrad: measured over "
+            f"its first {moved['early_window_s']:g} s): J {fid['J_sim_p5']:.3f} .. {fid['J_sim_p95']:.3f} (5-95 %), "
+            f"median {fid['J_sim_median']:.3f}; the stack's J is {verdict}"
+            + ("" if not fid.get("dynamics_mismatch") else
+               f" (but the stack strayed {moved['early_residual_m']:.2f} m from the simulator in {moved['early_window_s']:g} s: "
+               "the simulator's dynamics are not this vehicle's, so the range is wide and says little)")]
 
 
 def _ladder_lines(summary: dict) -> list[str]:
@@ -427,6 +441,7 @@ def _signing_lines(summary: dict) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     from gcs.paper import DEFAULT_MISSIONS_DIR
     from gcs.radio_study import PERIOD_TEAM, PERIODS_S, TEAM_SIZES
+    from gcs.campaign import CAMPAIGN_DESCRIPTION, CAMPAIGN_EXAMPLE
     from gcs.sweep import SPEC_EXAMPLE, SWEEP_DESCRIPTION
 
     parser = OneLineParser(
@@ -510,6 +525,23 @@ def build_parser() -> argparse.ArgumentParser:
                            help="write the whole resolved mission with the block added, not the block alone")
     calibrate.add_argument("--json", action="store_true", help="print the fits as JSON")
     calibrate.set_defaults(run=_cmd_calibrate)
+
+    campaign = sub.add_parser("campaign", help="many multi-process missions (repeats, perturbed starts, real "
+                              "autopilots) on a Dask cluster, beside the simulator",
+                              description=CAMPAIGN_DESCRIPTION, epilog=CAMPAIGN_EXAMPLE,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    campaign.add_argument("spec", metavar="SPEC.yaml", help="campaign spec file")
+    campaign.add_argument("--out", metavar="DIR", help="output folder, also where a campaign resumes "
+                          "(default: logs/campaign-<name>)")
+    campaign.add_argument("--scheduler", metavar="ADDRESS",
+                          help="run on this Dask scheduler, e.g. tcp://HOST:8786, whose workers were started with "
+                          "--nthreads 1 --resources mission=1 and see OUT at the same path; default: a local cluster")
+    campaign.add_argument("--workers", type=_at_least_one, metavar="N",
+                          help="local cluster size: missions flown at once (default: every core)")
+    campaign.add_argument("--dry-run", action="store_true",
+                          help="validate the spec, print the runs and how many are already done, fly nothing")
+    campaign.add_argument("-q", "--quiet", action="store_true", help="no progress line per finished run")
+    campaign.set_defaults(run=_cmd_campaign)
 
     add_agent_command(sub)
     add_relay_command(sub)

@@ -6,7 +6,8 @@ It holds J and its terms, message counts, achieved delay, each process's exit, r
 agent's peer drops and rejoins, autopilot link losses, time alone, target-loss ladder and team
 stop, and for a dead agent when the others dropped it and took it back (the gap); whether J is the
 mission's (``data_warnings``), and for a real-autopilot mission the simulator on the mission as
-flown (``as_flown``).
+flown (``as_flown``); and for every run the simulator's J distribution from starts perturbed as the
+run perturbed them, with whether the stack's J lies in it (``fidelity``, ``gcs.fidelity``).
 """
 
 from __future__ import annotations
@@ -15,9 +16,8 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from vehicle_agent.mission import Mission
+from vehicle_agent.mission import Mission, with_overrides
+from gcs.fidelity import fidelity, flown_starts
 from sitl.radio import frames_airtime_s
 from gcs.budget import Prediction, measured_cores
 from gcs.mission_plan import MissionPlan, stats_path
@@ -89,76 +89,25 @@ def data_warnings(cost: dict) -> list[str]:
     return warnings
 
 
-#: The scatter of the start states a real-autopilot team flies from (the simulator's ensemble on
-#: the mission as flown): three PX4 SIH quadcopters hovering over their take-off points started
-#: 0.1-0.9 m and 0.02-0.04 rad from the file's in two runs, and the law's J on the copter team moved
-#: from 3.9 to 10.3 between those two sets of starts.
-START_SPREAD_POSITION_SIGMA_M = 0.5
-START_SPREAD_HEADING_SIGMA_RAD = 0.05
-START_SPREAD_SAMPLES = 64
-
-
-def start_spread(flown: Mission, seed: int = 0, samples: int = START_SPREAD_SAMPLES,
-                 position_sigma_m: float = START_SPREAD_POSITION_SIGMA_M,
-                 heading_sigma_rad: float = START_SPREAD_HEADING_SIGMA_RAD) -> dict:
-    """The simulator's J over ``samples`` missions like ``flown`` whose start states are moved by
-    Gaussian noise (``position_sigma_m`` on each axis, ``heading_sigma_rad`` on the heading;
-    seeded): how much J depends on where exactly a team starts.  Returns the 5th, 50th and 95th
-    percentiles with the noise used."""
-    from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
-
-    rng = np.random.default_rng(seed)
-    positions, headings = flown.initial_states()
-    missions = []
-    for _ in range(samples):
-        moved = positions + position_sigma_m * (rng.standard_normal(positions.shape)
-                                                + 1j * rng.standard_normal(positions.shape))
-        turned = headings + heading_sigma_rad * rng.standard_normal(headings.shape)
-        missions.append(with_overrides(flown, {"vehicles.initial": [
-            {"position_m": [float(p.real), float(p.imag)], "heading_rad": float(h)} for p, h in zip(moved, turned)]}))
-    js = np.array([r.summary()["J"] for r in simulate(missions, record=False)])
-    p5, p50, p95 = (float(v) for v in np.percentile(js, [5, 50, 95]))
-    return {"samples": samples, "position_sigma_m": position_sigma_m,
-            "heading_sigma_rad": heading_sigma_rad, "J_p5": p5, "J_median": p50, "J_p95": p95}
-
-
-def flown_starts(mission: Mission, cost: dict) -> list[dict] | None:
-    """``vehicles.initial`` as the team really started (the logger's ``cost.json`` start states:
-    each vehicle at the first cost sample; the file's heading where none was reported), or None
-    without every vehicle's."""
-    starts = cost.get("start_states") or {}
-    if len(starts) != mission.vehicle_count:
-        return None
-    _, headings = mission.initial_states()
-    initial = []
-    for k in range(1, mission.vehicle_count + 1):
-        start = starts[f"vehicle_{k}"]
-        heading = start["heading_rad"] if start["heading_rad"] is not None else float(np.atleast_1d(headings)[k - 1])
-        initial.append({"position_m": list(start["position_m"]), "heading_rad": heading})
-    return initial
-
-
 def as_flown(mission: Mission, cost: dict, autopilot: str, tlog: Path | None = None) -> dict | None:
     """The in-process simulator on the mission as a real-autopilot team flew it: from where every
-    vehicle really was at the first cost sample (position, heading), at the mission's speed, with
-    the dynamics fitted from this run's own ``tlog`` (``gcs.calibration``: per vehicle its lag,
-    turn-rate gain, dead time, speed and hover-start ramp, as ``vehicles.calibration``) when every
-    vehicle's fit succeeds, else with the airframe's steering lag fitted to its step response
-    (``FITTED_TAU_S``), else the mission file's; ``dynamics_from`` says which (``calibration`` the
+    vehicle really was at the first cost sample (position, heading), with the dynamics fitted from
+    this run's own ``tlog`` (``gcs.calibration``: per vehicle its lag, turn-rate gain, dead time,
+    speed and hover-start ramp, as ``vehicles.calibration``) when every vehicle's fit succeeds, else
+    with the airframe's steering lag fitted to its step response (``FITTED_TAU_S``) at the
+    mission's speed, else the mission file's; ``dynamics_from`` says which (``calibration`` the
     block used, ``calibration_problems`` why not).  Its J beside the stack's, the mission file's,
-    the file's lag's (``J_sim_file_tau``) and the table's (``J_sim_table_tau``); and the spread of
-    its J over starts scattered about those (:func:`start_spread`), with whether the stack's J
-    falls within its 5-95 % range.  None without every vehicle's start state."""
+    the file's lag's (``J_sim_file_tau``) and the table lag's (``J_sim_table_tau``), and the
+    overrides that make the mission as flown from the file (``mission_overrides``: the reference
+    the run's ``fidelity`` is judged by).  None without every vehicle's start state."""
     from sitl.simulator import simulate
-    from vehicle_agent.mission import with_overrides
 
-    starts = cost.get("start_states") or {}
     initial = flown_starts(mission, cost)
     if initial is None:
         return None
     table_tau_s = FITTED_TAU_S.get(autopilot, mission.vehicles.steering_tau_s)
-    flown_table = with_overrides(mission, {"vehicles.initial": initial, "vehicles.steering_tau_s": table_tau_s})
+    table_overrides = {"vehicles.initial": initial, "vehicles.steering_tau_s": table_tau_s}
+    flown_table = with_overrides(mission, table_overrides)
     flown_file_tau = with_overrides(mission, {"vehicles.initial": initial})
     block, problems = None, {}
     if tlog is not None:
@@ -171,19 +120,19 @@ def as_flown(mission: Mission, cost: dict, autopilot: str, tlog: Path | None = N
         if fits and not problems:
             block = calibration_block(fits)
     if block is not None:
-        flown = with_overrides(flown_file_tau, {"vehicles.calibration": block})
+        overrides = {"vehicles.initial": initial, "vehicles.calibration": block}
         dynamics_from = "calibration fitted from this run's tlog"
     else:
-        flown = flown_table
+        overrides = table_overrides
         dynamics_from = "fitted step response (FITTED_TAU_S)" if autopilot in FITTED_TAU_S else \
             "the mission file (not fitted yet)"
+    flown = with_overrides(mission, overrides)
     sim_flown, sim_flown_file_tau, sim_table, sim_file = (
         r.summary() for r in simulate([flown, flown_file_tau, flown_table, mission], record=False))
     j_stack = cost.get("J")
-    spread = start_spread(flown)
-    return {"start_states": starts, "first_sample_s": cost.get("first_sample_s"),
+    return {"start_states": cost.get("start_states"), "first_sample_s": cost.get("first_sample_s"),
             "steering_tau_s": table_tau_s if block is None else
-            round(float(np.mean([entry["steering_tau_s"] for entry in block])), 3),
+            round(sum(entry["steering_tau_s"] for entry in block) / len(block), 3),
             "steering_tau_from": "fitted" if autopilot in FITTED_TAU_S or block else "the mission file (not fitted yet)",
             "dynamics_from": dynamics_from, "calibration": block,
             "calibration_problems": {str(k): v for k, v in problems.items()},
@@ -191,8 +140,20 @@ def as_flown(mission: Mission, cost: dict, autopilot: str, tlog: Path | None = N
             "J_sim_file_tau": sim_flown_file_tau["J"], "file_steering_tau_s": mission.vehicles.steering_tau_s,
             "J_sim_table_tau": sim_table["J"], "table_steering_tau_s": table_tau_s,
             "J_ratio": None if not j_stack or not sim_flown["J"] else j_stack / sim_flown["J"],
-            "J_sim_start_spread": spread,
-            "J_within_start_spread": None if j_stack is None else bool(spread["J_p5"] <= j_stack <= spread["J_p95"])}
+            "mission_overrides": overrides}
+
+
+def run_fidelity(mission: Mission, cost: dict, flown: dict | None) -> dict | None:
+    """The run's ``fidelity`` (``gcs.fidelity``): judged against the mission as flown (``flown``,
+    from :func:`as_flown`, on real autopilots: they start where they hovered or loitered) or, on
+    our SITL, against the mission file, whose starts it starts on exactly (the logger's 10 Hz truth
+    straddles the start, where the vehicles leave their hold, and would put them up to a truth
+    period's travel off).  None without a J or without every vehicle's early track."""
+    if cost.get("J") is None:
+        return None
+    if flown is None:
+        return fidelity(mission, cost)
+    return fidelity(with_overrides(mission, flown["mission_overrides"]), cost, mission)
 
 
 def late_flyers(agents: dict[str, dict]) -> list[str]:
@@ -315,6 +276,8 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
     agents = {name: {key: s.get(key) for key in AGENT_COUNTERS} for name, s in stats.items()
               if name.startswith("agent")}
     clocks = {name: s.get("clock") for name, s in stats.items() if name.startswith("agent")}
+    flown = None if plan.autopilot == "kinematic" or not cost.get("samples") else \
+        as_flown(mission, cost, plan.autopilot, out_dir / "mission.tlog")
     deaths = []
     for death in run.deaths:
         entry = death.to_dict()
@@ -337,7 +300,8 @@ def build_summary(mission: Mission, plan: MissionPlan, out_dir: Path, wall_s: fl
         "J_complete": j_complete(cost),
         "warnings": data_warnings(cost) + late_flyers(agents) + clock_warnings(mission, plan, clocks),
         "autopilot": plan.autopilot,
-        "as_flown": None if plan.autopilot == "kinematic" or not cost.get("samples") else as_flown(mission, cost, plan.autopilot, out_dir / "mission.tlog"),
+        "as_flown": flown,
+        "fidelity": run_fidelity(mission, cost, flown),
         "J_centroid": cost.get("J_centroid"),
         "J_vehicles": cost.get("J_vehicles"),
         "cost": cost,
