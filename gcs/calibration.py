@@ -11,7 +11,8 @@ agent from mission time 0 to the end:
   the command is the agent's, logged every ``REPORT_PERIOD_S`` and put back on the mission's
   control ticks by linear interpolation (the law's command is smooth); the course from the
   reported ground velocity, used where the vehicle moves at over half its speed;
-* the ground speed: its mean once up to speed, and for a vehicle that starts from rest (a copter
+* the ground speed (per mission second: a SITL whose clock runs slow flies slower in mission
+  time): its mean once up to speed, and for a vehicle that starts from rest (a copter
   hovering at t = 0, under ``HOVER_START_FRACTION`` of its speed) the time constant of a
   first-order ramp with the same distance lost to it (``speed_ramp_tau_s``: the integral of
   ``1 - v/V`` up to 90 % of V, over 0.9);
@@ -20,7 +21,8 @@ agent from mission time 0 to the end:
   only tau + d is determined), samples used.
 
 The vehicles' timestamps are their boot clocks placed on mission time by the lower envelope of
-(reception - stamp): the logger's arrival times less their jitter.
+(reception - stamp), window by window: the logger's arrival times less their jitter, following a
+SITL clock that runs slow under load.
 
 :func:`calibration_block` turns the fits into a mission file's ``vehicles.calibration``
 (``vehicle_agent.mission.VehicleCalibration``), which ``sitl.simulator`` flies per vehicle and
@@ -147,19 +149,21 @@ def read_flights(tlog: Path, mission: Mission, epoch_unix_s: float | None) -> di
     return flights
 
 
-def boot_to_mission_s(received_s: np.ndarray, boot_s: np.ndarray, window_s: float = 5.0) -> np.ndarray:
-    """Each message's boot stamp on mission time: the line through the lowest (reception - stamp)
-    of each ``window_s`` of boot time (the quickest arrivals), least squares."""
+def boot_to_mission_s(received_s: np.ndarray, boot_s: np.ndarray, window_s: float = 2.0) -> np.ndarray:
+    """Each message's boot stamp on mission time: through the lowest (reception - stamp) of each
+    ``window_s`` of boot time (the quickest arrivals), interpolated between windows.  Piecewise,
+    not one line: a loaded SITL's clock runs slow at times (ArduCopter's lost 6 s of 30 on a busy
+    machine), and its physics then answers the agents, who keep mission time, that much later."""
     offset = received_s - boot_s
     edges = np.arange(boot_s.min(), boot_s.max() + window_s, window_s)
     which = np.digitize(boot_s, edges)
-    points = [(boot_s[which == w][np.argmin(offset[which == w])], offset[which == w].min())
-              for w in np.unique(which)]
+    points = []
+    for w in np.unique(which):
+        inside = np.flatnonzero(which == w)
+        quickest = inside[np.argmin(offset[inside])]
+        points.append((boot_s[quickest], offset[quickest]))
     b, o = np.array(points).T
-    if len(b) < 2:
-        return boot_s + o[0]
-    slope, intercept = np.polyfit(b, o, 1)
-    return boot_s + intercept + slope * boot_s
+    return boot_s + np.interp(boot_s, b, o)
 
 
 def fit_vehicle(sysid: int, flight: Flight, mission: Mission) -> VehicleFit:
@@ -176,13 +180,17 @@ def fit_vehicle(sysid: int, flight: Flight, mission: Mission) -> VehicleFit:
     received = np.array([v[0] for v in flight.velocity])
     boot = np.array([v[1] for v in flight.velocity])
     velocity = np.array([v[2] for v in flight.velocity])
+    order = np.argsort(boot, kind="stable")
+    received, boot, velocity = received[order], boot[order], velocity[order]
     t = boot_to_mission_s(received, boot)
-    order = np.argsort(t, kind="stable")
-    t, velocity = t[order], velocity[order]
+    # the velocity is per second of the vehicle's clock: per mission second it is that over the
+    # clock's rate (a SITL running slow flies slower in mission time)
+    clock_rate = np.gradient(t, boot) if len(t) > 1 else np.ones(len(t))
+    clock_rate = np.where(np.isfinite(clock_rate) & (clock_rate > 0), clock_rate, 1.0)
     end_s = min(command_s[-1], mission.duration_s)
     flown = (t >= 0.0) & (t <= end_s)
-    t, velocity = t[flown], velocity[flown]
-    speed = np.abs(velocity)
+    t, velocity, clock_rate = t[flown], velocity[flown], clock_rate[flown]
+    speed = np.abs(velocity) / clock_rate
     if len(t) < MIN_RATE_SAMPLES:
         raise CalibrationError(f"vehicle {sysid}: {len(t)} velocity reports between mission time 0 and its last command: "
                                "too few to fit")
