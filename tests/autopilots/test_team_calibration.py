@@ -16,7 +16,6 @@ import math
 import subprocess
 import sys
 
-
 from tests.autopilots.flight import pair_mission
 from tests.processes import REPO
 
