@@ -149,7 +149,7 @@ def read_flights(tlog: Path, mission: Mission, epoch_unix_s: float | None) -> di
     return flights
 
 
-def boot_to_mission_s(received_s: np.ndarray, boot_s: np.ndarray, window_s: float = 2.0) -> np.ndarray:
+def boot_to_mission_s(received_s: np.ndarray, boot_s: np.ndarray, window_s: float = 1.0) -> np.ndarray:
     """Each message's boot stamp on mission time: through the lowest (reception - stamp) of each
     ``window_s`` of boot time (the quickest arrivals), interpolated between windows.  Piecewise,
     not one line: a loaded SITL's clock runs slow at times (ArduCopter's lost 6 s of 30 on a busy

@@ -6,7 +6,7 @@ dead time of a fraction of a second, the mission's speed reached after a hover s
 calibrated simulator's J must be closer to the stack's than the table lag's.  (Measured on
 ArduCopter pairs: tau 0.27-0.33 s, d 0.40-0.48 s, ramp 0.86-0.88 s; stack/sim 0.997-0.999
 calibrated against 1.073-1.078 with the table lag; on a loaded machine, whose SITL clock lagged,
-tau 0.17-0.18, d 0.67-0.70, K 0.85-0.88, stack/sim 0.978 against 1.193; 127 s wall,
+tau + d 0.84-0.88 s, K 0.85-0.88, stack/sim about 0.98 against 1.19; 127 s wall,
 ``docs/fidelity.md``.)"""
 
 from __future__ import annotations
@@ -31,8 +31,10 @@ def test_an_arducopter_pairs_own_flight_calibrates_the_simulator(ardupilot_dir, 
     flown = json.loads(stdout)["as_flown"]
     assert flown["dynamics_from"] == "calibration fitted from this run's tlog", flown.get("calibration_problems")
     for entry in flown["calibration"]:
-        assert 0.05 <= entry["steering_tau_s"] <= 1.5, entry  # a multicopter's course: a fraction of a second
-        assert 0.0 <= entry["dead_time_s"] <= 1.0, entry
+        # a multicopter's course: answers in a fraction of a second (tau + d: where the response is not
+        # quite first-order, a SITL clock lagging on a loaded machine, the split between them is loose)
+        assert 0.0 <= entry["steering_tau_s"] <= 1.5 and 0.0 <= entry["dead_time_s"] <= 1.0, entry
+        assert 0.3 <= entry["steering_tau_s"] + entry["dead_time_s"] <= 1.5, entry
         assert 1.7 <= entry["speed_m_s"] <= 2.05, entry  # the mission's 2 m/s (per mission second: less if its clock lags)
         assert 0.2 <= entry["speed_ramp_tau_s"] <= 3.0, entry  # from the hover at t = 0
     calibrated, table = flown["J_ratio"], json.loads(stdout)["J"] / flown["J_sim_table_tau"]

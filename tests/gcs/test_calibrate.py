@@ -83,3 +83,23 @@ def test_calibrate_gives_back_the_kinematic_sitls_lag_gain_and_no_dead_time(miss
     assert len(problem_lines) == 1 and "vehicle 2:" in problem_lines[0] and "too few" in problem_lines[0], partial.stderr
     assert "sysid: 1" in (tmp_path / "short_block.yaml").read_text()
     assert "sysid: 2" not in (tmp_path / "short_block.yaml").read_text()
+
+
+def test_a_sitl_clock_that_runs_slow_is_followed_window_by_window():
+    """``boot_to_mission_s``: a vehicle clock at real time, then at 80 % for 30 s (a loaded SITL),
+    then at real time again, heard with up to 20 ms of positive jitter: each stamp lands within a
+    few milliseconds of its mission time, under 0.1 s at the clock's kinks (one line through the run
+    would be seconds off)."""
+    import numpy as np
+
+    from gcs.calibration import boot_to_mission_s
+
+    rng = np.random.default_rng(0)
+    mission_s = np.arange(-60.0, 60.0, 0.1)
+    rate = np.where((mission_s > -10.0) & (mission_s < 20.0), 0.8, 1.0)  # vehicle s per mission s
+    boot_s = 100.0 + np.concatenate([[0.0], np.cumsum(rate[:-1] * 0.1)])
+    received_s = mission_s + 0.001 + 0.02 * rng.uniform(size=len(mission_s))
+    error = np.abs(boot_to_mission_s(received_s, boot_s) - mission_s)
+    assert np.percentile(error, 95) < 0.02 and np.max(error) < 0.1, (np.percentile(error, 95), np.max(error))  # (the kinks)
+    slope, intercept = np.polyfit(boot_s, received_s - boot_s, 1)
+    assert np.max(np.abs(boot_s + intercept + slope * boot_s - mission_s)) > 1.0  # one line: seconds off
