@@ -56,7 +56,7 @@ import yaml
 
 from gcs.fidelity import moved_starts, simulated_js
 from gcs.mission_plan import AUTOPILOTS
-from gcs.mission_summary import FITTED_TAU_S
+from gcs.mission_summary import FITTED_TAU_S, read_json
 from gcs.ports import claim_slot, slot_environment
 from gcs.sweep import _key_mapping, _quiet_dask_logs, _quiet_interrupted_logs, open_client, write_csv, write_parquet
 from vehicle_agent.conventions import EXIT_INTERRUPTED
@@ -556,19 +556,52 @@ def simulator_perturbation(entry: Entry, rows: Sequence[dict]) -> dict[str, Any]
 
 
 def as_simulated(mission: Mission, autopilot: str) -> Mission:
-    """``mission`` as the simulator judges a run of it on ``autopilot``: with the airframe's
-    fitted steering lag (``gcs.mission_summary.FITTED_TAU_S``, as the runs' own summaries do),
-    else as it is."""
+    """``mission`` as the simulator judges a run of it on ``autopilot`` when the run says nothing
+    of its own dynamics: with the airframe's fitted steering lag
+    (``gcs.mission_summary.FITTED_TAU_S``), else as it is."""
     tau_s = FITTED_TAU_S.get(autopilot)
     return mission if tau_s is None else with_overrides(mission, {"vehicles.steering_tau_s": tau_s})
 
 
+def as_flown_reference(task: RunTask) -> Mission | None:
+    """The mission a real-autopilot run is judged by, as its own summary built it: its starts as
+    flown and its dynamics calibrated from its own flight log (``as_flown.mission_overrides``);
+    None for our SITL or a run without one."""
+    if task.autopilot == "kinematic":
+        return None
+    flown = read_json(Path(task.folder) / "summary.json").get("as_flown") or {}
+    overrides = flown.get("mission_overrides")
+    if not overrides:
+        return None
+    return with_overrides(mission_from_dict(yaml.safe_load(task.mission_yaml), task.run), overrides)
+
+
 def same_starts_js(tasks: Sequence[RunTask]) -> list[float]:
-    """The simulator's J on each run's own mission (its starts moved as the run's were)."""
+    """The simulator's J on each run's own mission: its starts moved as the run's were, and on a
+    real autopilot the run's as-flown reference (:func:`as_flown_reference`) where it has one."""
     from sitl.simulator import simulate
 
-    missions = [as_simulated(mission_from_dict(yaml.safe_load(t.mission_yaml), t.run), t.autopilot) for t in tasks]
+    missions = [as_flown_reference(t) or as_simulated(mission_from_dict(yaml.safe_load(t.mission_yaml), t.run),
+                                                      t.autopilot) for t in tasks]
     return [float(r.J) for r in simulate(missions, record=False)] if missions else []
+
+
+def pooled_as_flown_js(tasks: Sequence[RunTask], rows: Sequence[dict], samples: int, seed: int) -> np.ndarray | None:
+    """A real-autopilot entry's simulator distribution: for each ok run, draws about its as-flown
+    reference with the perturbation it measured (``samples`` in all, split evenly), pooled: each
+    team starts where it hovered or loitered, and flies its own calibrated dynamics.  None when
+    no run has a reference."""
+    references = []
+    for task, row in zip(tasks, rows):
+        reference = as_flown_reference(task) if row["status"] == "ok" else None
+        if reference is not None and row.get("fidelity_position_sigma_m") is not None:
+            references.append((reference, row["fidelity_position_sigma_m"], row["fidelity_heading_sigma_rad"]))
+    if not references:
+        return None
+    each = max(1, math.ceil(samples / len(references)))
+    return np.concatenate([simulated_js(reference, position_sigma_m=position_m, heading_sigma_rad=heading_rad,
+                                        samples=each, seed=seed + i)
+                           for i, (reference, position_m, heading_rad) in enumerate(references)])
 
 
 def entry_summary(entry: Entry, rows: Sequence[dict], sim_js: np.ndarray, perturbation: dict) -> dict[str, Any]:
@@ -587,6 +620,9 @@ def entry_summary(entry: Entry, rows: Sequence[dict], sim_js: np.ndarray, pertur
         "J_ratio_median": _median([r.get("J_ratio") for r in rows]),
         "inside_simulator_p5_p95": inside,
         "fraction_inside": inside / len(stack) if len(stack) else None,
+        # each run against its own distribution (its summary's fidelity.J_within)
+        "inside_own_spread": sum(r.get("fidelity_J_within") is True for r in rows if r["status"] == "ok"),
+        "judged_by_own_spread": sum(r.get("fidelity_J_within") is not None for r in rows if r["status"] == "ok"),
         "ks_statistic": ks_statistic(stack, sim_js) if len(stack) else None,
     }
 
@@ -650,10 +686,19 @@ def write_outputs(campaign: CampaignSpec, tasks: Sequence[RunTask], run: Campaig
     sims, entries = {}, []
     for entry in campaign.entries:
         perturbation = simulator_perturbation(entry, rows_of[entry.name])
-        perturbation["steering_tau_s"] = as_simulated(entry.mission, entry.autopilot).vehicles.steering_tau_s
-        sims[entry.name] = simulated_js(as_simulated(entry.mission, entry.autopilot), position_sigma_m=perturbation["position_sigma_m"],
-                                        heading_sigma_rad=perturbation["heading_sigma_rad"],
-                                        samples=campaign.simulator_samples, seed=campaign.simulator_seed)
+        entry_tasks = [t for t in flown if t.entry == entry.name]
+        pooled = None if entry.autopilot == "kinematic" else pooled_as_flown_js(
+            entry_tasks, rows_of[entry.name], campaign.simulator_samples, campaign.simulator_seed)
+        if pooled is not None:
+            perturbation["reference"] = "each run's mission as flown (its starts, its calibrated dynamics), its own perturbation"
+            sims[entry.name] = pooled
+        else:
+            perturbation["reference"] = "the mission file"
+            perturbation["steering_tau_s"] = as_simulated(entry.mission, entry.autopilot).vehicles.steering_tau_s
+            sims[entry.name] = simulated_js(as_simulated(entry.mission, entry.autopilot),
+                                            position_sigma_m=perturbation["position_sigma_m"],
+                                            heading_sigma_rad=perturbation["heading_sigma_rad"],
+                                            samples=campaign.simulator_samples, seed=campaign.simulator_seed)
         entries.append(entry_summary(entry, rows_of[entry.name], sims[entry.name], perturbation))
     done = "" if len(rows) == len(tasks) else f" ({len(rows)} of {len(tasks)} runs)"
     draw_campaign(campaign.entries, rows_of, sims, f"campaign {campaign.name}: the stack beside the simulator{done}",
@@ -687,16 +732,20 @@ def format_summary(summary: dict, out_dir: Path) -> str:
              f"{summary['wall_s']:.1f} s on {summary['workers'] or 'no'} workers"
              + (" (interrupted)" if summary["interrupted"] else "")]
     header = f"  {'entry':<20} {'autopilot':<16} {'ok':>5} {'stack J median':>14} {'simulator p5..p95':>20} " \
-             f"{'inside':>7} {'KS':>5} {'stack/sim':>9}"
+             f"{'inside':>7} {'own':>7} {'KS':>5} {'stack/sim':>9}"
     lines.append(header)
     for e in summary["entries"]:
         stack, sim = e["stack_J"] or {}, e["simulator_J"]
         lines.append(f"  {e['entry']:<20} {e['autopilot']:<16} {e['completed']:>2}/{e['runs']:<2} "
                      f"{_number(stack.get('median')):>14} {_number(sim['p5']) + '..' + _number(sim['p95']):>20} "
-                     f"{e['inside_simulator_p5_p95']:>3}/{e['completed']:<3} {_number(e['ks_statistic'], '{:.2f}'):>5} "
+                     f"{e['inside_simulator_p5_p95']:>3}/{e['completed']:<3} "
+                     f"{e.get('inside_own_spread', 0):>3}/{e.get('judged_by_own_spread', 0):<3} "
+                     f"{_number(e['ks_statistic'], '{:.2f}'):>5} "
                      f"{_number(e['J_ratio_median'], '{:.4f}'):>9}")
-    lines.append("  (inside: ok runs within the simulator's 5-95 % range; KS: Kolmogorov-Smirnov statistic of the two "
-                 "samples; stack/sim: median of each run's J over the simulator's on that run's starts)")
+    lines.append("  (inside: ok runs within the simulator's 5-95 % range; own: runs within their own summary's range "
+                 "(fidelity.J_within: each judged by its own measured perturbation, a real autopilot by its calibrated "
+                 "simulator as flown); KS: Kolmogorov-Smirnov statistic of the two samples; stack/sim: median of each "
+                 "run's J over the simulator's on that run's starts)")
     lines.append(f"  written to {out_dir}/: {', '.join(summary['files'])} and runs/")
     return "\n".join(lines)
 

@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 import yaml
@@ -310,3 +311,32 @@ def test_a_runs_fidelity_block_is_in_its_row_and_the_simulators_perturbation_add
     assert used["position_sigma_m"] == pytest.approx(0.5)  # hypot(0.4, the runs' median 0.3)
     assert used["heading_sigma_rad"] == 0.01 and used["measured_runs"] == 3
     assert used["from_spec"] == {"position_sigma_m": 0.4, "heading_sigma_rad": 0.01}
+
+
+def test_a_real_autopilot_entry_is_judged_by_each_runs_calibrated_simulator_as_flown(tmp_path):
+    """A real-autopilot run's summary carries the mission as flown (``as_flown.mission_overrides``:
+    its starts, its calibrated dynamics): the entry's simulator distribution pools draws about
+    each run's reference, with each run's measured perturbation, not the file's starts."""
+    from gcs.campaign import RunTask, pooled_as_flown_js, same_starts_js
+    from sitl.simulator import simulate
+    from vehicle_agent.mission import with_overrides
+
+    mission = with_overrides(load_mission(SHORT), {"duration_s": 5.0})
+    tasks, rows, references = [], [], []
+    for k, shift_m in enumerate((0.0, 2.0)):
+        positions, headings = mission.initial_states()
+        overrides = {"vehicles.initial": [{"position_m": [float(p.real) + shift_m, float(p.imag)], "heading_rad": float(h)}
+                                          for p, h in zip(positions, headings)], "vehicles.steering_tau_s": 0.3}
+        folder = tmp_path / f"run-{k}"
+        folder.mkdir()
+        (folder / "summary.json").write_text(json.dumps({"as_flown": {"mission_overrides": overrides}}))
+        tasks.append(RunTask(f"real-{k}", "real", k, str(SHORT), yaml.safe_dump(mission.to_dict()), mission.vehicle_count,
+                             "ardupilot-copter", 1.0, (), str(folder), None))
+        rows.append({"status": "ok", "fidelity_position_sigma_m": 0.0, "fidelity_heading_sigma_rad": 0.0})
+        references.append(with_overrides(mission, overrides))
+    expected = [r.J for r in simulate(references, record=False)]
+    pooled = pooled_as_flown_js(tasks, rows, samples=4, seed=0)
+    assert len(pooled) == 4 and sorted(set(np.round(pooled, 12))) == sorted(set(np.round(expected, 12)))
+    assert same_starts_js(tasks) == pytest.approx(expected, rel=1e-12)
+    # a run without a reference (our SITL, or no as_flown) falls back to the file: no pooled draws
+    assert pooled_as_flown_js(tasks, [{"status": "failed"}] * 2, samples=4, seed=0) is None
