@@ -7,8 +7,6 @@ What the stack and the simulator can share is a *distribution*: the simulator fl
 times from the run's starts, each moved by Gaussian noise the size of what the stack itself did to
 them, measured in the run (:func:`measured_perturbation`, never assumed):
 
-- where each vehicle really was at the first cost sample, against where the reference mission
-  starts it (``start_offset``; the mission file's starts for our SITL, which starts on them);
 - how far the stack's track strayed from the reference simulator's, flown from those same starts,
   over the first ``EARLY_TRACK_S`` seconds (``early_residual``): the stack's timing (ticks used a
   few milliseconds late), the wire's quantisation and, on real autopilots, what the simulator's
@@ -16,7 +14,11 @@ them, measured in the run (:func:`measured_perturbation`, never assumed):
   residual is the size of the disturbance itself.
 
 The perturbation's position sigma (m, each axis) and heading sigma (rad) are the root mean
-square of those, over the vehicles and the window's samples.  The verdict is whether the stack's J
+square of that residual, over the vehicles and the window's samples.  The reference starts where
+the run really started (the file's starts on our SITL, which starts on them exactly; a real
+autopilot's hover or loiter point), so how far those were from the file's
+(``start_offset``) is reported beside it, not drawn from: a plane team loiters 220 m from its
+file's starts, and drawing starts 220 m about its own made the range meaningless.  The verdict is whether the stack's J
 lies in the simulator's 5-95 % range (:func:`fidelity`).
 
 The cost is eq. (29) of *Target Tracking Control with Limited Communication and Steering
@@ -107,10 +109,9 @@ def measured_perturbation(reference: Mission, cost: dict, file_mission: Mission 
 
     ``reference`` starts where the run really started (:func:`flown_starts`) with the dynamics the
     simulator judges it by; ``file_mission`` (default ``reference``) starts where the file says.
-    Returns the sigmas with their parts (m, rad): ``start_offset_m`` / ``start_offset_rad``
-    (the RMS of the flown starts from the file's), ``early_residual_m`` / ``early_residual_rad``
-    (the RMS of the stack's track from the reference simulator's over the window) and the window's
-    samples; None without the stack's early track (a cost.json from before it was recorded)."""
+    Returns the sigmas (the early residual: the RMS of the stack's track from the reference
+    simulator's over the window, m each axis and rad), the window's samples, and for information
+    ``start_offset_m`` / ``start_offset_rad``, the RMS of the reference's starts from the file's; None without the stack's early track (a cost.json from before it was recorded)."""
     from sitl.simulator import simulate
 
     track = cost.get("early_track") or {}
@@ -139,7 +140,9 @@ def measured_perturbation(reference: Mission, cost: dict, file_mission: Mission 
                 residual_rad.append(math.remainder(heading_rad - sim_heading, math.tau))
     start_m, start_rad = _rms(offsets_m), _rms(offsets_rad)
     early_m, early_rad = _rms(residual_m), _rms(residual_rad)
-    return {"position_sigma_m": math.hypot(start_m, early_m), "heading_sigma_rad": math.hypot(start_rad, early_rad),
+    # (the reference starts where the run did: the offsets from the file are how far it was from
+    # the file's starts, not a disturbance about its own, so they are reported, not drawn from)
+    return {"position_sigma_m": early_m, "heading_sigma_rad": early_rad,
             "start_offset_m": start_m, "start_offset_rad": start_rad,
             "early_residual_m": early_m, "early_residual_rad": early_rad,
             "early_window_s": EARLY_TRACK_S, "early_samples": len(residual_m),

@@ -71,9 +71,10 @@ def test_starts_moved_by_a_known_offset_are_measured_as_such():
     assert far["J_within"] is False
 
 
-def test_start_offsets_from_the_file_count_in_the_perturbation():
+def test_start_offsets_from_the_file_are_reported_not_drawn_from():
     """A reference that starts 4 cm from the file's starts (the mission as flown): the offset is
-    its own part of the sigma, and the run flown from those starts has no early residual."""
+    reported, and the run flown from those starts has no early residual, so no perturbation (the
+    reference already starts where the run did)."""
     mission = _mission()
     positions, headings = mission.initial_states()
     flown = with_overrides(mission, {"vehicles.initial": [
@@ -81,8 +82,7 @@ def test_start_offsets_from_the_file_count_in_the_perturbation():
     (run,) = simulate([flown], record=True, record_period_s=mission.dt_s)
     measured = measured_perturbation(flown, _cost_of(run), mission)
     assert measured["start_offset_m"] == pytest.approx(0.04 / math.sqrt(2.0), rel=1e-6)
-    assert measured["early_residual_m"] < 1e-6
-    assert measured["position_sigma_m"] == pytest.approx(0.04 / math.sqrt(2.0), rel=1e-6)
+    assert measured["early_residual_m"] < 1e-6 and measured["position_sigma_m"] < 1e-6
 
 
 def test_no_early_track_no_verdict():
