@@ -105,13 +105,14 @@ def _rms(values: list[float]) -> float:
 
 
 def measured_perturbation(reference: Mission, cost: dict, file_mission: Mission | None = None) -> dict | None:
-    """What the run did to its starts, measured (the module's docstring says how).
+    """How far the run strayed from the simulator, measured (the module's docstring says how).
 
     ``reference`` starts where the run really started (:func:`flown_starts`) with the dynamics the
     simulator judges it by; ``file_mission`` (default ``reference``) starts where the file says.
     Returns the sigmas (the early residual: the RMS of the stack's track from the reference
     simulator's over the window, m each axis and rad), the window's samples, and for information
-    ``start_offset_m`` / ``start_offset_rad``, the RMS of the reference's starts from the file's; None without the stack's early track (a cost.json from before it was recorded)."""
+    ``start_offset_m`` / ``start_offset_rad``, the RMS of the reference's starts from the file's;
+    None without the stack's early track (a cost.json from before it was recorded)."""
     from sitl.simulator import simulate
 
     track = cost.get("early_track") or {}
@@ -128,16 +129,16 @@ def measured_perturbation(reference: Mission, cost: dict, file_mission: Mission 
     first_s = float(cost.get("first_sample_s") or 0.0)
     residual_m, residual_rad = [], []
     for k in range(1, reference.vehicle_count + 1):
+        sim_x, sim_y = sim.position_m[:, k - 1].real, sim.position_m[:, k - 1].imag
+        sim_heading = np.unwrap(sim.heading_rad[:, k - 1])
         for time_s, x_m, y_m, heading_rad in track.get(f"vehicle_{k}") or ():
             t = time_s - first_s
             if t <= 0.0 or t > EARLY_TRACK_S + 1e-9:
                 continue
-            sim_x = float(np.interp(t, sim.time_s, sim.position_m[:, k - 1].real))
-            sim_y = float(np.interp(t, sim.time_s, sim.position_m[:, k - 1].imag))
-            residual_m.append(math.hypot(x_m - sim_x, y_m - sim_y) / math.sqrt(2.0))
+            residual_m.append(math.hypot(x_m - float(np.interp(t, sim.time_s, sim_x)),
+                                         y_m - float(np.interp(t, sim.time_s, sim_y))) / math.sqrt(2.0))
             if heading_rad is not None:
-                sim_heading = float(np.interp(t, sim.time_s, np.unwrap(sim.heading_rad[:, k - 1])))
-                residual_rad.append(math.remainder(heading_rad - sim_heading, math.tau))
+                residual_rad.append(math.remainder(heading_rad - float(np.interp(t, sim.time_s, sim_heading)), math.tau))
     start_m, start_rad = _rms(offsets_m), _rms(offsets_rad)
     early_m, early_rad = _rms(residual_m), _rms(residual_rad)
     # (the reference starts where the run did: the offsets from the file are how far it was from
